@@ -1,0 +1,266 @@
+"""The agent's brain: localize, follow waypoints, compute the IS-APF command (pure, no I/O).
+
+Batched over any leading dimensions: the agent process runs it with one agent, the in-process
+engine with every agent of every mission at once, so both compute the same bits. Slots: the
+scenario's anchors (sorted by id) and agents (sorted by id; an agent's own slot is masked).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from isapf import channel, controller, fisher
+from isapf.estimators import wls_single
+from isapf.params import Options, Params
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """What an agent knows before the mission: its slot, waypoints, obstacles, parameters."""
+
+    params: Params
+    options: Options
+    own: np.ndarray  # (...) int, own slot among the scenario's agents
+    n_agents: int
+    waypoints: np.ndarray  # (..., W, 2)
+    n_wp: np.ndarray  # (...) int
+    obstacles: np.ndarray  # (Nob, 2)
+    radii: np.ndarray  # (Nob,)
+    z_is: np.ndarray  # (...) float
+
+
+@dataclass(frozen=True)
+class AgentState:
+    est: np.ndarray  # (..., 2) last estimate
+    var: np.ndarray  # (...) its covariance trace, m^2
+    wp: np.ndarray  # (...) index of the current waypoint
+    done: np.ndarray  # (...) bool
+    beacon_pos: np.ndarray  # (..., 2) predicted position for the next step (est + u)
+    beacon_var: np.ndarray  # (...) its variance
+    done_step: np.ndarray  # (...) int, step at which the mission was completed, -1 if not
+
+
+@dataclass(frozen=True)
+class Obs:
+    """One step's measurements for each agent: every slot with a heard flag."""
+
+    step: int
+    a_pos: np.ndarray  # (..., Nb, 2) anchors' beaconed positions
+    a_rss: np.ndarray  # (..., Nb) dB
+    a_heard: np.ndarray  # (..., Nb) bool
+    n_pos: np.ndarray  # (..., Na, 2) neighbours' beaconed (predicted) positions
+    n_var: np.ndarray  # (..., Na)
+    n_info: np.ndarray  # (..., Na, 3) neighbours' anchor information [xx, xy, yy]
+    n_rss: np.ndarray  # (..., Na)
+    n_heard: np.ndarray  # (..., Na) bool
+    true_pos: np.ndarray | None = None  # (..., 2), only in "true positions" runs
+    est_override: tuple[np.ndarray, np.ndarray] | None = field(default=None)
+
+
+@dataclass(frozen=True)
+class Report:
+    step: int
+    est: np.ndarray
+    var: np.ndarray
+    u: np.ndarray
+    wp: np.ndarray
+    done: np.ndarray
+    f_a: np.ndarray
+    f_r: np.ndarray
+    f_is: np.ndarray
+    beacon_pos: np.ndarray
+    beacon_var: np.ndarray
+    info: np.ndarray  # (..., 3) own anchor information at the estimate
+    determined: np.ndarray  # (...) bool: ranges alone fixed the estimate
+    n_refs: np.ndarray  # (...) int: references used
+
+
+def initial_state(cfg: AgentConfig, start: np.ndarray) -> AgentState:
+    """At step 0 an agent knows where it was put: its start, with the motion-noise variance."""
+    shape = start.shape[:-1]
+    v0 = np.full(shape, 2.0 * cfg.params.sigma_tr**2)
+    return AgentState(
+        est=start.copy(),
+        var=v0,
+        wp=np.zeros(shape, dtype=np.int64),
+        done=np.zeros(shape, dtype=bool),
+        beacon_pos=start.copy(),
+        beacon_var=v0.copy(),
+        done_step=np.full(shape, -1, dtype=np.int64),
+    )
+
+
+def _canonical(obs: Obs, onehot: np.ndarray, sens: float) -> Obs:
+    """Replace whatever unheard slots hold by fixed values, so that the transport (arrays in
+    process, messages over Zenoh) cannot change a result."""
+    ah = obs.a_heard
+    nh = obs.n_heard & ~onehot
+    return replace(
+        obs,
+        a_pos=np.where(ah[..., None], obs.a_pos, 0.0),
+        a_rss=np.where(ah, obs.a_rss, sens),
+        a_heard=ah,
+        n_pos=np.where(nh[..., None], obs.n_pos, 0.0),
+        n_var=np.where(nh, obs.n_var, 0.0),
+        n_info=np.where(nh[..., None], obs.n_info, 0.0),
+        n_rss=np.where(nh, obs.n_rss, sens),
+        n_heard=nh,
+    )
+
+
+def anchor_information(est: np.ndarray, a_pos: np.ndarray, a_heard: np.ndarray, gamma: float):
+    """Own information from anchor links at the estimate, [xx, xy, yy] (errata 3)."""
+    r = est[..., None, :] - a_pos
+    r = np.where(a_heard[..., None], r, np.array([1.0, 0.0]))
+    d2 = r[..., 0] ** 2 + r[..., 1] ** 2
+    c = gamma * a_heard / (d2 * d2)
+    return np.stack(
+        [
+            (c * r[..., 0] * r[..., 0]).sum(axis=-1),
+            (c * r[..., 0] * r[..., 1]).sum(axis=-1),
+            (c * r[..., 1] * r[..., 1]).sum(axis=-1),
+        ],
+        axis=-1,
+    )
+
+
+def is_gradient(cfg: AgentConfig, est: np.ndarray, obs: Obs, onehot: np.ndarray) -> np.ndarray:
+    """Gradient of the CRB objective w.r.t. the agent's own position, from what it knows.
+
+    The local network: the agent at its estimate with its heard anchors; each heard neighbour
+    at its beaconed position, carrying its reported anchor information; neighbour-neighbour
+    links by geometry. Unheard agents' slots decouple (prior information only).
+    """
+    p = cfg.params
+    nh = obs.n_heard
+    positions = np.where(onehot[..., None], est[..., None, :], obs.n_pos)
+    aa = onehot[..., :, None] & obs.a_heard[..., None, :]
+    dj = positions[..., :, None, :] - positions[..., None, :, :]
+    near = (dj[..., 0] ** 2 + dj[..., 1] ** 2) <= p.sens_range**2
+    eye = np.eye(cfg.n_agents, dtype=bool)
+    gg = (
+        (onehot[..., :, None] & nh[..., None, :])
+        | (nh[..., :, None] & onehot[..., None, :])
+        | (nh[..., :, None] & nh[..., None, :] & near & ~eye)
+    )
+    info = obs.n_info
+    extra = np.stack(
+        [np.stack([info[..., 0], info[..., 1]], -1), np.stack([info[..., 1], info[..., 2]], -1)],
+        axis=-2,
+    )
+    Fb = fisher.fim_blocks(positions, obs.a_pos, aa, gg, p.gamma, extra)
+    F = fisher.regularised(fisher.assemble(Fb), cfg.options.prior_info)
+    Finv = fisher.inv_spd(F)
+    g = fisher.gradient(
+        positions, obs.a_pos, aa, gg, Finv, p.gamma, cfg.options.gradient, cfg.options.objective
+    )
+    return (g * onehot[..., None]).sum(axis=-2)
+
+
+def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Report]:
+    """One lockstep step: localize at step t, update the waypoint, command u(t)."""
+    p, o = cfg.params, cfg.options
+    sens = channel.sensitivity(p)
+    onehot = np.arange(cfg.n_agents) == cfg.own[..., None]
+    obs = _canonical(obs, onehot, sens)
+
+    # 1. Localize (Eq. 3, per agent), dead-reckon without references.
+    n_refs = obs.a_heard.sum(axis=-1) + obs.n_heard.sum(axis=-1)
+    if o.positions == "true":
+        if obs.true_pos is None:
+            raise ValueError("positions=true needs the true position in the observation")
+        est, var = obs.true_pos, np.zeros(est_shape(obs))
+        determined = np.ones(est_shape(obs), dtype=bool)
+    elif obs.est_override is not None:
+        est, var = obs.est_override
+        determined = n_refs >= 3
+    else:
+        ref_pos = np.concatenate([obs.a_pos, obs.n_pos], axis=-2)
+        ref_var = np.concatenate([np.zeros(obs.a_rss.shape), obs.n_var], axis=-1)
+        mask = np.concatenate([obs.a_heard, obs.n_heard], axis=-1)
+        d_hat = channel.distance(np.concatenate([obs.a_rss, obs.n_rss], axis=-1), p)
+        e = wls_single(
+            ref_pos,
+            ref_var,
+            d_hat,
+            mask,
+            state.beacon_pos,
+            state.beacon_var,
+            p.range_sd_factor,
+            weights=o.weights,
+            iters=o.gn_iters,
+        )
+        est, var, determined = e.pos, e.var, e.determined
+
+    # 2. Waypoints: reached when within goal_thres of the position the controller uses.
+    idx = np.minimum(state.wp, cfg.waypoints.shape[-2] - 1)
+    goal = np.take_along_axis(cfg.waypoints, idx[..., None, None], axis=-2)[..., 0, :]
+    dist = np.sqrt(((goal - est) ** 2).sum(axis=-1))
+    reached = ~state.done & (dist <= p.goal_thres)
+    wp = state.wp + reached
+    done = state.done | (wp >= cfg.n_wp)
+    done_step = np.where(done & ~state.done, obs.step, state.done_step)
+    idx = np.minimum(wp, cfg.waypoints.shape[-2] - 1)
+    goal = np.take_along_axis(cfg.waypoints, idx[..., None, None], axis=-2)[..., 0, :]
+    dist = np.sqrt(((goal - est) ** 2).sum(axis=-1))
+
+    # 3. Forces (Eq. 7, 9-10, 20) and the command (Eq. 5).
+    f_a = controller.attractive(
+        est, goal, p.z_a, combined=o.attraction == "combined", d_star=o.d_star
+    )
+    f_r = controller.repulsive(est, obs.n_pos, obs.n_heard, p.z_r, p.eta_thres)
+    f_r = f_r + controller.repulsive(est, obs.a_pos, obs.a_heard, p.z_r, p.eta_thres)
+    if cfg.obstacles.shape[0]:
+        f_r = f_r + controller.repulsive(
+            est,
+            cfg.obstacles,
+            np.ones(cfg.obstacles.shape[0], bool),
+            p.z_r,
+            p.eta_thres,
+            cfg.radii,
+        )
+    z_is = cfg.z_is
+    if o.fade_is:
+        z_is = controller.faded_zis(z_is, dist, o.d_star)
+    if np.any(z_is > 0):
+        f_is = controller.info_seeking(is_gradient(cfg, est, obs, onehot), z_is)
+    else:
+        f_is = np.zeros_like(f_a)
+    moving = ~done
+    f_a, f_r, f_is = (np.where(moving[..., None], f, 0.0) for f in (f_a, f_r, f_is))
+    u = controller.command(f_a + f_r + f_is, p.mu, o.u_max)
+
+    beacon_var = np.where(moving, var + 2.0 * p.sigma_tr**2, var)
+    info = anchor_information(est, obs.a_pos, obs.a_heard, p.gamma)
+    new = AgentState(
+        est=est,
+        var=var,
+        wp=wp,
+        done=done,
+        beacon_pos=est + u,
+        beacon_var=beacon_var,
+        done_step=done_step,
+    )
+    rep = Report(
+        step=obs.step,
+        est=est,
+        var=var,
+        u=u,
+        wp=wp,
+        done=done,
+        f_a=f_a,
+        f_r=f_r,
+        f_is=f_is,
+        beacon_pos=new.beacon_pos,
+        beacon_var=beacon_var,
+        info=info,
+        determined=determined,
+        n_refs=n_refs,
+    )
+    return new, rep
+
+
+def est_shape(obs: Obs) -> tuple[int, ...]:
+    return obs.a_rss.shape[:-1]

@@ -1,0 +1,294 @@
+"""The in-process engine: the world and agent brains wired directly, batched over missions.
+
+One call runs B missions of a scenario (one seed and one z_is each) in lockstep as arrays of
+shape (B, Na, ...). Finished missions are compacted out. Each mission's result is the same,
+bit for bit, as that mission run alone, or run over processes (the brains are the same code).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent import brain as agent_brain
+from isapf import channel
+from isapf.estimators import wls_joint
+from isapf.params import Options
+from isapf.scenario import Scenario
+from world import brain as world_brain
+
+
+@dataclass
+class MissionResult:
+    """What one mission produced (summary statistics, truth, and optionally the full record)."""
+
+    index: int
+    seed: int
+    z_is: float
+    steps: int
+    completed: bool
+    truth: np.ndarray  # (steps+1, Na, 2)
+    crb: np.ndarray  # (steps+1,) RMS CRB at the true positions, m
+    agent_steps: np.ndarray  # (Na,)
+    agent_completed: np.ndarray  # (Na,)
+    waypoints_reached: np.ndarray  # (Na,)
+    path_length: np.ndarray  # (Na,)
+    final_error: np.ndarray  # (Na,)
+    record: dict[str, np.ndarray] | None = None
+
+    @property
+    def truth_digest(self) -> str:
+        return truth_digest(self.truth)
+
+
+def truth_digest(truth: np.ndarray) -> str:
+    """sha256 of the float64 ground truth (steps+1, agents, 2), C order, agents sorted by id."""
+    return hashlib.sha256(np.ascontiguousarray(truth, dtype=np.float64).tobytes()).hexdigest()
+
+
+#: Per-step fields kept for a full record (single runs): name -> report attribute.
+RECORD_FIELDS = (
+    "est",
+    "var",
+    "u",
+    "f_a",
+    "f_r",
+    "f_is",
+    "wp",
+    "done",
+    "beacon_pos",
+    "beacon_var",
+    "n_refs",
+    "determined",
+)
+
+
+@dataclass
+class _Batch:
+    """The live state of the missions still running (rows), mapped to mission indices."""
+
+    rows: np.ndarray  # (b,) mission index of each row
+    truth: np.ndarray  # (b, Na, 2)
+    state: agent_brain.AgentState
+    beacons: world_brain.Beacons
+    cfg: agent_brain.AgentConfig
+    wcfg: world_brain.WorldConfig
+    path: np.ndarray  # (b, Na)
+
+    def take(self, keep: np.ndarray) -> _Batch:
+        """The rows in `keep` (per-mission arrays only; shared arrays stay as they are)."""
+        from dataclasses import replace
+
+        st = self.state
+        return _Batch(
+            rows=self.rows[keep],
+            truth=self.truth[keep],
+            state=agent_brain.AgentState(**{k: v[keep] for k, v in vars(st).items()}),
+            beacons=world_brain.Beacons(**{k: v[keep] for k, v in vars(self.beacons).items()}),
+            cfg=replace(
+                self.cfg,
+                own=self.cfg.own[keep],
+                waypoints=self.cfg.waypoints[keep],
+                n_wp=self.cfg.n_wp[keep],
+                z_is=self.cfg.z_is[keep],
+            ),
+            wcfg=replace(self.wcfg, seed=self.wcfg.seed[keep]),
+            path=self.path[keep],
+        )
+
+
+def agent_config(
+    scen: Scenario, opts: Options, z_is: np.ndarray, lead: tuple[int, ...], own: np.ndarray
+) -> agent_brain.AgentConfig:
+    """Agent configs for slots `own` (broadcast to `lead`), as the processes build them."""
+    wps, n_wp = scen.waypoints_padded()
+    obst, radii = scen.obstacle_arrays()
+    return agent_brain.AgentConfig(
+        params=scen.params,
+        options=opts,
+        own=np.broadcast_to(own, lead).copy(),
+        n_agents=len(scen.agents),
+        waypoints=np.broadcast_to(wps[own], (*lead, *wps.shape[1:])).copy(),
+        n_wp=np.broadcast_to(n_wp[own], lead).copy(),
+        obstacles=obst,
+        radii=radii,
+        z_is=np.broadcast_to(z_is, lead).astype(np.float64).copy(),
+    )
+
+
+def simulate(
+    scen: Scenario,
+    opts: Options,
+    seeds: Sequence[int],
+    z_is: Sequence[float],
+    *,
+    record: bool = False,
+    on_done: Callable[[MissionResult], None] | None = None,
+) -> list[MissionResult]:
+    """Run len(seeds) missions in one batch; `on_done` is called as each one finishes."""
+    p = scen.params
+    B = len(seeds)
+    if len(z_is) != B:
+        raise ValueError("seeds and z_is must have the same length")
+    na = len(scen.agents)
+    seeds_a = np.array([int(s) for s in seeds], dtype=np.uint64)
+    zis_a = np.asarray(z_is, dtype=np.float64)
+    starts = np.broadcast_to(scen.starts(), (B, na, 2)).copy()
+    lead = (B, na)
+    cfg = agent_config(scen, opts, zis_a[:, None], lead, np.arange(na))
+    wcfg = world_brain.WorldConfig.for_scenario(scen, seeds_a)
+    state = agent_brain.initial_state(cfg, starts)
+    beacons = world_brain.Beacons(
+        anchor_pos=np.broadcast_to(scen.anchor_positions(), (B, len(scen.anchors), 2)).copy(),
+        agent_pos=state.beacon_pos.copy(),
+        agent_var=state.beacon_var.copy(),
+        agent_info=np.zeros((B, na, 3)),
+    )
+    batch = _Batch(np.arange(B), starts, state, beacons, cfg, wcfg, np.zeros((B, na)))
+
+    T = p.max_steps + 1
+    truth_buf = np.zeros((T, B, na, 2))
+    crb_buf = np.zeros((T, B))
+    rec: dict[str, np.ndarray] = {}
+    results: list[MissionResult | None] = [None] * B
+    with_truth = opts.positions == "true"
+
+    t = 0
+    while True:
+        rows = batch.rows
+        truth_buf[t, rows] = batch.truth
+        crb_buf[t, rows] = world_brain.true_crb(batch.wcfg, batch.truth)
+        obs = world_brain.observe(batch.wcfg, t, batch.truth, batch.beacons, with_truth=with_truth)
+        if opts.estimator == "joint" and not with_truth:
+            obs = _joint_override(scen, obs, batch)
+        batch.state, rep = agent_brain.step(batch.cfg, batch.state, obs)
+        if record:
+            _record(rec, T, B, t, rows, rep, obs)
+        all_done = rep.done.all(axis=-1)
+        finished = all_done | (t >= p.max_steps)
+        if t < p.max_steps:
+            moving = ~rep.done
+            new_truth = world_brain.transition(batch.wcfg, t, batch.truth, rep.u, moving)
+            step_len = np.sqrt(((new_truth - batch.truth) ** 2).sum(axis=-1))
+        if finished.any():
+            for i in np.flatnonzero(finished):
+                m = int(rows[i])
+                res = _result(
+                    m,
+                    seeds[m],
+                    float(zis_a[m]),
+                    t,
+                    truth_buf[: t + 1, m],
+                    crb_buf[: t + 1, m],
+                    batch,
+                    rep,
+                    i,
+                    scen,
+                    rec if record else None,
+                )
+                results[m] = res
+                if on_done is not None:
+                    on_done(res)
+        if finished.all() or t >= p.max_steps:
+            break
+        # advance the missions still running
+        batch.truth = new_truth
+        batch.path = batch.path + step_len
+        batch.beacons = world_brain.Beacons(
+            anchor_pos=batch.beacons.anchor_pos,
+            agent_pos=rep.beacon_pos,
+            agent_var=rep.beacon_var,
+            agent_info=rep.info,
+        )
+        if finished.any():
+            batch = batch.take(~finished)
+        t += 1
+    return [r for r in results if r is not None]
+
+
+def _joint_override(scen: Scenario, obs: agent_brain.Obs, batch: _Batch) -> agent_brain.Obs:
+    """The paper's joint estimator (Eq. 3): all agents of a mission solved together."""
+    from dataclasses import replace
+
+    p = scen.params
+    d_aa = channel.distance(obs.a_rss, p)
+    d_gg = channel.distance(obs.n_rss, p)
+    P, var = wls_joint(
+        batch.wcfg.anchors,
+        d_aa,
+        obs.a_heard,
+        d_gg,
+        obs.n_heard,
+        batch.state.beacon_pos,
+        batch.state.beacon_var,
+        p.range_sd_factor,
+        weights=batch.cfg.options.weights,
+        iters=batch.cfg.options.gn_iters,
+    )
+    return replace(obs, est_override=(P, var))
+
+
+def _record(
+    rec: dict[str, np.ndarray],
+    T: int,
+    B: int,
+    t: int,
+    rows: np.ndarray,
+    rep: agent_brain.Report,
+    obs: agent_brain.Obs,
+) -> None:
+    for name in RECORD_FIELDS:
+        v = np.asarray(getattr(rep, name))
+        if name not in rec:
+            rec[name] = np.zeros((T, B, *v.shape[1:]), dtype=v.dtype)
+        rec[name][t, rows] = v
+    for name, v in (
+        ("a_heard", obs.a_heard),
+        ("n_heard", obs.n_heard),
+        ("n_pos", obs.n_pos),
+        ("n_var", obs.n_var),
+        ("a_pos", obs.a_pos),
+    ):
+        if name not in rec:
+            rec[name] = np.zeros((T, B, *v.shape[1:]), dtype=v.dtype)
+        rec[name][t, rows] = v
+
+
+def _result(
+    m: int,
+    seed: int,
+    zis: float,
+    t: int,
+    truth: np.ndarray,
+    crb: np.ndarray,
+    batch: _Batch,
+    rep: agent_brain.Report,
+    i: int,
+    scen: Scenario,
+    rec: dict[str, np.ndarray] | None,
+) -> MissionResult:
+    done = rep.done[i]
+    st = batch.state
+    agent_steps = np.where(done, st.done_step[i], t)
+    final_err = np.sqrt(((rep.est[i] - batch.truth[i]) ** 2).sum(axis=-1))
+    record = None
+    if rec is not None:
+        record = {k: v[: t + 1, m].copy() for k, v in rec.items()}
+    return MissionResult(
+        index=m,
+        seed=int(seed),
+        z_is=zis,
+        steps=t,
+        completed=bool(done.all()),
+        truth=truth.copy(),
+        crb=crb.copy(),
+        agent_steps=agent_steps.astype(np.int64),
+        agent_completed=done.copy(),
+        waypoints_reached=np.minimum(rep.wp[i], batch.cfg.n_wp[i]).astype(np.int64),
+        path_length=batch.path[i].copy(),
+        final_error=final_err,
+        record=record,
+    )

@@ -1,0 +1,266 @@
+"""Position estimators: weighted least squares by batched Gauss-Newton (Eq. 3, errata 9).
+
+`wls_single` is the per-agent (distributed) form each agent process runs: its own position
+from ranges to references (anchors, and neighbours whose reported variance enters the
+weights). `wls_joint` is the paper's joint problem over all agents (Eq. 3), used by the
+in-process engine's `--estimator joint`. Both are vectorised over any leading dimensions, so
+that "a hundred location estimations at every location" is one call.
+
+Variances here are traces of 2x2 covariances (m^2, the same units as the CRB); a reference's
+per-axis position variance is taken as var / 2.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Relative determinant below which a linear start is treated as degenerate (collinear refs).
+_DET_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """Result of `wls_single`: position, covariance trace, and whether the ranges alone
+    determined it (otherwise the prior regularised it)."""
+
+    pos: np.ndarray  # (..., 2)
+    var: np.ndarray  # (...)
+    cov: np.ndarray  # (..., 2, 2)
+    determined: np.ndarray  # (...) bool
+
+
+def range_weights(
+    d_hat: np.ndarray, ref_var: np.ndarray, S: float, mode: str = "inverse-variance"
+) -> np.ndarray:
+    """Residual weights: 1 / (sigma_pos^2 + (S d_hat)^2) (errata 9), or the paper's 1 / w with
+    w = sqrt(sigma_pos^2 + sigma_dist^2) (Eq. 3) when mode == "paper"."""
+    v = 0.5 * ref_var + (S * d_hat) ** 2
+    v = np.maximum(v, 1e-12)
+    if mode == "paper":
+        return 1.0 / np.sqrt(v)
+    if mode == "inverse-variance":
+        return 1.0 / v
+    raise ValueError(f"weights={mode!r}: expected inverse-variance or paper")
+
+
+def _solve2(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Solve batched 2x2 systems in closed form; returns (x, det)."""
+    a, c, d = A[..., 0, 0], A[..., 0, 1], A[..., 1, 1]
+    det = a * d - c * A[..., 1, 0]
+    safe = np.where(det != 0.0, det, 1.0)
+    x0 = (d * b[..., 0] - c * b[..., 1]) / safe
+    x1 = (a * b[..., 1] - A[..., 1, 0] * b[..., 0]) / safe
+    return np.stack([x0, x1], axis=-1), det
+
+
+def _inv2(A: np.ndarray) -> np.ndarray:
+    a, b, c, d = A[..., 0, 0], A[..., 0, 1], A[..., 1, 0], A[..., 1, 1]
+    det = a * d - b * c
+    out = np.empty_like(A)
+    out[..., 0, 0] = d / det
+    out[..., 0, 1] = -b / det
+    out[..., 1, 0] = -c / det
+    out[..., 1, 1] = a / det
+    return out
+
+
+def linear_start(
+    ref_pos: np.ndarray, d_hat: np.ndarray, mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Linear least-squares position from >= 3 non-collinear ranges (centred trilateration).
+
+    Subtracting the mean of |p|^2 - 2 p_i.p + |p_i|^2 = d_i^2 over the references removes
+    |p|^2 and leaves a 2x2 normal system. Returns (p0, ok).
+    """
+    m = mask.astype(np.float64)
+    n = m.sum(axis=-1)
+    nn = np.maximum(n, 1.0)
+    c = (m[..., None] * ref_pos).sum(axis=-2) / nn[..., None]
+    q = ref_pos[..., 0] ** 2 + ref_pos[..., 1] ** 2 - d_hat**2
+    qbar = (m * q).sum(axis=-1) / nn
+    A = 2.0 * (ref_pos - c[..., None, :]) * m[..., None]
+    b = (q - qbar[..., None]) * m
+    AtA = (A[..., :, :, None] * A[..., :, None, :]).sum(axis=-3)
+    Atb = (A * b[..., None]).sum(axis=-2)
+    p0, det = _solve2(AtA, Atb)
+    scale = AtA[..., 0, 0] + AtA[..., 1, 1]
+    ok = (n >= 3) & (np.abs(det) > _DET_TOL * scale * scale) & np.all(np.isfinite(p0), axis=-1)
+    return p0, ok
+
+
+def _cost_and_normal(
+    p: np.ndarray,
+    ref_pos: np.ndarray,
+    d_hat: np.ndarray,
+    w: np.ndarray,
+    prior_pos: np.ndarray,
+    prior_w: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted cost, Gauss-Newton normal matrix and right-hand side at p."""
+    diff = p[..., None, :] - ref_pos
+    rho = np.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2)
+    rho_s = np.maximum(rho, 1e-9)
+    u = diff / rho_s[..., None]
+    res = d_hat - rho
+    dp = p - prior_pos
+    cost = (w * res * res).sum(axis=-1) + prior_w * (dp[..., 0] ** 2 + dp[..., 1] ** 2)
+    wu = w[..., None] * u
+    N = (wu[..., :, :, None] * u[..., :, None, :]).sum(axis=-3)
+    N[..., 0, 0] += prior_w
+    N[..., 1, 1] += prior_w
+    g = (wu * res[..., None]).sum(axis=-2) - prior_w[..., None] * dp
+    return cost, N, g
+
+
+def wls_single(
+    ref_pos: np.ndarray,
+    ref_var: np.ndarray,
+    d_hat: np.ndarray,
+    mask: np.ndarray,
+    prior_pos: np.ndarray,
+    prior_var: np.ndarray,
+    S: float,
+    *,
+    weights: str = "inverse-variance",
+    iters: int = 8,
+) -> Estimate:
+    """Per-agent WLS by Gauss-Newton from a linear LS start (Eq. 3 for one agent, errata 9).
+
+    ref_pos (..., L, 2), ref_var/d_hat/mask (..., L); prior_pos (..., 2), prior_var (...).
+    When the ranges do not determine the position (fewer than three non-collinear
+    references), the prior (the agent's dead-reckoned track) regularises the problem; with no
+    reference at all the estimate is the prior. Non-finite inputs are masked out.
+    """
+    mask = mask & np.isfinite(d_hat) & (d_hat > 0) & np.all(np.isfinite(ref_pos), axis=-1)
+    mask = mask & np.isfinite(ref_var) & (ref_var >= 0)
+    d_hat = np.where(mask, d_hat, 1.0)
+    ref_pos = np.where(mask[..., None], ref_pos, 0.0)
+    ref_var = np.where(mask, ref_var, 0.0)
+    w = range_weights(d_hat, ref_var, S, weights) * mask
+    w_iv = range_weights(d_hat, ref_var, S) * mask
+
+    p0, ok = linear_start(ref_pos, d_hat, mask)
+    prior_var = np.maximum(prior_var, 1e-12)
+    prior_w_full = 1.0 / (0.5 * prior_var)
+    prior_w = np.where(ok, 0.0, prior_w_full)
+    if weights == "paper":
+        prior_w = np.where(ok, 0.0, np.sqrt(prior_w_full))
+    p = np.where(ok[..., None], p0, prior_pos)
+
+    for _ in range(iters):
+        cost, N, g = _cost_and_normal(p, ref_pos, d_hat, w, prior_pos, prior_w)
+        delta, det = _solve2(N, g)
+        delta = np.where((det > 0)[..., None] & np.isfinite(delta), delta, 0.0)
+        p_full = p + delta
+        c_full, _, _ = _cost_and_normal(p_full, ref_pos, d_hat, w, prior_pos, prior_w)
+        better = c_full <= cost
+        p = np.where(better[..., None], p_full, p + 0.5 * delta)
+
+    # Covariance from inverse-variance information at the solution (plus the prior if used).
+    diff = p[..., None, :] - ref_pos
+    rho = np.maximum(np.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2), 1e-9)
+    u = diff / rho[..., None]
+    wu = w_iv[..., None] * u
+    J = (wu[..., :, :, None] * u[..., :, None, :]).sum(axis=-3)
+    prior_info = np.where(ok, 0.0, prior_w_full)
+    J[..., 0, 0] += prior_info + 1e-9
+    J[..., 1, 1] += prior_info + 1e-9
+    cov = _inv2(J)
+    finite = np.all(np.isfinite(p), axis=-1) & np.all(np.isfinite(cov), axis=(-1, -2))
+    pos = np.where(finite[..., None], p, prior_pos)
+    var = np.where(finite, cov[..., 0, 0] + cov[..., 1, 1], prior_var)
+    cov = np.where(finite[..., None, None], cov, 0.5 * prior_var[..., None, None] * np.eye(2))
+    return Estimate(pos=pos, var=var, cov=cov, determined=ok & finite)
+
+
+def wls_joint(
+    anchors: np.ndarray,
+    d_aa: np.ndarray,
+    m_aa: np.ndarray,
+    d_gg: np.ndarray,
+    m_gg: np.ndarray,
+    prior_pos: np.ndarray,
+    prior_var: np.ndarray,
+    S: float,
+    *,
+    weights: str = "inverse-variance",
+    iters: int = 8,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's joint WLS over all agents' positions (Eq. 3), by batched Gauss-Newton.
+
+    anchors (..., Nb, 2); d_aa/m_aa (..., Na, Nb) ranges and links to anchors; d_gg/m_gg
+    (..., Na, Na) symmetric agent-agent ranges and links. Agents whose own links number fewer
+    than three get their prior as a regulariser. Returns (positions (..., Na, 2), var (..., Na)).
+    """
+    na = prior_pos.shape[-2]
+    eye_na = np.eye(na, dtype=bool)
+    m_gg = m_gg & ~eye_na & np.isfinite(d_gg) & (d_gg > 0)
+    m_aa = m_aa & np.isfinite(d_aa) & (d_aa > 0)
+    d_aa = np.where(m_aa, d_aa, 1.0)
+    d_gg = np.where(m_gg, d_gg, 1.0)
+    w_aa = range_weights(d_aa, np.zeros_like(d_aa), S, weights) * m_aa
+    w_gg = range_weights(d_gg, np.zeros_like(d_gg), S, weights) * m_gg
+
+    # Start: each agent's linear fix from its anchors, else its prior.
+    anc = np.broadcast_to(anchors[..., None, :, :], (*m_aa.shape, 2))
+    p0, ok = linear_start(anc, d_aa, m_aa)
+    P = np.where(ok[..., None], p0, prior_pos)
+    nlinks = m_aa.sum(axis=-1) + m_gg.sum(axis=-1)
+    prior_w = np.where(nlinks >= 3, 0.0, 1.0 / (0.5 * np.maximum(prior_var, 1e-12)))
+    idx = np.arange(na)
+
+    def system(P: np.ndarray):
+        da = P[..., :, None, :] - anchors[..., None, :, :]
+        ra = np.maximum(np.sqrt(da[..., 0] ** 2 + da[..., 1] ** 2), 1e-9)
+        ua = da / ra[..., None]
+        resa = d_aa - ra
+        dg = P[..., :, None, :] - P[..., None, :, :]
+        rg = np.maximum(np.sqrt(dg[..., 0] ** 2 + dg[..., 1] ** 2), 1e-9)
+        ug = dg / rg[..., None]
+        resg = d_gg - rg
+        dp = P - prior_pos
+        cost = (
+            (w_aa * resa**2).sum(axis=(-1, -2))
+            + 0.5 * (w_gg * resg**2).sum(axis=(-1, -2))
+            + (prior_w * (dp[..., 0] ** 2 + dp[..., 1] ** 2)).sum(axis=-1)
+        )
+        Ma = ((w_aa[..., None] * ua)[..., :, None] * ua[..., None, :]).sum(axis=-3)
+        Mg = (w_gg[..., None, None] * ug[..., :, None]) * ug[..., None, :]
+        Nb = -Mg
+        own = Ma + Mg.sum(axis=-3) + prior_w[..., None, None] * np.eye(2)
+        Nb[..., idx, idx, :, :] = own
+        g = (
+            (w_aa[..., None] * ua * resa[..., None]).sum(axis=-2)
+            + (w_gg[..., None] * ug * resg[..., None]).sum(axis=-2)
+            - prior_w[..., None] * dp
+        )
+        return cost, Nb, g
+
+    from isapf.fisher import assemble
+
+    for _ in range(iters):
+        cost, Nb, g = system(P)
+        N = assemble(Nb) + 1e-12 * np.eye(2 * na)
+        rhs = np.concatenate([g[..., 0], g[..., 1]], axis=-1)
+        try:
+            delta = np.linalg.solve(N, rhs[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            break
+        delta = np.stack([delta[..., :na], delta[..., na:]], axis=-1)
+        delta = np.where(np.isfinite(delta), delta, 0.0)
+        c_full, _, _ = system(P + delta)
+        better = (c_full <= cost)[..., None, None]
+        P = np.where(better, P + delta, P + 0.5 * delta)
+
+    # Variance of each agent: trace of its block of the inverse normal matrix (inverse-variance).
+    w_aa = range_weights(d_aa, np.zeros_like(d_aa), S) * m_aa
+    w_gg = range_weights(d_gg, np.zeros_like(d_gg), S) * m_gg
+    _, Nb, _ = system(P)
+    Ninv = np.linalg.inv(assemble(Nb) + 1e-9 * np.eye(2 * na))
+    var = Ninv[..., idx, idx] + Ninv[..., idx + na, idx + na]
+    finite = np.all(np.isfinite(P), axis=-1) & np.isfinite(var)
+    P = np.where(finite[..., None], P, prior_pos)
+    var = np.where(finite, var, prior_var)
+    return P, var

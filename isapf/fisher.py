@@ -1,0 +1,311 @@
+"""Fisher information, CRB and its gradient for range (RSS) localization (Eq. 11-20, errata 3-5).
+
+Parameters are ordered [x_1..x_Na, y_1..y_Na] as in the paper. Everything is batched over
+leading dimensions and built from link masks, so that a per-agent process and the batched
+in-process engine run the same arithmetic. Public entry points: `fim`, `crb`, `crb_gradient`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from isapf.params import PRIOR_INFO, Params
+
+_TABLE_I = Params()
+
+
+def _defaults(gamma: float | None, sens_range: float | None) -> tuple[float, float]:
+    return (
+        _TABLE_I.gamma if gamma is None else float(gamma),
+        _TABLE_I.sens_range if sens_range is None else float(sens_range),
+    )
+
+
+def link_masks(
+    agents: np.ndarray, anchors: np.ndarray, sens_range: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Links by geometry: agent-anchor (..., Na, Nb) and agent-agent (..., Na, Na), d <= range."""
+    ra = agents[..., :, None, :] - anchors[..., None, :, :]
+    da = np.sqrt(ra[..., 0] ** 2 + ra[..., 1] ** 2)
+    rg = agents[..., :, None, :] - agents[..., None, :, :]
+    dg = np.sqrt(rg[..., 0] ** 2 + rg[..., 1] ** 2)
+    na = agents.shape[-2]
+    gg = (dg <= sens_range) & ~np.eye(na, dtype=bool)
+    return da <= sens_range, gg
+
+
+def _link_terms(r: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Safe link vectors: (r, d^2, mask as float); masked links get r=(1,0) and weight 0."""
+    m = mask.astype(np.float64)
+    r = np.where(mask[..., None], r, np.array([1.0, 0.0]))
+    d2 = r[..., 0] ** 2 + r[..., 1] ** 2
+    d2 = np.where(d2 > 0.0, d2, 1e-300)
+    return r, d2, m
+
+
+def fim_blocks(
+    agents: np.ndarray,
+    anchors: np.ndarray,
+    aa: np.ndarray,
+    gg: np.ndarray,
+    gamma: float,
+    extra: np.ndarray | None = None,
+) -> np.ndarray:
+    """FIM as 2x2 blocks (..., Na, Na, 2, 2); each link adds gamma r r^T / d^4 (errata 3).
+
+    `extra` (..., Na, 2, 2) is information added to each agent's own block (priors, or a
+    neighbour's reported anchor information).
+    """
+    ra, d2a, ma = _link_terms(agents[..., :, None, :] - anchors[..., None, :, :], aa)
+    ca = gamma * ma / (d2a * d2a)
+    Ma = (ca[..., None, None] * ra[..., :, None]) * ra[..., None, :]  # (..., Na, Nb, 2, 2)
+    rg, d2g, mg = _link_terms(agents[..., :, None, :] - agents[..., None, :, :], gg)
+    cg = gamma * mg / (d2g * d2g)
+    Mg = (cg[..., None, None] * rg[..., :, None]) * rg[..., None, :]  # (..., Na, Na, 2, 2)
+    own = Ma.sum(axis=-3) + Mg.sum(axis=-3)
+    if extra is not None:
+        own = own + extra
+    Fb = -Mg
+    na = agents.shape[-2]
+    idx = np.arange(na)
+    Fb[..., idx, idx, :, :] = own
+    return Fb
+
+
+def assemble(Fb: np.ndarray) -> np.ndarray:
+    """Blocks (..., Na, Na, 2, 2) -> matrix (..., 2Na, 2Na) in [x..., y...] order."""
+    na = Fb.shape[-3]
+    F = np.moveaxis(Fb, (-4, -3, -2, -1), (-3, -1, -4, -2))
+    return np.ascontiguousarray(F).reshape(*Fb.shape[:-4], 2 * na, 2 * na)
+
+
+def split(F: np.ndarray) -> np.ndarray:
+    """Matrix (..., 2Na, 2Na) -> blocks (..., Na, Na, 2, 2); inverse of `assemble`."""
+    na = F.shape[-1] // 2
+    G = F.reshape(*F.shape[:-2], 2, na, 2, na)
+    return np.ascontiguousarray(np.moveaxis(G, (-4, -3, -2, -1), (-2, -4, -1, -3)))
+
+
+def inv_spd(F: np.ndarray) -> np.ndarray:
+    """Inverse of a batch of symmetric positive-definite matrices (closed form for 2x2)."""
+    if F.shape[-1] == 2:
+        a, b, c, d = F[..., 0, 0], F[..., 0, 1], F[..., 1, 0], F[..., 1, 1]
+        det = a * d - b * c
+        out = np.empty_like(F)
+        out[..., 0, 0] = d / det
+        out[..., 0, 1] = -b / det
+        out[..., 1, 0] = -c / det
+        out[..., 1, 1] = a / det
+        return out
+    return np.linalg.inv(F)
+
+
+def regularised(F: np.ndarray, prior_info: float) -> np.ndarray:
+    """F + prior_info * I: finite for any geometry (errata 3), never a pseudo-inverse."""
+    if prior_info == 0.0:
+        return F
+    return F + prior_info * np.eye(F.shape[-1])
+
+
+def trace(A: np.ndarray) -> np.ndarray:
+    return np.trace(A, axis1=-2, axis2=-1)
+
+
+def _gradient_terms(r: np.ndarray, d2: np.ndarray, m: np.ndarray, B: np.ndarray, gamma: float):
+    """-gamma (2 B r / d^4 - 4 (r^T B r) r / d^6): the gradient of tr(B M) w.r.t. r (errata 5)."""
+    Br = (B * r[..., None, :]).sum(axis=-1)
+    rBr = r[..., 0] * Br[..., 0] + r[..., 1] * Br[..., 1]
+    d4 = d2 * d2
+    g = 2.0 * Br / d4[..., None] - (4.0 * rBr / (d4 * d2))[..., None] * r
+    return -gamma * m[..., None] * g
+
+
+def gradient_exact(
+    agents: np.ndarray,
+    anchors: np.ndarray,
+    aa: np.ndarray,
+    gg: np.ndarray,
+    Finv: np.ndarray,
+    gamma: float,
+    objective: str = "network",
+) -> np.ndarray:
+    """Closed-form gradient (..., Na, 2) of tr(F^-1) (network) or tr of each own block (own)."""
+    G = split(Finv)  # (..., Na, Na, 2, 2)
+    na = agents.shape[-2]
+    idx = np.arange(na)
+    Gkk = G[..., idx, idx, :, :]  # (..., Na, 2, 2)
+    ra, d2a, ma = _link_terms(agents[..., :, None, :] - anchors[..., None, :, :], aa)
+    rg, d2g, mg = _link_terms(agents[..., :, None, :] - agents[..., None, :, :], gg)
+    if objective == "network":
+        Q = split(Finv @ Finv)
+        Qkk = Q[..., idx, idx, :, :]
+        Ba = Qkk[..., :, None, :, :]
+        Bg = Qkk[..., :, None, :, :] + Qkk[..., None, :, :, :] - Q - np.swapaxes(Q, -3, -4)
+    elif objective == "own":
+        Ba = (Gkk @ Gkk)[..., :, None, :, :]
+        D = Gkk[..., :, None, :, :] - np.swapaxes(G, -3, -4)  # D[m, j] = G_mm - G_jm
+        Bg = D @ np.swapaxes(D, -1, -2)
+    else:
+        raise ValueError(f"objective={objective!r}: expected network or own")
+    ga = _gradient_terms(ra, d2a, ma, Ba, gamma).sum(axis=-2)
+    gg_ = _gradient_terms(rg, d2g, mg, Bg, gamma).sum(axis=-2)
+    return ga + gg_
+
+
+def _paper_derivatives(
+    agents: np.ndarray,
+    anchors: np.ndarray,
+    aa: np.ndarray,
+    gg: np.ndarray,
+    gamma: float,
+    printed: bool,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's F_dx, F_dy (Eq. 16-17): row k of each is differentiated by agent k's own
+    coordinate. `printed=True` keeps the typo in dxFxx/dyFyy (errata 4)."""
+    ra, d2a, ma = _link_terms(agents[..., :, None, :] - anchors[..., None, :, :], aa)
+    rg, d2g, mg = _link_terms(agents[..., :, None, :] - agents[..., None, :, :], gg)
+    cubic = 8.0 if printed else 4.0
+
+    def entries(r, d2, m):
+        dx, dy = r[..., 0], r[..., 1]
+        d6 = d2 * d2 * d2
+        g = gamma * m / d6
+        xx_x = g * (2.0 * dx * d2 - cubic * dx**3)
+        xy_x = g * (dy * (d2 - 4.0 * dx**2))
+        yy_x = g * (-4.0 * dx * dy**2)
+        yy_y = g * (2.0 * dy * d2 - cubic * dy**3)
+        xy_y = g * (dx * (d2 - 4.0 * dy**2))
+        xx_y = g * (-4.0 * dy * dx**2)
+        return xx_x, xy_x, yy_x, xx_y, xy_y, yy_y
+
+    ea = entries(ra, d2a, ma)
+    eg = entries(rg, d2g, mg)
+    na = agents.shape[-2]
+    idx = np.arange(na)
+    mats = []
+    for a_term, g_term in zip(ea, eg):
+        M = -g_term  # k != l: minus the pair term, H_k(l) via the mask
+        M[..., idx, idx] = a_term.sum(axis=-1) + g_term.sum(axis=-1)
+        mats.append(M)
+    xx_x, xy_x, yy_x, xx_y, xy_y, yy_y = mats
+
+    def merge(xx, xy, yy):
+        top = np.concatenate([xx, xy], axis=-1)
+        bottom = np.concatenate([np.swapaxes(xy, -1, -2), yy], axis=-1)
+        return np.concatenate([top, bottom], axis=-2)
+
+    return merge(xx_x, xy_x, yy_x), merge(xx_y, xy_y, yy_y)
+
+
+def gradient_paper(
+    agents: np.ndarray,
+    anchors: np.ndarray,
+    aa: np.ndarray,
+    gg: np.ndarray,
+    Finv: np.ndarray,
+    gamma: float,
+    objective: str = "network",
+    printed: bool = False,
+) -> np.ndarray:
+    """The paper's Step 1-3 construction (Eq. 16-19).
+
+    `network`: for agent k, tr(-F^-1 R_k F_dx F^-1) with R_k keeping rows k and k+Na, the part
+    of F_dx the construction attributes to agent k, traced as Eq. 11 asks. `own`: Eq. 19 as
+    printed, the diagonal entries k and k+Na of -F^-1 F_dx F^-1.
+    """
+    Fdx, Fdy = _paper_derivatives(agents, anchors, aa, gg, gamma, printed)
+    na = agents.shape[-2]
+    idx = np.arange(na)
+    if objective == "own":
+        Cx = -(Finv @ Fdx @ Finv)
+        Cy = -(Finv @ Fdy @ Finv)
+        cx = Cx[..., idx, idx] + Cx[..., idx + na, idx + na]
+        cy = Cy[..., idx, idx] + Cy[..., idx + na, idx + na]
+        return np.stack([cx, cy], axis=-1)
+    if objective != "network":
+        raise ValueError(f"objective={objective!r}: expected network or own")
+    F2 = Finv @ Finv
+    # tr(F^-2 R_k D) = sum over the two rows {k, k+Na} of (D F^-2)[r, r]
+    Px = (Fdx * np.swapaxes(F2, -1, -2)).sum(axis=-1)  # (..., 2Na): row-wise dot
+    Py = (Fdy * np.swapaxes(F2, -1, -2)).sum(axis=-1)
+    cx = -(Px[..., idx] + Px[..., idx + na])
+    cy = -(Py[..., idx] + Py[..., idx + na])
+    return np.stack([cx, cy], axis=-1)
+
+
+def gradient(
+    agents: np.ndarray,
+    anchors: np.ndarray,
+    aa: np.ndarray,
+    gg: np.ndarray,
+    Finv: np.ndarray,
+    gamma: float,
+    method: str = "exact",
+    objective: str = "network",
+) -> np.ndarray:
+    """Dispatch on the gradient mode: exact (errata 5), paper, paper-printed."""
+    if method == "exact":
+        return gradient_exact(agents, anchors, aa, gg, Finv, gamma, objective)
+    if method == "paper":
+        return gradient_paper(agents, anchors, aa, gg, Finv, gamma, objective, printed=False)
+    if method == "paper-printed":
+        return gradient_paper(agents, anchors, aa, gg, Finv, gamma, objective, printed=True)
+    raise ValueError(f"method={method!r}: expected exact, paper or paper-printed")
+
+
+def _as_xy(a: np.ndarray, name: str) -> np.ndarray:
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim != 2 or a.shape[-1] != 2:
+        raise ValueError(f"{name} must have shape (N, 2), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be finite")
+    return a
+
+
+def fim(
+    agents: np.ndarray,
+    anchors: np.ndarray,
+    *,
+    gamma: float | None = None,
+    sens_range: float | None = None,
+) -> np.ndarray:
+    """Fisher information (2Na, 2Na) of agent positions, ordered [x_1..x_Na, y_1..y_Na]."""
+    g, rng = _defaults(gamma, sens_range)
+    A, B = _as_xy(agents, "agents"), _as_xy(anchors, "anchors").reshape(-1, 2)
+    aa, gg = link_masks(A, B, rng)
+    return assemble(fim_blocks(A, B, aa, gg, g))
+
+
+def crb(
+    agents: np.ndarray,
+    anchors: np.ndarray,
+    *,
+    gamma: float | None = None,
+    sens_range: float | None = None,
+    prior_info: float = PRIOR_INFO,
+) -> float:
+    """CRB = trace(F^-1) in m^2 (Eq. 11), with F regularised by prior_info * I (errata 3)."""
+    g, rng = _defaults(gamma, sens_range)
+    F = regularised(fim(agents, anchors, gamma=g, sens_range=rng), prior_info)
+    return float(trace(inv_spd(F)))
+
+
+def crb_gradient(
+    agents: np.ndarray,
+    anchors: np.ndarray,
+    *,
+    gamma: float | None = None,
+    sens_range: float | None = None,
+    method: str = "exact",
+    objective: str = "network",
+    prior_info: float = PRIOR_INFO,
+) -> np.ndarray:
+    """Gradient (Na, 2) of the CRB objective w.r.t. each agent's position.
+
+    The information-seeking force (Eq. 20) is -z_is times its unit vector.
+    """
+    g, rng = _defaults(gamma, sens_range)
+    A, B = _as_xy(agents, "agents"), _as_xy(anchors, "anchors").reshape(-1, 2)
+    aa, gg = link_masks(A, B, rng)
+    Finv = inv_spd(regularised(assemble(fim_blocks(A, B, aa, gg, g)), prior_info))
+    return gradient(A, B, aa, gg, Finv, g, method, objective)

@@ -1,0 +1,316 @@
+"""The wire protocol: msgpack maps, versioned, validated on decode (README "Protocol").
+
+Every message is a map with `v` (the protocol version) and `type`. `decode` checks the
+version, the type's required fields, their types, vector shapes and finiteness, and string
+sizes; anything else raises `BadMessage` with a short `kind` that nodes count (`Rejects`) and
+log once per kind. Keys (all under `isapf/<swarm>/`) are built by `Keys`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+
+VERSION = 1
+#: Payloads above this are dropped unread (a hostile "huge payload").
+MAX_PAYLOAD = 1 << 20
+MAX_LINKS = 4096
+MAX_STR = 256
+
+log = logging.getLogger("isapf.protocol")
+
+
+class BadMessage(ValueError):
+    """A message that is dropped; `kind` says why (counted per kind)."""
+
+    def __init__(self, kind: str, detail: str) -> None:
+        super().__init__(f"{kind}: {detail}")
+        self.kind = kind
+        self.detail = detail
+
+
+# -- field checkers ---------------------------------------------------------------------------
+
+
+def _num(v: Any, name: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise BadMessage("bad_type", f"{name}: expected a number, got {type(v).__name__}")
+    f = float(v)
+    if not math.isfinite(f):
+        raise BadMessage("non_finite", f"{name}: {v!r}")
+    return f
+
+
+def _int(v: Any, name: str, lo: int = 0, hi: int = 1 << 62) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise BadMessage("bad_type", f"{name}: expected an integer, got {type(v).__name__}")
+    if not lo <= v <= hi:
+        raise BadMessage("out_of_range", f"{name}: {v} not in [{lo}, {hi}]")
+    return v
+
+
+def _str(v: Any, name: str) -> str:
+    if not isinstance(v, str):
+        raise BadMessage("bad_type", f"{name}: expected a string, got {type(v).__name__}")
+    if len(v) > MAX_STR:
+        raise BadMessage("too_long", f"{name}: {len(v)} characters")
+    return v
+
+
+def _bool(v: Any, name: str) -> bool:
+    if not isinstance(v, bool):
+        raise BadMessage("bad_type", f"{name}: expected true/false, got {type(v).__name__}")
+    return v
+
+
+def _vec(v: Any, name: str, n: int) -> list[float]:
+    if not isinstance(v, list | tuple) or len(v) != n:
+        raise BadMessage("bad_shape", f"{name}: expected {n} numbers")
+    return [_num(x, f"{name}[{i}]") for i, x in enumerate(v)]
+
+
+def _nonneg(v: Any, name: str) -> float:
+    f = _num(v, name)
+    if f < 0:
+        raise BadMessage("out_of_range", f"{name}: {f} < 0")
+    return f
+
+
+def _opt(check: Callable[[Any, str], Any]) -> Callable[[Any, str], Any]:
+    def inner(v: Any, name: str) -> Any:
+        return None if v is None else check(v, name)
+
+    return inner
+
+
+def _map(spec: dict[str, Callable[[Any, str], Any]], optional: tuple[str, ...] = ()):
+    def inner(v: Any, name: str) -> dict[str, Any]:
+        if not isinstance(v, dict):
+            raise BadMessage("bad_type", f"{name}: expected a map")
+        return _check_fields(v, spec, optional, name)
+
+    return inner
+
+
+def _check_fields(
+    msg: dict[str, Any],
+    spec: dict[str, Callable[[Any, str], Any]],
+    optional: tuple[str, ...],
+    where: str,
+) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, check in spec.items():
+        if k not in msg:
+            if k in optional:
+                continue
+            raise BadMessage("missing_field", f"{where}.{k}")
+        out[k] = check(msg[k], f"{where}.{k}")
+    return out
+
+
+def _link(v: Any, name: str) -> dict[str, Any]:
+    m = _map(
+        {
+            "tx": _str,
+            "kind": _str,
+            "rss": _num,
+            "pos": lambda x, n: _vec(x, n, 2),
+            "var": _nonneg,
+            "info": lambda x, n: _vec(x, n, 3),
+            "seq": lambda x, n: _int(x, n),
+        },
+        optional=("info", "var", "seq"),
+    )(v, name)
+    if m["kind"] not in ("anchor", "agent"):
+        raise BadMessage("bad_value", f"{name}.kind: {m['kind']!r}")
+    return m
+
+
+def _links(v: Any, name: str) -> list[dict[str, Any]]:
+    if not isinstance(v, list):
+        raise BadMessage("bad_type", f"{name}: expected a list")
+    if len(v) > MAX_LINKS:
+        raise BadMessage("too_long", f"{name}: {len(v)} links")
+    return [_link(x, f"{name}[{i}]") for i, x in enumerate(v)]
+
+
+def _vec2(x: Any, n: str) -> list[float]:
+    return _vec(x, n, 2)
+
+
+def _vec3(x: Any, n: str) -> list[float]:
+    return _vec(x, n, 3)
+
+
+def _any(x: Any, n: str) -> Any:
+    return x
+
+
+def _ids(v: Any, name: str) -> list[str]:
+    if not isinstance(v, list) or len(v) > MAX_LINKS:
+        raise BadMessage("bad_type", f"{name}: expected a list of ids")
+    return [_str(x, f"{name}[{i}]") for i, x in enumerate(v)]
+
+
+def _points(v: Any, name: str) -> list[list[float]]:
+    if not isinstance(v, list) or len(v) > MAX_LINKS:
+        raise BadMessage("bad_type", f"{name}: expected a list of points")
+    return [_vec2(x, f"{name}[{i}]") for i, x in enumerate(v)]
+
+
+# -- message types ----------------------------------------------------------------------------
+
+SPECS: dict[str, tuple[dict[str, Callable[[Any, str], Any]], tuple[str, ...]]] = {
+    "hello": (
+        {"role": _str, "id": _str, "pid": _int, "host": _str, "version": _str, "incarnation": _int},
+        ("host", "version", "incarnation"),
+    ),
+    "beacon": (
+        {"id": _str, "pos": _vec2, "P0": _num, "seq": _int},
+        ("P0",),
+    ),
+    "obs": (
+        {"id": _str, "step": _int, "links": _links, "true_pos": _opt(_vec2), "run": _str},
+        ("true_pos", "run"),
+    ),
+    "report": (
+        {
+            "id": _str,
+            "step": _int,
+            "est": _vec2,
+            "var": _nonneg,
+            "u": _vec2,
+            "wp": _int,
+            "done": _bool,
+            "beacon": _map({"pos": _vec2, "var": _nonneg, "info": _vec3}),
+            "forces": _map({"a": _vec2, "r": _vec2, "is": _vec2}),
+            "refs": _int,
+            "determined": _bool,
+            "run": _str,
+        },
+        ("forces", "refs", "determined", "run"),
+    ),
+    "truth": (
+        {"step": _int, "ids": _ids, "pos": _points, "crb": _num, "links": _int},
+        ("links",),
+    ),
+    "event": (
+        {"step": _int, "kind": _str, "node": _str, "detail": _any, "t": _num},
+        ("detail", "t", "node"),
+    ),
+    "result": ({"summary": _any}, ()),
+}
+
+
+def encode(msg: dict[str, Any]) -> bytes:
+    """Pack a message (adds the version)."""
+    m = {"v": VERSION, **msg}
+    return msgpack.packb(m, use_bin_type=True)
+
+
+def decode(payload: bytes, expect: str | tuple[str, ...] | None = None) -> dict[str, Any]:
+    """Unpack and validate; raise BadMessage (with a kind to count) on anything wrong."""
+    if len(payload) > MAX_PAYLOAD:
+        raise BadMessage("too_large", f"{len(payload)} bytes")
+    try:
+        m = msgpack.unpackb(
+            payload,
+            raw=False,
+            strict_map_key=True,
+            max_bin_len=MAX_PAYLOAD,
+            max_str_len=MAX_PAYLOAD,
+            max_array_len=1 << 16,
+            max_map_len=1 << 12,
+        )
+    except Exception as e:  # msgpack raises several types for garbage
+        raise BadMessage("undecodable", type(e).__name__) from None
+    if not isinstance(m, dict):
+        raise BadMessage("bad_type", "top level is not a map")
+    v = m.get("v")
+    if v != VERSION:
+        raise BadMessage("wrong_version", f"v={v!r}")
+    t = m.get("type")
+    if not isinstance(t, str) or t not in SPECS:
+        raise BadMessage("unknown_type", f"type={t!r}"[:80])
+    if expect is not None and t not in ((expect,) if isinstance(expect, str) else expect):
+        raise BadMessage("unexpected_type", f"type={t!r}")
+    spec, optional = SPECS[t]
+    out = _check_fields(m, spec, optional, t)
+    out["type"] = t
+    return out
+
+
+@dataclass
+class Rejects:
+    """Counts dropped messages per kind; logs the first of each kind only."""
+
+    counts: Counter[str]
+
+    def __init__(self, logger: logging.Logger | None = None) -> None:
+        self.counts = Counter()
+        self._log = logger or log
+
+    def add(self, err: BadMessage, key: str = "") -> None:
+        first = err.kind not in self.counts
+        self.counts[err.kind] += 1
+        if first:
+            self._log.warning(
+                "dropped a malformed message on %s (%s); further ones of this "
+                "kind are only counted",
+                key or "?",
+                err,
+            )
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+class Keys:
+    """Key expressions of one swarm: everything lives under isapf/<swarm>/ (contract)."""
+
+    def __init__(self, swarm: str) -> None:
+        if not swarm or any(c in swarm for c in "/*$?#"):
+            raise ValueError(f"swarm name {swarm!r}: must be non-empty, without / * $ ? #")
+        self.swarm = swarm
+        self.prefix = f"isapf/{swarm}"
+
+    def beacon(self, anchor: str) -> str:
+        return f"{self.prefix}/anchor/{anchor}/beacon"
+
+    def obs(self, agent: str) -> str:
+        return f"{self.prefix}/agent/{agent}/obs"
+
+    def report(self, agent: str) -> str:
+        return f"{self.prefix}/agent/{agent}/report"
+
+    def hello(self, role: str, node: str) -> str:
+        return f"{self.prefix}/hello/{role}/{node}"
+
+    def alive(self, role: str, node: str) -> str:
+        return f"{self.prefix}/alive/{role}/{node}"
+
+    @property
+    def truth(self) -> str:
+        return f"{self.prefix}/world/truth"
+
+    @property
+    def event(self) -> str:
+        return f"{self.prefix}/world/event"
+
+    @property
+    def result(self) -> str:
+        return f"{self.prefix}/world/result"
+
+    def ctl(self, verb: str) -> str:
+        return f"{self.prefix}/ctl/{verb}"
+
+    @property
+    def all(self) -> str:
+        return f"{self.prefix}/**"

@@ -1,0 +1,138 @@
+"""The world's brain: ground truth, the radio channel (Eq. 1) and the transition (Eq. 4).
+
+Pure and batched over missions (leading dimensions). Every random draw is keyed by
+(seed, step, entity keys) through `isapf.rng`: reciprocal RSS noise by the unordered pair,
+transition noise by (agent, axis). Faults enter as masks (`LinkFaults`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.brain import Obs
+from isapf import channel, controller, fisher, rng
+from isapf.params import PRIOR_INFO, Params
+from isapf.scenario import Scenario
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    params: Params
+    seed: np.ndarray  # (B,) or () uint64-able ints, one per mission
+    agent_keys: np.ndarray  # (Na,) uint64
+    anchor_keys: np.ndarray  # (Nb,) uint64
+    anchors: np.ndarray  # (Nb, 2) true (surveyed) anchor positions
+
+    @classmethod
+    def for_scenario(cls, scen: Scenario, seed: np.ndarray | int) -> WorldConfig:
+        return cls(
+            params=scen.params,
+            seed=np.asarray(seed, dtype=np.uint64),
+            agent_keys=scen.agent_keys(),
+            anchor_keys=scen.anchor_keys(),
+            anchors=scen.anchor_positions(),
+        )
+
+
+@dataclass
+class LinkFaults:
+    """Radio faults for one step, as masks that remove links (True = link cut)."""
+
+    aa_cut: np.ndarray | None = None  # (..., Na, Nb)
+    gg_cut: np.ndarray | None = None  # (..., Na, Na), symmetric
+
+
+@dataclass
+class Beacons:
+    """What each transmitter's beacon says (what receivers get along with the RSS)."""
+
+    anchor_pos: np.ndarray  # (..., Nb, 2) as beaconed by the anchors (may be mis-surveyed)
+    agent_pos: np.ndarray  # (..., Na, 2) agents' predicted positions
+    agent_var: np.ndarray  # (..., Na)
+    agent_info: np.ndarray = field(default=None)  # type: ignore[assignment]  # (..., Na, 3)
+
+
+def seed_shape(cfg: WorldConfig) -> np.ndarray:
+    """The seed broadcast against (..., Na, M) key arrays."""
+    return cfg.seed[..., None, None]
+
+
+def measure(cfg: WorldConfig, t: int, truth: np.ndarray, faults: LinkFaults | None = None):
+    """RSS samples of every link at the true positions of step t, and which ones are heard.
+
+    Returns (a_rss (..., Na, Nb), a_heard, g_rss (..., Na, Na), g_heard).
+    """
+    p = cfg.params
+    sens = channel.sensitivity(p)
+    s = seed_shape(cfg)
+    ka, kb = rng.pair_keys(cfg.agent_keys[:, None], cfg.anchor_keys[None, :])
+    na = truth.shape[-2]
+    ra = truth[..., :, None, :] - cfg.anchors
+    da = np.sqrt(ra[..., 0] ** 2 + ra[..., 1] ** 2)
+    a_rss = channel.sample(np.maximum(da, 1e-3), rng.normal(s, rng.RSS, t, ka, kb), p)
+    ga, gb = rng.pair_keys(cfg.agent_keys[:, None], cfg.agent_keys[None, :])
+    rg = truth[..., :, None, :] - truth[..., None, :, :]
+    dg = np.sqrt(rg[..., 0] ** 2 + rg[..., 1] ** 2)
+    g_rss = channel.sample(np.maximum(dg, 1e-3), rng.normal(s, rng.RSS, t, ga, gb), p)
+    a_heard = a_rss >= sens
+    g_heard = (g_rss >= sens) & ~np.eye(na, dtype=bool)
+    if faults is not None:
+        if faults.aa_cut is not None:
+            a_heard = a_heard & ~faults.aa_cut
+        if faults.gg_cut is not None:
+            g_heard = g_heard & ~faults.gg_cut
+    return a_rss, a_heard, g_rss, g_heard
+
+
+def observe(
+    cfg: WorldConfig,
+    t: int,
+    truth: np.ndarray,
+    beacons: Beacons,
+    *,
+    with_truth: bool,
+    faults: LinkFaults | None = None,
+) -> Obs:
+    """Every agent's observation at step t, batched as (..., Na, ...)."""
+    a_rss, a_heard, g_rss, g_heard = measure(cfg, t, truth, faults)
+    na = truth.shape[-2]
+    nb = cfg.anchors.shape[0]
+    lead = truth.shape[:-2]
+    a_pos = np.broadcast_to(beacons.anchor_pos[..., None, :, :], (*lead, na, nb, 2))
+    n_pos = np.broadcast_to(beacons.agent_pos[..., None, :, :], (*lead, na, na, 2))
+    n_var = np.broadcast_to(beacons.agent_var[..., None, :], (*lead, na, na))
+    n_info = np.broadcast_to(beacons.agent_info[..., None, :, :], (*lead, na, na, 3))
+    return Obs(
+        step=t,
+        a_pos=a_pos,
+        a_rss=a_rss,
+        a_heard=a_heard,
+        n_pos=n_pos,
+        n_var=n_var,
+        n_info=n_info,
+        n_rss=g_rss,
+        n_heard=g_heard,
+        true_pos=truth if with_truth else None,
+    )
+
+
+def transition(
+    cfg: WorldConfig, t: int, truth: np.ndarray, u: np.ndarray, moving: np.ndarray
+) -> np.ndarray:
+    """Truth at t+1 (Eq. 4). Robots that hold still (done, or no command) do not drift."""
+    s = cfg.seed[..., None, None]
+    noise = rng.normal(s, rng.TRANSITION, t, cfg.agent_keys[:, None], np.arange(2)[None, :])
+    new = controller.transition(truth, u, noise, cfg.params.sigma_tr)
+    return np.where(moving[..., None], new, truth)
+
+
+def true_crb(cfg: WorldConfig, truth: np.ndarray) -> np.ndarray:
+    """The paper's RMS lower bound sqrt(tr(CRB) / Na) at the true positions (m)."""
+    aa, gg = fisher.link_masks(truth, cfg.anchors, cfg.params.sens_range)
+    F = fisher.regularised(
+        fisher.assemble(fisher.fim_blocks(truth, cfg.anchors, aa, gg, cfg.params.gamma)),
+        PRIOR_INFO,
+    )
+    return np.sqrt(fisher.trace(fisher.inv_spd(F)) / truth.shape[-2])
