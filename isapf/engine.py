@@ -51,6 +51,7 @@ def truth_digest(truth: np.ndarray) -> str:
 
 #: Per-step fields kept for a full record (single runs): name -> report attribute.
 RECORD_FIELDS = (
+    "info",
     "est",
     "var",
     "u",
@@ -250,6 +251,9 @@ def _record(
         ("n_heard", obs.n_heard),
         ("n_pos", obs.n_pos),
         ("n_var", obs.n_var),
+        ("n_info", obs.n_info),
+        ("a_rss", obs.a_rss),
+        ("n_rss", obs.n_rss),
         ("a_pos", obs.a_pos),
     ):
         if name not in rec:

@@ -192,9 +192,10 @@ SPECS: dict[str, tuple[dict[str, Callable[[Any, str], Any]], tuple[str, ...]]] =
             "forces": _map({"a": _vec2, "r": _vec2, "is": _vec2}),
             "refs": _int,
             "determined": _bool,
+            "done_step": lambda x, n: _int(x, n, -1),
             "run": _str,
         },
-        ("forces", "refs", "determined", "run"),
+        ("forces", "refs", "determined", "done_step", "run"),
     ),
     "truth": (
         {"step": _int, "ids": _ids, "pos": _points, "crb": _num, "links": _int},
@@ -205,6 +206,21 @@ SPECS: dict[str, tuple[dict[str, Callable[[Any, str], Any]], tuple[str, ...]]] =
         ("detail", "t", "node"),
     ),
     "result": ({"summary": _any}, ()),
+    "config": (
+        {
+            "run": _str,
+            "scenario": _any,
+            "options": _any,
+            "seed": _int,
+            "z_is": _num,
+            "mode": _str,
+            "step": _int,
+            "waypoints": _any,
+            "resume": _any,
+        },
+        ("waypoints", "resume"),
+    ),
+    "mission": ({"id": _str, "waypoints": _points, "step": _int}, ()),
 }
 
 
@@ -214,9 +230,11 @@ def encode(msg: dict[str, Any]) -> bytes:
     return msgpack.packb(m, use_bin_type=True)
 
 
-def decode(payload: bytes, expect: str | tuple[str, ...] | None = None) -> dict[str, Any]:
+def decode(
+    payload: bytes, expect: str | tuple[str, ...] | None = None, *, max_size: int = MAX_PAYLOAD
+) -> dict[str, Any]:
     """Unpack and validate; raise BadMessage (with a kind to count) on anything wrong."""
-    if len(payload) > MAX_PAYLOAD:
+    if len(payload) > max_size:
         raise BadMessage("too_large", f"{len(payload)} bytes")
     try:
         m = msgpack.unpackb(

@@ -17,7 +17,7 @@ _M2 = np.uint64(0x94D049BB133111EB)
 _S30 = np.uint64(30)
 _S27 = np.uint64(27)
 _S31 = np.uint64(31)
-_S11 = np.uint64(11)
+_S12 = np.uint64(12)
 
 # Streams: one per kind of draw, so that adding a kind never shifts another.
 RSS = 1
@@ -58,9 +58,12 @@ def hash_keys(seed: int | np.ndarray, stream: int, *keys: np.ndarray | int) -> n
 
 
 def uniform(seed: int | np.ndarray, stream: int, *keys: np.ndarray | int) -> np.ndarray:
-    """Uniform draws in the open interval (0, 1), one per broadcast key."""
+    """Uniform draws in the open interval (0, 1), one per broadcast key.
+
+    52 bits plus one half: (k + 0.5) / 2^52 is exact in float64 and never 0 or 1.
+    """
     h = hash_keys(seed, stream, *keys)
-    return ((h >> _S11).astype(np.float64) + 0.5) * (1.0 / 9007199254740992.0)
+    return ((h >> _S12).astype(np.float64) + 0.5) * (1.0 / 4503599627370496.0)
 
 
 def normal(seed: int | np.ndarray, stream: int, *keys: np.ndarray | int) -> np.ndarray:

@@ -1,0 +1,7 @@
+"""`python -m agent`: the same as `isapf agent`."""
+
+import sys
+
+from isapf.nodes_cli import role_main
+
+sys.exit(role_main("agent"))

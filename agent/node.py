@@ -1,0 +1,261 @@
+"""The agent process: a thin Zenoh shell around `agent.brain`.
+
+It subscribes to its own observations, gets the mission configuration from the world (and,
+after a restart, its last reported state: estimate, variance, waypoint), runs one brain step
+per observation and publishes its report, which is also its beacon for the next step.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from agent import brain
+from isapf.engine import agent_config
+from isapf.params import Options
+from isapf.protocol import BadMessage, Rejects, decode, encode
+from isapf.scenario import Scenario, from_dict
+from isapf.zsession import Inbox, NodeShell
+
+
+def obs_from_message(
+    msg: dict[str, Any],
+    scen: Scenario,
+    anchor_slot: dict[str, int],
+    agent_slot: dict[str, int],
+    rejects: Rejects | None = None,
+) -> brain.Obs:
+    """An `obs` message -> the brain's slot arrays (leading shape (1,))."""
+    na, nb = len(scen.agents), len(scen.anchors)
+    a_pos = np.zeros((1, nb, 2))
+    a_rss = np.zeros((1, nb))
+    a_heard = np.zeros((1, nb), dtype=bool)
+    n_pos = np.zeros((1, na, 2))
+    n_var = np.zeros((1, na))
+    n_info = np.zeros((1, na, 3))
+    n_rss = np.zeros((1, na))
+    n_heard = np.zeros((1, na), dtype=bool)
+    for link in msg["links"]:
+        if link["kind"] == "anchor":
+            j = anchor_slot.get(link["tx"])
+            if j is None:
+                if rejects is not None:
+                    rejects.add(BadMessage("unknown_sender", f"anchor {link['tx']!r}"))
+                continue
+            a_pos[0, j] = link["pos"]
+            a_rss[0, j] = link["rss"]
+            a_heard[0, j] = True
+        else:
+            j = agent_slot.get(link["tx"])
+            if j is None:
+                if rejects is not None:
+                    rejects.add(BadMessage("unknown_sender", f"agent {link['tx']!r}"))
+                continue
+            n_pos[0, j] = link["pos"]
+            n_var[0, j] = link.get("var", 0.0)
+            n_info[0, j] = link.get("info", (0.0, 0.0, 0.0))
+            n_rss[0, j] = link["rss"]
+            n_heard[0, j] = True
+    tp = msg.get("true_pos")
+    return brain.Obs(
+        step=msg["step"],
+        a_pos=a_pos,
+        a_rss=a_rss,
+        a_heard=a_heard,
+        n_pos=n_pos,
+        n_var=n_var,
+        n_info=n_info,
+        n_rss=n_rss,
+        n_heard=n_heard,
+        true_pos=None if tp is None else np.array([tp], dtype=np.float64),
+    )
+
+
+def _v(a: np.ndarray) -> list[float]:
+    return [float(x) for x in a]
+
+
+def report_message(
+    agent_id: str, rep: brain.Report, state: brain.AgentState, run: str
+) -> dict[str, Any]:
+    """The brain's report (leading shape (1,)) -> a `report` message."""
+    return {
+        "type": "report",
+        "id": agent_id,
+        "step": int(rep.step),
+        "est": _v(rep.est[0]),
+        "var": float(rep.var[0]),
+        "u": _v(rep.u[0]),
+        "wp": int(rep.wp[0]),
+        "done": bool(rep.done[0]),
+        "done_step": int(state.done_step[0]),
+        "beacon": {
+            "pos": _v(rep.beacon_pos[0]),
+            "var": float(rep.beacon_var[0]),
+            "info": _v(rep.info[0]),
+        },
+        "forces": {"a": _v(rep.f_a[0]), "r": _v(rep.f_r[0]), "is": _v(rep.f_is[0])},
+        "refs": int(rep.n_refs[0]),
+        "determined": bool(rep.determined[0]),
+        "run": run,
+    }
+
+
+def state_from_report(r: dict[str, Any]) -> brain.AgentState:
+    """Recover an agent's estimate and mission progress from its last report (a restart)."""
+    return brain.AgentState(
+        est=np.array([r["est"]], dtype=np.float64),
+        var=np.array([r["var"]], dtype=np.float64),
+        wp=np.array([r["wp"]], dtype=np.int64),
+        done=np.array([r["done"]], dtype=bool),
+        beacon_pos=np.array([r["beacon"]["pos"]], dtype=np.float64),
+        beacon_var=np.array([r["beacon"]["var"]], dtype=np.float64),
+        done_step=np.array([r.get("done_step", -1)], dtype=np.int64),
+    )
+
+
+class AgentNode(NodeShell):
+    role = "agent"
+
+    def __init__(
+        self, node_id: str, swarm: str, connect: list[str], *, join_timeout: float = 60.0, **kw: Any
+    ) -> None:
+        super().__init__(node_id, swarm, connect, **kw)
+        self.inbox = Inbox()
+        self.rejects = Rejects(self.log)
+        self.join_timeout = join_timeout
+        self.steps = 0
+
+    def fetch_config(self) -> dict[str, Any] | None:
+        """Ask the world for the mission (retrying until it answers or we are stopped)."""
+        assert self.session is not None
+        deadline = time.monotonic() + self.join_timeout
+        last = 0.0
+        while not self.stop.is_set() and time.monotonic() < deadline:
+            for reply in self.session.get(
+                f"{self.keys.prefix}/world/config?id={self.node_id}", timeout=1.0
+            ):
+                if reply.ok is None:
+                    continue
+                try:
+                    return decode(reply.ok.payload.to_bytes(), "config")
+                except BadMessage as e:
+                    self.rejects.add(e, "world/config")
+            if time.monotonic() - last > 5:
+                self.log.info("waiting for the world of swarm %r", self.keys.swarm)
+                last = time.monotonic()
+            time.sleep(0.1)
+        return None
+
+    def configure(self, cfg: dict[str, Any]) -> None:
+        self.run_id = cfg["run"]
+        scen = from_dict(cfg["scenario"], where="world/config")
+        if "waypoints" in cfg:
+            scen = _with_waypoints(scen, self.node_id, cfg["waypoints"])
+        self.scen = scen
+        if self.node_id not in scen.agent_ids:
+            raise SystemExit(
+                f"agent id {self.node_id!r} is not in scenario {scen.name} "
+                f"(agents: {', '.join(scen.agent_ids)})"
+            )
+        self.k = scen.agent_ids.index(self.node_id)
+        opts = Options.from_dict(cfg["options"])
+        self.cfg = agent_config(scen, opts, np.array([cfg["z_is"]]), (1,), np.array([self.k]))
+        self.anchor_slot = {a: i for i, a in enumerate(scen.anchor_ids)}
+        self.agent_slot = {a: i for i, a in enumerate(scen.agent_ids)}
+        resume = cfg.get("resume")
+        if resume:
+            self.state = state_from_report(resume)
+            self.last_step = int(resume["step"])
+            self.log.info(
+                "recovered at step %d: waypoint %d, estimate %s (var %.3g m^2)",
+                self.last_step,
+                resume["wp"],
+                resume["est"],
+                resume["var"],
+            )
+        else:
+            self.state = brain.initial_state(self.cfg, scen.starts()[self.k][None])
+            self.last_step = -1
+
+    def run(self) -> int:
+        assert self.session is not None
+        self.subscribe(self.keys.obs(self.node_id), self.inbox.callback)
+        self.subscribe(f"{self.keys.prefix}/agent/{self.node_id}/mission", self.inbox.callback)
+        cfg = self.fetch_config()
+        if cfg is None:
+            if self.stop.is_set():
+                return 0
+            self.log.error("no world answered within %.0f s", self.join_timeout)
+            return 3
+        self.configure(cfg)
+        self.report_pub = self.publisher(self.keys.report(self.node_id))
+        self.announce()
+        self.log.info("agent %s (slot %d) ready", self.node_id, self.k)
+        while not self.stop.is_set():
+            item = self.inbox.get(0.2)
+            if item is None:
+                continue
+            # keep only the newest observation: older ones are stale (e.g. after a SIGSTOP)
+            newest: dict[str, Any] | None = None
+            while item is not None:
+                newest = self._take(item, newest)
+                item = self.inbox.get(0)
+            if newest is not None:
+                self._step(newest)
+        return 0
+
+    def _take(self, item: tuple[str, bytes], newest: dict[str, Any] | None):
+        key, payload = item
+        try:
+            m = decode(payload, ("obs", "mission"))
+        except BadMessage as e:
+            self.rejects.add(e, key)
+            return newest
+        if m["type"] == "mission":
+            if m["id"] == self.node_id:
+                self._new_waypoints(m["waypoints"])
+            return newest
+        if m["id"] != self.node_id or m.get("run", self.run_id) != self.run_id:
+            self.rejects.add(BadMessage("unknown_sender", f"obs for {m['id']!r}"), key)
+            return newest
+        if m["step"] <= self.last_step:
+            self.rejects.add(BadMessage("stale_step", f"step {m['step']} <= {self.last_step}"), key)
+            return newest
+        if newest is None or m["step"] > newest["step"]:
+            return m
+        return newest
+
+    def _step(self, m: dict[str, Any]) -> None:
+        obs = obs_from_message(m, self.scen, self.anchor_slot, self.agent_slot, self.rejects)
+        self.state, rep = brain.step(self.cfg, self.state, obs)
+        self.last_step = m["step"]
+        self.report_pub.put(encode(report_message(self.node_id, rep, self.state, self.run_id)))
+        self.steps += 1
+
+    def _new_waypoints(self, wps: list[list[float]]) -> None:
+        from dataclasses import replace
+
+        self.scen = _with_waypoints(self.scen, self.node_id, wps)
+        w = np.array(wps, dtype=np.float64)[None]
+        self.cfg = replace(self.cfg, waypoints=w, n_wp=np.array([len(wps)]))
+        st = self.state
+        self.state = replace(
+            st,
+            wp=np.zeros_like(st.wp),
+            done=np.zeros_like(st.done),
+            done_step=np.full_like(st.done_step, -1),
+        )
+        self.log.info("new waypoints: %s", wps)
+
+
+def _with_waypoints(scen: Scenario, agent_id: str, wps: list[list[float]]) -> Scenario:
+    from dataclasses import replace
+
+    agents = tuple(
+        replace(a, waypoints=tuple((float(x), float(y)) for x, y in wps)) if a.id == agent_id else a
+        for a in scen.agents
+    )
+    return replace(scen, agents=agents)

@@ -1,0 +1,382 @@
+"""Fault plans: what fails, when, for how long (README "Faults", FAULTS.md).
+
+A plan is a list of faults, from the scenario's `[[faults]]`, a `--faults FILE`, or
+`isapf ctl fault` at runtime. Each has a kind, a target, a start (`step` in lockstep, `time`
+in seconds in realtime) and an optional `duration` (steps or seconds; omitted = to the end).
+
+Who applies what:
+- radio faults (link_cut, beacon_loss, anchor_silence, anchor_offset) are masks the world
+  applies to the channel, with keyed random draws, so a lockstep run stays reproducible;
+- network faults (delay, drop, partition) are applied by the target node's shell to its own
+  traffic; router_restart by the launcher;
+- process faults (kill, stop, restart) by the launcher, which owns the processes.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from isapf import rng
+
+if TYPE_CHECKING:
+    from isapf.scenario import Scenario
+
+RADIO = ("link_cut", "beacon_loss", "anchor_silence", "anchor_offset")
+NETWORK = ("delay", "drop", "partition", "router_restart")
+PROCESS = ("kill", "stop", "restart")
+KINDS = RADIO + NETWORK + PROCESS
+
+#: Fields each kind accepts besides kind/step/time/duration/id.
+_FIELDS: dict[str, tuple[str, ...]] = {
+    "link_cut": ("between", "node"),
+    "beacon_loss": ("node", "probability"),
+    "anchor_silence": ("node",),
+    "anchor_offset": ("node", "offset"),
+    "delay": ("node", "delay_ms"),
+    "drop": ("node", "probability"),
+    "partition": ("node",),
+    "router_restart": ("down_s",),
+    "kill": ("node", "restart_after"),
+    "stop": ("node",),
+    "restart": ("node",),
+}
+
+
+class FaultError(ValueError):
+    """A fault that cannot be used; the message names the field."""
+
+
+@dataclass
+class Fault:
+    kind: str
+    id: str
+    step: int | None = None
+    time: float | None = None
+    duration: float | None = None
+    node: str | None = None
+    between: tuple[str, str] | None = None
+    probability: float = 1.0
+    offset: tuple[float, float] = (0.0, 0.0)
+    delay_ms: float = 0.0
+    down_s: float = 1.0
+    restart_after: float | None = None
+
+    @property
+    def executor(self) -> str:
+        if self.kind in RADIO:
+            return "world"
+        if self.kind in ("router_restart", *PROCESS):
+            return "launcher"
+        return "node"
+
+    def active(self, step: int, elapsed: float | None = None) -> bool:
+        """Whether the fault holds at this step (lockstep) or elapsed time (realtime)."""
+        if self.step is not None:
+            if step < self.step:
+                return False
+            return self.duration is None or step < self.step + self.duration
+        if self.time is not None and elapsed is not None:
+            if elapsed < self.time:
+                return False
+            return self.duration is None or elapsed < self.time + self.duration
+        return False
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"kind": self.kind, "id": self.id}
+        for k in ("step", "time", "duration", "node"):
+            v = getattr(self, k)
+            if v is not None:
+                d[k] = v
+        if self.between is not None:
+            d["between"] = list(self.between)
+        if self.kind in ("beacon_loss", "drop"):
+            d["probability"] = self.probability
+        if self.kind == "anchor_offset":
+            d["offset"] = list(self.offset)
+        if self.kind == "delay":
+            d["delay_ms"] = self.delay_ms
+        if self.kind == "router_restart":
+            d["down_s"] = self.down_s
+        if self.restart_after is not None:
+            d["restart_after"] = self.restart_after
+        return d
+
+
+def _num(v: Any, where: str, lo: float | None = None, hi: float | None = None) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise FaultError(f"{where}: expected a finite number, got {v!r}")
+    if lo is not None and v < lo:
+        raise FaultError(f"{where}: must be >= {lo}, got {v!r}")
+    if hi is not None and v > hi:
+        raise FaultError(f"{where}: must be <= {hi}, got {v!r}")
+    return float(v)
+
+
+def parse_fault(raw: Any, scen: Scenario, where: str, index: int = 0) -> Fault:
+    """One fault table -> Fault; errors name the field (e.g. faults[2].node)."""
+    if not isinstance(raw, dict):
+        raise FaultError(f"{where}: expected a table")
+    kind = raw.get("kind")
+    if kind not in KINDS:
+        raise FaultError(f"{where}.kind: {kind!r} is not a fault kind ({', '.join(KINDS)})")
+    allowed = {"kind", "step", "time", "duration", "id", *_FIELDS[kind]}
+    for k in raw:
+        if k not in allowed:
+            raise FaultError(
+                f"{where}.{k}: not a field of a {kind} fault (fields: {', '.join(sorted(allowed))})"
+            )
+    f = Fault(kind=kind, id=str(raw.get("id", f"{kind}-{index}")))
+    if "step" in raw and "time" in raw:
+        raise FaultError(f"{where}: give either step (lockstep) or time (realtime), not both")
+    if "step" in raw:
+        s = raw["step"]
+        if isinstance(s, bool) or not isinstance(s, int) or s < 0:
+            raise FaultError(f"{where}.step: expected a whole number >= 0, got {s!r}")
+        f.step = s
+    elif "time" in raw:
+        f.time = _num(raw["time"], f"{where}.time", 0.0)
+    else:
+        raise FaultError(f"{where}: a fault needs a start: step = N (lockstep) or time = S")
+    if "duration" in raw:
+        f.duration = _num(raw["duration"], f"{where}.duration", 0.0)
+    nodes = set(scen.agent_ids) | set(scen.anchor_ids)
+    if "node" in raw:
+        n = raw["node"]
+        anchors_only = kind in ("anchor_silence", "anchor_offset")
+        ok = set(scen.anchor_ids) if anchors_only else nodes
+        if n not in ok:
+            what = "an anchor" if anchors_only else "a node"
+            raise FaultError(
+                f"{where}.node: {n!r} is not {what} of scenario {scen.name} "
+                f"({', '.join(sorted(ok))})"
+            )
+        f.node = n
+    elif kind in ("anchor_silence", "anchor_offset", "delay", "partition", *PROCESS):
+        raise FaultError(f"{where}.node: a {kind} fault needs a target node")
+    if "between" in raw:
+        b = raw["between"]
+        if not isinstance(b, list) or len(b) != 2 or not all(x in nodes for x in b) or b[0] == b[1]:
+            raise FaultError(
+                f"{where}.between: expected two different node ids of the scenario, got {b!r}"
+            )
+        f.between = (b[0], b[1])
+    if kind == "link_cut" and f.node is None and f.between is None:
+        raise FaultError(f"{where}: a link_cut needs between = [a, b] or node = id")
+    if "probability" in raw:
+        f.probability = _num(raw["probability"], f"{where}.probability", 0.0, 1.0)
+    if "offset" in raw:
+        o = raw["offset"]
+        if not isinstance(o, list) or len(o) != 2:
+            raise FaultError(f"{where}.offset: expected [dx, dy] in metres")
+        f.offset = (_num(o[0], f"{where}.offset[0]"), _num(o[1], f"{where}.offset[1]"))
+    elif kind == "anchor_offset":
+        raise FaultError(f"{where}.offset: an anchor_offset fault needs offset = [dx, dy]")
+    if "delay_ms" in raw:
+        f.delay_ms = _num(raw["delay_ms"], f"{where}.delay_ms", 0.0, 60000.0)
+    elif kind == "delay":
+        raise FaultError(f"{where}.delay_ms: a delay fault needs delay_ms")
+    if "down_s" in raw:
+        f.down_s = _num(raw["down_s"], f"{where}.down_s", 0.0, 600.0)
+    if "restart_after" in raw:
+        f.restart_after = _num(raw["restart_after"], f"{where}.restart_after", 0.0, 600.0)
+    return f
+
+
+def parse_plan(raw: list[Any], scen: Scenario, *, where: str = "", prefix: str = "faults"):
+    """A list of fault tables -> list[Fault]; raises ScenarioError-compatible FaultError."""
+    from isapf.scenario import ScenarioError
+
+    out = []
+    seen: set[str] = set()
+    for i, r in enumerate(raw):
+        try:
+            f = parse_fault(r, scen, f"{prefix}[{i}]", i)
+        except FaultError as e:
+            raise ScenarioError(f"{where}: {e}" if where else str(e)) from None
+        if f.id in seen:
+            raise ScenarioError(f"{where}: {prefix}[{i}].id: duplicate fault id {f.id!r}")
+        seen.add(f.id)
+        out.append(f)
+    return out
+
+
+def load_plan_file(path: str | Path, scen: Scenario) -> list[Fault]:
+    from isapf.scenario import ScenarioError
+
+    p = Path(path)
+    try:
+        raw = tomllib.loads(p.read_text())
+    except OSError as e:
+        raise ScenarioError(f"{p}: cannot read: {e.strerror or e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{p}: not valid TOML: {e}") from None
+    faults = raw.get("faults")
+    if not isinstance(faults, list):
+        raise ScenarioError(f"{p}: faults: expected an array of tables [[faults]]")
+    unknown = set(raw) - {"faults"}
+    if unknown:
+        raise ScenarioError(f"{p}: {sorted(unknown)[0]}: unknown top-level field (only faults)")
+    return parse_plan(faults, scen, where=str(p))
+
+
+@dataclass
+class FaultPlan:
+    """The faults of a run and the world's view of them (radio masks, bookkeeping)."""
+
+    scen: Scenario
+    faults: list[Fault] = field(default_factory=list)
+    seed: int = 0
+    t0: float = field(default_factory=time.monotonic)
+    _started: dict[str, int] = field(default_factory=dict)
+    _ended: dict[str, int] = field(default_factory=dict)
+
+    @classmethod
+    def empty(cls, scen: Scenario) -> FaultPlan:
+        return cls(scen)
+
+    def __post_init__(self) -> None:
+        self._agent_index = {a: i for i, a in enumerate(self.scen.agent_ids)}
+        self._anchor_index = {a: i for i, a in enumerate(self.scen.anchor_ids)}
+        self._realtime = False
+
+    def set_realtime(self, realtime: bool) -> None:
+        self._realtime = realtime
+        self.t0 = time.monotonic()
+
+    def _elapsed(self) -> float:
+        return time.monotonic() - self.t0
+
+    def active(self, step: int, kinds: tuple[str, ...] = KINDS) -> list[Fault]:
+        el = self._elapsed() if self._realtime else None
+        return [f for f in self.faults if f.kind in kinds and f.active(step, el)]
+
+    def transitions(self, step: int) -> tuple[list[Fault], list[Fault]]:
+        """Faults that start and end at this step (each reported once)."""
+        starts, ends = [], []
+        el = self._elapsed() if self._realtime else None
+        for f in self.faults:
+            on = f.active(step, el)
+            if on and f.id not in self._started:
+                self._started[f.id] = step
+                starts.append(f)
+            elif not on and f.id in self._started and f.id not in self._ended:
+                self._ended[f.id] = step
+                ends.append(f)
+        return starts, ends
+
+    # -- radio ------------------------------------------------------------------------------
+    def anchor_positions(self, step: int, apos: np.ndarray) -> np.ndarray:
+        """Anchor beacons with mis-surveyed offsets applied (anchor_offset faults)."""
+        offs = self.active(step, ("anchor_offset",))
+        if not offs:
+            return apos
+        apos = apos.copy()
+        for f in offs:
+            apos[..., self._anchor_index[f.node], :] += np.array(f.offset)  # type: ignore[index]
+        return apos
+
+    def link_faults(self, step: int, alive: tuple[np.ndarray, np.ndarray], fresh: np.ndarray):
+        """Cut masks for this step: dead or silent transmitters, and radio faults."""
+        from world.brain import LinkFaults
+
+        ag_alive, an_alive = alive
+        na, nb = len(self._agent_index), len(self._anchor_index)
+        aa = np.zeros((1, na, nb), dtype=bool)
+        gg = np.zeros((1, na, na), dtype=bool)
+        # a node whose process is gone (or whose beacon is stale) transmits nothing
+        aa |= ~an_alive[None, None, :]
+        aa |= ~ag_alive[None, :, None]
+        silent = ~(ag_alive & fresh)
+        gg |= silent[None, None, :] | silent[None, :, None] | ~ag_alive[None, :, None]
+        for f in self.active(step, RADIO):
+            if f.kind == "anchor_silence":
+                aa[..., self._anchor_index[f.node]] = True  # type: ignore[index]
+            elif f.kind == "link_cut":
+                if f.between is not None:
+                    self._cut(aa, gg, *f.between)
+                else:
+                    self._cut_all(aa, gg, f.node)  # type: ignore[arg-type]
+            elif f.kind == "beacon_loss":
+                self._beacon_loss(aa, gg, step, f)
+        gg = gg | np.swapaxes(gg, -1, -2)
+        if not aa.any() and not gg.any():
+            return None
+        return LinkFaults(aa_cut=aa, gg_cut=gg)
+
+    def _cut(self, aa: np.ndarray, gg: np.ndarray, a: str, b: str) -> None:
+        ia, ib = self._agent_index.get(a), self._agent_index.get(b)
+        if ia is not None and ib is not None:
+            gg[..., ia, ib] = gg[..., ib, ia] = True
+        elif ia is not None:
+            aa[..., ia, self._anchor_index[b]] = True
+        elif ib is not None:
+            aa[..., ib, self._anchor_index[a]] = True
+
+    def _cut_all(self, aa: np.ndarray, gg: np.ndarray, node: str) -> None:
+        if node in self._agent_index:
+            i = self._agent_index[node]
+            aa[..., i, :] = True
+            gg[..., i, :] = gg[..., :, i] = True
+        else:
+            aa[..., self._anchor_index[node]] = True
+
+    def _beacon_loss(self, aa: np.ndarray, gg: np.ndarray, step: int, f: Fault) -> None:
+        """Each link (of f.node, or all) is lost with probability p, keyed by (seed, step, pair)."""
+        ak, bk = self.scen.agent_keys(), self.scen.anchor_keys()
+        k1, k2 = rng.pair_keys(ak[:, None], bk[None, :])
+        ua = rng.uniform(self.seed, rng.BEACON_LOSS, step, k1, k2) < f.probability
+        g1, g2 = rng.pair_keys(ak[:, None], ak[None, :])
+        ug = rng.uniform(self.seed, rng.BEACON_LOSS, step, g1, g2) < f.probability
+        if f.node is not None:
+            sel_a = np.zeros_like(ua)
+            sel_g = np.zeros_like(ug)
+            if f.node in self._agent_index:
+                i = self._agent_index[f.node]
+                sel_a[i, :] = True
+                sel_g[i, :] = sel_g[:, i] = True
+            else:
+                sel_a[:, self._anchor_index[f.node]] = True
+            ua &= sel_a
+            ug &= sel_g
+        aa |= ua[None]
+        gg |= ug[None]
+
+    # -- runtime ------------------------------------------------------------------------------
+    def validate_runtime(self, body: dict[str, Any], *, mode: str, now_step: int) -> dict[str, Any]:
+        """A fault from `isapf ctl fault`: validated now (errors name the field)."""
+        body = dict(body)
+        if "step" not in body and "time" not in body:
+            if mode == "realtime":
+                body["time"] = self._elapsed()
+            else:
+                body["step"] = now_step + 1
+        if "id" not in body:
+            body["id"] = f"ctl-{body.get('kind')}-{len(self.faults)}"
+        f = parse_fault(body, self.scen, "fault")
+        if any(g.id == f.id for g in self.faults):
+            raise FaultError(f"fault.id: duplicate fault id {f.id!r}")
+        return f.to_dict()
+
+    def add_runtime(self, spec: dict[str, Any]) -> Fault:
+        f = parse_fault(spec, self.scen, "fault")
+        self.faults.append(f)
+        return f
+
+    def applied(self) -> list[dict[str, Any]]:
+        """Faults that took effect: kind, target, start step and end step (None = to the end)."""
+        out = []
+        for f in self.faults:
+            if f.id in self._started:
+                d = f.to_dict()
+                d["started_step"] = self._started[f.id]
+                d["ended_step"] = self._ended.get(f.id)
+                d["target"] = f.node or (list(f.between) if f.between else "router")
+                out.append(d)
+        return out

@@ -1,0 +1,493 @@
+"""`isapf run --engine processes`: a whole swarm of OS processes on one machine.
+
+Starts the embedded router (or joins one), opens its own session to record everything, then
+starts the world, one process per anchor and one per agent; shows progress; writes the run
+directory; and stops every process it started: at the end, on Ctrl-C, and when the world or
+the router dies. Children also die with the launcher (PR_SET_PDEATHSIG), so none is orphaned.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from isapf.params import Options
+from isapf.protocol import Keys
+from isapf.scenario import Scenario
+
+log = logging.getLogger("isapf.launcher")
+
+
+class LaunchError(RuntimeError):
+    """The swarm could not run (a node missing, the world or router died)."""
+
+
+@dataclass
+class Child:
+    role: str
+    id: str
+    argv: list[str]
+    env: dict[str, str]
+    log_path: Path
+    popen: subprocess.Popen[bytes] | None = None
+    restarts: int = 0
+    expected_exit: bool = False
+    stopped: bool = False  # SIGSTOPped by a fault
+
+    @property
+    def pid(self) -> int | None:
+        return self.popen.pid if self.popen is not None else None
+
+    def alive(self) -> bool:
+        return self.popen is not None and self.popen.poll() is None
+
+
+@dataclass
+class ProcessGroup:
+    """The processes a launcher started, with their logs; stops them all on the way out."""
+
+    log_dir: Path
+    children: dict[tuple[str, str], Child] = field(default_factory=dict)
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+    def start(
+        self, role: str, node_id: str, argv: list[str], env: dict[str, str] | None = None
+    ) -> Child:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        e = dict(os.environ)
+        e["ISAPF_PARENT_PID"] = str(os.getpid())
+        e.setdefault("PYTHONUNBUFFERED", "1")
+        if env:
+            e.update(env)
+        key = (role, node_id)
+        child = self.children.get(key) or Child(
+            role, node_id, argv, e, self.log_dir / f"{role}-{node_id}.log"
+        )
+        child.argv, child.env = argv, e
+        logf = open(child.log_path, "ab")  # noqa: SIM115 - handed to the child
+        child.popen = subprocess.Popen(
+            argv,
+            env=e,
+            stdout=logf,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+        logf.close()
+        child.expected_exit = False
+        child.stopped = False
+        self.children[key] = child
+        self.history.append({"role": role, "id": node_id, "pid": child.pid, "t": time.time()})
+        return child
+
+    def get(self, role: str, node_id: str) -> Child:
+        try:
+            return self.children[(role, node_id)]
+        except KeyError:
+            raise LaunchError(f"no {role} {node_id!r} was started by this launcher") from None
+
+    def restart(self, role: str, node_id: str) -> Child:
+        c = self.get(role, node_id)
+        if c.alive():
+            self.terminate(c)
+        c.restarts += 1
+        return self.start(role, node_id, c.argv, None)
+
+    def kill(self, c: Child, sig: int = signal.SIGKILL) -> None:
+        if c.popen is not None and c.popen.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(c.popen.pid, sig)
+
+    def terminate(self, c: Child, timeout: float = 5.0) -> None:
+        c.expected_exit = True
+        if c.popen is None or c.popen.poll() is not None:
+            return
+        if c.stopped:
+            self.kill(c, signal.SIGCONT)
+        self.kill(c, signal.SIGTERM)
+        try:
+            c.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.kill(c, signal.SIGKILL)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                c.popen.wait(2.0)
+
+    def exited(self) -> list[Child]:
+        """Children that exited without being asked to."""
+        out = []
+        for c in self.children.values():
+            if c.popen is not None and c.popen.poll() is not None and not c.expected_exit:
+                c.expected_exit = True  # report once
+                out.append(c)
+        return out
+
+    def stop_all(
+        self, timeout: float = 5.0, order: tuple[str, ...] = ("agent", "anchor", "world", "router")
+    ) -> None:
+        """SIGTERM everything (router last), then SIGKILL what is left after `timeout`."""
+        by_role = {r: [c for c in self.children.values() if c.role == r] for r in order}
+        others = [c for c in self.children.values() if c.role not in order]
+        for group in [*(by_role[r] for r in order), others]:
+            for c in group:
+                c.expected_exit = True
+                if c.alive():
+                    if c.stopped:
+                        self.kill(c, signal.SIGCONT)
+                    self.kill(c, signal.SIGTERM)
+            deadline = time.monotonic() + timeout
+            for c in group:
+                if c.popen is None:
+                    continue
+                try:
+                    c.popen.wait(max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    log.warning("%s %s did not stop on SIGTERM: killing it", c.role, c.id)
+                    self.kill(c)
+                    with contextlib.suppress(subprocess.TimeoutExpired):
+                        c.popen.wait(2.0)
+
+
+def node_argv(role: str, *args: str) -> list[str]:
+    """Command line of a node process (`python -m <role> ...`)."""
+    mod = {"router": "isapf.router"}.get(role, role)
+    return [sys.executable, "-m", mod, *args]
+
+
+def _common(swarm: str, connect: str, lease_ms: int, log_level: str) -> list[str]:
+    return [
+        "--swarm",
+        swarm,
+        "--connect",
+        connect,
+        "--lease-ms",
+        str(lease_ms),
+        "--log-level",
+        log_level,
+    ]
+
+
+@dataclass
+class LaunchSpec:
+    """Everything `isapf run --engine processes` needs."""
+
+    scen: Scenario
+    scenario_arg: str
+    opts: Options
+    seed: int
+    z_is: float
+    out: Path
+    mode: str = "lockstep"
+    rate: float = 10.0
+    listen: str | None = None
+    connect: str | None = None
+    swarm: str | None = None
+    join_timeout: float = 60.0
+    step_timeout: float = 2.0
+    lease_ms: int = 2500
+    faults_file: str | None = None
+    plots: bool = True
+    progress: bool = True
+    rmse_samples: int = 100
+    log_level: str = "WARNING"
+    max_steps: int | None = None
+    timeout: float | None = None
+    restart: str = "never"
+
+
+class Launcher:
+    def __init__(self, spec: LaunchSpec) -> None:
+        self.spec = spec
+        self.swarm = spec.swarm or f"run-{uuid.uuid4().hex[:8]}"
+        self.keys = Keys(self.swarm)
+        self.procs = ProcessGroup(Path(spec.out) / "logs")
+        self.session: zenoh.Session | None = None
+        self.recorder: Any = None
+        self._progress: Any = None
+        self._agent_wp: dict[str, str] = {}
+        self._stop = threading.Event()
+        self.endpoint = ""
+        self._last_bar = 0.0
+        # redraw a few times a second on a terminal, every 10 s in a log file
+        self._bar_interval = 0.2 if sys.stderr.isatty() else 10.0
+
+    # -- starting ----------------------------------------------------------------------------
+    def start_router(self) -> None:
+        from isapf.zsession import endpoint_hostport, free_port, wait_port
+
+        if self.spec.connect:
+            self.endpoint = self.spec.connect
+            return
+        listen = self.spec.listen or f"tcp/127.0.0.1:{free_port()}"
+        self.endpoint = listen
+        self.procs.start(
+            "router",
+            "router",
+            node_argv(
+                "router",
+                "--listen",
+                listen,
+                "--lease-ms",
+                str(self.spec.lease_ms),
+                "--log-level",
+                self.spec.log_level,
+            ),
+        )
+        hp = endpoint_hostport(listen)
+        if hp is not None and not wait_port(hp[0], hp[1], timeout=15.0):
+            raise LaunchError(
+                f"the embedded router did not come up on {listen} "
+                f"(see {self.procs.log_dir / 'router-router.log'})"
+            )
+        print(f"isapf: router {listen}, swarm {self.swarm}", file=sys.stderr, flush=True)
+
+    def open_session(self) -> None:
+        from isapf.recorder import Recorder
+        from isapf.rundir import meta
+        from isapf.zsession import client_config
+
+        cfg = client_config([self.endpoint], lease_ms=self.spec.lease_ms)
+        self.session = zenoh.open(cfg)
+        s = self.spec
+        self.recorder = Recorder(
+            self.session,
+            self.keys,
+            Path(s.out) / "recording.mcap",
+            meta(
+                s.scen,
+                s.opts,
+                seed=s.seed,
+                z_is=s.z_is,
+                engine="processes",
+                mode=s.mode,
+                swarm=self.swarm,
+            ),
+            on_message=self._on_message,
+        ).start()
+
+    def start_nodes(self) -> None:
+        s = self.spec
+        common = _common(self.swarm, self.endpoint, s.lease_ms, s.log_level)
+        world_args = [
+            s.scenario_arg,
+            *common,
+            "--seed",
+            str(s.seed),
+            "--zis",
+            repr(s.z_is),
+            "--mode",
+            s.mode,
+            "--rate",
+            repr(s.rate),
+            "--join-timeout",
+            repr(s.join_timeout),
+            "--step-timeout",
+            repr(s.step_timeout),
+            *options_argv(s.opts),
+        ]
+        if s.max_steps is not None:
+            world_args += ["--max-steps", str(s.max_steps)]
+        if s.faults_file:
+            world_args += ["--faults", s.faults_file]
+        self.procs.start("world", "world", node_argv("world", *world_args))
+        for a in s.scen.anchors:
+            self.procs.start("anchor", a.id, node_argv("anchor", "--id", a.id, *common))
+        for a in s.scen.agents:
+            self.procs.start("agent", a.id, node_argv("agent", "--id", a.id, *common))
+
+    # -- progress ----------------------------------------------------------------------------
+    def _on_message(self, key: str, m: dict[str, Any]) -> None:
+        t = m["type"]
+        if t == "report":
+            n_wp = len(next(a for a in self.spec.scen.agents if a.id == m["id"]).waypoints)
+            self._agent_wp[m["id"]] = "done" if m["done"] else f"{m['wp']}/{n_wp}"
+        elif t == "truth" and self._progress is not None:
+            now = time.monotonic()
+            if now - self._last_bar < self._bar_interval:
+                return
+            self._last_bar = now
+            wp = " ".join(f"{k}:{v}" for k, v in sorted(self._agent_wp.items()))
+            self._progress.set_postfix_str(f"crb {m['crb']:.2f} m  wp {wp}", refresh=False)
+            self._progress.update(m["step"] - self._progress.n)
+        elif t == "event" and m["kind"] in (
+            "node_lost",
+            "node_recovered",
+            "missed_step",
+            "barrier_timeout",
+            "fault_start",
+            "fault_end",
+        ):
+            msg = f"isapf: step {m['step']}: {m['kind']} {m.get('node', '')}"
+            if self._progress is not None:
+                self._progress.write(msg, file=sys.stderr)
+            else:
+                print(msg, file=sys.stderr)
+
+    # -- running ---------------------------------------------------------------------------
+    def run(self) -> dict[str, Any]:
+        from isapf.recorder import finish_run
+
+        s = self.spec
+        Path(s.out).mkdir(parents=True, exist_ok=True)
+        t0 = time.monotonic()
+        interrupted = False
+        error: str | None = None
+        old_term = signal.getsignal(signal.SIGTERM)
+
+        def on_term(_sig: int, _frm: Any) -> None:
+            raise KeyboardInterrupt
+
+        signal.signal(signal.SIGTERM, on_term)
+        try:
+            self.start_router()
+            self.open_session()
+            self.start_nodes()
+            if s.progress:
+                from tqdm import tqdm
+
+                self._progress = tqdm(
+                    total=(s.max_steps or s.scen.params.max_steps),
+                    unit="step",
+                    file=sys.stderr,
+                    dynamic_ncols=True,
+                    mininterval=self._bar_interval,
+                    desc=f"{s.scen.name} z_is={s.z_is:g}",
+                )
+            error = self.wait(t0)
+        except KeyboardInterrupt:
+            interrupted = True
+            error = "interrupted"
+            self._graceful_stop()
+        finally:
+            signal.signal(signal.SIGTERM, old_term)
+            if self._progress is not None:
+                self._progress.close()
+            wall = time.monotonic() - t0
+            self.procs.stop_all(order=("agent", "anchor", "world"))
+            summary = None
+            if self.recorder is not None:
+                self.recorder.stop_listening()
+                summary = finish_run(
+                    self.recorder,
+                    out=Path(s.out),
+                    scen=s.scen,
+                    opts=s.opts,
+                    seed=s.seed,
+                    z_is=s.z_is,
+                    mode=s.mode,
+                    wall_s=wall,
+                    rmse_samples=s.rmse_samples,
+                    plots=s.plots,
+                    extra_nodes=[
+                        {"role": c.role, "id": c.id, "pid": c.pid}
+                        for c in self.procs.children.values()
+                    ],
+                    extra={
+                        "swarm": self.swarm,
+                        "endpoint": self.endpoint,
+                        "launcher_pid": os.getpid(),
+                        "error": error,
+                        "interrupted": interrupted,
+                        "processes": self.procs.history,
+                    },
+                )
+            if self.session is not None:
+                with contextlib.suppress(Exception):
+                    self.session.close()
+            self.procs.stop_all()
+        if error and not interrupted and summary is not None and summary.get("aborted"):
+            raise LaunchError(error)
+        if interrupted:
+            raise KeyboardInterrupt
+        if error:
+            raise LaunchError(error)
+        assert summary is not None
+        return summary
+
+    def wait(self, t0: float) -> str | None:
+        """Until the world's result arrives; returns an error text if the run failed."""
+        s = self.spec
+        rec = self.recorder
+        while not rec.result_event.wait(0.1):
+            for c in self.procs.exited():
+                code = c.popen.returncode if c.popen else None
+                if c.role == "world":
+                    if rec.fetch_result(timeout=1.0) is not None or rec.result_event.wait(2.0):
+                        break
+                    return (
+                        f"the world process exited with code {code} before the mission "
+                        f"ended (see {c.log_path})"
+                    )
+                if c.role == "router":
+                    return f"the router exited with code {code} (see {c.log_path})"
+                log.warning("%s %s exited with code %s", c.role, c.id, code)
+                print(
+                    f"isapf: {c.role} {c.id} exited with code {code} (see {c.log_path})",
+                    file=sys.stderr,
+                )
+                if s.restart == "on-failure" and code not in (0, None):
+                    self.procs.restart(c.role, c.id)
+            if s.timeout is not None and time.monotonic() - t0 > s.timeout:
+                self._graceful_stop()
+                return f"the run did not finish within --timeout {s.timeout:g} s"
+            if rec.result is not None:
+                break
+        res = rec.result
+        if res is not None and res.get("aborted") == "barrier":
+            return f"not every node joined within {s.join_timeout:g} s: " + ", ".join(
+                self._missing_nodes(res)
+            )
+        return None
+
+    def _missing_nodes(self, res: dict[str, Any]) -> list[str]:
+        nodes = {(n["role"], n["id"]): n for n in res.get("nodes", [])}
+        miss = [f"{r} {i}" for (r, i), n in nodes.items() if n.get("pid") is None]
+        return miss or ["(see the world's log)"]
+
+    def _graceful_stop(self) -> None:
+        """Ask the world to stop (it publishes a result), then give it a moment."""
+        if self.session is None:
+            return
+        with contextlib.suppress(Exception):
+            for _ in self.session.get(self.keys.ctl("stop"), timeout=1.0):
+                pass
+        if self.recorder is not None:
+            self.recorder.result_event.wait(3.0)
+
+
+def options_argv(o: Options) -> list[str]:
+    """The options as world flags (the world hands them to the agents)."""
+    argv = [
+        "--positions",
+        o.positions,
+        "--gradient",
+        o.gradient,
+        "--objective",
+        o.objective,
+        "--estimator",
+        o.estimator,
+        "--weights",
+        o.weights,
+        "--attraction",
+        o.attraction,
+        "--d-star",
+        repr(o.d_star),
+        "--u-max",
+        repr(o.u_max),
+        "--gn-iters",
+        str(o.gn_iters),
+    ]
+    if o.fade_is:
+        argv.append("--fade-is")
+    return argv

@@ -1,0 +1,377 @@
+"""Command lines of the node roles (`isapf router|world|anchor|agent`, `python -m <role>`),
+of the control plane (`isapf ctl`), and of `isapf record` / `isapf replay`.
+
+Every flag has an ISAPF_* environment default where a compose file would set it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from isapf.zsession import add_connection_args, connect_list, env, setup_logging
+
+
+def _node_kw(args: argparse.Namespace) -> dict[str, Any]:
+    return {
+        "lease_ms": args.lease_ms,
+        "user": args.user,
+        "password": args.password,
+        "config_file": args.zenoh_config,
+    }
+
+
+# -- router -------------------------------------------------------------------------------------
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from isapf.router import run_router
+
+    setup_logging(args.log_level, "router", "router")
+    listen = args.listen or [x for x in (env("listen") or "tcp/127.0.0.1:7447").split(",") if x]
+    return run_router(listen, lease_ms=args.lease_ms, config_file=args.zenoh_config)
+
+
+def router_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--listen",
+        action="append",
+        help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; env "
+        "ISAPF_LISTEN, default tcp/127.0.0.1:7447)",
+    )
+    p.add_argument("--lease-ms", type=int, default=int(env("lease_ms", "2500") or 2500))
+    p.add_argument(
+        "--zenoh-config",
+        default=env("zenoh_config"),
+        help="a Zenoh JSON5 config to start from (ACL, auth, TLS)",
+    )
+    p.add_argument("--log-level", default=env("log_level", "INFO"))
+    p.set_defaults(func=cmd_router)
+
+
+# -- world --------------------------------------------------------------------------------------
+
+
+def cmd_world(args: argparse.Namespace) -> int:
+    from isapf.cli import UsageError, load_scenario, options_from
+    from isapf.faults import FaultPlan, load_plan_file, parse_plan
+    from world.node import WorldNode, WorldOptions
+
+    setup_logging(args.log_level, "world", "world")
+    scen = load_scenario(args.scenario, args.max_steps)
+    opts = options_from(args)
+    if opts.estimator == "joint":
+        raise UsageError("--estimator joint is centralised: use --engine inprocess")
+    faults = parse_plan(list(scen.faults), scen, where=scen.source)
+    if args.faults:
+        faults += load_plan_file(args.faults, scen)
+    wopts = WorldOptions(
+        mode=args.mode,
+        rate=args.rate,
+        step_timeout=args.step_timeout,
+        join_timeout=args.join_timeout,
+        start_paused=args.paused,
+        max_steps=args.max_steps,
+    )
+    node = WorldNode(
+        scen,
+        opts,
+        seed=args.seed,
+        z_is=args.zis,
+        wopts=wopts,
+        faults=FaultPlan(scen, faults),
+        swarm=args.swarm,
+        connect=connect_list(args),
+        **_node_kw(args),
+    )
+    if args.out:
+        return _world_with_recorder(node, args)
+    return node.main()
+
+
+def _world_with_recorder(node: Any, args: argparse.Namespace) -> int:
+    """`isapf world --out DIR`: the world also records and writes the run directory (for
+    swarms started by hand)."""
+    import zenoh
+
+    from isapf.recorder import Recorder, finish_run
+    from isapf.rundir import meta
+    from isapf.zsession import client_config
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    session = zenoh.open(client_config(connect_list(args), lease_ms=args.lease_ms))
+    t0 = time.monotonic()
+    rec = Recorder(
+        session,
+        node.keys,
+        out / "recording.mcap",
+        meta(
+            node.scen,
+            node.opts,
+            seed=node.seed,
+            z_is=node.z_is,
+            engine="processes",
+            mode=node.wopts.mode,
+            swarm=node.keys.swarm,
+        ),
+    ).start()
+    try:
+        code = node.main()
+        rec.result_event.wait(3.0)
+        if rec.result is None and node.result is not None:
+            rec.result = node.result
+    finally:
+        rec.stop_listening()
+        s = finish_run(
+            rec,
+            out=out,
+            scen=node.scen,
+            opts=node.opts,
+            seed=node.seed,
+            z_is=node.z_is,
+            mode=node.wopts.mode,
+            wall_s=time.monotonic() - t0,
+            plots=not args.no_plots,
+            extra={"swarm": node.keys.swarm},
+        )
+        session.close()
+    print(f"summary: {out / 'summary.json'} (truth_digest {s['truth_digest']})")
+    return code
+
+
+def world_parser(p: argparse.ArgumentParser) -> None:
+    from isapf.cli import add_option_args
+
+    p.add_argument(
+        "scenario",
+        nargs="?",
+        default=env("scenario"),
+        help="scenario name or .toml (env ISAPF_SCENARIO)",
+    )
+    add_connection_args(p)
+    p.add_argument("--seed", type=int, default=int(env("seed", "0") or 0))
+    p.add_argument("--zis", type=float, default=float(env("zis", "0") or 0))
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default=env("mode", "lockstep"))
+    p.add_argument("--rate", type=float, default=float(env("rate", "10") or 10))
+    p.add_argument("--max-steps", type=int)
+    p.add_argument(
+        "--join-timeout",
+        type=float,
+        default=float(env("join_timeout", "60") or 60),
+        help="seconds to wait for every agent and anchor of the scenario",
+    )
+    p.add_argument(
+        "--step-timeout",
+        type=float,
+        default=2.0,
+        help="lockstep deadline for an agent's report (s)",
+    )
+    p.add_argument("--faults", default=env("faults"), help="fault plan TOML")
+    p.add_argument("--paused", action="store_true", help="start paused (isapf ctl resume)")
+    p.add_argument(
+        "--out",
+        default=env("out"),
+        help="also record and write the run directory here (hand-started swarms)",
+    )
+    p.add_argument("--no-plots", action="store_true")
+    add_option_args(p)
+    p.set_defaults(func=cmd_world)
+
+
+# -- anchor / agent ---------------------------------------------------------------------------
+
+
+def cmd_anchor(args: argparse.Namespace) -> int:
+    from anchor.node import AnchorNode
+
+    if not args.id:
+        raise SystemExit("isapf anchor: --id is required (or ISAPF_ID)")
+    setup_logging(args.log_level, "anchor", args.id)
+    pos = tuple(args.pos) if args.pos else None
+    node = AnchorNode(
+        args.id,
+        args.swarm,
+        connect_list(args),
+        pos=pos,
+        rate=args.rate,
+        join_timeout=args.join_timeout,
+        **_node_kw(args),
+    )
+    return node.main()
+
+
+def anchor_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--id", default=env("id"), help="anchor id (env ISAPF_ID)")
+    p.add_argument(
+        "--pos",
+        type=float,
+        nargs=2,
+        metavar=("X", "Y"),
+        help="surveyed position (default: the scenario's, asked from the world)",
+    )
+    p.add_argument("--rate", type=float, default=5.0, help="beacons per second")
+    p.add_argument("--join-timeout", type=float, default=float(env("join_timeout", "120") or 120))
+    add_connection_args(p)
+    p.set_defaults(func=cmd_anchor)
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    from agent.node import AgentNode
+
+    if not args.id:
+        raise SystemExit("isapf agent: --id is required (or ISAPF_ID)")
+    setup_logging(args.log_level, "agent", args.id)
+    node = AgentNode(
+        args.id, args.swarm, connect_list(args), join_timeout=args.join_timeout, **_node_kw(args)
+    )
+    return node.main()
+
+
+def agent_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--id", default=env("id"), help="agent id (env ISAPF_ID)")
+    p.add_argument("--join-timeout", type=float, default=float(env("join_timeout", "120") or 120))
+    add_connection_args(p)
+    p.set_defaults(func=cmd_agent)
+
+
+# -- ctl ----------------------------------------------------------------------------------------
+
+
+def cmd_ctl(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from isapf.protocol import Keys
+    from isapf.zsession import client_config
+
+    body: dict[str, Any] = {}
+    if args.verb == "waypoints":
+        if not args.agent or not args.points:
+            raise SystemExit("isapf ctl waypoints: needs --agent ID and points X,Y ...")
+        body = {"agent": args.agent, "waypoints": [_point(p) for p in args.points]}
+    elif args.verb == "fault":
+        if not args.points:
+            raise SystemExit("isapf ctl fault: needs KEY=VALUE fields, e.g. kind=kill node=agent1")
+        body = _fault_fields(args.points)
+    keys = Keys(args.swarm)
+    with zenoh.open(client_config(connect_list(args), lease_ms=args.lease_ms)) as s:
+        replies = list(
+            s.get(keys.ctl(args.verb), payload=json.dumps(body).encode(), timeout=args.timeout)
+        )
+    if not replies:
+        print(
+            f"isapf ctl: no world answered on {keys.ctl(args.verb)} (is swarm "
+            f"{args.swarm!r} running?)",
+            file=sys.stderr,
+        )
+        return 3
+    code = 0
+    for r in replies:
+        if r.ok is not None:
+            print(json.dumps(json.loads(r.ok.payload.to_bytes()), indent=2))
+        else:
+            err = r.err.payload.to_bytes().decode(errors="replace") if r.err else "?"
+            print(f"isapf ctl {args.verb}: {err}", file=sys.stderr)
+            code = 2
+    return code
+
+
+def _point(text: str) -> list[float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise SystemExit(f"isapf ctl: {text!r} is not a point X,Y") from None
+    return [x, y]
+
+
+def _fault_fields(items: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for it in items:
+        if "=" not in it:
+            raise SystemExit(f"isapf ctl fault: {it!r} is not KEY=VALUE")
+        k, v = it.split("=", 1)
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
+
+
+def ctl_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("verb", choices=("status", "pause", "resume", "stop", "waypoints", "fault"))
+    p.add_argument(
+        "points",
+        nargs="*",
+        help="for waypoints: X,Y ...; for fault: KEY=VALUE ... (kind=..., node=...)",
+    )
+    p.add_argument("--agent", help="for waypoints: the agent id")
+    p.add_argument("--timeout", type=float, default=3.0)
+    add_connection_args(p)
+    p.set_defaults(func=cmd_ctl)
+
+
+# -- replay / record ---------------------------------------------------------------------------
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from isapf.replay import replay
+
+    setup_logging(args.log_level, "replay", "replay")
+    n = replay(
+        Path(args.dir),
+        connect_list(args),
+        swarm=args.swarm,
+        speed=args.speed,
+        lease_ms=args.lease_ms,
+        topics=args.topic,
+    )
+    print(f"replayed {n} messages")
+    return 0
+
+
+def replay_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dir", help="run directory (or a .mcap file)")
+    p.add_argument(
+        "--speed",
+        type=float,
+        default=1.0,
+        help="1 = recorded pace, 10 = ten times faster, 0 = as fast as possible",
+    )
+    p.add_argument("--topic", action="append", help="only these topics (glob, repeatable)")
+    add_connection_args(p)
+    p.set_defaults(func=cmd_replay, swarm=None)
+
+
+def add_parsers(sub: Any) -> None:
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+    router_parser(
+        sub.add_parser("router", help="run a Zenoh router for a swarm", formatter_class=fmt)
+    )
+    world_parser(
+        sub.add_parser(
+            "world", help="run the world process (truth, radio, pacing)", formatter_class=fmt
+        )
+    )
+    anchor_parser(sub.add_parser("anchor", help="run one anchor process", formatter_class=fmt))
+    agent_parser(sub.add_parser("agent", help="run one agent process", formatter_class=fmt))
+    ctl_parser(
+        sub.add_parser(
+            "ctl",
+            help="control a running swarm (status, pause, resume, stop, waypoints, fault)",
+            formatter_class=fmt,
+        )
+    )
+    replay_parser(
+        sub.add_parser("replay", help="re-publish a recording on Zenoh", formatter_class=fmt)
+    )
+
+
+def role_main(role: str, argv: list[str] | None = None) -> int:
+    """`python -m world|anchor|agent`: the same as `isapf <role>`."""
+    from isapf.cli import main
+
+    return main([role, *(sys.argv[1:] if argv is None else argv)])

@@ -1,0 +1,223 @@
+"""Record a swarm's traffic to MCAP as it happens, and turn the world's result into a summary.
+
+Subscribes to `isapf/<swarm>/**`; a callback only queues samples, a writer thread decodes
+(validates) and writes them. Messages that fail validation are counted, not recorded.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from isapf import metrics, summary
+from isapf.params import Options
+from isapf.protocol import MAX_PAYLOAD, BadMessage, Keys, Rejects, decode
+from isapf.scenario import Scenario
+
+log = logging.getLogger("isapf.recorder")
+
+#: The world's result carries the whole ground truth: allow it to be large.
+RESULT_MAX = 256 << 20
+
+
+class Recorder:
+    """Writes every valid message under the swarm's prefix to an MCAP file."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        path: Path,
+        meta: dict[str, Any],
+        on_message: Callable[[str, dict[str, Any]], None] | None = None,
+    ) -> None:
+        from isapf.record import RecordWriter
+
+        self.session = session
+        self.keys = keys
+        self.writer = RecordWriter(path, meta=meta)
+        self.on_message = on_message
+        self.q: queue.SimpleQueue[tuple[str, bytes, int] | None] = queue.SimpleQueue()
+        self.rejects = Rejects(log)
+        self.counts: Counter[str] = Counter()
+        self.result: dict[str, Any] | None = None
+        self.result_event = threading.Event()
+        self.last_truth: dict[str, Any] | None = None
+        self.truth: dict[int, list[list[float]]] = {}
+        self.crb: dict[int, float] = {}
+        self._sub: Any = None
+        self._thread = threading.Thread(target=self._loop, name="recorder", daemon=True)
+        self._closed = False
+
+    def start(self) -> Recorder:
+        self._sub = self.session.declare_subscriber(self.keys.all, self._cb)
+        self._thread.start()
+        return self
+
+    def _cb(self, sample: zenoh.Sample) -> None:
+        self.q.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
+    def _loop(self) -> None:
+        while True:
+            item = self.q.get()
+            if item is None:
+                return
+            key, payload, t_ns = item
+            try:
+                m = decode(payload, max_size=RESULT_MAX if key == self.keys.result else MAX_PAYLOAD)
+            except BadMessage as e:
+                self.rejects.add(e, key)
+                continue
+            self.counts[m["type"]] += 1
+            try:
+                self.writer.write(key, m, t_ns)
+            except Exception as e:  # the recording must not take the run down
+                log.warning("could not record a %s message: %s", m["type"], e)
+            if m["type"] == "truth":
+                self.last_truth = m
+                self.truth[m["step"]] = m["pos"]
+                self.crb[m["step"]] = m["crb"]
+            elif m["type"] == "result" and key == self.keys.result:
+                self.result = m["summary"]
+                self.result_event.set()
+            if self.on_message is not None:
+                try:
+                    self.on_message(key, m)
+                except Exception as e:
+                    log.debug("on_message: %s", e)
+
+    def fetch_result(self, timeout: float = 2.0) -> dict[str, Any] | None:
+        """The world's result, asked for if the published one was missed."""
+        if self.result is not None:
+            return self.result
+        for reply in self.session.get(self.keys.result, timeout=timeout):
+            if reply.ok is None:
+                continue
+            try:
+                m = decode(reply.ok.payload.to_bytes(), "result", max_size=RESULT_MAX)
+            except BadMessage as e:
+                self.rejects.add(e, self.keys.result)
+                continue
+            self.result = m["summary"]
+            self.result_event.set()
+        return self.result
+
+    def stop_listening(self) -> None:
+        """Undeclare the subscriber and let the writer drain what was queued."""
+        if self._sub is not None:
+            try:
+                self._sub.undeclare()
+            except Exception as e:
+                log.debug("undeclare: %s", e)
+            self._sub = None
+        self.q.put(None)
+        self._thread.join(timeout=30)
+
+    def write_metrics(self, crb: np.ndarray, rmse: np.ndarray | None) -> None:
+        base = time.time_ns()
+        for t in range(len(crb)):
+            self.writer.write_metrics(
+                t, float(crb[t]), None if rmse is None else float(rmse[t]), base
+            )
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        if self._thread.is_alive():
+            self.stop_listening()
+        self.writer.close()
+
+
+def finish_run(
+    rec: Recorder,
+    *,
+    out: Path,
+    scen: Scenario,
+    opts: Options,
+    seed: int,
+    z_is: float,
+    mode: str,
+    wall_s: float,
+    extra_nodes: list[dict[str, Any]] | None = None,
+    rmse_samples: int = 100,
+    plots: bool = True,
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Summary (and plots) from the world's result; a partial one if the world died."""
+    from isapf.rundir import make_plots
+
+    res = rec.result
+    na = len(scen.agents)
+    if res is not None:
+        truth = np.array(res["truth"], dtype=np.float64).reshape(-1, na, 2)
+        crb = np.array(res["crb"], dtype=np.float64)
+        bp = np.array(res["beacon_pos"], dtype=np.float64).reshape(-1, na, 2)
+        bv = np.array(res["beacon_var"], dtype=np.float64).reshape(-1, na)
+        rmse = None
+        if rmse_samples > 0 and len(truth):
+            rmse = metrics.mc_rmse(scen, opts, seed, truth, bp, bv, samples=rmse_samples)
+        rec.write_metrics(crb, rmse)
+        nodes = list(res["nodes"])
+        agents = res["agents"]
+        steps, completed = res["steps"], res["completed"]
+        faults, events = res.get("faults", []), dict(res.get("events", {}))
+        malformed = dict(res.get("malformed", {}))
+        more = {
+            "loop_s": res.get("loop_s"),
+            "steps_per_s": res.get("steps_per_s"),
+            "aborted": res.get("aborted"),
+            "run": res.get("run"),
+        }
+    else:
+        # the world is gone: summarise what the recording saw, and say so
+        steps_seen = sorted(rec.truth)
+        truth = np.array([rec.truth[t] for t in steps_seen], dtype=np.float64).reshape(-1, na, 2)
+        crb = np.array([rec.crb[t] for t in steps_seen])
+        rmse = None
+        nodes, agents, faults, events, malformed = [], {}, [], {}, {}
+        steps, completed = (steps_seen[-1] if steps_seen else 0), False
+        more = {"aborted": "world lost; summary from the recording"}
+    if extra_nodes:
+        have = {(n["role"], n["id"]) for n in nodes}
+        nodes += [n for n in extra_nodes if (n["role"], n["id"]) not in have]
+    malformed_all = Counter(malformed)
+    malformed_all.update(rec.rejects.counts)
+    s = summary.build(
+        scen=scen,
+        opts=opts,
+        engine="processes",
+        mode=mode,
+        seed=seed,
+        z_is=z_is,
+        steps=steps,
+        completed=completed,
+        wall_s=wall_s,
+        agents=agents,
+        truth=truth,
+        crb=crb,
+        rmse=rmse,
+        nodes=nodes,
+        faults=faults,
+        events=events,
+        extra={
+            **more,
+            "malformed": dict(malformed_all),
+            "recorded": dict(rec.counts),
+            **(extra or {}),
+        },
+    )
+    rec.close()
+    summary.write(Path(out) / "summary.json", s)
+    if plots:
+        make_plots(Path(out))
+    return s

@@ -1,0 +1,217 @@
+"""Write a run directory (summary.json, recording.mcap, plots) for either engine.
+
+The in-process engine's record is turned into the same protocol messages the processes
+publish, so that `isapf plot` and `isapf replay` treat both engines' recordings alike.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from isapf import engine, metrics, summary
+from isapf.params import Options
+from isapf.scenario import Scenario
+
+log = logging.getLogger("isapf.rundir")
+
+#: Nominal step period for recordings of lockstep runs (their clock is the step, not the wall).
+STEP_NS = 100_000_000
+
+
+def meta(scen: Scenario, opts: Options, **kw: Any) -> dict[str, Any]:
+    return {"scenario": scen.to_dict(), "options": opts.to_dict(), **kw}
+
+
+def _v(a: np.ndarray) -> list[float]:
+    return [float(x) for x in a]
+
+
+def inprocess_messages(
+    scen: Scenario, opts: Options, res: engine.MissionResult, swarm: str
+) -> list[tuple[str, dict[str, Any], int]]:
+    """(topic, message, step) for every message an equivalent process run would publish."""
+    from isapf.protocol import Keys
+
+    k = Keys(swarm)
+    rec = res.record
+    assert rec is not None
+    ids = scen.agent_ids
+    out: list[tuple[str, dict[str, Any], int]] = []
+    for a in scen.anchors:
+        out.append(
+            (k.beacon(a.id), {"type": "beacon", "id": a.id, "pos": list(a.pos), "seq": 0}, 0)
+        )
+    for t in range(res.steps + 1):
+        out.append(
+            (
+                k.truth,
+                {
+                    "type": "truth",
+                    "step": t,
+                    "ids": ids,
+                    "pos": res.truth[t].tolist(),
+                    "crb": float(res.crb[t]),
+                    "links": int(rec["a_heard"][t].sum() + rec["n_heard"][t].sum()),
+                },
+                t,
+            )
+        )
+        for i, aid in enumerate(ids):
+            links = []
+            for j, a in enumerate(scen.anchors):
+                if rec["a_heard"][t, i, j]:
+                    links.append(
+                        {
+                            "tx": a.id,
+                            "kind": "anchor",
+                            "rss": float(rec["a_rss"][t, i, j]),
+                            "pos": _v(rec["a_pos"][t, i, j]),
+                        }
+                    )
+            for j, b in enumerate(ids):
+                if rec["n_heard"][t, i, j]:
+                    links.append(
+                        {
+                            "tx": b,
+                            "kind": "agent",
+                            "rss": float(rec["n_rss"][t, i, j]),
+                            "pos": _v(rec["n_pos"][t, i, j]),
+                            "var": float(rec["n_var"][t, i, j]),
+                            "info": _v(rec["n_info"][t, i, j]),
+                        }
+                    )
+            obs: dict[str, Any] = {"type": "obs", "id": aid, "step": t, "links": links}
+            if opts.positions == "true":
+                obs["true_pos"] = res.truth[t, i].tolist()
+            out.append((k.obs(aid), obs, t))
+            out.append(
+                (
+                    k.report(aid),
+                    {
+                        "type": "report",
+                        "id": aid,
+                        "step": t,
+                        "est": _v(rec["est"][t, i]),
+                        "var": float(rec["var"][t, i]),
+                        "u": _v(rec["u"][t, i]),
+                        "wp": int(rec["wp"][t, i]),
+                        "done": bool(rec["done"][t, i]),
+                        "done_step": int(res.agent_steps[i]) if rec["done"][t, i] else -1,
+                        "beacon": {
+                            "pos": _v(rec["beacon_pos"][t, i]),
+                            "var": float(rec["beacon_var"][t, i]),
+                            "info": _v(rec["info"][t, i]),
+                        },
+                        "forces": {
+                            "a": _v(rec["f_a"][t, i]),
+                            "r": _v(rec["f_r"][t, i]),
+                            "is": _v(rec["f_is"][t, i]),
+                        },
+                        "refs": int(rec["n_refs"][t, i]),
+                        "determined": bool(rec["determined"][t, i]),
+                    },
+                    t,
+                )
+            )
+    return out
+
+
+def agents_summary(scen: Scenario, res: engine.MissionResult) -> dict[str, dict[str, Any]]:
+    return {
+        aid: {
+            "completed": bool(res.agent_completed[i]),
+            "steps": int(res.agent_steps[i]),
+            "path_length": float(res.path_length[i]),
+            "waypoints_reached": int(res.waypoints_reached[i]),
+            "final_error": float(res.final_error[i]),
+        }
+        for i, aid in enumerate(scen.agent_ids)
+    }
+
+
+def beacons_used(scen: Scenario, res: engine.MissionResult) -> tuple[np.ndarray, np.ndarray]:
+    """The agents' beacons the world handed out at each step (for the MC RMSE)."""
+    rec = res.record
+    assert rec is not None
+    bp = np.empty_like(res.truth)
+    bv = np.empty(res.truth.shape[:2])
+    bp[0] = scen.starts()
+    bv[0] = 2.0 * scen.params.sigma_tr**2
+    bp[1:] = rec["beacon_pos"][: res.steps]
+    bv[1:] = rec["beacon_var"][: res.steps]
+    return bp, bv
+
+
+def run_inprocess(
+    scen: Scenario,
+    opts: Options,
+    *,
+    seed: int,
+    z_is: float,
+    out: Path,
+    plots: bool = True,
+    rmse_samples: int = 100,
+    swarm: str = "inprocess",
+) -> dict[str, Any]:
+    """`isapf run --engine inprocess`: one mission, its recording, summary and plots."""
+    from isapf.record import RecordWriter
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    res = engine.simulate(scen, opts, [seed], [z_is], record=True)[0]
+    wall = time.monotonic() - t0
+    bp, bv = beacons_used(scen, res)
+    rmse = (
+        metrics.mc_rmse(scen, opts, seed, res.truth, bp, bv, samples=rmse_samples)
+        if rmse_samples > 0
+        else None
+    )
+    base = time.time_ns()
+    with RecordWriter(
+        out / "recording.mcap",
+        meta=meta(scen, opts, seed=seed, z_is=z_is, engine="inprocess", swarm=swarm),
+    ) as w:
+        for topic, msg, t in inprocess_messages(scen, opts, res, swarm):
+            w.write(topic, msg, base + t * STEP_NS)
+        for t in range(res.steps + 1):
+            w.write_metrics(
+                t, float(res.crb[t]), None if rmse is None else float(rmse[t]), base + t * STEP_NS
+            )
+    s = summary.build(
+        scen=scen,
+        opts=opts,
+        engine="inprocess",
+        mode="lockstep",
+        seed=seed,
+        z_is=z_is,
+        steps=res.steps,
+        completed=res.completed,
+        wall_s=wall,
+        agents=agents_summary(scen, res),
+        truth=res.truth,
+        crb=res.crb,
+        rmse=rmse,
+        nodes=[{"role": "inprocess", "id": "engine", "pid": __import__("os").getpid()}],
+        extra={"swarm": swarm},
+    )
+    summary.write(out / "summary.json", s)
+    if plots:
+        make_plots(out)
+    return s
+
+
+def make_plots(out: Path) -> list[Path]:
+    """Plots of a run directory; a plotting failure is logged, never loses the run."""
+    try:
+        from isapf.plots import plot_run
+
+        return plot_run(out)
+    except Exception as e:  # the record and summary are already safe on disk
+        log.warning("plots failed for %s: %s", out, e)
+        return []

@@ -1,0 +1,97 @@
+"""summary.json: the run's outcome, in the same form for both engines (DESIGN.md, Outputs)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from isapf import __version__
+from isapf.engine import truth_digest
+from isapf.params import Options
+from isapf.scenario import Scenario
+
+
+def _finite(x: Any) -> Any:
+    """JSON has no NaN/inf: map them to None, recursively."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite(v) for v in x]
+    if isinstance(x, np.generic):
+        return _finite(x.item())
+    return x
+
+
+def build(
+    *,
+    scen: Scenario,
+    opts: Options,
+    engine: str,
+    mode: str,
+    seed: int,
+    z_is: float,
+    steps: int,
+    completed: bool,
+    wall_s: float,
+    agents: dict[str, dict[str, Any]],
+    truth: np.ndarray,
+    crb: np.ndarray,
+    rmse: np.ndarray | None,
+    nodes: list[dict[str, Any]],
+    faults: list[dict[str, Any]] | None = None,
+    events: dict[str, int] | None = None,
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The summary dict: the contract's fields first, then what else a user wants to see."""
+    crb = np.asarray(crb, dtype=np.float64)
+    s: dict[str, Any] = {
+        "scenario": scen.name,
+        "engine": engine,
+        "mode": mode,
+        "positions": opts.positions,
+        "zis": float(z_is),
+        "seed": int(seed),
+        "gradient": opts.gradient,
+        "objective": opts.objective,
+        "estimator": opts.estimator,
+        "completed": bool(completed),
+        "steps": int(steps),
+        "wall_s": float(wall_s),
+        "agents": agents,
+        "crb_mean": float(np.mean(crb)) if crb.size else None,
+        "crb_min": float(np.min(crb)) if crb.size else None,
+        "rmse_mean": float(np.mean(rmse)) if rmse is not None and len(rmse) else None,
+        "truth_digest": truth_digest(truth),
+        "nodes": nodes,
+        "faults": faults or [],
+        "events": dict(events or {}),
+        "options": opts.to_dict(),
+        "params": scen.params.to_dict(),
+        "reconstruction": scen.reconstruction,
+        "version": __version__,
+    }
+    if extra:
+        s.update(extra)
+    return _finite(s)
+
+
+def write(path: Path, summary: dict[str, Any]) -> None:
+    """Write atomically (a reader never sees half a summary)."""
+    path = Path(path)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def read(path: Path) -> dict[str, Any]:
+    p = Path(path)
+    if p.is_dir():
+        p = p / "summary.json"
+    return json.loads(p.read_text())

@@ -1,0 +1,736 @@
+"""The world process: owns the ground truth, emulates the radio, paces the mission.
+
+A thin Zenoh shell around `world.brain`: it waits for every agent and anchor of the scenario
+(a barrier that names who is missing), then for each step publishes one observation per agent
+and the ground truth, collects the agents' reports (lockstep: all of them, or a deadline;
+realtime: whatever arrived by the tick), applies the transition and goes on. Control
+(`isapf ctl`) is served by queryables; presence comes from liveliness tokens.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from isapf.engine import truth_digest
+from isapf.faults import FaultPlan
+from isapf.params import Options
+from isapf.protocol import BadMessage, Rejects, decode, encode
+from isapf.scenario import Scenario
+from isapf.zsession import Inbox, NodeShell
+from world import brain
+
+#: Kinds of the world's events (counted in the summary; recorded at their steps).
+EVENT_KINDS = (
+    "started",
+    "node_joined",
+    "node_lost",
+    "node_recovered",
+    "missed_step",
+    "late_report",
+    "fault_start",
+    "fault_end",
+    "paused",
+    "resumed",
+    "stopped",
+    "waypoints_changed",
+    "router_lost",
+    "barrier_timeout",
+    "finished",
+)
+
+
+@dataclass
+class AgentSlot:
+    id: str
+    index: int
+    joined: bool = False
+    alive: bool = False
+    pid: int | None = None
+    incarnation: int | None = None
+    last_step: int = -1  # last step it reported
+    report: dict[str, Any] | None = None  # its last valid report
+    responsive: bool = True
+    missed: int = 0
+
+
+@dataclass
+class AnchorSlot:
+    id: str
+    index: int
+    pos: tuple[float, float] | None = None
+    seq: int = -1
+    alive: bool = False
+    pid: int | None = None
+
+
+@dataclass
+class WorldOptions:
+    mode: str = "lockstep"
+    rate: float = 10.0
+    step_timeout: float = 2.0
+    join_timeout: float = 30.0
+    start_paused: bool = False
+    max_steps: int | None = None
+
+
+@dataclass
+class Record:
+    """What the world keeps of the mission for its result (the summary's source)."""
+
+    truth: list[np.ndarray] = field(default_factory=list)
+    crb: list[float] = field(default_factory=list)
+    beacon_pos: list[np.ndarray] = field(default_factory=list)
+    beacon_var: list[np.ndarray] = field(default_factory=list)
+    est: list[np.ndarray] = field(default_factory=list)
+
+
+class WorldNode(NodeShell):
+    role = "world"
+
+    def __init__(
+        self,
+        scen: Scenario,
+        opts: Options,
+        *,
+        seed: int,
+        z_is: float,
+        wopts: WorldOptions,
+        faults: FaultPlan | None = None,
+        swarm: str,
+        connect: list[str],
+        **kw: Any,
+    ) -> None:
+        super().__init__("world", swarm, connect, **kw)
+        self.scen = scen
+        self.opts = opts
+        self.seed = int(seed)
+        self.z_is = float(z_is)
+        self.wopts = wopts
+        self.max_steps = wopts.max_steps if wopts.max_steps is not None else scen.params.max_steps
+        self.faults = faults or FaultPlan.empty(scen)
+        self.faults.seed = int(seed)
+        self.faults.set_realtime(wopts.mode == "realtime")
+        self.inbox = Inbox()
+        self.rejects = Rejects(self.log)
+        self.events: list[dict[str, Any]] = []
+        self.event_counts: Counter[str] = Counter()
+        self.agents = {a.id: AgentSlot(a.id, i) for i, a in enumerate(scen.agents)}
+        self.anchors = {a.id: AnchorSlot(a.id, i) for i, a in enumerate(scen.anchors)}
+        self.others: dict[tuple[str, str], dict[str, Any]] = {}  # hellos of other roles
+        self.t = 0
+        self.state = "waiting"
+        self.paused = threading.Event()
+        self.stop_requested = threading.Event()
+        self._lock = threading.Lock()
+        self._commands: list[tuple[str, dict[str, Any]]] = []
+        self.run_id = f"{swarm}-{os.getpid()}-{int(time.time())}"
+        self.record = Record()
+        self.wcfg = brain.WorldConfig.for_scenario(scen, np.array([self.seed], dtype=np.uint64))
+        self._waypoints = {a.id: [list(w) for w in a.waypoints] for a in scen.agents}
+        self._status: dict[str, Any] = {"state": "waiting", "step": 0}
+        self._t0 = time.monotonic()
+        self._loop_t0: float | None = None
+        self.result: dict[str, Any] | None = None
+
+    # -- events -------------------------------------------------------------------------------
+    def event(self, kind: str, node: str = "", **detail: Any) -> None:
+        ev = {
+            "type": "event",
+            "step": int(self.t),
+            "kind": kind,
+            "node": node,
+            "detail": detail,
+            "t": time.time(),
+        }
+        self.events.append(ev)
+        self.event_counts[kind] += 1
+        level = 20 if kind not in ("node_lost", "missed_step", "barrier_timeout") else 30
+        self.log.log(level, "event %s %s %s", kind, node, detail or "")
+        if self.session is not None:
+            with contextlib.suppress(Exception):
+                self.put(self.keys.event, ev)
+
+    # -- zenoh wiring ---------------------------------------------------------------------------
+    def _wire(self) -> None:
+        assert self.session is not None
+        k = self.keys
+        self.subscribe(f"{k.prefix}/hello/**", self.inbox.callback)
+        self.subscribe(f"{k.prefix}/anchor/*/beacon", self.inbox.callback)
+        self.subscribe(f"{k.prefix}/agent/*/report", self.inbox.callback)
+
+        def on_alive(sample: zenoh.Sample) -> None:
+            kind = "alive+" if sample.kind == zenoh.SampleKind.PUT else "alive-"
+            self.inbox.q.put((kind, str(sample.key_expr).encode()))  # type: ignore[arg-type]
+
+        self.keep(
+            self.session.liveliness().declare_subscriber(
+                f"{k.prefix}/alive/**", on_alive, history=True
+            )
+        )
+        self.keep(self.session.declare_queryable(f"{k.prefix}/world/config", self._on_config))
+        self.keep(self.session.declare_queryable(f"{k.prefix}/ctl/*", self._on_ctl))
+        self.obs_pub = {a: self.publisher(k.obs(a)) for a in self.agents}
+        self.truth_pub = self.publisher(k.truth)
+        self.mission_pub = {a: self.publisher(f"{k.prefix}/agent/{a}/mission") for a in self.agents}
+
+    def config_message(self, agent_id: str | None = None) -> dict[str, Any]:
+        """What a node needs to run: scenario, options, seed, z_is, and (on a restart) the
+        agent's last reported state, so that it recovers its estimate and mission progress."""
+        msg: dict[str, Any] = {
+            "type": "config",
+            "run": self.run_id,
+            "scenario": self.scen.to_dict(),
+            "options": self.opts.to_dict(),
+            "seed": self.seed,
+            "z_is": self.z_is,
+            "mode": self.wopts.mode,
+            "step": int(self.t),
+        }
+        if agent_id in self.agents:
+            slot = self.agents[agent_id]
+            msg["waypoints"] = self._waypoints[agent_id]
+            if slot.report is not None:
+                msg["resume"] = slot.report
+        return msg
+
+    def _on_config(self, query: zenoh.Query) -> None:
+        try:
+            params = query.selector.parameters
+            agent_id = params.get("id") if params is not None else None
+            with self._lock:
+                payload = encode(self.config_message(agent_id))
+            query.reply(query.key_expr, payload)
+        except Exception as e:  # a bad query must never take the world down
+            self.log.warning("config query failed: %s", e)
+
+    def _on_ctl(self, query: zenoh.Query) -> None:
+        verb = str(query.key_expr).rsplit("/", 1)[-1]
+        try:
+            body: dict[str, Any] = {}
+            if query.payload is not None:
+                raw = query.payload.to_bytes()
+                if raw:
+                    body = json.loads(raw.decode())
+                    if not isinstance(body, dict):
+                        raise ValueError("body must be a JSON object")
+            reply = self.control(verb, body)
+            query.reply(query.key_expr, json.dumps(reply).encode())
+        except Exception as e:
+            with contextlib.suppress(Exception):
+                query.reply_err(json.dumps({"ok": False, "error": str(e)}).encode())
+
+    def control(self, verb: str, body: dict[str, Any]) -> dict[str, Any]:
+        """Handle one control command (called from Zenoh's thread; keeps to flags and a queue)."""
+        if verb == "status":
+            with self._lock:
+                return {"ok": True, **self._status}
+        if verb == "pause":
+            self.paused.set()
+            self._enqueue("paused", {})
+            return {"ok": True, "state": "paused"}
+        if verb == "resume":
+            self.paused.clear()
+            self._enqueue("resumed", {})
+            return {"ok": True, "state": "running"}
+        if verb == "stop":
+            self.stop_requested.set()
+            self.paused.clear()
+            return {"ok": True, "state": "stopping"}
+        if verb == "waypoints":
+            agent = body.get("agent")
+            wps = body.get("waypoints")
+            if agent not in self.agents:
+                raise ValueError(f"agent: unknown id {agent!r} (known: {', '.join(self.agents)})")
+            if not isinstance(wps, list) or not wps:
+                raise ValueError("waypoints: expected a non-empty list of [x, y]")
+            pts = []
+            for i, w in enumerate(wps):
+                if (
+                    not isinstance(w, list)
+                    or len(w) != 2
+                    or not all(isinstance(c, int | float) and np.isfinite(c) for c in w)
+                ):
+                    raise ValueError(f"waypoints[{i}]: expected [x, y] finite numbers")
+                pts.append([float(w[0]), float(w[1])])
+            if self.wopts.mode != "realtime":
+                raise ValueError(
+                    "waypoints: new waypoints are accepted in realtime runs only "
+                    "(a lockstep run stays reproducible)"
+                )
+            self._enqueue("waypoints", {"agent": agent, "waypoints": pts})
+            return {"ok": True, "agent": agent, "waypoints": pts}
+        if verb == "fault":
+            spec = self.faults.validate_runtime(body, mode=self.wopts.mode, now_step=self.t)
+            self._enqueue("fault", spec)
+            return {"ok": True, "fault": spec}
+        if verb == "start":
+            self._enqueue("start", {})
+            return {"ok": True}
+        raise ValueError(
+            f"unknown control verb {verb!r} (status, pause, resume, stop, waypoints, fault)"
+        )
+
+    def _enqueue(self, kind: str, body: dict[str, Any]) -> None:
+        with self._lock:
+            self._commands.append((kind, body))
+
+    def _take_commands(self) -> list[tuple[str, dict[str, Any]]]:
+        with self._lock:
+            cmds, self._commands = self._commands, []
+        return cmds
+
+    # -- message handling ---------------------------------------------------------------------
+    def _handle(self, key: str, payload: bytes) -> dict[str, Any] | None:
+        """Dispatch one inbox item; returns a valid report (for the step loop) or None."""
+        if key in ("alive+", "alive-"):
+            self._on_liveliness(payload.decode(), key == "alive+")
+            return None
+        try:
+            m = decode(payload)
+        except BadMessage as e:
+            self.rejects.add(e, key)
+            return None
+        parts = key.split("/")
+        t = m["type"]
+        if t == "hello":
+            self._on_hello(m)
+        elif t == "beacon" and len(parts) >= 4 and parts[-1] == "beacon":
+            a = self.anchors.get(parts[-2])
+            if a is None or m["id"] != a.id:
+                self.rejects.add(BadMessage("unknown_sender", f"beacon from {m['id']!r}"), key)
+                return None
+            if m["seq"] < a.seq and a.alive:
+                return None
+            a.seq = m["seq"]
+            a.pos = (m["pos"][0], m["pos"][1])
+        elif t == "report" and len(parts) >= 4 and parts[-1] == "report":
+            slot = self.agents.get(parts[-2])
+            if slot is None or m["id"] != slot.id:
+                self.rejects.add(BadMessage("unknown_sender", f"report from {m['id']!r}"), key)
+                return None
+            if m.get("run") not in (None, self.run_id):
+                self.rejects.add(BadMessage("wrong_run", f"run={m.get('run')!r}"), key)
+                return None
+            return m
+        else:
+            self.rejects.add(BadMessage("unexpected_type", f"{t} on {key}"), key)
+        return None
+
+    def _on_hello(self, m: dict[str, Any]) -> None:
+        role, nid = m["role"], m["id"]
+        if role == "agent" and nid in self.agents:
+            s = self.agents[nid]
+            if s.joined and s.incarnation != m.get("incarnation"):
+                self.event("node_recovered", nid, role="agent", pid=m["pid"], restarted=True)
+            s.pid, s.incarnation, s.joined = m["pid"], m.get("incarnation"), True
+            s.responsive = True
+        elif role == "anchor" and nid in self.anchors:
+            self.anchors[nid].pid = m["pid"]
+        elif role == "world" and nid == self.node_id and m["pid"] == os.getpid():
+            return  # our own hello
+        elif role in ("agent", "anchor"):
+            self.rejects.add(BadMessage("unknown_sender", f"{role} {nid!r} not in the scenario"))
+        else:
+            self.others[(role, nid)] = {"role": role, "id": nid, "pid": m["pid"]}
+
+    def _on_liveliness(self, key: str, alive: bool) -> None:
+        parts = key.split("/")
+        if len(parts) < 2:
+            return
+        role, nid = parts[-2], parts[-1]
+        slot: AgentSlot | AnchorSlot | None = None
+        if role == "agent":
+            slot = self.agents.get(nid)
+        elif role == "anchor":
+            slot = self.anchors.get(nid)
+        if slot is None:
+            return
+        was = slot.alive
+        slot.alive = alive
+        if self.state == "running":
+            if was and not alive:
+                self.event("node_lost", nid, role=role)
+            elif alive and not was:
+                self.event("node_recovered", nid, role=role)
+
+    def _drain(self, timeout: float) -> list[dict[str, Any]]:
+        """Handle inbox items for up to `timeout` s (at least one wait); return the reports."""
+        out = []
+        item = self.inbox.get(timeout)
+        while item is not None:
+            r = self._handle(*item)
+            if r is not None:
+                out.append(r)
+            item = self.inbox.get(0)
+        return out
+
+    # -- barrier ------------------------------------------------------------------------------
+    def missing(self) -> list[str]:
+        miss = [f"agent {a.id}" for a in self.agents.values() if not (a.joined and a.alive)]
+        miss += [f"anchor {a.id}" for a in self.anchors.values() if a.pos is None or not a.alive]
+        return miss
+
+    def barrier(self) -> bool:
+        deadline = time.monotonic() + self.wopts.join_timeout
+        last_log = 0.0
+        while not self.stop.is_set() and not self.stop_requested.is_set():
+            self._drain(0.05)
+            miss = self.missing()
+            if not miss:
+                return True
+            now = time.monotonic()
+            if now > deadline:
+                self.event("barrier_timeout", missing=miss)
+                self.log.error(
+                    "these nodes did not join within %.0f s: %s",
+                    self.wopts.join_timeout,
+                    ", ".join(miss),
+                )
+                return False
+            if now - last_log > 5:
+                self.log.info("waiting for %d node(s): %s", len(miss), ", ".join(miss[:8]))
+                last_log = now
+        return False
+
+    # -- the mission --------------------------------------------------------------------------
+    def run(self) -> int:
+        self._wire()
+        self.announce()
+        self.log.info(
+            "world of swarm %r: scenario %s, %d agents, %d anchors, mode %s",
+            self.keys.swarm,
+            self.scen.name,
+            len(self.agents),
+            len(self.anchors),
+            self.wopts.mode,
+        )
+        if not self.barrier():
+            self._publish_result(completed=False, aborted="barrier")
+            return 3
+        if self.wopts.start_paused:
+            self.paused.set()
+        self.state = "running"
+        self.event("started", nodes=len(self.agents) + len(self.anchors))
+        try:
+            self.mission()
+        finally:
+            self.state = "finished"
+            self._publish_result(completed=self._all_done())
+        return 0
+
+    def _all_done(self) -> bool:
+        return all(s.report is not None and s.report["done"] for s in self.agents.values())
+
+    def _beacons(self, t: int) -> tuple[brain.Beacons, np.ndarray]:
+        na = len(self.agents)
+        nb = len(self.anchors)
+        apos = np.zeros((1, nb, 2))
+        for a in self.anchors.values():
+            apos[0, a.index] = a.pos if a.pos is not None else (0.0, 0.0)
+        apos = self.faults.anchor_positions(t, apos)
+        pos = np.zeros((1, na, 2))
+        var = np.zeros((1, na))
+        info = np.zeros((1, na, 3))
+        fresh = np.zeros(na, dtype=bool)
+        starts = self.scen.starts()
+        v0 = 2.0 * self.scen.params.sigma_tr**2
+        for s in self.agents.values():
+            r = s.report
+            if r is None:
+                pos[0, s.index], var[0, s.index] = starts[s.index], v0
+                fresh[s.index] = t == 0 and s.alive
+            else:
+                b = r["beacon"]
+                pos[0, s.index], var[0, s.index], info[0, s.index] = b["pos"], b["var"], b["info"]
+                fresh[s.index] = s.alive and s.last_step == t - 1
+        return brain.Beacons(apos, pos, var, info), fresh
+
+    def _obs_message(self, obs: Any, k: int, beacons: brain.Beacons, t: int) -> dict[str, Any]:
+        links = []
+        for j, a in enumerate(self.scen.anchors):
+            if obs.a_heard[0, k, j]:
+                links.append(
+                    {
+                        "tx": a.id,
+                        "kind": "anchor",
+                        "rss": float(obs.a_rss[0, k, j]),
+                        "pos": [float(v) for v in beacons.anchor_pos[0, j]],
+                    }
+                )
+        for j, a in enumerate(self.scen.agents):
+            if obs.n_heard[0, k, j]:
+                links.append(
+                    {
+                        "tx": a.id,
+                        "kind": "agent",
+                        "rss": float(obs.n_rss[0, k, j]),
+                        "pos": [float(v) for v in beacons.agent_pos[0, j]],
+                        "var": float(beacons.agent_var[0, j]),
+                        "info": [float(v) for v in beacons.agent_info[0, j]],
+                    }
+                )
+        msg: dict[str, Any] = {
+            "type": "obs",
+            "id": self.scen.agents[k].id,
+            "step": t,
+            "links": links,
+            "run": self.run_id,
+        }
+        if obs.true_pos is not None:
+            msg["true_pos"] = [float(v) for v in obs.true_pos[0, k]]
+        return msg
+
+    def mission(self) -> None:
+        na = len(self.agents)
+        truth = self.scen.starts()[None].copy()
+        self._loop_t0 = time.monotonic()
+        period = 1.0 / self.wopts.rate if self.wopts.mode == "realtime" else None
+        next_tick = time.monotonic()
+        t = 0
+        while True:
+            self.t = t
+            self._apply_commands()
+            while self.paused.is_set() and not self._should_stop():
+                self._drain(0.05)
+                self._apply_commands()
+            if self._should_stop():
+                self.event("stopped")
+                break
+            starts, ends = self.faults.transitions(t)
+            for f in starts:
+                self.event("fault_start", f.node or "", **f.to_dict())
+            for f in ends:
+                self.event("fault_end", f.node or "", id=f.id, kind=f.kind)
+            beacons, fresh = self._beacons(t)
+            lf = self.faults.link_faults(t, self._alive_mask(), fresh)
+            obs = brain.observe(
+                self.wcfg, t, truth, beacons, with_truth=self.opts.positions == "true", faults=lf
+            )
+            crb = float(brain.true_crb(self.wcfg, truth)[0])
+            self.record.truth.append(truth[0].copy())
+            self.record.crb.append(crb)
+            self.record.beacon_pos.append(beacons.agent_pos[0].copy())
+            self.record.beacon_var.append(beacons.agent_var[0].copy())
+            self.truth_pub.put(
+                encode(
+                    {
+                        "type": "truth",
+                        "step": t,
+                        "ids": list(self.agents),
+                        "pos": truth[0].tolist(),
+                        "crb": crb,
+                        "links": int(obs.a_heard.sum() + obs.n_heard.sum()),
+                    }
+                )
+            )
+            expected = set()
+            for s in self.agents.values():
+                if s.alive and s.joined:
+                    self.obs_pub[s.id].put(encode(self._obs_message(obs, s.index, beacons, t)))
+                    if s.responsive:
+                        expected.add(s.id)
+            reports = self._collect(t, expected, period, next_tick)
+            u = np.zeros((1, na, 2))
+            moving = np.zeros((1, na), dtype=bool)
+            est = np.full((na, 2), np.nan)
+            for aid, r in reports.items():
+                s = self.agents[aid]
+                s.report, s.last_step = r, t
+                u[0, s.index] = r["u"]
+                moving[0, s.index] = not r["done"]
+                est[s.index] = r["est"]
+            for s in self.agents.values():
+                if s.id not in reports and s.report is not None:
+                    est[s.index] = s.report["est"]
+            self.record.est.append(est)
+            self._update_status(t, crb)
+            if self._all_done() or t >= self.max_steps:
+                break
+            truth = brain.transition(self.wcfg, t, truth, u, moving)
+            t += 1
+            if period is not None:
+                next_tick += period
+        self.t = t
+        self.event("finished", steps=t, completed=self._all_done())
+
+    def _should_stop(self) -> bool:
+        return self.stop.is_set() or self.stop_requested.is_set()
+
+    def _alive_mask(self) -> tuple[np.ndarray, np.ndarray]:
+        ag = np.array([s.alive for s in self.agents.values()], dtype=bool)
+        an = np.array([a.alive for a in self.anchors.values()], dtype=bool)
+        return ag, an
+
+    def _collect(
+        self, t: int, expected: set[str], period: float | None, next_tick: float
+    ) -> dict[str, dict[str, Any]]:
+        """Reports for step t: lockstep waits for every expected agent (or the deadline);
+        realtime takes what arrived before the next tick."""
+        got: dict[str, dict[str, Any]] = {}
+        if period is None:
+            deadline = time.monotonic() + self.wopts.step_timeout
+        else:
+            deadline = next_tick + period
+        while True:
+            now = time.monotonic()
+            if period is None and expected <= got.keys():
+                break
+            if now >= deadline or self._should_stop():
+                break
+            # an agent that died while we waited is no longer expected
+            expected = {a for a in expected if self.agents[a].alive}
+            for r in self._drain(min(0.05, max(deadline - now, 0.0))):
+                aid, step = r["id"], r["step"]
+                if step == t and aid not in got:
+                    got[aid] = r
+                    if not self.agents[aid].responsive:
+                        self.agents[aid].responsive = True
+                        self.event("node_recovered", aid, role="agent", reason="responsive")
+                elif step < t:
+                    self.event_counts["late_report"] += 1
+                    if not self.agents[aid].responsive:
+                        self.agents[aid].responsive = True
+                else:
+                    self.rejects.add(BadMessage("wrong_step", f"{aid} step {step} at {t}"))
+        for aid in expected - got.keys():
+            s = self.agents[aid]
+            s.missed += 1
+            if period is None:
+                s.responsive = False
+            self.event("missed_step", aid, mode=self.wopts.mode)
+        return got
+
+    def _apply_commands(self) -> None:
+        for kind, body in self._take_commands():
+            if kind == "paused":
+                self.event("paused")
+            elif kind == "resumed":
+                self.event("resumed")
+            elif kind == "waypoints":
+                aid = body["agent"]
+                self._waypoints[aid] = body["waypoints"]
+                self.put(
+                    f"{self.keys.prefix}/agent/{aid}/mission",
+                    {
+                        "type": "mission",
+                        "id": aid,
+                        "waypoints": body["waypoints"],
+                        "step": int(self.t),
+                    },
+                )
+                self.event("waypoints_changed", aid, waypoints=body["waypoints"])
+            elif kind == "fault":
+                self.faults.add_runtime(body)
+
+    def _update_status(self, t: int, crb: float) -> None:
+        agents = {}
+        for s in self.agents.values():
+            r = s.report or {}
+            agents[s.id] = {
+                "alive": s.alive,
+                "responsive": s.responsive,
+                "wp": r.get("wp", 0),
+                "n_wp": len(self._waypoints[s.id]),
+                "done": r.get("done", False),
+                "est": r.get("est"),
+                "var": r.get("var"),
+                "missed": s.missed,
+            }
+        elapsed = time.monotonic() - (self._loop_t0 or time.monotonic())
+        with self._lock:
+            self._status = {
+                "state": "paused" if self.paused.is_set() else self.state,
+                "step": t,
+                "max_steps": self.max_steps,
+                "mode": self.wopts.mode,
+                "crb": crb,
+                "steps_per_s": (t + 1) / elapsed if elapsed > 0 else None,
+                "agents": agents,
+                "anchors": {a.id: {"alive": a.alive, "pos": a.pos} for a in self.anchors.values()},
+            }
+
+    # -- result -------------------------------------------------------------------------------
+    def nodes(self) -> list[dict[str, Any]]:
+        out = [{"role": "world", "id": self.node_id, "pid": os.getpid()}]
+        out += [{"role": "anchor", "id": a.id, "pid": a.pid} for a in self.anchors.values()]
+        out += [{"role": "agent", "id": a.id, "pid": a.pid} for a in self.agents.values()]
+        out += sorted(self.others.values(), key=lambda d: (d["role"], d["id"]))
+        return out
+
+    def build_result(self, completed: bool, aborted: str | None = None) -> dict[str, Any]:
+        truth = np.array(self.record.truth).reshape(-1, len(self.agents), 2)
+        steps = max(len(self.record.truth) - 1, 0)
+        agents = {}
+        for s in self.agents.values():
+            r = s.report or {}
+            tr = truth[:, s.index]
+            path = float(np.sqrt((np.diff(tr, axis=0) ** 2).sum(axis=-1)).sum()) if len(tr) else 0.0
+            done = bool(r.get("done", False))
+            fe = (
+                float(np.sqrt(((np.array(r["est"]) - tr[-1]) ** 2).sum()))
+                if r and len(tr)
+                else None
+            )
+            agents[s.id] = {
+                "completed": done,
+                "steps": int(self._done_step(s.index)) if done else steps,
+                "path_length": path,
+                "waypoints_reached": int(min(r.get("wp", 0), len(self._waypoints[s.id]))),
+                "final_error": fe,
+            }
+        wall = time.monotonic() - (self._loop_t0 or self._t0)
+        return {
+            "steps": steps,
+            "completed": bool(completed and not aborted),
+            "aborted": aborted,
+            "truth": truth.tolist(),
+            "truth_digest": truth_digest(truth),
+            "crb": self.record.crb,
+            "beacon_pos": np.array(self.record.beacon_pos).tolist(),
+            "beacon_var": np.array(self.record.beacon_var).tolist(),
+            "agents": agents,
+            "nodes": self.nodes(),
+            "events": dict(self.event_counts),
+            "malformed": dict(self.rejects.counts),
+            "faults": self.faults.applied(),
+            "mode": self.wopts.mode,
+            "loop_s": wall,
+            "steps_per_s": (steps + 1) / wall if wall > 0 else None,
+            "run": self.run_id,
+        }
+
+    def _done_step(self, k: int) -> int:
+        """The step at which agent k completed its mission (its mission duration)."""
+        r = self.agents[self.scen.agents[k].id].report or {}
+        ds = int(r.get("done_step", -1))
+        return ds if ds >= 0 else len(self.record.truth) - 1
+
+    def _publish_result(self, completed: bool, aborted: str | None = None) -> None:
+        self.result = self.build_result(completed, aborted)
+        if self.session is not None:
+            with contextlib.suppress(Exception):
+                self.session.put(
+                    self.keys.result,
+                    encode({"type": "result", "summary": self.result}),
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                )
+            with contextlib.suppress(Exception):
+                self.keep(self.session.declare_queryable(self.keys.result, self._on_result))
+        # give late subscribers a moment to ask for it, unless we are being stopped
+        end = time.monotonic() + float(os.environ.get("ISAPF_RESULT_LINGER", "1.0"))
+        while time.monotonic() < end and not self.stop.is_set():
+            self._drain(0.05)
+
+    def _on_result(self, query: zenoh.Query) -> None:
+        with contextlib.suppress(Exception):
+            query.reply(query.key_expr, encode({"type": "result", "summary": self.result}))
