@@ -83,7 +83,13 @@ def add_option_args(p: argparse.ArgumentParser, *, positions_multi: bool = False
         default=0.0,
         help="saturate the step to this length in m (0 = off, the paper)",
     )
-    g.add_argument("--gn-iters", type=int, default=8, help="Gauss-Newton iterations per estimate")
+    g.add_argument(
+        "--gn-iters",
+        type=int,
+        default=20,
+        help="at most this many Gauss-Newton iterations per estimate (each one "
+        "stops when its step is below 1e-9 m)",
+    )
 
 
 def options_from(args: argparse.Namespace, positions: str | None = None) -> Options:

@@ -98,7 +98,12 @@ def _cost_and_normal(
     prior_pos: np.ndarray,
     prior_w: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Weighted cost, Gauss-Newton normal matrix and right-hand side at p."""
+    """Weighted cost, the step's normal matrix and right-hand side at p.
+
+    The matrix is the exact Hessian (Newton: Gauss-Newton's sum of w u u^T minus the residual
+    curvature w r (I - u u^T) / rho) where that is positive definite, else Gauss-Newton's.
+    Newton converges quadratically; Gauss-Newton only linearly on noisy ranges.
+    """
     diff = p[..., None, :] - ref_pos
     rho = np.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2)
     rho_s = np.maximum(rho, 1e-9)
@@ -110,8 +115,62 @@ def _cost_and_normal(
     N = (wu[..., :, :, None] * u[..., :, None, :]).sum(axis=-3)
     N[..., 0, 0] += prior_w
     N[..., 1, 1] += prior_w
+    # residual curvature: -sum w r / rho (I - u u^T)
+    c = w * res / rho_s
+    cxx = (c * (1.0 - u[..., 0] * u[..., 0])).sum(axis=-1)
+    cxy = (c * (-u[..., 0] * u[..., 1])).sum(axis=-1)
+    cyy = (c * (1.0 - u[..., 1] * u[..., 1])).sum(axis=-1)
+    hxx, hxy, hyy = N[..., 0, 0] - cxx, N[..., 0, 1] - cxy, N[..., 1, 1] - cyy
+    pd = (hxx > 0) & (hxx * hyy - hxy * hxy > 1e-12 * (hxx + hyy) ** 2)
+    N[..., 0, 0] = np.where(pd, hxx, N[..., 0, 0])
+    N[..., 0, 1] = np.where(pd, hxy, N[..., 0, 1])
+    N[..., 1, 0] = np.where(pd, hxy, N[..., 1, 0])
+    N[..., 1, 1] = np.where(pd, hyy, N[..., 1, 1])
     g = (wu * res[..., None]).sum(axis=-2) - prior_w[..., None] * dp
     return cost, N, g
+
+
+#: A Gauss-Newton step shorter than this (m) ends the iteration for that element.
+_STEP_TOL = 1e-9
+
+
+def _gauss_newton(
+    p: np.ndarray,
+    ref_pos: np.ndarray,
+    d_hat: np.ndarray,
+    w: np.ndarray,
+    prior_pos: np.ndarray,
+    prior_w: np.ndarray,
+    iters: int,
+) -> np.ndarray:
+    """Newton (Gauss-Newton where the Hessian is not positive definite) with a halving
+    fallback, each element frozen once its step is below _STEP_TOL.
+
+    Freezing is per element, so an element's result never depends on what else is in the
+    batch (nor on when the loop stops for the others).
+    """
+    cost, N, g = _cost_and_normal(p, ref_pos, d_hat, w, prior_pos, prior_w)
+    active = np.ones(p.shape[:-1], dtype=bool)
+    for _ in range(iters):
+        delta, det = _solve2(N, g)
+        delta = np.where((det > 0)[..., None] & np.isfinite(delta), delta, 0.0)
+        delta = np.where(active[..., None], delta, 0.0)
+        p_new = p + delta
+        c_new, N_new, g_new = _cost_and_normal(p_new, ref_pos, d_hat, w, prior_pos, prior_w)
+        worse = active & ~(c_new <= cost)
+        if worse.any():
+            p_half = p + 0.5 * delta
+            c_h, N_h, g_h = _cost_and_normal(p_half, ref_pos, d_hat, w, prior_pos, prior_w)
+            p_new = np.where(worse[..., None], p_half, p_new)
+            c_new = np.where(worse, c_h, c_new)
+            N_new = np.where(worse[..., None, None], N_h, N_new)
+            g_new = np.where(worse[..., None], g_h, g_new)
+        p, cost, N, g = p_new, c_new, N_new, g_new
+        small = (delta[..., 0] ** 2 + delta[..., 1] ** 2) < _STEP_TOL**2
+        active = active & ~small
+        if not active.any():
+            break
+    return p
 
 
 def wls_single(
@@ -124,7 +183,7 @@ def wls_single(
     S: float,
     *,
     weights: str = "inverse-variance",
-    iters: int = 8,
+    iters: int = 20,
 ) -> Estimate:
     """Per-agent WLS by Gauss-Newton from a linear LS start (Eq. 3 for one agent, errata 9).
 
@@ -148,15 +207,7 @@ def wls_single(
     if weights == "paper":
         prior_w = np.where(ok, 0.0, np.sqrt(prior_w_full))
     p = np.where(ok[..., None], p0, prior_pos)
-
-    for _ in range(iters):
-        cost, N, g = _cost_and_normal(p, ref_pos, d_hat, w, prior_pos, prior_w)
-        delta, det = _solve2(N, g)
-        delta = np.where((det > 0)[..., None] & np.isfinite(delta), delta, 0.0)
-        p_full = p + delta
-        c_full, _, _ = _cost_and_normal(p_full, ref_pos, d_hat, w, prior_pos, prior_w)
-        better = c_full <= cost
-        p = np.where(better[..., None], p_full, p + 0.5 * delta)
+    p = _gauss_newton(p, ref_pos, d_hat, w, prior_pos, prior_w, iters)
 
     # Covariance from inverse-variance information at the solution (plus the prior if used).
     diff = p[..., None, :] - ref_pos

@@ -75,7 +75,7 @@ class Options:
     d_star: float = 1.0  # m: quadratic-attraction radius and IS fade radius
     fade_is: bool = False
     u_max: float = 0.0  # m per step; 0 = no saturation
-    gn_iters: int = 8
+    gn_iters: int = 20
     prior_info: float = PRIOR_INFO
 
     def __post_init__(self) -> None:
