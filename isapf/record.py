@@ -6,17 +6,30 @@ record named "isapf" whose values are JSON strings, and an attachment `scenario.
 Foxglove 3-D scene on topic `scene` (`foxglove.SceneUpdate`, derived from truth and report
 messages) and a numeric topic `isapf/<swarm>/world/metrics` for Foxglove's Plot panel.
 
+Scene: true positions (labelled spheres) with every truth message, estimates (a sphere and a
+translucent disc of radius sqrt(var)) with every report; anchors (cubes), lettered waypoints,
+obstacles (cylinders) and each agent's true path (a line strip decimated to at most
+`max_path_points` points, so the file stays O(steps)) are re-sent every `path_every` truth
+steps, so that after a seek in Foxglove they are back within that many steps. Plot panel:
+`"isapf/<swarm>/world/metrics".crb` and `.rmse`, or `"isapf/<swarm>/world/truth".crb`.
+
 Crash safety: messages go into small chunks (`chunk_size`, 64 KiB uncompressed by default),
 and each finished chunk is flushed to the operating system at once (and at least every
 `flush_interval_s`), so a process killed with SIGKILL leaves a file whose only loss is the
 chunk in progress; the file then has no summary or footer. Of the `mcap` library's readers,
-`mcap.reader.make_reader` on a seekable file gives a `SeekingReader`, which needs the footer
-and summary and fails on such a file (`InvalidMagic` from `get_summary`/`iter_messages`);
-the `NonSeekingReader` (what `make_reader` returns for a pipe, or
-`mcap.reader.NonSeekingReader(f)`) and `mcap.stream_reader.StreamReader` read the file from
-the start and yield every complete record before raising at the cut. `read_run` uses a
-`StreamReader` that yields whole chunks, decodes each one under CRC check, and stops quietly
-at the first incomplete record, so a truncated recording reads as far as it was written.
+`mcap.reader.make_reader` on a seekable file gives a `SeekingReader`, which starts from the
+footer and summary and raises on such a file (`InvalidMagic`, `RecordLengthLimitExceeded` or
+another `McapError`, depending on where the cut fell). The `NonSeekingReader` (what
+`make_reader` returns for a pipe, or `mcap.reader.NonSeekingReader(f)`, best with
+`iter_messages(log_time_order=False)`) and `mcap.stream_reader.StreamReader` read from the
+start and yield every complete record before raising `EndOfFile` (or `struct.error`) at the
+cut: they tolerate truncation if the caller catches that. `read_run` and `iter_messages`
+use a `StreamReader` that yields whole chunks, decode each under its CRC, and stop quietly at
+the first incomplete record, so a truncated recording reads as far as it was written.
+
+Size (measured): a 1,500-step, 2-agent collaborative run is 2.0 MB with truth, reports,
+metrics and scene (1.1 MB of it protocol messages), 2.6 MB when the agents' obs messages are
+recorded too (lz4). Without compression it would be ~7 MB.
 
 Compression: `mcap` 1.x compresses chunks with zstd (`zstandard`) or lz4 (`lz4`), each only
 if that package is importable, otherwise it raises `UnsupportedCompressionError`; only
@@ -803,6 +816,8 @@ class RecordWriter:
         self._channels: dict[tuple[str, str], int] = {}
         self._seq: Counter[int] = Counter()
         self.counts: Counter[str] = Counter()
+        self._truth_ns: dict[int, int] = {}  # step -> log time of its truth message
+        self._last_ns = 0
         scen = self.meta.get("scenario")
         self._scene = (
             _Scene(scen if isinstance(scen, dict) else None, path_every, max_path_points)
@@ -886,6 +901,9 @@ class RecordWriter:
             if self.swarm is None and topic.startswith("isapf/"):
                 self.swarm = topic.split("/")[1]
             self._add(topic, kind, data, ns)
+            self._last_ns = max(self._last_ns, ns)
+            if kind == "truth" and isinstance(msg.get("step"), int):
+                self._truth_ns[msg["step"]] = ns
             if self._scene is not None and kind in ("truth", "report"):
                 fn = self._scene.from_truth if kind == "truth" else self._scene.from_report
                 upd = fn(msg, ns)
@@ -896,13 +914,21 @@ class RecordWriter:
         """isapf/<swarm>/world/metrics (swarm from the constructor, meta or the topics seen)."""
         return f"isapf/{self.swarm or 'default'}/world/metrics"
 
-    def write_metrics(self, step: int, crb: float, rmse: float | None, log_time_ns: int) -> None:
-        """Record the numbers a Plot panel wants for step t: CRB bound and RMSE, in m."""
+    def write_metrics(
+        self, step: int, crb: float, rmse: float | None, log_time_ns: int | None = None
+    ) -> None:
+        """Record the numbers a Plot panel wants for step t: CRB bound and RMSE, in m.
+
+        Without `log_time_ns`, the metrics take the log time of step t's truth message, so that
+        metrics computed after the run still line up with the mission on Foxglove's timeline.
+        """
         msg = {"type": "metrics", "step": int(step), "crb": crb, "rmse": rmse}
         data = dumps(msg)
         with self._lock:
             if self._closed:
                 return
+            if log_time_ns is None:
+                log_time_ns = self._truth_ns.get(int(step), self._last_ns)
             self._add(self.metrics_topic(), "metrics", data, max(int(log_time_ns), 0))
 
     def flush(self) -> None:

@@ -553,3 +553,18 @@ def test_importing_record_does_not_import_matplotlib():
         check=True,
     )
     assert out.stdout.strip() == "False"
+
+
+def test_metrics_default_to_the_time_of_their_truth(tmp_path):
+    with record.RecordWriter(tmp_path / "r.mcap", meta={}, swarm="m") as w:
+        for s in range(5):
+            truth = {"type": "truth", "step": s, "ids": ["a"], "pos": [[s, 0.0]], "crb": 1.0}
+            w.write("isapf/m/world/truth", truth, 1_000 + 10 * s)
+        for s in range(6):
+            w.write_metrics(s, 1.0, 0.5)  # after the run, as the recorder does
+    times = {
+        m["step"]: ns
+        for topic, m, ns in record.iter_messages(tmp_path / "r.mcap")
+        if topic == "isapf/m/world/metrics"
+    }
+    assert times == {0: 1000, 1: 1010, 2: 1020, 3: 1030, 4: 1040, 5: 1040}
