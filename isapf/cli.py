@@ -372,7 +372,14 @@ def main(argv: list[str] | None = None) -> int:
     from isapf.scenario import ScenarioError
 
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        # `isapf ctl waypoints --agent a1 --connect E 10,10 20,5`: argparse leaves positionals
+        # that follow options; the verbs that take them get them back
+        if getattr(args, "command", None) == "ctl" and not any(x.startswith("-") for x in extra):
+            args.points = [*args.points, *extra]
+        else:
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_BAD_INPUT

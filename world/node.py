@@ -500,9 +500,15 @@ class WorldNode(NodeShell):
         while True:
             self.t = t
             self._apply_commands()
-            while self.paused.is_set() and not self._should_stop():
-                self._drain(0.05)
-                self._apply_commands()
+            if self.paused.is_set():
+                while self.paused.is_set() and not self._should_stop():
+                    self._drain(0.05)
+                    self._apply_commands()
+                next_tick = time.monotonic()  # the clock restarts after a pause
+            if period is not None and next_tick + period < time.monotonic():
+                # the world fell behind its rate: skip ahead rather than burst through steps
+                self.event_counts["tick_overrun"] += 1
+                next_tick = time.monotonic()
             if self._should_stop():
                 self.event("stopped")
                 break

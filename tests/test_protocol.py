@@ -1,0 +1,215 @@
+"""The wire protocol: valid messages round-trip; anything else is a BadMessage, never a crash."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from isapf.protocol import MAX_PAYLOAD, VERSION, BadMessage, Keys, Rejects, decode, encode
+
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+nonneg = st.floats(min_value=0, allow_nan=False, allow_infinity=False)
+vec2 = st.lists(finite, min_size=2, max_size=2)
+vec3 = st.lists(finite, min_size=3, max_size=3)
+ident = st.text(alphabet="abcdefghijklmnopqrstuvwxyz0123456789_-", min_size=1, max_size=12)
+step = st.integers(min_value=0, max_value=10**6)
+
+link = st.fixed_dictionaries(
+    {"tx": ident, "kind": st.sampled_from(["anchor", "agent"]), "rss": finite, "pos": vec2},
+    optional={"var": nonneg, "info": vec3},
+)
+obs = st.fixed_dictionaries(
+    {"type": st.just("obs"), "id": ident, "step": step, "links": st.lists(link, max_size=12)},
+    optional={"true_pos": vec2, "run": ident},
+)
+report = st.fixed_dictionaries(
+    {
+        "type": st.just("report"),
+        "id": ident,
+        "step": step,
+        "est": vec2,
+        "var": nonneg,
+        "u": vec2,
+        "wp": st.integers(0, 100),
+        "done": st.booleans(),
+        "beacon": st.fixed_dictionaries({"pos": vec2, "var": nonneg, "info": vec3}),
+    },
+    optional={
+        "forces": st.fixed_dictionaries({"a": vec2, "r": vec2, "is": vec2}),
+        "refs": st.integers(0, 100),
+        "determined": st.booleans(),
+        "done_step": st.integers(-1, 10**6),
+    },
+)
+beacon = st.fixed_dictionaries(
+    {"type": st.just("beacon"), "id": ident, "pos": vec2, "seq": st.integers(0, 10**9)}
+)
+truth = st.fixed_dictionaries(
+    {
+        "type": st.just("truth"),
+        "step": step,
+        "ids": st.lists(ident, max_size=5),
+        "pos": st.lists(vec2, max_size=5),
+        "crb": finite,
+    },
+)
+valid = st.one_of(obs, report, beacon, truth)
+
+
+@settings(max_examples=300, deadline=None)
+@given(valid)
+def test_valid_messages_round_trip(msg):
+    out = decode(encode(msg))
+    for k, v in msg.items():
+        assert out[k] == v
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.binary(max_size=2048))
+def test_garbage_is_bad_message_never_a_crash(data):
+    try:
+        decode(data)
+    except BadMessage as e:
+        assert e.kind
+    # anything else propagates and fails the test
+
+
+junk = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**63), 2**64 - 1)
+    | st.floats()
+    | st.text(max_size=5)
+    | st.binary(max_size=5),
+    lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=5), c, max_size=4),
+    max_leaves=12,
+)
+
+
+@settings(max_examples=500, deadline=None)
+@given(valid, st.data())
+def test_mutated_fields_are_rejected_or_valid(msg, data):
+    """Replace one field by arbitrary junk: decode either accepts a valid value or raises."""
+    key = data.draw(st.sampled_from(sorted(msg)))
+    m = dict(msg)
+    m[key] = data.draw(junk)
+    try:
+        out = decode(encode(m))
+    except BadMessage:
+        return
+
+    # accepted: then everything numeric in it is finite
+    def check(x):
+        if isinstance(x, float):
+            assert math.isfinite(x)
+        elif isinstance(x, dict):
+            for v in x.values():
+                check(v)
+        elif isinstance(x, list):
+            for v in x:
+                check(v)
+
+    if key != "detail":
+        check(out)
+
+
+@pytest.mark.parametrize(
+    "bad,kind",
+    [
+        ({"v": 2, "type": "beacon", "id": "a", "pos": [0, 0], "seq": 1}, "wrong_version"),
+        ({"type": "beacon", "id": "a", "pos": [0, 0], "seq": 1}, "wrong_version"),
+        ({"v": VERSION, "type": "nonsense"}, "unknown_type"),
+        (
+            {"v": VERSION, "type": "beacon", "id": "a", "pos": [0, float("nan")], "seq": 1},
+            "non_finite",
+        ),
+        (
+            {"v": VERSION, "type": "beacon", "id": "a", "pos": [0, float("inf")], "seq": 1},
+            "non_finite",
+        ),
+        ({"v": VERSION, "type": "beacon", "id": "a", "pos": [0], "seq": 1}, "bad_shape"),
+        ({"v": VERSION, "type": "beacon", "id": "a", "pos": [0, 0], "seq": "1"}, "bad_type"),
+        ({"v": VERSION, "type": "beacon", "id": "a", "pos": [0, 0]}, "missing_field"),
+        ({"v": VERSION, "type": "beacon", "id": "a" * 1000, "pos": [0, 0], "seq": 1}, "too_long"),
+        (
+            {
+                "v": VERSION,
+                "type": "report",
+                "id": "a",
+                "step": -1,
+                "est": [0, 0],
+                "var": 0,
+                "u": [0, 0],
+                "wp": 0,
+                "done": False,
+                "beacon": {"pos": [0, 0], "var": 0, "info": [0, 0, 0]},
+            },
+            "out_of_range",
+        ),
+        (
+            {
+                "v": VERSION,
+                "type": "report",
+                "id": "a",
+                "step": 1,
+                "est": [0, 0],
+                "var": -1.0,
+                "u": [0, 0],
+                "wp": 0,
+                "done": False,
+                "beacon": {"pos": [0, 0], "var": 0, "info": [0, 0, 0]},
+            },
+            "out_of_range",
+        ),
+    ],
+)
+def test_bad_messages_name_their_kind(bad, kind):
+    with pytest.raises(BadMessage) as e:
+        decode(msgpack.packb(bad))
+    assert e.value.kind == kind
+
+
+def test_huge_payload_is_dropped_unread():
+    with pytest.raises(BadMessage) as e:
+        decode(b"\x00" * (MAX_PAYLOAD + 1))
+    assert e.value.kind == "too_large"
+
+
+def test_expect_type():
+    m = encode({"type": "beacon", "id": "a", "pos": [0, 0], "seq": 1})
+    with pytest.raises(BadMessage) as e:
+        decode(m, "obs")
+    assert e.value.kind == "unexpected_type"
+
+
+def test_rejects_count_and_log_once(caplog):
+    r = Rejects()
+    for _ in range(5):
+        r.add(BadMessage("bad_type", "x"), "k")
+    r.add(BadMessage("non_finite", "y"), "k")
+    assert r.counts == {"bad_type": 5, "non_finite": 1}
+    assert r.total == 6
+    assert sum("dropped a malformed message" in rec.message for rec in caplog.records) == 2
+
+
+def test_keys_live_under_the_swarm_prefix():
+    k = Keys("demo")
+    for key in (
+        k.beacon("A1"),
+        k.obs("a"),
+        k.report("a"),
+        k.truth,
+        k.event,
+        k.result,
+        k.ctl("status"),
+        k.hello("agent", "a"),
+        k.alive("agent", "a"),
+    ):
+        assert key.startswith("isapf/demo/")
+    for bad in ("", "a/b", "a*", "x$"):
+        with pytest.raises(ValueError):
+            Keys(bad)
