@@ -134,6 +134,17 @@ def _draw_map(ax: Any, scen: dict[str, Any], *, waypoints: bool = True) -> None:
             )
 
 
+def _legend(where: Any, axes: Any, **kw: Any) -> None:
+    """A legend on `where` (an Axes or the Figure) if anything in `axes` has a label."""
+    handles, labels = [], []
+    for ax in axes if isinstance(axes, list | tuple) else [axes]:
+        h, lab = ax.get_legend_handles_labels()
+        handles += h
+        labels += lab
+    if handles:
+        where.legend(handles, labels, **kw)
+
+
 def _map_axes(ax: Any, adjustable: str = "datalim") -> None:
     ax.set_aspect("equal", adjustable=adjustable)
     ax.set_xlabel("x [m]")
@@ -231,8 +242,8 @@ def run_rmse(rec: RunRecord) -> tuple[np.ndarray, str]:
     if rec.rmse is not None and np.isfinite(rec.rmse).any():
         return rec.rmse, "RMSE (recorded)"
     err2 = ((rec.truth - rec.est) ** 2).sum(axis=-1)
-    with np.errstate(invalid="ignore"):
-        return np.sqrt(np.mean(err2, axis=-1)), "error of this run sqrt(mean_k |p - p_hat|^2)"
+    na = max(err2.shape[-1], 1)
+    return np.sqrt(err2.sum(axis=-1) / na), "error of this run sqrt(mean_k |p - p_hat|^2)"
 
 
 # -- one run --------------------------------------------------------------------------------
@@ -250,7 +261,7 @@ def plot_paths(rec: RunRecord, out: Path) -> Path:
                 label=f"{aid} estimated")  # fmt: skip
         ax.plot(rec.truth[:, k, 0], rec.truth[:, k, 1], lw=1.8, color=c, label=f"{aid} true")
     _map_axes(ax)
-    fig.legend(loc="outside right upper", fontsize=8)
+    _legend(fig, ax, loc="outside right upper", fontsize=8)
     ax.set_title(_title(info, "paths"), fontsize=10)
     return _save(fig, out / "paths.png")
 
@@ -271,7 +282,7 @@ def plot_crb(rec: RunRecord, out: Path) -> Path:
     ax.set_xlabel("step")
     ax.set_ylabel("RMS position error [m]")
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
+    _legend(ax, ax, loc="best", fontsize=8)
     ax.set_title(_title(info, "CRB along the mission"), fontsize=10, pad=14)
     return _save(fig, out / "crb.png")
 
@@ -295,7 +306,7 @@ def plot_rmse(rec: RunRecord, out: Path) -> Path:
     ax.set_xlabel("step")
     ax.set_ylabel("RMS position error [m]")
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="upper right", fontsize=8)
+    _legend(ax, ax, loc="upper right", fontsize=8)
     ax.set_title(_title(info, "localization error along the mission"), fontsize=10, pad=14)
     return _save(fig, out / "rmse.png")
 
@@ -320,7 +331,7 @@ def plot_forces(rec: RunRecord, out: Path) -> Path:
         _decorate_time(ax, rec)
         ax.set_ylabel("force magnitude")
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8)
+        _legend(ax, ax, loc="upper right", fontsize=8)
     axes[-1].set_xlabel("step")
     fig.suptitle(_title(info, "IS-APF forces"), fontsize=10)
     return _save(fig, out / "forces.png")
@@ -379,7 +390,7 @@ def plot_compare(run_dirs: Sequence[str | Path], out_path: str | Path, what: str
         if len(ids) > 1:
             for k, aid in enumerate(ids):
                 ax.plot([], [], color="0.4", ls=styles[k % len(styles)], label=aid)
-        fig.legend(loc="outside right upper", fontsize=8)
+        _legend(fig, ax, loc="outside right upper", fontsize=8)
         ax.set_title(_title(head, "paths per z_is", zis=False), fontsize=10)
     else:
         fig = _figure(8, 4.5)
@@ -398,7 +409,7 @@ def plot_compare(run_dirs: Sequence[str | Path], out_path: str | Path, what: str
             "CRB bound sqrt(tr(CRB)/Na) [m]" if what == "crb" else "RMS position error [m]"
         )
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8)
+        _legend(ax, ax, loc="upper right", fontsize=8)
         label = "CRB along the mission" if what == "crb" else "RMSE along the mission"
         ax.set_title(_title(head, f"{label} per z_is", zis=False), fontsize=10)
         ax.plot([], [], "o", color="0.4", ms=4, label="waypoint reached")

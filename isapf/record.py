@@ -517,7 +517,9 @@ def _jsonable(x: Any) -> Any:
     if isinstance(x, float | np.floating):
         f = float(x)
         return f if math.isfinite(f) else None
-    return x
+    if x is None or isinstance(x, str):
+        return x
+    return str(x)  # a Path, an enum...: its text rather than a failed recording
 
 
 def dumps(msg: Any) -> bytes:
@@ -752,10 +754,8 @@ class _FlushingFile:
 
     def __init__(self, path: Path) -> None:
         self._f = open(path, "wb")  # noqa: SIM115 - closed by RecordWriter.close
-        self.pending = False
 
     def write(self, data: bytes) -> int:
-        self.pending = True
         return self._f.write(data)
 
     def tell(self) -> int:
@@ -763,7 +763,6 @@ class _FlushingFile:
 
     def flush(self) -> None:
         self._f.flush()
-        self.pending = False
 
     def close(self) -> None:
         self._f.close()
@@ -804,11 +803,12 @@ class RecordWriter:
         self.swarm = swarm or self.meta.get("swarm")
         self._lock = threading.Lock()
         self._closed = False
+        comp = _compression(compression)  # fail before creating the file
         self._file = _FlushingFile(self.path)
         self._writer = Writer(
             self._file,  # type: ignore[arg-type]
             chunk_size=int(chunk_size),
-            compression=_compression(compression),
+            compression=comp,
         )
         self._flush_interval = float(flush_interval_s)
         self._last_flush = time.monotonic()

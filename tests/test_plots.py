@@ -239,3 +239,14 @@ def test_obstacles_are_drawn_and_repel(tmp_path):
     d, _, _ = make_run(tmp_path / "run", str(toml), 0.5, steps=80)
     for p in plots.plot_run(d):
         _png_ok(p, 10_000)
+
+
+def test_plots_of_an_empty_recording_warn_nothing(tmp_path):
+    import warnings
+
+    record.RecordWriter(tmp_path / "recording.mcap", meta={}).close()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        made = plots.plot_run(tmp_path)
+        made.append(plots.plot_compare([tmp_path], tmp_path / "c.png", what="crb"))
+    assert all(p.stat().st_size > 1000 for p in made)

@@ -568,3 +568,15 @@ def test_metrics_default_to_the_time_of_their_truth(tmp_path):
         if topic == "isapf/m/world/metrics"
     }
     assert times == {0: 1000, 1: 1010, 2: 1020, 3: 1030, 4: 1040, 5: 1040}
+
+
+def test_meta_with_odd_values_and_bad_compression(tmp_path):
+    with pytest.raises(ValueError):
+        record.RecordWriter(tmp_path / "x.mcap", meta={}, compression="brotli")
+    assert not (tmp_path / "x.mcap").exists()
+    meta = {"out": tmp_path, "zis": np.float64(0.3), "n": np.int64(2), "bad": float("inf")}
+    with record.RecordWriter(tmp_path / "y.mcap", meta=meta):
+        pass
+    rr = record.read_run(tmp_path / "y.mcap")
+    assert rr.meta == {"out": str(tmp_path), "zis": 0.3, "n": 2, "bad": None}
+    assert rr.complete and rr.steps == -1 and rr.truth.shape == (0, 0, 2)
