@@ -335,6 +335,16 @@ def plot(summary: dict[str, Any], out_dir: Path) -> list[Path]:
     return paths
 
 
+def plot_sweep(out_dir: str | Path) -> list[Path]:
+    """Redraw the plots of a finished sweep directory from its sweep.json."""
+    out = Path(out_dir)
+    try:
+        summary = json.loads((out / SWEEP_FILE).read_text())
+    except (OSError, ValueError) as e:
+        raise SweepError(f"{out / SWEEP_FILE}: cannot read the sweep summary: {e}") from None
+    return plot(summary, out)
+
+
 # -- running missions ----------------------------------------------------------------------
 
 #: A mission to run: (positions, z_is, run index, seed).
@@ -625,17 +635,32 @@ def _add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--seed", type=int, default=0, help="run i uses seed SEED+i")
     ap.add_argument("--resume", action="store_true", help="continue the sweep in --out")
     ap.add_argument("--out", required=True, help="output directory")
-    ap.add_argument("--gradient", choices=GRADIENTS, default=d.gradient)
-    ap.add_argument("--objective", choices=OBJECTIVES, default=d.objective)
-    ap.add_argument("--estimator", choices=ESTIMATORS, default=d.estimator)
-    ap.add_argument("--weights", choices=WEIGHTS, default=d.weights)
-    ap.add_argument("--attraction", choices=ATTRACTIONS, default=d.attraction)
-    ap.add_argument("--d-star", type=float, default=d.d_star)
-    ap.add_argument("--fade-is", action="store_true", default=d.fade_is)
-    ap.add_argument("--u-max", type=float, default=d.u_max)
+    try:  # the project's shared method flags, so that `run` and `sweep` spell them alike
+        from isapf.cli import add_option_args
+    except ImportError:
+        add_option_args = None
+    if add_option_args is not None:
+        add_option_args(ap, positions_multi=True)
+    else:
+        ap.add_argument("--gradient", choices=GRADIENTS, default=d.gradient)
+        ap.add_argument("--objective", choices=OBJECTIVES, default=d.objective)
+        ap.add_argument("--estimator", choices=ESTIMATORS, default=d.estimator)
+        ap.add_argument("--weights", choices=WEIGHTS, default=d.weights)
+        ap.add_argument("--attraction", choices=ATTRACTIONS, default=d.attraction)
+        ap.add_argument("--d-star", type=float, default=d.d_star)
+        ap.add_argument("--fade-is", action="store_true", default=d.fade_is)
+        ap.add_argument("--u-max", type=float, default=d.u_max)
+        ap.add_argument("--gn-iters", type=int, default=d.gn_iters)
     ap.add_argument("--batch", type=int, default=None, help="missions per engine call")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--no-plots", action="store_true", help="skip the PNGs")
+
+
+def options_from_args(args: argparse.Namespace) -> Options:
+    """Options from the method flags present on `args` (defaults for absent ones)."""
+    d = Options().to_dict()
+    d.pop("positions")
+    return Options(**{k: getattr(args, k, v) for k, v in d.items()})
 
 
 def main(args: argparse.Namespace) -> int:
@@ -644,16 +669,7 @@ def main(args: argparse.Namespace) -> int:
         zis = parse_zis(args.zis)
         positions = parse_positions(args.positions)
         jobs = args.jobs if args.jobs > 0 else (os.cpu_count() or 1)
-        opts = Options(
-            gradient=args.gradient,
-            objective=args.objective,
-            estimator=args.estimator,
-            weights=args.weights,
-            attraction=args.attraction,
-            d_star=args.d_star,
-            fade_is=args.fade_is,
-            u_max=args.u_max,
-        )
+        opts = options_from_args(args)
         summary = run_sweep(
             args.scenario,
             zis,

@@ -31,6 +31,7 @@ from isapf.sweep import (  # noqa: E402
     cmd_sweep,
     parse_positions,
     parse_zis,
+    plot_sweep,
     read_runs,
     run_sweep,
 )
@@ -265,3 +266,14 @@ def test_options_other_than_positions_reach_the_engine(tmp_path):
     row = _lines(tmp_path / "o")[0]
     alone = engine.simulate(scenario.load(SCEN), replace(opts, positions="true"), [0], [0.5])[0]
     assert alone.truth_digest == row["truth_digest"]
+
+
+def test_plot_sweep_redraws_from_sweep_json(tmp_path):
+    out = tmp_path / "p"
+    run_sweep(SCEN, [0.0, 0.2], 1, ["true"], out_dir=out, progress=False, plots=False)
+    assert not (out / FIG4_FILE).exists()
+    made = plot_sweep(out)
+    assert [p.name for p in made] == [FIG4_FILE, CRB_FILE]
+    assert all(p.stat().st_size > 1000 for p in made)
+    with pytest.raises(SweepError, match="sweep summary"):
+        plot_sweep(tmp_path / "nothing")
