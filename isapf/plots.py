@@ -369,6 +369,9 @@ def plot_compare(run_dirs: Sequence[str | Path], out_path: str | Path, what: str
         "positions": _common(infos, "positions"),
         "gradient": _common(infos, "gradient"),
     }
+    # one legend entry per run: z_is, plus whatever else differs between the runs
+    varying = [k for k in ("positions", "gradient", "scenario") if head[k] == "mixed"]
+    labels = [", ".join([_zis_text(i["zis"]), *(str(i[k]) for k in varying)]) for i in infos]
     import matplotlib
 
     cmap = matplotlib.colormaps["viridis"]
@@ -384,7 +387,7 @@ def plot_compare(run_dirs: Sequence[str | Path], out_path: str | Path, what: str
             for k in range(len(r.agent_ids)):
                 ax.plot(r.truth[:, k, 0], r.truth[:, k, 1], color=colors[i], lw=1.4,
                         ls=styles[k % len(styles)],
-                        label=_zis_text(infos[i]["zis"]) if k == 0 else None)  # fmt: skip
+                        label=labels[i] if k == 0 else None)  # fmt: skip
         _map_axes(ax)
         ids = max((r.agent_ids for r in recs), key=len)
         if len(ids) > 1:
@@ -400,7 +403,7 @@ def plot_compare(run_dirs: Sequence[str | Path], out_path: str | Path, what: str
             r = recs[i]
             y = r.crb if what == "crb" else run_rmse(r)[0]
             series.append(y)
-            ax.plot(np.arange(r.T), y, color=colors[i], lw=1.2, label=_zis_text(infos[i]["zis"]))
+            ax.plot(np.arange(r.T), y, color=colors[i], lw=1.2, label=labels[i])
             hit = [st for st, _, _ in arrivals(r) if st < len(y)]
             ax.plot(hit, y[hit], "o", color=colors[i], ms=4, zorder=4)
         _log_if_wide(ax, *series)
@@ -409,10 +412,10 @@ def plot_compare(run_dirs: Sequence[str | Path], out_path: str | Path, what: str
             "CRB bound sqrt(tr(CRB)/Na) [m]" if what == "crb" else "RMS position error [m]"
         )
         ax.grid(True, alpha=0.3)
-        _legend(ax, ax, loc="upper right", fontsize=8)
+        ax.plot([], [], "o", color="0.4", ms=4, label="waypoint reached")
+        _legend(ax, ax, loc="best", fontsize=8)
         label = "CRB along the mission" if what == "crb" else "RMSE along the mission"
         ax.set_title(_title(head, f"{label} per z_is", zis=False), fontsize=10)
-        ax.plot([], [], "o", color="0.4", ms=4, label="waypoint reached")
     return _save(fig, Path(out_path))
 
 
