@@ -12,6 +12,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -277,3 +278,21 @@ def test_plot_sweep_redraws_from_sweep_json(tmp_path):
     assert all(p.stat().st_size > 1000 for p in made)
     with pytest.raises(SweepError, match="sweep summary"):
         plot_sweep(tmp_path / "nothing")
+
+
+@pytest.mark.parametrize("name", ["noncollaborative", "collaborative"])
+def test_benchmark_baseline_reproduces_engine_missions_with_true_positions(name):
+    """benchmarks/baseline.py (loops + least_squares) runs the engine's missions."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import baseline
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    scen = scenario.load(name)
+    opts = Options(positions="true")
+    e = engine.simulate(scen, opts, [1], [0.4])[0]
+    b = baseline.simulate_mission(scen, opts, 1, 0.4)
+    assert b.steps == e.steps and b.completed == e.completed
+    assert np.abs(b.truth - e.truth).max() < 1e-9
+    assert np.abs(b.crb - e.crb).max() < 1e-9
+    assert np.allclose(b.path_length, e.path_length, rtol=0, atol=1e-9)
