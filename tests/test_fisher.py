@@ -1,8 +1,11 @@
 """Fisher information, CRB and its gradient (Eq. 11-20; errata 2-5).
 
 Finite-difference references use the 5-point central stencil
-f'(x) ~ (-f(x+2h) + 8 f(x+h) - 8 f(x-h) + f(x-2h)) / (12 h) with h = 1e-3 m: truncation
-error ~ (h / d)^4 ~ 1e-12 at the >= 1 m separations used here, round-off ~ eps f / h.
+f'(x) ~ (-f(x+2h) + 8 f(x+h) - 8 f(x-h) + f(x-2h)) / (12 h) with h = 1e-4 m: truncation
+error ~ (h / d)^4 at the >= 1 m separations used here. The CRB reference is computed
+independently of the code under test, from the errata-3 link rule, in extended precision
+(x86 long double, eps ~ 1e-19), so that its round-off (~ eps cond(F) f / h) stays far below
+the 1e-6 tolerance even at ill-conditioned geometries (cond(F) up to ~1e6).
 No link length is within 10 h of the sensing range, so no step crosses the boundary.
 """
 
@@ -20,7 +23,7 @@ from isapf import fisher
 from isapf.params import PRIOR_INFO, Params
 
 GAMMA = Params().gamma
-H = 1e-3
+H = 1e-4
 MARGIN = 10 * H  # no link length within this of sens_range
 MIN_SEP = 1.0  # m between any two points
 
@@ -55,11 +58,52 @@ def separated(agents: np.ndarray, anchors: np.ndarray) -> bool:
     return bool(d[np.triu_indices(len(pts), 1)].min(initial=np.inf) >= MIN_SEP)
 
 
-def own_objective(agents, anchors, k, sens, prior):
-    """tr of agent k's own 2x2 block of (F + prior I)^-1 (reference, numpy inverse)."""
-    na = len(agents)
-    F = fisher.fim(agents, anchors, gamma=GAMMA, sens_range=sens) + prior * np.eye(2 * na)
-    Fi = np.linalg.inv(F)
+LD = np.longdouble
+
+
+def _inverse_ld(F):
+    """Gauss-Jordan inverse with partial pivoting, in the dtype of F (long double)."""
+    n = F.shape[0]
+    M = np.concatenate([F.copy(), np.eye(n, dtype=F.dtype)], axis=1)
+    for c in range(n):
+        piv = c + int(np.argmax(np.abs(M[c:, c])))
+        M[[c, piv]] = M[[piv, c]]
+        M[c] = M[c] / M[c, c]
+        for r in range(n):
+            if r != c:
+                M[r] = M[r] - M[r, c] * M[c]
+    return M[:, n:]
+
+
+def ref_objective(agents, anchors, sens, prior, k=None):
+    """tr((F + prior I)^-1) (k None) or tr of agent k's own block, F built from the errata-3
+    rule in long double (links decided on the float64 distances)."""
+    A = np.asarray(agents, dtype=LD)
+    B = np.asarray(anchors, dtype=LD).reshape(-1, 2)
+    na = len(A)
+    F = np.zeros((2 * na, 2 * na), dtype=LD)
+    g = LD(GAMMA)
+
+    def add(i, j, r):
+        d2 = r[0] * r[0] + r[1] * r[1]
+        if math.sqrt(float(d2)) > sens:
+            return
+        M = g * np.outer(r, r) / (d2 * d2)
+        ii, jj = [i, i + na], [j, j + na] if j is not None else None
+        F[np.ix_(ii, ii)] += M
+        if jj is not None:
+            F[np.ix_(jj, jj)] += M
+            F[np.ix_(ii, jj)] -= M
+            F[np.ix_(jj, ii)] -= M
+
+    for i in range(na):
+        for b in B:
+            add(i, None, A[i] - b)
+        for j in range(i + 1, na):
+            add(i, j, A[i] - A[j])
+    Fi = _inverse_ld(F + LD(prior) * np.eye(2 * na, dtype=LD))
+    if k is None:
+        return Fi.trace()
     return Fi[k, k] + Fi[k + na, k + na]
 
 
@@ -120,16 +164,17 @@ def check_exact_gradient(A, B, sens, objective):
         A, B, gamma=GAMMA, sens_range=sens, objective=objective, prior_info=prior
     )
     assert g.shape == A.shape
+    A_ld = A.astype(LD)
     if objective == "network":
-        fd = fd5(lambda X: fisher.crb(X, B, gamma=GAMMA, sens_range=sens, prior_info=prior), A)
+        fd = fd5(lambda X: ref_objective(X, B, sens, prior), A_ld)
     else:
         fd = np.zeros_like(A)
         for k in range(len(A)):
 
             def f(X, k=k):
-                return own_objective(X, B, k, sens, prior)
+                return ref_objective(X, B, sens, prior, k)
 
-            fd[k] = fd5(f, A)[k]
+            fd[k] = fd5(f, A_ld)[k]
     return rel_err(g, fd, floor), prior
 
 
@@ -531,7 +576,8 @@ def test_exact_gradient_with_cut_links_and_agent_links(objective):
 
 @pytest.mark.parametrize("objective", ["network", "own"])
 def test_exact_gradient_regularised_geometries(objective):
-    # under-determined agents: the gradient of the regularised objective is still exact
+    # under-determined agents (two anchors, short range): the gradient of the regularised
+    # objective is still exact, for any prior
     gen = np.random.default_rng(21)
     for _ in range(10):
         A, B, sens = random_geometry(gen, 3, 2, 10.0, 20.0)
@@ -539,21 +585,15 @@ def test_exact_gradient_regularised_geometries(objective):
             g = fisher.crb_gradient(
                 A, B, gamma=GAMMA, sens_range=sens, objective=objective, prior_info=prior
             )
-            if objective == "network":
+            fd = np.zeros_like(A)
+            for k in range(3):
 
-                def f(X, B=B, s=sens, p=prior):
-                    return fisher.crb(X, B, gamma=GAMMA, sens_range=s, prior_info=p)
+                def f(X, k=k, B=B, s=sens, p=prior):
+                    return ref_objective(X, B, s, p, None if objective == "network" else k)
 
-                fd = fd5(f, A)
-            else:
-                fd = np.zeros_like(A)
-                for k in range(3):
-
-                    def f(X, k=k, B=B, s=sens, p=prior):
-                        return own_objective(X, B, k, s, p)
-
-                    fd[k] = fd5(f, A)[k]
-            assert rel_err(g, fd) < 1e-6
+                fd[k] = fd5(f, A.astype(LD))[k]
+            floor = 1e-3 * fisher.crb(A, B, gamma=GAMMA, sens_range=sens, prior_info=prior)
+            assert rel_err(g, fd, floor) < 1e-6
 
 
 # -- paper construction vs exact (errata 5) ---------------------------------------------

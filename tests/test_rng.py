@@ -166,13 +166,9 @@ def test_uniform_low_end_is_positive(monkeypatch):
     assert np.all(np.isfinite(rng.normal(0, 1, 0)))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: uniform() returns exactly 1.0 when the top 53 hash bits are all ones "
-    "((2^53 - 1) + 0.5 rounds to 2^53 in float64), outside the documented open interval",
-)
 def test_uniform_high_end_is_below_one(monkeypatch):
-    top = np.array([2**64 - 1, 2**64 - 1024, 2**64 - 2048], dtype=np.uint64)
+    # regression: (2^53 - 1) + 0.5 rounded to 2^53 in float64, so the top hash gave exactly 1.0
+    top = np.array([2**64 - 1, 2**64 - 1024, 2**64 - 2048, 2**64 - 4096], dtype=np.uint64)
     monkeypatch.setattr(rng, "hash_keys", lambda *a: top)
     u = rng.uniform(0, 1, 0)
     assert np.all(u < 1.0), u
