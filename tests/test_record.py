@@ -452,7 +452,14 @@ def test_messages_validate_against_their_schemas(tmp_path, collab):
             if js is not None:
                 js.Draft202012Validator.check_schema(schema)
                 js.Draft202012Validator(schema).validate(msg)
-    assert seen == {*record.schema_names().values(), "foxglove.SceneUpdate"}
+    written = ("hello", "beacon", "obs", "report", "truth", "event", "result", "config")
+    names = record.schema_names()
+    assert seen == {*(names[t] for t in (*written, "mission", "metrics")), "foxglove.SceneUpdate"}
+    for t in record.known_types():  # types not exercised here still get well-formed schemas
+        schema = record.message_schema(t)
+        assert schema["title"] == names[t] and "type" in schema["required"]
+        if js is not None:
+            js.Draft202012Validator.check_schema(schema)
     # A wrong message does not validate (the schemas are not vacuous).
     bad = {"type": "report", "id": "a", "step": 1, "est": [1.0], "var": -1}
     with pytest.raises(AssertionError):
