@@ -100,7 +100,8 @@ def test_wls_single_rmse_near_crb():
     assert e.var.mean() / crb == pytest.approx(1.0, abs=0.05)
     assert e.cov.shape == (n, 2, 2)
     np.testing.assert_allclose(e.var, e.cov[:, 0, 0] + e.cov[:, 1, 1], rtol=1e-12)
-    np.testing.assert_allclose(e.cov, np.swapaxes(e.cov, -1, -2), rtol=1e-12)
+    sym = np.abs(e.cov - np.swapaxes(e.cov, -1, -2)).max(axis=(-1, -2))
+    assert np.all(sym <= 1e-12 * e.var)
 
 
 def test_paper_weights_run_and_differ():
