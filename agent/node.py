@@ -127,6 +127,7 @@ class AgentNode(NodeShell):
         self.rejects = Rejects(self.log)
         self.join_timeout = join_timeout
         self.steps = 0
+        self._last_report: bytes | None = None
 
     def fetch_config(self) -> dict[str, Any] | None:
         """Ask the world for the mission (retrying until it answers or we are stopped)."""
@@ -192,6 +193,7 @@ class AgentNode(NodeShell):
             return 3
         self.configure(cfg)
         self.report_pub = self.publisher(self.keys.report(self.node_id))
+        self.listen_for_faults()
         self.announce()
         self.log.info("agent %s (slot %d) ready", self.node_id, self.k)
         while not self.stop.is_set():
@@ -218,8 +220,12 @@ class AgentNode(NodeShell):
             if m["id"] == self.node_id:
                 self._new_waypoints(m["waypoints"])
             return newest
-        if m["id"] != self.node_id or m.get("run", self.run_id) != self.run_id:
-            self.rejects.add(BadMessage("unknown_sender", f"obs for {m['id']!r}"), key)
+        if m["id"] != self.node_id or m.get("run") != self.run_id:
+            self.rejects.add(BadMessage("wrong_run", f"obs for {m['id']!r}"), key)
+            return newest
+        if m["step"] == self.last_step and self._last_report is not None:
+            # the world sent this step again (its router restarted): send the same report
+            self.report_pub.put(self._last_report)
             return newest
         if m["step"] <= self.last_step:
             self.rejects.add(BadMessage("stale_step", f"step {m['step']} <= {self.last_step}"), key)
@@ -232,7 +238,8 @@ class AgentNode(NodeShell):
         obs = obs_from_message(m, self.scen, self.anchor_slot, self.agent_slot, self.rejects)
         self.state, rep = brain.step(self.cfg, self.state, obs)
         self.last_step = m["step"]
-        self.report_pub.put(encode(report_message(self.node_id, rep, self.state, self.run_id)))
+        self._last_report = encode(report_message(self.node_id, rep, self.state, self.run_id))
+        self.report_pub.put(self._last_report)
         self.steps += 1
 
     def _new_waypoints(self, wps: list[list[float]]) -> None:

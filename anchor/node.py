@@ -64,6 +64,7 @@ class AnchorNode(NodeShell):
             return 0 if self.stop.is_set() else 3
         key = self.keys.beacon(self.node_id)
         self.pub = self.publisher(key)
+        self.listen_for_faults()
         self.announce()
         self.log.info("anchor %s at %s, beaconing at %.1f Hz", self.node_id, self.pos, self.rate)
         period = 1.0 / self.rate

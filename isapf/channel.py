@@ -21,7 +21,8 @@ def distance(P: np.ndarray | float, p: Params) -> np.ndarray:
 def sensitivity(p: Params) -> float:
     """The weakest RSS that still counts as a link: the RSS at sens_range.
 
-    A sample is heard iff P >= sensitivity, which is exactly H = 1 iff d_hat <= sens_range.
+    A sample is heard iff P >= sensitivity, which is H = 1 iff d_hat <= sens_range (to one
+    ulp at the boundary itself).
     """
     return float(rss(p.sens_range, p))
 

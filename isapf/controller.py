@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
-#: Distances below this are clamped in the repulsive force, so that coincident points give a
-#: large but finite push (Eq. 9 diverges at d = 0).
+#: Distances below this are clamped in the repulsive force, so that near-coincident points
+#: give a large but finite push (Eq. 9 diverges at d = 0); exactly coincident points have no
+#: direction and give none.
 MIN_DISTANCE = 1e-3
 
 

@@ -158,13 +158,23 @@ def _gauss_newton(
         p_new = p + delta
         c_new, N_new, g_new = _cost_and_normal(p_new, ref_pos, d_hat, w, prior_pos, prior_w)
         worse = active & ~(c_new <= cost)
-        if worse.any():
-            p_half = p + 0.5 * delta
-            c_h, N_h, g_h = _cost_and_normal(p_half, ref_pos, d_hat, w, prior_pos, prior_w)
-            p_new = np.where(worse[..., None], p_half, p_new)
-            c_new = np.where(worse, c_h, c_new)
-            N_new = np.where(worse[..., None, None], N_h, N_new)
-            g_new = np.where(worse[..., None], g_h, g_new)
+        step = 1.0
+        while worse.any() and step > 1e-6:
+            # halve the step of each element whose cost went up, until it goes down
+            step *= 0.5
+            p_t = p + step * delta
+            c_t, N_t, g_t = _cost_and_normal(p_t, ref_pos, d_hat, w, prior_pos, prior_w)
+            p_new = np.where(worse[..., None], p_t, p_new)
+            c_new = np.where(worse, c_t, c_new)
+            N_new = np.where(worse[..., None, None], N_t, N_new)
+            g_new = np.where(worse[..., None], g_t, g_new)
+            worse = worse & ~(c_t <= cost)
+        if worse.any():  # no decrease along the step: keep p and stop iterating it
+            p_new = np.where(worse[..., None], p, p_new)
+            c_new = np.where(worse, cost, c_new)
+            N_new = np.where(worse[..., None, None], N, N_new)
+            g_new = np.where(worse[..., None], g, g_new)
+            active = active & ~worse
         p, cost, N, g = p_new, c_new, N_new, g_new
         small = (delta[..., 0] ** 2 + delta[..., 1] ** 2) < _STEP_TOL**2
         active = active & ~small
@@ -301,9 +311,17 @@ def wls_joint(
             break
         delta = np.stack([delta[..., :na], delta[..., na:]], axis=-1)
         delta = np.where(np.isfinite(delta), delta, 0.0)
-        c_full, _, _ = system(P + delta)
-        better = (c_full <= cost)[..., None, None]
-        P = np.where(better, P + delta, P + 0.5 * delta)
+        # per element, the first of P + delta, P + delta/2, ... that does not raise the cost
+        take = np.zeros(cost.shape, dtype=bool)
+        newP = P
+        step = 1.0
+        while step > 1e-6 and not take.all():
+            c_t, _, _ = system(P + step * delta)
+            ok = ~take & (c_t <= cost)
+            newP = np.where(ok[..., None, None], P + step * delta, newP)
+            take = take | ok
+            step *= 0.5
+        P = newP
 
     # Variance of each agent: trace of its block of the inverse normal matrix (inverse-variance).
     w_aa = range_weights(d_aa, np.zeros_like(d_aa), S) * m_aa

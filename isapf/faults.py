@@ -77,7 +77,15 @@ class Fault:
         return "node"
 
     def active(self, step: int, elapsed: float | None = None) -> bool:
-        """Whether the fault holds at this step (lockstep) or elapsed time (realtime)."""
+        """Whether the fault holds at this step (lockstep) or elapsed time (realtime).
+
+        Network and process faults act on the wall clock: the world only starts them (at
+        their step or time); their executor times their `duration` in seconds.
+        """
+        if self.kind not in RADIO:
+            if self.step is not None:
+                return step >= self.step
+            return self.time is not None and elapsed is not None and elapsed >= self.time
         if self.step is not None:
             if step < self.step:
                 return False
@@ -236,6 +244,7 @@ class FaultPlan:
     t0: float = field(default_factory=time.monotonic)
     _started: dict[str, int] = field(default_factory=dict)
     _ended: dict[str, int] = field(default_factory=dict)
+    _not_applied: dict[str, str] = field(default_factory=dict)
 
     @classmethod
     def empty(cls, scen: Scenario) -> FaultPlan:
@@ -369,6 +378,9 @@ class FaultPlan:
         self.faults.append(f)
         return f
 
+    def not_applied(self, fault_id: str, why: str) -> None:
+        self._not_applied[fault_id] = why
+
     def applied(self) -> list[dict[str, Any]]:
         """Faults that took effect: kind, target, start step and end step (None = to the end)."""
         out = []
@@ -378,5 +390,8 @@ class FaultPlan:
                 d["started_step"] = self._started[f.id]
                 d["ended_step"] = self._ended.get(f.id)
                 d["target"] = f.node or (list(f.between) if f.between else "router")
+                d["applied"] = f.id not in self._not_applied
+                if f.id in self._not_applied:
+                    d["why_not"] = self._not_applied[f.id]
                 out.append(d)
         return out

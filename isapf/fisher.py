@@ -12,6 +12,8 @@ import numpy as np
 from isapf.params import PRIOR_INFO, Params
 
 _TABLE_I = Params()
+#: Squared link length below which links are clamped (1 mm): coincident nodes stay finite.
+MIN_D2 = 1e-6
 
 
 def _defaults(gamma: float | None, sens_range: float | None) -> tuple[float, float]:
@@ -39,7 +41,8 @@ def _link_terms(r: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray
     m = mask.astype(np.float64)
     r = np.where(mask[..., None], r, np.array([1.0, 0.0]))
     d2 = r[..., 0] ** 2 + r[..., 1] ** 2
-    d2 = np.where(d2 > 0.0, d2, 1e-300)
+    # a node on top of another: clamp at 1 mm, so the information is huge but finite
+    d2 = np.maximum(d2, MIN_D2)
     return r, d2, m
 
 

@@ -159,6 +159,105 @@ class ProcessGroup:
                         c.popen.wait(2.0)
 
 
+class FaultExecutor:
+    """Executes the process and router faults the world announces (kill, stop, restart,
+    router_restart) on the processes this launcher owns, and acknowledges each to the world,
+    which holds the step until then so that a fault lands on its step."""
+
+    def __init__(self, launcher: Launcher) -> None:
+        self.l = launcher
+        self.applied: list[dict[str, Any]] = []
+
+    def role_of(self, node: str) -> str:
+        scen = self.l.spec.scen
+        if node in scen.agent_ids:
+            return "agent"
+        if node in scen.anchor_ids:
+            return "anchor"
+        raise LaunchError(f"fault target {node!r} is not a node of the scenario")
+
+    def on_event(self, m: dict[str, Any]) -> None:
+        if m["kind"] != "fault_start":
+            return
+        d = m.get("detail") or {}
+        kind = d.get("kind")
+        if kind not in ("kill", "stop", "restart", "router_restart"):
+            return
+        ok, err = True, None
+        if kind == "router_restart":
+            # acknowledge first: once the router is down the world could not hear us
+            self.ack(d.get("id", "?"), True, None)
+        try:
+            self.execute(d)
+        except Exception as e:  # report, never crash the launcher
+            ok, err = False, str(e)
+            log.warning("fault %s (%s) failed: %s", d.get("id"), kind, e)
+        self.applied.append(
+            {
+                "id": d.get("id"),
+                "kind": kind,
+                "node": d.get("node"),
+                "step": m["step"],
+                "t": time.time(),
+                "ok": ok,
+                "error": err,
+            }
+        )
+        if kind != "router_restart":
+            self.ack(d.get("id", "?"), ok, err)
+
+    def ack(self, fid: str, ok: bool, err: str | None) -> None:
+        import json
+
+        sess = self.l.session
+        if sess is None:
+            return
+        body = json.dumps({"id": fid, "ok": ok, "error": err}).encode()
+        for _ in range(20):
+            with contextlib.suppress(Exception):
+                if list(sess.get(self.l.keys.ctl("fault_ack"), payload=body, timeout=1.0)):
+                    return
+            time.sleep(0.1)
+
+    def _later(self, delay: float, fn: Any, *args: Any) -> None:
+        t = threading.Timer(delay, fn, args)
+        t.daemon = True
+        t.start()
+
+    def execute(self, d: dict[str, Any]) -> None:
+        kind, node, dur = d["kind"], d.get("node"), d.get("duration")
+        procs = self.l.procs
+        if kind == "router_restart":
+            r = procs.get("router", "router")
+            r.expected_exit = True
+            procs.kill(r, signal.SIGKILL)
+            if r.popen is not None:
+                r.popen.wait(5)
+            down = float(d.get("down_s", 1.0))
+            self._later(down, procs.restart, "router", "router")
+            return
+        role = self.role_of(node)
+        c = procs.get(role, node)
+        if kind == "kill":
+            c.expected_exit = True
+            procs.kill(c, signal.SIGKILL)
+            if c.popen is not None:
+                c.popen.wait(5)
+            if dur is not None:
+                self._later(float(dur), procs.restart, role, node)
+        elif kind == "stop":
+            procs.kill(c, signal.SIGSTOP)
+            c.stopped = True
+
+            def cont() -> None:
+                procs.kill(c, signal.SIGCONT)
+                c.stopped = False
+
+            self._later(float(dur if dur is not None else 3.0), cont)
+        elif kind == "restart":
+            procs.restart(role, node)
+
+
 def node_argv(role: str, *args: str) -> list[str]:
     """Command line of a node process (`python -m <role> ...`)."""
     mod = {"router": "isapf.router"}.get(role, role)
@@ -217,6 +316,7 @@ class Launcher:
         self._progress: Any = None
         self._agent_wp: dict[str, str] = {}
         self._stop = threading.Event()
+        self.faults = FaultExecutor(self)
         self.endpoint = ""
         self._last_bar = 0.0
         # redraw a few times a second on a terminal, every 10 s in a log file
@@ -300,6 +400,7 @@ class Launcher:
             world_args += ["--max-steps", str(s.max_steps)]
         if s.faults_file:
             world_args += ["--faults", s.faults_file]
+        world_args += ["--fault-executor", "launcher"]
         self.procs.start("world", "world", node_argv("world", *world_args))
         for a in s.scen.anchors:
             self.procs.start("anchor", a.id, node_argv("anchor", "--id", a.id, *common))
@@ -309,6 +410,8 @@ class Launcher:
     # -- progress ----------------------------------------------------------------------------
     def _on_message(self, key: str, m: dict[str, Any]) -> None:
         t = m["type"]
+        if t == "event":
+            self.faults.on_event(m)
         if t == "report":
             n_wp = len(next(a for a in self.spec.scen.agents if a.id == m["id"]).waypoints)
             self._agent_wp[m["id"]] = "done" if m["done"] else f"{m['wp']}/{n_wp}"
@@ -400,6 +503,7 @@ class Launcher:
                         "error": error,
                         "interrupted": interrupted,
                         "processes": self.procs.history,
+                        "executed_faults": self.faults.applied,
                     },
                 )
             if self.session is not None:
@@ -444,6 +548,8 @@ class Launcher:
             if rec.result is not None:
                 break
         res = rec.result
+        if res is not None and str(res.get("aborted") or "").startswith("world error"):
+            return f"{res['aborted']} (see {self.procs.log_dir / 'world-world.log'})"
         if res is not None and res.get("aborted") == "barrier":
             return f"not every node joined within {s.join_timeout:g} s: " + ", ".join(
                 self._missing_nodes(res)

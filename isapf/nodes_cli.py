@@ -76,6 +76,7 @@ def cmd_world(args: argparse.Namespace) -> int:
         join_timeout=args.join_timeout,
         start_paused=args.paused,
         max_steps=args.max_steps,
+        fault_executor=args.fault_executor,
     )
     node = WorldNode(
         scen,
@@ -173,6 +174,12 @@ def world_parser(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--faults", default=env("faults"), help="fault plan TOML")
     p.add_argument("--paused", action="store_true", help="start paused (isapf ctl resume)")
+    p.add_argument(
+        "--fault-executor",
+        default="",
+        choices=("", "launcher"),
+        help="who executes process/router faults (isapf run sets launcher)",
+    )
     p.add_argument(
         "--out",
         default=env("out"),

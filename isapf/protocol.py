@@ -221,6 +221,17 @@ SPECS: dict[str, tuple[dict[str, Callable[[Any, str], Any]], tuple[str, ...]]] =
         ("waypoints", "resume"),
     ),
     "mission": ({"id": _str, "waypoints": _points, "step": _int}, ()),
+    "fault": (
+        {
+            "fault_id": _str,
+            "kind": _str,
+            "duration_s": _opt(_nonneg),
+            "delay_ms": _nonneg,
+            "probability": _nonneg,
+            "step": _int,
+        },
+        ("duration_s", "delay_ms", "probability", "step"),
+    ),
 }
 
 

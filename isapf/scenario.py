@@ -242,6 +242,8 @@ def from_dict(raw: dict[str, Any], where: str = "<scenario>") -> Scenario:
             )
         )
 
+    if not isinstance(raw.get("obstacles", []), list):
+        raise _err(where, "obstacles", "expected an array of tables [[obstacles]]")
     obstacles = []
     for i, o in enumerate(raw.get("obstacles", []) or []):
         f = f"obstacles[{i}]"
@@ -254,8 +256,6 @@ def from_dict(raw: dict[str, Any], where: str = "<scenario>") -> Scenario:
         if isinstance(r, bool) or not isinstance(r, int | float) or not (0 <= r < 1e6):
             raise _err(where, f"{f}.radius", f"expected a number >= 0, got {r!r}")
         obstacles.append(Obstacle(_point(o.get("pos"), where, f"{f}.pos"), float(r)))
-    if not isinstance(raw.get("obstacles", []), list):
-        raise _err(where, "obstacles", "expected an array of tables [[obstacles]]")
 
     params = parse_params(raw.get("params"), where)
     faults_raw = raw.get("faults", [])

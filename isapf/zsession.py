@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import heapq
 import json
 import logging
 import os
 import queue
+import random
 import signal
 import socket
 import sys
@@ -145,10 +147,48 @@ class Inbox:
             return None
 
 
-class NodeShell:
-    """What every node process shares: session, liveliness token, hello, signals, clean close.
+class Pub:
+    """A publisher that survives the node's session being closed and reopened (partition
+    faults), and applies the node's own network faults (drop, delay) to what it sends."""
 
-    Subclasses implement `run()`; `stop` is set by SIGINT/SIGTERM (and by `ctl stop`).
+    def __init__(self, shell: NodeShell, key: str) -> None:
+        self.shell = shell
+        self.key = key
+        self.pub: zenoh.Publisher | None = None
+
+    def declare(self, session: zenoh.Session) -> None:
+        self.pub = session.declare_publisher(
+            self.key,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+
+    def put(self, payload: bytes) -> None:
+        self.shell.send(self, payload)
+
+    def undeclare(self) -> None:
+        if self.pub is not None:
+            with contextlib.suppress(Exception):
+                self.pub.undeclare()
+            self.pub = None
+
+
+@dataclass
+class NetFaults:
+    """Network faults a node applies to its own outgoing traffic (fault kinds delay, drop)."""
+
+    drop_p: float = 0.0
+    delay_s: float = 0.0
+    dropped: int = 0
+    delayed: int = 0
+
+
+class NodeShell:
+    """What every node process shares: session, liveliness token, hello, signals, clean close,
+    and the node-side network faults (delay, drop, partition).
+
+    Subclasses implement `run()`; `stop` is set by SIGINT/SIGTERM. Every declaration goes
+    through the shell, which can replay them on a new session after a partition.
     """
 
     role = "node"
@@ -172,7 +212,16 @@ class NodeShell:
             connect, lease_ms=lease_ms, user=user, password=password, config_file=config_file
         )
         self.session: zenoh.Session | None = None
-        self._undeclare: list[Any] = []
+        self._decls: list[tuple[str, Any]] = []  # what to declare again on a new session
+        self._live: list[Any] = []  # declared entities of the current session
+        self._announced = False
+        self._lock = threading.RLock()
+        self.net = NetFaults()
+        self._delayed: list[tuple[float, int, Pub, bytes]] = []
+        self._delay_cv = threading.Condition()
+        self._delay_seq = 0
+        self._delay_thread: threading.Thread | None = None
+        self.partitioned = threading.Event()
         self.log = logging.getLogger(f"isapf.{self.role}.{node_id}")
         self.incarnation = int(time.time() * 1000) % (1 << 31)
 
@@ -189,55 +238,193 @@ class NodeShell:
         self.session = zenoh.open(self._cfg)
         return self.session
 
+    def _declare(self, kind: str, spec: Any) -> Any:
+        assert self.session is not None
+        s = self.session
+        if kind == "sub":
+            e = s.declare_subscriber(spec[0], spec[1])
+        elif kind == "pub":
+            spec.declare(s)
+            e = spec
+        elif kind == "queryable":
+            e = s.declare_queryable(spec[0], spec[1])
+        elif kind == "alive_sub":
+            e = s.liveliness().declare_subscriber(spec[0], spec[1], history=True)
+        elif kind == "token":
+            e = s.liveliness().declare_token(spec)
+        else:  # pragma: no cover
+            raise ValueError(kind)
+        self._live.append(e)
+        return e
+
+    def _record(self, kind: str, spec: Any) -> Any:
+        with self._lock:
+            self._decls.append((kind, spec))
+            return self._declare(kind, spec)
+
     def keep(self, entity: Any) -> Any:
-        """Remember a declared entity so that close() undeclares it (never leave one open)."""
-        self._undeclare.append(entity)
+        """Remember an entity declared directly on the session, so that close() undeclares it."""
+        self._live.append(entity)
         return entity
 
     def subscribe(self, key: str, callback: Callable[[zenoh.Sample], None]) -> Any:
-        assert self.session is not None
-        return self.keep(self.session.declare_subscriber(key, callback))
+        return self._record("sub", (key, callback))
 
-    def publisher(self, key: str) -> zenoh.Publisher:
-        assert self.session is not None
-        return self.keep(
-            self.session.declare_publisher(
-                key,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE,
-            )
-        )
+    def queryable(self, key: str, callback: Callable[[zenoh.Query], None]) -> Any:
+        return self._record("queryable", (key, callback))
+
+    def alive_subscriber(self, key: str, callback: Callable[[zenoh.Sample], None]) -> Any:
+        return self._record("alive_sub", (key, callback))
+
+    def publisher(self, key: str) -> Pub:
+        return self._record("pub", Pub(self, key))
+
+    def hello_message(self) -> dict[str, Any]:
+        return {
+            "type": "hello",
+            "role": self.role,
+            "id": self.node_id,
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "version": __version__,
+            "incarnation": self.incarnation,
+        }
 
     def announce(self) -> None:
         """Liveliness token (presence) and a hello with role, id and pid."""
-        assert self.session is not None
-        self.keep(self.session.liveliness().declare_token(self.keys.alive(self.role, self.node_id)))
-        self.put(
-            self.keys.hello(self.role, self.node_id),
-            {
-                "type": "hello",
-                "role": self.role,
-                "id": self.node_id,
-                "pid": os.getpid(),
-                "host": socket.gethostname(),
-                "version": __version__,
-                "incarnation": self.incarnation,
-            },
-        )
+        self._record("token", self.keys.alive(self.role, self.node_id))
+        self._announced = True
+        self.put(self.keys.hello(self.role, self.node_id), self.hello_message())
 
     def put(self, key: str, msg: dict[str, Any]) -> None:
-        assert self.session is not None
-        self.session.put(key, encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
+        with self._lock:
+            if self.session is None or self.partitioned.is_set():
+                return
+            self.session.put(key, encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
 
-    def close(self) -> None:
-        for e in reversed(self._undeclare):
+    # -- sending with the node's network faults -------------------------------------------------
+    def send(self, pub: Pub, payload: bytes) -> None:
+        net = self.net
+        if self.partitioned.is_set():
+            return
+        if net.drop_p > 0.0 and random.random() < net.drop_p:
+            net.dropped += 1
+            return
+        if net.delay_s > 0.0:
+            net.delayed += 1
+            self._schedule(pub, payload, time.monotonic() + net.delay_s)
+            return
+        with self._lock:
+            if pub.pub is not None:
+                pub.pub.put(payload)
+
+    def _schedule(self, pub: Pub, payload: bytes, due: float) -> None:
+        with self._delay_cv:
+            self._delay_seq += 1
+            heapq.heappush(self._delayed, (due, self._delay_seq, pub, payload))
+            self._delay_cv.notify()
+        if self._delay_thread is None:
+            self._delay_thread = threading.Thread(
+                target=self._delay_loop, daemon=True, name="net-delay"
+            )
+            self._delay_thread.start()
+
+    def _delay_loop(self) -> None:
+        while not self.stop.is_set():
+            with self._delay_cv:
+                while not self._delayed and not self.stop.is_set():
+                    self._delay_cv.wait(0.5)
+                if not self._delayed:
+                    continue
+                due, _, pub, payload = self._delayed[0]
+                wait = due - time.monotonic()
+                if wait > 0:
+                    self._delay_cv.wait(wait)
+                    continue
+                heapq.heappop(self._delayed)
+            with self._lock:
+                if pub.pub is not None and not self.partitioned.is_set():
+                    with contextlib.suppress(Exception):
+                        pub.pub.put(payload)
+
+    # -- node-side faults ---------------------------------------------------------------------
+    def listen_for_faults(self) -> None:
+        self.subscribe(f"{self.keys.prefix}/fault/{self.role}/{self.node_id}", self._on_fault)
+
+    def _on_fault(self, sample: zenoh.Sample) -> None:
+        from isapf.protocol import BadMessage, decode
+
+        try:
+            m = decode(sample.payload.to_bytes(), "fault")
+        except BadMessage as e:
+            self.log.warning("dropped a bad fault command: %s", e)
+            return
+        # never close the session from inside its own callback: a thread does the work
+        threading.Thread(target=self.apply_fault, args=(m,), daemon=True, name="fault").start()
+
+    def apply_fault(self, m: dict[str, Any]) -> None:
+        """delay / drop for `duration_s` (or until the end), partition for `duration_s`."""
+        kind, dur = m["kind"], m.get("duration_s")
+        self.log.warning(
+            "fault %s: %s for %s s",
+            m.get("fault_id"),
+            kind,
+            "the rest of the run" if dur is None else f"{dur:g}",
+        )
+        if kind == "delay":
+            self.net.delay_s = float(m.get("delay_ms", 0.0)) / 1000.0
+        elif kind == "drop":
+            self.net.drop_p = float(m.get("probability", 1.0))
+        elif kind == "partition":
+            self.partition(dur if dur is not None else 5.0)
+            return
+        else:
+            self.log.warning("fault kind %r is not applied by nodes", kind)
+            return
+        if dur is not None:
+            self.stop.wait(dur)
+            if kind == "delay":
+                self.net.delay_s = 0.0
+            else:
+                self.net.drop_p = 0.0
+            self.log.warning("fault %s: %s ended", m.get("fault_id"), kind)
+
+    def partition(self, duration_s: float) -> None:
+        """Cut this node from the router: close the session, wait, open a new one and declare
+        everything again (the node keeps its state, like a robot whose radio link dropped)."""
+        with self._lock:
+            self.partitioned.set()
+            self._close_session()
+        self.log.warning("partitioned from the router for %.1f s", duration_s)
+        self.stop.wait(duration_s)
+        if self.stop.is_set():
+            return
+        with self._lock:
+            try:
+                self.open()
+                for kind, spec in self._decls:
+                    self._declare(kind, spec)
+            finally:
+                self.partitioned.clear()
+            if self._announced:
+                self.put(self.keys.hello(self.role, self.node_id), self.hello_message())
+        self.log.warning("partition over: reconnected")
+
+    def _close_session(self) -> None:
+        for e in reversed(self._live):
             with contextlib.suppress(Exception):
                 e.undeclare()
-        self._undeclare.clear()
+        self._live.clear()
         if self.session is not None:
             with contextlib.suppress(Exception):
                 self.session.close()
             self.session = None
+
+    def close(self) -> None:
+        with self._lock:
+            self._close_session()
+        with self._delay_cv:
+            self._delay_cv.notify_all()
 
     def run(self) -> int:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -252,6 +439,7 @@ class NodeShell:
         except KeyboardInterrupt:
             return 130
         finally:
+            self.stop.set()
             self.close()
 
 

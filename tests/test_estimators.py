@@ -167,12 +167,6 @@ def _hard_cases(n=400, L=3, seed=3):
     return refs, truth, d_hat
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: Gauss-Newton's fallback takes the half step p + delta/2 without checking that "
-    "it lowers the cost, so the WLS cost can rise from one iteration to the next (3-anchor "
-    "geometries with large residuals oscillate and never converge)",
-)
 def test_gauss_newton_never_increases_the_cost():
     """A damped Gauss-Newton is a descent method: the cost after k+1 iterations is never above
     the cost after k (every sample determined by three random anchors)."""
@@ -449,11 +443,6 @@ def test_wls_joint_under_determined_and_corrupt_inputs():
     assert np.all(np.linalg.norm(Pj[:, 0] - truth[0], axis=-1) < 5.0)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: wls_joint's Gauss-Newton fallback takes P + delta/2 unchecked, so the joint "
-    "cost can rise from one iteration to the next",
-)
 def test_wls_joint_never_increases_the_cost():
     gen = np.random.default_rng(5)
     n, na, nb = 300, 2, 4

@@ -269,11 +269,6 @@ def test_scenario_error_is_a_value_error():
     assert issubclass(ScenarioError, ValueError)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: `obstacles = 3` (not an array) raises TypeError from enumerate() before the "
-    "isinstance check that would name the field",
-)
 def test_obstacles_not_an_array_names_the_field(tmp_path):
     text = GOOD.split("[[obstacles]]", 1)[0].replace(
         'name = "mini"', 'name = "mini"\nobstacles = 3'

@@ -61,6 +61,8 @@ class AgentSlot:
     report: dict[str, Any] | None = None  # its last valid report
     responsive: bool = True
     missed: int = 0
+    lost_since_hello: bool = False
+    lost_by_router: bool = False
 
 
 @dataclass
@@ -71,6 +73,7 @@ class AnchorSlot:
     seq: int = -1
     alive: bool = False
     pid: int | None = None
+    lost_by_router: bool = False
 
 
 @dataclass
@@ -81,6 +84,10 @@ class WorldOptions:
     join_timeout: float = 30.0
     start_paused: bool = False
     max_steps: int | None = None
+    #: who executes process/router faults: "launcher" (isapf run) or "" (nobody: they are
+    #: recorded as not applied)
+    fault_executor: str = ""
+    fault_ack_timeout: float = 5.0
 
 
 @dataclass
@@ -133,6 +140,12 @@ class WorldNode(NodeShell):
         self.stop_requested = threading.Event()
         self._lock = threading.Lock()
         self._commands: list[tuple[str, dict[str, Any]]] = []
+        self._acks: dict[str, dict[str, Any]] = {}
+        self.router_down = False
+        self._router_t0 = 0.0
+        self._pending_loss: dict[tuple[str, str], float] = {}
+        self._agent_role = {a.id: "agent" for a in scen.agents}
+        self._agent_role.update({a.id: "anchor" for a in scen.anchors})
         self.run_id = f"{swarm}-{os.getpid()}-{int(time.time())}"
         self.record = Record()
         self.wcfg = brain.WorldConfig.for_scenario(scen, np.array([self.seed], dtype=np.uint64))
@@ -143,7 +156,11 @@ class WorldNode(NodeShell):
         self.result: dict[str, Any] | None = None
 
     # -- events -------------------------------------------------------------------------------
-    def event(self, kind: str, node: str = "", **detail: Any) -> None:
+    def event(
+        self, kind: str, node: str = "", detail: dict[str, Any] | None = None, **kw: Any
+    ) -> None:
+        """Record an event at the current step (and publish it); `detail` and `kw` merge."""
+        detail = {**(detail or {}), **kw}
         ev = {
             "type": "event",
             "step": int(self.t),
@@ -172,13 +189,9 @@ class WorldNode(NodeShell):
             kind = "alive+" if sample.kind == zenoh.SampleKind.PUT else "alive-"
             self.inbox.q.put((kind, str(sample.key_expr).encode()))  # type: ignore[arg-type]
 
-        self.keep(
-            self.session.liveliness().declare_subscriber(
-                f"{k.prefix}/alive/**", on_alive, history=True
-            )
-        )
-        self.keep(self.session.declare_queryable(f"{k.prefix}/world/config", self._on_config))
-        self.keep(self.session.declare_queryable(f"{k.prefix}/ctl/*", self._on_ctl))
+        self.alive_subscriber(f"{k.prefix}/alive/**", on_alive)
+        self.queryable(f"{k.prefix}/world/config", self._on_config)
+        self.queryable(f"{k.prefix}/ctl/*", self._on_ctl)
         self.obs_pub = {a: self.publisher(k.obs(a)) for a in self.agents}
         self.truth_pub = self.publisher(k.truth)
         self.mission_pub = {a: self.publisher(f"{k.prefix}/agent/{a}/mission") for a in self.agents}
@@ -273,6 +286,13 @@ class WorldNode(NodeShell):
             spec = self.faults.validate_runtime(body, mode=self.wopts.mode, now_step=self.t)
             self._enqueue("fault", spec)
             return {"ok": True, "fault": spec}
+        if verb == "fault_ack":
+            fid = body.get("id")
+            if not isinstance(fid, str):
+                raise ValueError("id: expected the fault id")
+            with self._lock:
+                self._acks[fid] = body
+            return {"ok": True}
         if verb == "start":
             self._enqueue("start", {})
             return {"ok": True}
@@ -309,10 +329,14 @@ class WorldNode(NodeShell):
             if a is None or m["id"] != a.id:
                 self.rejects.add(BadMessage("unknown_sender", f"beacon from {m['id']!r}"), key)
                 return None
-            if m["seq"] < a.seq and a.alive:
+            pos = (m["pos"][0], m["pos"][1])
+            if a.pos is not None and pos != a.pos:
+                self.rejects.add(
+                    BadMessage("inconsistent_beacon", f"anchor {a.id} moved to {pos}"), key
+                )
                 return None
-            a.seq = m["seq"]
-            a.pos = (m["pos"][0], m["pos"][1])
+            a.seq = max(a.seq, m["seq"])
+            a.pos = pos
         elif t == "report" and len(parts) >= 4 and parts[-1] == "report":
             slot = self.agents.get(parts[-2])
             if slot is None or m["id"] != slot.id:
@@ -331,8 +355,14 @@ class WorldNode(NodeShell):
         if role == "agent" and nid in self.agents:
             s = self.agents[nid]
             if s.joined and s.incarnation != m.get("incarnation"):
+                if not s.lost_since_hello:
+                    # a second process claiming a live agent's id: not a restart
+                    self.rejects.add(BadMessage("forged_hello", f"{nid} pid {m['pid']}"))
+                    return
                 self.event("node_recovered", nid, role="agent", pid=m["pid"], restarted=True)
+                self.event_counts["restarts"] += 1
             s.pid, s.incarnation, s.joined = m["pid"], m.get("incarnation"), True
+            s.lost_since_hello = False
             s.responsive = True
         elif role == "anchor" and nid in self.anchors:
             self.anchors[nid].pid = m["pid"]
@@ -343,25 +373,65 @@ class WorldNode(NodeShell):
         else:
             self.others[(role, nid)] = {"role": role, "id": nid, "pid": m["pid"]}
 
+    #: A token's loss is held this long before it counts: when the router goes, every token
+    #: vanishes at once, before the session itself notices the router is gone.
+    LOSS_DEBOUNCE_S = 0.25
+
+    def _slot(self, role: str, nid: str) -> AgentSlot | AnchorSlot | None:
+        if role == "agent":
+            return self.agents.get(nid)
+        if role == "anchor":
+            return self.anchors.get(nid)
+        return None
+
     def _on_liveliness(self, key: str, alive: bool) -> None:
         parts = key.split("/")
         if len(parts) < 2:
             return
         role, nid = parts[-2], parts[-1]
-        slot: AgentSlot | AnchorSlot | None = None
-        if role == "agent":
-            slot = self.agents.get(nid)
-        elif role == "anchor":
-            slot = self.anchors.get(nid)
+        slot = self._slot(role, nid)
         if slot is None:
             return
+        if not alive:
+            self._pending_loss.setdefault((role, nid), time.monotonic())
+            return
+        if self._pending_loss.pop((role, nid), None) is not None and slot.alive:
+            return  # a flap shorter than the debounce
+        if slot.lost_by_router:
+            slot.lost_by_router = False
+            slot.alive = True
+            self.event_counts["reconnects"] += 1
+            return
         was = slot.alive
-        slot.alive = alive
-        if self.state == "running":
-            if was and not alive:
-                self.event("node_lost", nid, role=role)
-            elif alive and not was:
-                self.event("node_recovered", nid, role=role)
+        slot.alive = True
+        if self.state == "running" and not was:
+            self.event("node_recovered", nid, role=role)
+
+    def _resolve_losses(self) -> None:
+        """Decide the token losses older than the debounce: the router, or the nodes."""
+        if not self._pending_loss:
+            return
+        now = time.monotonic()
+        due = [k for k, t0 in self._pending_loss.items() if now - t0 >= self.LOSS_DEBOUNCE_S]
+        if not due:
+            return
+        live = sum(x.alive for x in [*self.agents.values(), *self.anchors.values()])
+        router_gone = not self._router_ok() or (
+            len(self._pending_loss) >= 3 and len(self._pending_loss) >= 0.75 * max(live, 1)
+        )
+        for k in due:
+            del self._pending_loss[k]
+            slot = self._slot(*k)
+            if slot is None or not slot.alive:
+                continue
+            slot.alive = False
+            if isinstance(slot, AgentSlot):
+                slot.lost_since_hello = True
+            if router_gone:
+                slot.lost_by_router = True
+                self._router_lost()
+            elif self.state == "running":
+                self.event("node_lost", slot.id, role=k[0])
 
     def _drain(self, timeout: float) -> list[dict[str, Any]]:
         """Handle inbox items for up to `timeout` s (at least one wait); return the reports."""
@@ -372,6 +442,9 @@ class WorldNode(NodeShell):
             if r is not None:
                 out.append(r)
             item = self.inbox.get(0)
+        self._resolve_losses()
+        if self.router_down:
+            self._check_router_back()
         return out
 
     # -- barrier ------------------------------------------------------------------------------
@@ -423,9 +496,13 @@ class WorldNode(NodeShell):
         self.event("started", nodes=len(self.agents) + len(self.anchors))
         try:
             self.mission()
-        finally:
+        except Exception as e:
+            self.log.exception("the world failed at step %d", self.t)
             self.state = "finished"
-            self._publish_result(completed=self._all_done())
+            self._publish_result(completed=False, aborted=f"world error: {type(e).__name__}: {e}")
+            return 1
+        self.state = "finished"
+        self._publish_result(completed=self._all_done())
         return 0
 
     def _all_done(self) -> bool:
@@ -514,9 +591,9 @@ class WorldNode(NodeShell):
                 break
             starts, ends = self.faults.transitions(t)
             for f in starts:
-                self.event("fault_start", f.node or "", **f.to_dict())
+                self._start_fault(f)
             for f in ends:
-                self.event("fault_end", f.node or "", id=f.id, kind=f.kind)
+                self.event("fault_end", f.node or "", detail={"id": f.id, "kind": f.kind})
             beacons, fresh = self._beacons(t)
             lf = self.faults.link_faults(t, self._alive_mask(), fresh)
             obs = brain.observe(
@@ -545,7 +622,13 @@ class WorldNode(NodeShell):
                     self.obs_pub[s.id].put(encode(self._obs_message(obs, s.index, beacons, t)))
                     if s.responsive:
                         expected.add(s.id)
-            reports = self._collect(t, expected, period, next_tick)
+
+            def republish(ids: set[str], obs: Any = obs, beacons: Any = beacons, t: int = t):
+                for aid in sorted(ids):
+                    k = self.agents[aid].index
+                    self.obs_pub[aid].put(encode(self._obs_message(obs, k, beacons, t)))
+
+            reports = self._collect(t, expected, period, next_tick, republish)
             u = np.zeros((1, na, 2))
             moving = np.zeros((1, na), dtype=bool)
             est = np.full((na, 2), np.nan)
@@ -569,6 +652,76 @@ class WorldNode(NodeShell):
         self.t = t
         self.event("finished", steps=t, completed=self._all_done())
 
+    def _start_fault(self, f: Any) -> None:
+        """Record a fault's start and have its executor apply it (world: radio masks, already
+        in the plan; node: a fault command on its key; launcher: wait for its ack)."""
+        self.event("fault_start", f.node or "", detail=f.to_dict())
+        if f.executor == "node":
+            role = self._agent_role.get(f.node or "", "agent")
+            msg = {
+                "type": "fault",
+                "fault_id": f.id,
+                "kind": f.kind,
+                "step": int(self.t),
+                "duration_s": f.duration,
+                "delay_ms": f.delay_ms,
+                "probability": f.probability,
+            }
+            self.put(f"{self.keys.prefix}/fault/{role}/{f.node}", msg)
+        elif f.executor == "launcher":
+            if not self.wopts.fault_executor:
+                self.log.warning(
+                    "fault %s (%s) needs a launcher to execute it: not applied", f.id, f.kind
+                )
+                self.faults.not_applied(f.id, "no executor (start the swarm with isapf run)")
+                return
+            deadline = time.monotonic() + self.wopts.fault_ack_timeout
+            while time.monotonic() < deadline and not self._should_stop():
+                with self._lock:
+                    ack = self._acks.pop(f.id, None)
+                if ack is not None:
+                    if not ack.get("ok", True):
+                        self.faults.not_applied(f.id, str(ack.get("error")))
+                    return
+                self._drain(0.02)
+            self.faults.not_applied(f.id, "the executor did not acknowledge it")
+            self.log.warning("fault %s was not acknowledged by the launcher", f.id)
+
+    def _router_ok(self) -> bool:
+        try:
+            return self.session is not None and len(self.session.info.routers_zid()) > 0
+        except Exception:
+            return False
+
+    def _router_lost(self) -> None:
+        if not self.router_down:
+            self.router_down = True
+            self._router_t0 = time.monotonic()
+            self.event("router_lost")
+            self.log.warning("router lost at step %d: holding the mission", self.t)
+
+    def _check_router_back(self) -> None:
+        """Router up again and every node it took away is back: the outage is over."""
+        if not self.router_down or not self._router_ok():
+            return
+        slots = [*self.agents.values(), *self.anchors.values()]
+        if any(x.lost_by_router for x in slots):
+            if time.monotonic() - self._router_t0 < self.wopts.join_timeout:
+                return
+            for x in slots:  # they did not come back: they are lost for real
+                if x.lost_by_router:
+                    x.lost_by_router = False
+                    self.event("node_lost", x.id, reason="not back after the router")
+        self.router_down = False
+        self.event("router_recovered", down_s=round(time.monotonic() - self._router_t0, 3))
+
+    def _wait_router(self) -> None:
+        """Lockstep holds the step while the router is away (so the run stays reproducible)."""
+        self._router_lost()
+        while self.router_down and not self._should_stop():
+            self._drain(0.05)
+            self._check_router_back()
+
     def _should_stop(self) -> bool:
         return self.stop.is_set() or self.stop_requested.is_set()
 
@@ -578,23 +731,36 @@ class WorldNode(NodeShell):
         return ag, an
 
     def _collect(
-        self, t: int, expected: set[str], period: float | None, next_tick: float
+        self,
+        t: int,
+        expected: set[str],
+        period: float | None,
+        next_tick: float,
+        republish: Any = None,
     ) -> dict[str, dict[str, Any]]:
         """Reports for step t: lockstep waits for every expected agent (or the deadline);
-        realtime takes what arrived before the next tick."""
+        realtime takes what arrived before the next tick. If the router goes away during a
+        lockstep step, the step is held and its observations are sent again afterwards."""
         got: dict[str, dict[str, Any]] = {}
         if period is None:
             deadline = time.monotonic() + self.wopts.step_timeout
         else:
             deadline = next_tick + period
         while True:
+            if period is None and (self.router_down or not self._router_ok()):
+                self._wait_router()
+                if republish is not None:
+                    republish(expected - got.keys())
+                deadline = time.monotonic() + self.wopts.step_timeout
+                continue
             now = time.monotonic()
+            # an agent that died while we waited is no longer expected (unless what looked
+            # like its death was the router going away: checked above on the next turn)
+            expected = {a for a in expected if self.agents[a].alive}
             if period is None and expected <= got.keys():
                 break
             if now >= deadline or self._should_stop():
                 break
-            # an agent that died while we waited is no longer expected
-            expected = {a for a in expected if self.agents[a].alive}
             for r in self._drain(min(0.05, max(deadline - now, 0.0))):
                 aid, step = r["id"], r["step"]
                 if step == t and aid not in got:
@@ -602,6 +768,8 @@ class WorldNode(NodeShell):
                     if not self.agents[aid].responsive:
                         self.agents[aid].responsive = True
                         self.event("node_recovered", aid, role="agent", reason="responsive")
+                elif step == t:
+                    self.event_counts["duplicate_report"] += 1
                 elif step < t:
                     self.event_counts["late_report"] += 1
                     if not self.agents[aid].responsive:
@@ -731,7 +899,7 @@ class WorldNode(NodeShell):
                     congestion_control=zenoh.CongestionControl.BLOCK,
                 )
             with contextlib.suppress(Exception):
-                self.keep(self.session.declare_queryable(self.keys.result, self._on_result))
+                self.queryable(self.keys.result, self._on_result)
         # give late subscribers a moment to ask for it, unless we are being stopped
         end = time.monotonic() + float(os.environ.get("ISAPF_RESULT_LINGER", "1.0"))
         while time.monotonic() < end and not self.stop.is_set():
