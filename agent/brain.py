@@ -93,19 +93,14 @@ def initial_state(cfg: AgentConfig, start: np.ndarray) -> AgentState:
 
 
 def _canonical(obs: Obs, onehot: np.ndarray, sens: float) -> Obs:
-    """Replace whatever unheard slots hold by fixed values, so that the transport (arrays in
-    process, messages over Zenoh) cannot change a result."""
-    ah = obs.a_heard
+    """Make what unheard slots hold irrelevant, so that the transport (arrays in process,
+    messages over Zenoh) cannot change a result. The estimator and the link terms mask by
+    the heard flags themselves; what enters the Fisher matrix unmasked is fixed here."""
     nh = obs.n_heard & ~onehot
     return replace(
         obs,
-        a_pos=np.where(ah[..., None], obs.a_pos, 0.0),
-        a_rss=np.where(ah, obs.a_rss, sens),
-        a_heard=ah,
         n_pos=np.where(nh[..., None], obs.n_pos, 0.0),
-        n_var=np.where(nh, obs.n_var, 0.0),
         n_info=np.where(nh[..., None], obs.n_info, 0.0),
-        n_rss=np.where(nh, obs.n_rss, sens),
         n_heard=nh,
     )
 

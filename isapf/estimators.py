@@ -111,21 +111,20 @@ def _cost_and_normal(
     res = d_hat - rho
     dp = p - prior_pos
     cost = (w * res * res).sum(axis=-1) + prior_w * (dp[..., 0] ** 2 + dp[..., 1] ** 2)
-    wu = w[..., None] * u
-    N = (wu[..., :, :, None] * u[..., :, None, :]).sum(axis=-3)
+    uu = u[..., :, :, None] * u[..., :, None, :]  # (..., L, 2, 2)
+    N = (w[..., None, None] * uu).sum(axis=-3)
     N[..., 0, 0] += prior_w
     N[..., 1, 1] += prior_w
-    # residual curvature: -sum w r / rho (I - u u^T)
+    # Newton: minus the residual curvature sum_i c_i (I - u_i u_i^T), c_i = w_i r_i / rho_i
     c = w * res / rho_s
-    cxx = (c * (1.0 - u[..., 0] * u[..., 0])).sum(axis=-1)
-    cxy = (c * (-u[..., 0] * u[..., 1])).sum(axis=-1)
-    cyy = (c * (1.0 - u[..., 1] * u[..., 1])).sum(axis=-1)
-    hxx, hxy, hyy = N[..., 0, 0] - cxx, N[..., 0, 1] - cxy, N[..., 1, 1] - cyy
+    H = N + (c[..., None, None] * uu).sum(axis=-3)
+    csum = c.sum(axis=-1)
+    H[..., 0, 0] -= csum
+    H[..., 1, 1] -= csum
+    hxx, hxy, hyy = H[..., 0, 0], H[..., 0, 1], H[..., 1, 1]
     pd = (hxx > 0) & (hxx * hyy - hxy * hxy > 1e-12 * (hxx + hyy) ** 2)
-    N[..., 0, 0] = np.where(pd, hxx, N[..., 0, 0])
-    N[..., 0, 1] = np.where(pd, hxy, N[..., 0, 1])
-    N[..., 1, 0] = np.where(pd, hxy, N[..., 1, 0])
-    N[..., 1, 1] = np.where(pd, hyy, N[..., 1, 1])
+    N = np.where(pd[..., None, None], H, N)
+    wu = w[..., None] * u
     g = (wu * res[..., None]).sum(axis=-2) - prior_w[..., None] * dp
     return cost, N, g
 
@@ -155,9 +154,12 @@ def _gauss_newton(
         delta, det = _solve2(N, g)
         delta = np.where((det > 0)[..., None] & np.isfinite(delta), delta, 0.0)
         delta = np.where(active[..., None], delta, 0.0)
+        # converged elements take their (tiny) step without a cost test: at the optimum the
+        # cost cannot go down any more and round-off would send them into halving
+        small = (delta[..., 0] ** 2 + delta[..., 1] ** 2) < _STEP_TOL**2
         p_new = p + delta
         c_new, N_new, g_new = _cost_and_normal(p_new, ref_pos, d_hat, w, prior_pos, prior_w)
-        worse = active & ~(c_new <= cost)
+        worse = active & ~small & ~(c_new <= cost)
         step = 1.0
         while worse.any() and step > 1e-6:
             # halve the step of each element whose cost went up, until it goes down
@@ -176,7 +178,6 @@ def _gauss_newton(
             g_new = np.where(worse[..., None], g, g_new)
             active = active & ~worse
         p, cost, N, g = p_new, c_new, N_new, g_new
-        small = (delta[..., 0] ** 2 + delta[..., 1] ** 2) < _STEP_TOL**2
         active = active & ~small
         if not active.any():
             break

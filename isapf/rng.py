@@ -62,14 +62,26 @@ def uniform(seed: int | np.ndarray, stream: int, *keys: np.ndarray | int) -> np.
 
     52 bits plus one half: (k + 0.5) / 2^52 is exact in float64 and never 0 or 1.
     """
-    h = hash_keys(seed, stream, *keys)
+    return _unit(hash_keys(seed, stream, *keys))
+
+
+_C1 = np.uint64(0xD6E8FEB86659FD93)
+_C2 = np.uint64(0xA5CB9243F0E2A4B1)
+
+
+def _unit(h: np.ndarray) -> np.ndarray:
     return ((h >> _S12).astype(np.float64) + 0.5) * (1.0 / 4503599627370496.0)
 
 
 def normal(seed: int | np.ndarray, stream: int, *keys: np.ndarray | int) -> np.ndarray:
-    """Standard normal draws (Box-Muller on two keyed uniforms), one per broadcast key."""
-    u1 = uniform(seed, stream, *keys, 0)
-    u2 = uniform(seed, stream, *keys, 1)
+    """Standard normal draws (Box-Muller on two keyed uniforms), one per broadcast key.
+
+    One hash chain over the keys, split into the two uniforms at the end.
+    """
+    h = hash_keys(seed, stream, *keys)
+    with np.errstate(over="ignore"):
+        u1 = _unit(_mix(h ^ _C1))
+        u2 = _unit(_mix(h ^ _C2))
     return np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
 
 
