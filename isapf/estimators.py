@@ -129,8 +129,10 @@ def _cost_and_normal(
     return cost, N, g
 
 
-#: A Gauss-Newton step shorter than this (m) ends the iteration for that element.
+#: A step shorter than this (relative to 1 + |p|, in m) ends the iteration for that element.
 _STEP_TOL = 1e-9
+#: A step this short that raises the cost is round-off at the optimum, not a bad direction.
+_ROUNDOFF_STEP = 1e-6
 
 
 def _gauss_newton(
@@ -156,10 +158,16 @@ def _gauss_newton(
         delta = np.where(active[..., None], delta, 0.0)
         # converged elements take their (tiny) step without a cost test: at the optimum the
         # cost cannot go down any more and round-off would send them into halving
-        small = (delta[..., 0] ** 2 + delta[..., 1] ** 2) < _STEP_TOL**2
+        d2 = delta[..., 0] ** 2 + delta[..., 1] ** 2
+        scale = 1.0 + p[..., 0] ** 2 + p[..., 1] ** 2
+        small = d2 < _STEP_TOL**2 * scale
         p_new = p + delta
         c_new, N_new, g_new = _cost_and_normal(p_new, ref_pos, d_hat, w, prior_pos, prior_w)
         worse = active & ~small & ~(c_new <= cost)
+        # a sub-micron step whose cost went up is round-off at the optimum: converged
+        flat = worse & (d2 < _ROUNDOFF_STEP**2)
+        small = small | flat
+        worse = worse & ~flat
         step = 1.0
         while worse.any() and step > 1e-6:
             # halve the step of each element whose cost went up, until it goes down
