@@ -189,17 +189,26 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _print_run(s: dict[str, Any], out: Path) -> None:
-    agents = ", ".join(
-        f"{k}: {'done' if v.get('completed') else 'not done'} in {v.get('steps')} steps"
-        for k, v in s["agents"].items()
-    )
+    ag = s["agents"]
+    if len(ag) <= 4:
+        agents = ", ".join(
+            f"{k}: {'done' if v.get('completed') else 'not done'} in {v.get('steps')} steps"
+            for k, v in ag.items()
+        )
+    else:
+        done = sum(bool(v.get("completed")) for v in ag.values())
+        agents = f"{done} of {len(ag)} agents completed their missions"
     rm = s.get("rmse_mean")
+    crb = (
+        f"crb mean {s['crb_mean']:.3f} m, min {s['crb_min']:.3f} m"
+        if s.get("crb_mean") is not None
+        else "no steps"
+    )
     print(
         f"{s['scenario']} [{s['engine']}, {s['mode']}, positions={s['positions']}, "
         f"z_is={s['zis']:g}, seed={s['seed']}]: "
-        f"{'completed' if s['completed'] else 'NOT completed'}"
-        f" in {s['steps']} steps ({s['wall_s']:.1f} s); crb mean {s['crb_mean']:.3f} m, "
-        f"min {s['crb_min']:.3f} m"
+        f"{'completed' if s['completed'] else 'NOT completed'} in {s['steps']} steps "
+        f"({s['wall_s']:.1f} s); {crb}"
         + (f"; rmse mean {rm:.3f} m" if rm is not None else "")
         + f"\n  {agents}\n  truth_digest {s['truth_digest']}\n  -> {out}/"
     )
@@ -281,13 +290,17 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     for s in scens:
         tag = " (reconstruction)" if s.reconstruction else ""
         print(
-            f"{s.name}{tag}: {len(s.agents)} agents, {len(s.anchors)} anchors, "
-            f"{len(s.obstacles)} obstacles, max_steps {s.params.max_steps}"
+            f"{s.name}{tag}: {_n(len(s.agents), 'agent')}, {_n(len(s.anchors), 'anchor')}, "
+            f"{_n(len(s.obstacles), 'obstacle')}, max_steps {s.params.max_steps}"
         )
         if s.description:
             print(f"    {s.description}")
     print("\nswarm-N (any N) is generated: N agents crossing a circle, 9 anchors.")
     return 0
+
+
+def _n(k: int, word: str) -> str:
+    return f"{k} {word}{'' if k == 1 else 's'}"
 
 
 def add_scenarios(sub: Any) -> None:
