@@ -186,7 +186,7 @@ def simulate(
                     crb_buf[: t + 1, m],
                     batch,
                     rep,
-                    i,
+                    int(i),
                     scen,
                     rec if record else None,
                 )
@@ -205,7 +205,7 @@ def simulate(
             agent_info=rep.info,
         )
         if finished.any():
-            batch = batch.take(~finished)
+            batch = batch.take(np.asarray(~finished))
         t += 1
     return [r for r in results if r is not None]
 

@@ -225,7 +225,8 @@ class FaultExecutor:
         t.start()
 
     def execute(self, d: dict[str, Any]) -> None:
-        kind, node, dur = d["kind"], d.get("node"), d.get("duration")
+        kind, dur = d["kind"], d.get("duration")
+        node = str(d.get("node") or "")
         procs = self.l.procs
         if kind == "router_restart":
             r = procs.get("router", "router")
@@ -243,8 +244,9 @@ class FaultExecutor:
             procs.kill(c, signal.SIGKILL)
             if c.popen is not None:
                 c.popen.wait(5)
-            if dur is not None:
-                self._later(float(dur), procs.restart, role, node)
+            back = d.get("restart_after", dur)  # restart_after, else duration; None = stays dead
+            if back is not None:
+                self._later(float(back), procs.restart, role, node)
         elif kind == "stop":
             procs.kill(c, signal.SIGSTOP)
             c.stopped = True
@@ -404,8 +406,8 @@ class Launcher:
         self.procs.start("world", "world", node_argv("world", *world_args))
         for a in s.scen.anchors:
             self.procs.start("anchor", a.id, node_argv("anchor", "--id", a.id, *common))
-        for a in s.scen.agents:
-            self.procs.start("agent", a.id, node_argv("agent", "--id", a.id, *common))
+        for g in s.scen.agents:
+            self.procs.start("agent", g.id, node_argv("agent", "--id", g.id, *common))
 
     # -- progress ----------------------------------------------------------------------------
     def _on_message(self, key: str, m: dict[str, Any]) -> None:

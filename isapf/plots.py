@@ -39,8 +39,9 @@ def _info(rec: RunRecord) -> dict[str, Any]:
     """Scenario name, z_is, positions and gradient of a run (summary.json, else metadata)."""
     s = rec.summary or {}
     m = rec.meta or {}
-    opts = m.get("options") if isinstance(m.get("options"), dict) else {}
-    scen = m.get("scenario") if isinstance(m.get("scenario"), dict) else {}
+    o, sc = m.get("options"), m.get("scenario")
+    opts: dict[str, Any] = o if isinstance(o, dict) else {}
+    scen: dict[str, Any] = sc if isinstance(sc, dict) else {}
     zis = s.get("zis", m.get("zis", m.get("z_is")))
     if zis is None:
         zis = (scen.get("params") or {}).get("z_is")
@@ -173,7 +174,8 @@ def fault_intervals(rec: RunRecord) -> list[tuple[int, int, str]]:
     out = []
     last = max(rec.steps, 0)
     for e in rec.events:
-        d = e.get("detail") if isinstance(e.get("detail"), dict) else {}
+        dd = e.get("detail")
+        d: dict[str, Any] = dd if isinstance(dd, dict) else {}
         fid = str(d.get("id", d.get("kind", e.get("node", "?"))))
         label = str(d.get("kind") or fid)
         if e.get("kind") == "fault_start":
@@ -203,20 +205,20 @@ def _decorate_time(ax: Any, rec: RunRecord, *, letters: bool = True) -> None:
         ax.text(s, 0.02 + 0.06 * (i % 3), f"fault: {lab}", transform=tr, fontsize=7, color="C1")
     seen = set()
     for s, kind, node in _node_marks(rec):
-        c = "tab:red" if kind == "node_lost" else "tab:green"
-        lab = None if kind in seen else kind.replace("_", " ")
+        col = "tab:red" if kind == "node_lost" else "tab:green"
+        mark: str | None = None if kind in seen else kind.replace("_", " ")
         seen.add(kind)
-        ax.axvline(s, color=c, ls=":", lw=1.2, label=lab, zorder=1)
-        ax.text(s, 0.9, f" {node}", transform=tr, fontsize=7, color=c, rotation=90, va="top")
+        ax.axvline(s, color=col, ls=":", lw=1.2, label=mark, zorder=1)
+        ax.text(s, 0.9, f" {node}", transform=tr, fontsize=7, color=col, rotation=90, va="top")
     if letters:
         labelled: set[int] = set()
         for s, k, i in arrivals(rec):
             c = _agent_color(k)
-            lab = None
+            arr: str | None = None
             if len(rec.agent_ids) > 1 and k not in labelled:
-                lab = f"{rec.agent_ids[k]} reaches a waypoint"
+                arr = f"{rec.agent_ids[k]} reaches a waypoint"
                 labelled.add(k)
-            ax.axvline(s, color=c, ls="--", lw=0.8, alpha=0.7, zorder=1, label=lab)
+            ax.axvline(s, color=c, ls="--", lw=0.8, alpha=0.7, zorder=1, label=arr)
             ax.text(
                 s,
                 1.0,

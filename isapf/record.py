@@ -47,7 +47,7 @@ from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from mcap.records import Attachment, Chunk, Footer, Metadata, Schema
@@ -1087,6 +1087,7 @@ def read_run(run_dir_or_mcap_path: str | Path) -> RunRecord:
             ):
                 bad += 1
                 continue
+            step = cast(int, step)  # checked above for the types that use it
             if t == "truth":
                 truths[step] = msg
             elif t == "report":

@@ -241,6 +241,7 @@ class NodeShell:
     def _declare(self, kind: str, spec: Any) -> Any:
         assert self.session is not None
         s = self.session
+        e: Any
         if kind == "sub":
             e = s.declare_subscriber(spec[0], spec[1])
         elif kind == "pub":

@@ -7,7 +7,7 @@ transition noise by (agent, axis). Faults enter as masks (`LinkFaults`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -51,7 +51,7 @@ class Beacons:
     anchor_pos: np.ndarray  # (..., Nb, 2) as beaconed by the anchors (may be mis-surveyed)
     agent_pos: np.ndarray  # (..., Na, 2) agents' predicted positions
     agent_var: np.ndarray  # (..., Na)
-    agent_info: np.ndarray = field(default=None)  # type: ignore[assignment]  # (..., Na, 3)
+    agent_info: np.ndarray  # (..., Na, 3) their anchor information [xx, xy, yy]
 
 
 def seed_shape(cfg: WorldConfig) -> np.ndarray:

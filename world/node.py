@@ -138,7 +138,7 @@ class WorldNode(NodeShell):
         self.state = "waiting"
         self.paused = threading.Event()
         self.stop_requested = threading.Event()
-        self._lock = threading.Lock()
+        self._state_lock = threading.Lock()
         self._commands: list[tuple[str, dict[str, Any]]] = []
         self._acks: dict[str, dict[str, Any]] = {}
         self.router_down = False
@@ -220,7 +220,7 @@ class WorldNode(NodeShell):
         try:
             params = query.selector.parameters
             agent_id = params.get("id") if params is not None else None
-            with self._lock:
+            with self._state_lock:
                 payload = encode(self.config_message(agent_id))
             query.reply(query.key_expr, payload)
         except Exception as e:  # a bad query must never take the world down
@@ -245,7 +245,7 @@ class WorldNode(NodeShell):
     def control(self, verb: str, body: dict[str, Any]) -> dict[str, Any]:
         """Handle one control command (called from Zenoh's thread; keeps to flags and a queue)."""
         if verb == "status":
-            with self._lock:
+            with self._state_lock:
                 return {"ok": True, **self._status}
         if verb == "pause":
             self.paused.set()
@@ -290,7 +290,7 @@ class WorldNode(NodeShell):
             fid = body.get("id")
             if not isinstance(fid, str):
                 raise ValueError("id: expected the fault id")
-            with self._lock:
+            with self._state_lock:
                 self._acks[fid] = body
             return {"ok": True}
         if verb == "start":
@@ -301,11 +301,11 @@ class WorldNode(NodeShell):
         )
 
     def _enqueue(self, kind: str, body: dict[str, Any]) -> None:
-        with self._lock:
+        with self._state_lock:
             self._commands.append((kind, body))
 
     def _take_commands(self) -> list[tuple[str, dict[str, Any]]]:
-        with self._lock:
+        with self._state_lock:
             cmds, self._commands = self._commands, []
         return cmds
 
@@ -359,8 +359,9 @@ class WorldNode(NodeShell):
                     # a second process claiming a live agent's id: not a restart
                     self.rejects.add(BadMessage("forged_hello", f"{nid} pid {m['pid']}"))
                     return
-                self.event("node_recovered", nid, role="agent", pid=m["pid"], restarted=True)
+                # a new process: its liveliness token reports the recovery (node_recovered)
                 self.event_counts["restarts"] += 1
+                self.log.info("agent %s restarted (pid %s)", nid, m["pid"])
             s.pid, s.incarnation, s.joined = m["pid"], m.get("incarnation"), True
             s.lost_since_hello = False
             s.responsive = True
@@ -415,7 +416,8 @@ class WorldNode(NodeShell):
         due = [k for k, t0 in self._pending_loss.items() if now - t0 >= self.LOSS_DEBOUNCE_S]
         if not due:
             return
-        live = sum(x.alive for x in [*self.agents.values(), *self.anchors.values()])
+        slots: list[AgentSlot | AnchorSlot] = [*self.agents.values(), *self.anchors.values()]
+        live = sum(x.alive for x in slots)
         router_gone = not self._router_ok() or (
             len(self._pending_loss) >= 3 and len(self._pending_loss) >= 0.75 * max(live, 1)
         )
@@ -429,7 +431,8 @@ class WorldNode(NodeShell):
                 slot.lost_since_hello = True
             if router_gone:
                 slot.lost_by_router = True
-                self._router_lost()
+                if self.state == "running":  # not the swarm being stopped after the mission
+                    self._router_lost()
             elif self.state == "running":
                 self.event("node_lost", slot.id, role=k[0])
 
@@ -544,11 +547,11 @@ class WorldNode(NodeShell):
                         "pos": [float(v) for v in beacons.anchor_pos[0, j]],
                     }
                 )
-        for j, a in enumerate(self.scen.agents):
+        for j, g in enumerate(self.scen.agents):
             if obs.n_heard[0, k, j]:
                 links.append(
                     {
-                        "tx": a.id,
+                        "tx": g.id,
                         "kind": "agent",
                         "rss": float(obs.n_rss[0, k, j]),
                         "pos": [float(v) for v in beacons.agent_pos[0, j]],
@@ -571,6 +574,7 @@ class WorldNode(NodeShell):
         na = len(self.agents)
         truth = self.scen.starts()[None].copy()
         self._loop_t0 = time.monotonic()
+        self.faults.set_realtime(self.wopts.mode == "realtime")  # fault times: from the start
         period = 1.0 / self.wopts.rate if self.wopts.mode == "realtime" else None
         next_tick = time.monotonic()
         t = 0
@@ -677,7 +681,7 @@ class WorldNode(NodeShell):
                 return
             deadline = time.monotonic() + self.wopts.fault_ack_timeout
             while time.monotonic() < deadline and not self._should_stop():
-                with self._lock:
+                with self._state_lock:
                     ack = self._acks.pop(f.id, None)
                 if ack is not None:
                     if not ack.get("ok", True):
@@ -704,7 +708,7 @@ class WorldNode(NodeShell):
         """Router up again and every node it took away is back: the outage is over."""
         if not self.router_down or not self._router_ok():
             return
-        slots = [*self.agents.values(), *self.anchors.values()]
+        slots: list[AgentSlot | AnchorSlot] = [*self.agents.values(), *self.anchors.values()]
         if any(x.lost_by_router for x in slots):
             if time.monotonic() - self._router_t0 < self.wopts.join_timeout:
                 return
@@ -821,7 +825,7 @@ class WorldNode(NodeShell):
                 "missed": s.missed,
             }
         elapsed = time.monotonic() - (self._loop_t0 or time.monotonic())
-        with self._lock:
+        with self._state_lock:
             self._status = {
                 "state": "paused" if self.paused.is_set() else self.state,
                 "step": t,
