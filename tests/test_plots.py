@@ -61,7 +61,12 @@ def make_run(
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    return make_run(tmp_path_factory.mktemp("runs") / "nc", "noncollaborative", 0.6, steps=160)
+    # long enough to reach waypoint A whatever the (reconstructed) layout: find the arrival
+    scen = scenario.load("noncollaborative").with_params(max_steps=1000)
+    probe = engine.simulate(scen, Options(), [5], [0.6], record=True)[0]
+    first = int(np.flatnonzero(np.diff(probe.record["wp"][:, 0]) > 0)[0]) + 1
+    steps = max(first + 40, 160)
+    return make_run(tmp_path_factory.mktemp("runs") / "nc", "noncollaborative", 0.6, steps=steps)
 
 
 def _png_ok(p: Path, min_bytes: int = 15_000) -> None:
