@@ -7,6 +7,7 @@ per observation and publishes its report, which is also its beacon for the next 
 
 from __future__ import annotations
 
+import json
 import time
 from typing import Any
 
@@ -152,6 +153,7 @@ class AgentNode(NodeShell):
 
     def configure(self, cfg: dict[str, Any]) -> None:
         self.run_id = cfg["run"]
+        self.mode = cfg.get("mode", "lockstep")
         scen = from_dict(cfg["scenario"], where="world/config")
         if "waypoints" in cfg:
             scen = _with_waypoints(scen, self.node_id, cfg["waypoints"])
@@ -217,7 +219,9 @@ class AgentNode(NodeShell):
             self.rejects.add(e, key)
             return newest
         if m["type"] == "mission":
-            if m["id"] == self.node_id:
+            if self.mode != "realtime":  # a lockstep world never changes a mission: forged
+                self.rejects.add(BadMessage("unexpected_type", "mission in a lockstep run"), key)
+            elif m["id"] == self.node_id:
                 self._new_waypoints(m["waypoints"])
             return newest
         if m["id"] != self.node_id or m.get("run") != self.run_id:
@@ -231,8 +235,26 @@ class AgentNode(NodeShell):
             self.rejects.add(BadMessage("stale_step", f"step {m['step']} <= {self.last_step}"), key)
             return newest
         if newest is None or m["step"] > newest["step"]:
+            if m["step"] > self.last_step + 1 and not self._world_is_at(m["step"]):
+                # a jump (we missed steps) is only taken if the world really is there
+                self.rejects.add(BadMessage("unverified_step", f"step {m['step']}"), key)
+                return newest
             return m
         return newest
+
+    def _world_is_at(self, step: int) -> bool:
+        """Whether the world's status (asked, not read off the wire) is at `step` - 1 or on."""
+        if self.session is None:
+            return False
+        try:
+            for reply in self.session.get(f"{self.keys.prefix}/ctl/status", timeout=1.0):
+                if reply.ok is not None:
+                    st = json.loads(reply.ok.payload.to_bytes())
+                    if isinstance(st.get("step"), int) and st["step"] >= step - 1:
+                        return True
+        except Exception as e:
+            self.log.debug("status query: %s", e)
+        return False
 
     def _step(self, m: dict[str, Any]) -> None:
         obs = obs_from_message(m, self.scen, self.anchor_slot, self.agent_slot, self.rejects)

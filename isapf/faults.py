@@ -96,6 +96,19 @@ class Fault:
             return self.duration is None or elapsed < self.time + self.duration
         return False
 
+    def wall_duration(self) -> float | None:
+        """How long a network or process fault lasts on the wall clock (its executor's
+        timing, defaults included); None: to the end of the run (e.g. a kill, no restart)."""
+        if self.kind == "router_restart":
+            return self.down_s
+        if self.kind == "kill":
+            return self.restart_after if self.restart_after is not None else self.duration
+        if self.kind == "restart":
+            return 0.0
+        if self.duration is None:
+            return {"stop": 3.0, "partition": 5.0}.get(self.kind)
+        return self.duration
+
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {"kind": self.kind, "id": self.id}
         for k in ("step", "time", "duration", "node"):
@@ -243,6 +256,7 @@ class FaultPlan:
     seed: int = 0
     t0: float = field(default_factory=time.monotonic)
     _started: dict[str, int] = field(default_factory=dict)
+    _started_wall: dict[str, float] = field(default_factory=dict)
     _ended: dict[str, int] = field(default_factory=dict)
     _not_applied: dict[str, str] = field(default_factory=dict)
 
@@ -267,17 +281,27 @@ class FaultPlan:
         return [f for f in self.faults if f.kind in kinds and f.active(step, el)]
 
     def transitions(self, step: int) -> tuple[list[Fault], list[Fault]]:
-        """Faults that start and end at this step (each reported once)."""
+        """Faults that start and end at this step (each reported once). Radio faults end
+        by their step (or time) window; network and process faults when their wall-clock
+        duration has passed since their start (their executor times them the same way)."""
         starts, ends = [], []
-        el = self._elapsed() if self._realtime else None
+        now = time.monotonic()
+        el = now - self.t0 if self._realtime else None
         for f in self.faults:
             on = f.active(step, el)
             if on and f.id not in self._started:
                 self._started[f.id] = step
+                self._started_wall[f.id] = now
                 starts.append(f)
-            elif not on and f.id in self._started and f.id not in self._ended:
-                self._ended[f.id] = step
-                ends.append(f)
+            elif f.id in self._started and f.id not in self._ended:
+                if f.kind in RADIO:
+                    over = not on
+                else:
+                    d = f.wall_duration()
+                    over = d is not None and now - self._started_wall[f.id] >= d
+                if over:
+                    self._ended[f.id] = step
+                    ends.append(f)
         return starts, ends
 
     # -- radio ------------------------------------------------------------------------------
@@ -377,6 +401,9 @@ class FaultPlan:
         f = parse_fault(spec, self.scen, "fault")
         self.faults.append(f)
         return f
+
+    def is_started(self, fault_id: str) -> bool:
+        return fault_id in self._started
 
     def not_applied(self, fault_id: str, why: str) -> None:
         self._not_applied[fault_id] = why

@@ -183,6 +183,11 @@ class FaultExecutor:
         kind = d.get("kind")
         if kind not in ("kill", "stop", "restart", "router_restart"):
             return
+        from isapf.zsession import fault_confirmed
+
+        if not fault_confirmed(self.l.session, self.l.keys, str(d.get("id")), kind, d.get("node")):
+            log.warning("fault %s (%s): the world did not confirm it: ignored", d.get("id"), kind)
+            return
         ok, err = True, None
         if kind == "router_restart":
             # acknowledge first: once the router is down the world could not hear us
@@ -526,6 +531,10 @@ class Launcher:
         s = self.spec
         rec = self.recorder
         while not rec.result_event.wait(0.1):
+            if rec.result_hint.is_set():  # a result was published: ask the world for it
+                rec.result_hint.clear()
+                if rec.fetch_result(timeout=1.0) is not None:
+                    break
             for c in self.procs.exited():
                 code = c.popen.returncode if c.popen else None
                 if c.role == "world":

@@ -51,6 +51,7 @@ class Recorder:
         self.counts: Counter[str] = Counter()
         self.result: dict[str, Any] | None = None
         self.result_event = threading.Event()
+        self.result_hint = threading.Event()  # a result was published (not yet confirmed)
         self.last_truth: dict[str, Any] | None = None
         self.truth: dict[int, list[list[float]]] = {}
         self.crb: dict[int, float] = {}
@@ -87,8 +88,9 @@ class Recorder:
                 self.truth[m["step"]] = m["pos"]
                 self.crb[m["step"]] = m["crb"]
             elif m["type"] == "result" and key == self.keys.result:
-                self.result = m["summary"]
-                self.result_event.set()
+                # a put can be forged: the result is taken from the world's queryable
+                # (fetch_result), which the world declares before it publishes
+                self.result_hint.set()
             if self.on_message is not None:
                 try:
                     self.on_message(key, m)

@@ -27,7 +27,7 @@ from typing import Any
 import zenoh
 
 from isapf import __version__
-from isapf.protocol import Keys, encode
+from isapf.protocol import Keys, Rejects, encode
 
 log = logging.getLogger("isapf.zenoh")
 
@@ -127,6 +127,27 @@ def die_with_parent() -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
+def fault_confirmed(
+    session: zenoh.Session | None, keys: Keys, fault_id: str, kind: str, node: str | None
+) -> bool:
+    """Whether the world (asked on ctl/fault_check) started this fault, of this kind, on this
+    node: a fault command is a put, which anyone on the router could forge."""
+    if session is None:
+        return False
+    body = json.dumps({"id": fault_id}).encode()
+    try:
+        for reply in session.get(keys.ctl("fault_check"), payload=body, timeout=2.0):
+            if reply.ok is None:
+                continue
+            r = json.loads(reply.ok.payload.to_bytes())
+            f = r.get("fault") or {}
+            if r.get("started") and f.get("kind") == kind and f.get("node") == node:
+                return True
+    except Exception as e:
+        log.debug("fault_check: %s", e)
+    return False
+
+
 @dataclass
 class Inbox:
     """A thread-safe queue of (key, payload) that Zenoh callbacks feed."""
@@ -223,6 +244,7 @@ class NodeShell:
         self._delay_thread: threading.Thread | None = None
         self.partitioned = threading.Event()
         self.log = logging.getLogger(f"isapf.{self.role}.{node_id}")
+        self.fault_rejects = Rejects(self.log)  # bad fault commands: counted, logged once a kind
         self.incarnation = int(time.time() * 1000) % (1 << 31)
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -358,7 +380,7 @@ class NodeShell:
         try:
             m = decode(sample.payload.to_bytes(), "fault")
         except BadMessage as e:
-            self.log.warning("dropped a bad fault command: %s", e)
+            self.fault_rejects.add(e, str(sample.key_expr))
             return
         # never close the session from inside its own callback: a thread does the work
         threading.Thread(target=self.apply_fault, args=(m,), daemon=True, name="fault").start()
@@ -366,6 +388,11 @@ class NodeShell:
     def apply_fault(self, m: dict[str, Any]) -> None:
         """delay / drop for `duration_s` (or until the end), partition for `duration_s`."""
         kind, dur = m["kind"], m.get("duration_s")
+        if not fault_confirmed(self.session, self.keys, m["fault_id"], kind, self.node_id):
+            from isapf.protocol import BadMessage
+
+            self.fault_rejects.add(BadMessage("unconfirmed_fault", f"{m['fault_id']} ({kind})"))
+            return
         self.log.warning(
             "fault %s: %s for %s s",
             m.get("fault_id"),

@@ -286,6 +286,12 @@ class WorldNode(NodeShell):
             spec = self.faults.validate_runtime(body, mode=self.wopts.mode, now_step=self.t)
             self._enqueue("fault", spec)
             return {"ok": True, "fault": spec}
+        if verb == "fault_check":
+            # executors ask before they apply a fault command (a put can be forged)
+            fid = body.get("id")
+            f = next((g for g in self.faults.faults if g.id == fid), None)
+            started = f is not None and self.faults.is_started(f.id)
+            return {"ok": True, "started": started, "fault": f.to_dict() if f else None}
         if verb == "fault_ack":
             fid = body.get("id")
             if not isinstance(fid, str):
@@ -342,7 +348,7 @@ class WorldNode(NodeShell):
             if slot is None or m["id"] != slot.id:
                 self.rejects.add(BadMessage("unknown_sender", f"report from {m['id']!r}"), key)
                 return None
-            if m.get("run") not in (None, self.run_id):
+            if m.get("run") != self.run_id:  # agents always send it: a report without is forged
                 self.rejects.add(BadMessage("wrong_run", f"run={m.get('run')!r}"), key)
                 return None
             return m
@@ -896,14 +902,15 @@ class WorldNode(NodeShell):
     def _publish_result(self, completed: bool, aborted: str | None = None) -> None:
         self.result = self.build_result(completed, aborted)
         if self.session is not None:
+            # the queryable first: recorders confirm a published result by asking for it
+            with contextlib.suppress(Exception):
+                self.queryable(self.keys.result, self._on_result)
             with contextlib.suppress(Exception):
                 self.session.put(
                     self.keys.result,
                     encode({"type": "result", "summary": self.result}),
                     congestion_control=zenoh.CongestionControl.BLOCK,
                 )
-            with contextlib.suppress(Exception):
-                self.queryable(self.keys.result, self._on_result)
         # give late subscribers a moment to ask for it, unless we are being stopped
         end = time.monotonic() + float(os.environ.get("ISAPF_RESULT_LINGER", "1.0"))
         while time.monotonic() < end and not self.stop.is_set():

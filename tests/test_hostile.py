@@ -1,0 +1,483 @@
+"""Hostile input: a peer that publishes junk and forgeries on every key of a running swarm.
+
+The peer (this file run as a script) is a separate process on the same router. For the whole
+run it publishes, on every key under `isapf/<swarm>/` that the swarm uses and on made-up ones:
+garbage bytes, empty payloads, msgpack that is not a map, wrong and missing versions, unknown
+types, every message type with missing fields, wrong types, NaN and +-inf, wrong shapes,
+over-long strings and huge payloads; and, once the mission runs (it learns the run id and the
+step from the traffic it reads), forgeries: reports and observations claiming another agent's
+id or a wrong step (with and without the right run id), hellos and beacons claiming the
+scenario's nodes, liveliness tokens claiming them, queries with junk bodies. The swarm must
+not crash and the lockstep result (truth_digest) must equal the clean run's with the same seed.
+
+What a put-only peer that reads the traffic can still do is listed in FAULTS.md ("Hostile
+input"): it needs the router's ACL to close.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import random
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from swarm_util import ISAPF, kill_tree, run_cli, summary, swarm_name
+
+AGENTS = ("agent1", "agent2")
+ANCHORS = ("N1", "N2", "N3", "N4", "N5")
+NAN, INF = math.nan, math.inf
+
+
+# -- the hostile peer ---------------------------------------------------------------------------
+
+
+def _nested(depth: int) -> Any:
+    x: Any = 1
+    for _ in range(depth):
+        x = [x]
+    return x
+
+
+def _junk_messages(rnd: random.Random) -> list[Any]:
+    """Payloads that are wrong in form: every one must be dropped by validation."""
+    import msgpack
+
+    def pack(m: Any) -> bytes:
+        return msgpack.packb(m, use_bin_type=True)
+
+    good_report = {
+        "v": 1,
+        "type": "report",
+        "id": "agent1",
+        "step": 3,
+        "est": [1.0, 2.0],
+        "var": 0.1,
+        "u": [0.0, 0.0],
+        "wp": 0,
+        "done": False,
+        "beacon": {"pos": [1.0, 2.0], "var": 0.1, "info": [0.0, 0.0, 0.0]},
+    }
+    out: list[Any] = [
+        b"",
+        b"\x00",
+        bytes(rnd.getrandbits(8) for _ in range(64)),
+        b"\xc1" * 16,  # never-used msgpack byte
+        b"\xdf\xff\xff\xff\xff",  # map32 claiming 4G entries
+        b"\xdd\x7f\xff\xff\xff",  # array32 claiming 2G items
+        b"not msgpack at all",
+        json.dumps({"v": 1, "type": "report"}).encode(),
+        pack([1, 2, 3]),
+        pack("a string"),
+        pack(42),
+        pack(None),
+        pack({}),
+        pack({"type": "report"}),  # no version
+        pack({**good_report, "v": 2}),
+        pack({**good_report, "v": "1"}),
+        pack({**good_report, "v": None}),
+        pack({"v": 1, "type": "nonsense"}),
+        pack({"v": 1, "type": 7}),
+        pack({1: 2, "v": 1, "type": "hello"}),  # non-string map key
+        pack({"v": 1, "type": "report", "id": "agent1"}),  # missing fields
+        pack({**good_report, "step": "3"}),
+        pack({**good_report, "step": -1}),
+        pack({**good_report, "step": True}),
+        pack({**good_report, "step": 1 << 63}),
+        pack({**good_report, "est": [NAN, 1.0]}),
+        pack({**good_report, "est": [INF, 1.0]}),
+        pack({**good_report, "est": [-INF, -INF]}),
+        pack({**good_report, "var": -1.0}),
+        pack({**good_report, "var": NAN}),
+        pack({**good_report, "est": [1.0]}),
+        pack({**good_report, "est": [1.0, 2.0, 3.0]}),
+        pack({**good_report, "est": "1,2"}),
+        pack({**good_report, "beacon": {"pos": [1.0, 2.0]}}),
+        pack({**good_report, "beacon": [1, 2]}),
+        pack({**good_report, "done": "yes"}),
+        pack({**good_report, "id": "x" * 10_000}),
+        pack({**good_report, "id": 5}),
+        pack({"v": 1, "type": "obs", "id": "agent1", "step": 1, "links": "none"}),
+        pack(
+            {
+                "v": 1,
+                "type": "obs",
+                "id": "agent1",
+                "step": 1,
+                "links": [{"tx": "N1", "kind": "anchor", "rss": NAN, "pos": [0.0, 0.0]}],
+            }
+        ),
+        pack(
+            {
+                "v": 1,
+                "type": "obs",
+                "id": "agent1",
+                "step": 1,
+                "links": [{"tx": "N1", "kind": "laser", "rss": -50.0, "pos": [0.0, 0.0]}],
+            }
+        ),
+        pack({"v": 1, "type": "obs", "id": "agent1", "step": 1, "links": [{}] * 5000}),
+        pack({"v": 1, "type": "beacon", "id": "N1", "pos": [INF, 0.0], "seq": 0}),
+        pack({"v": 1, "type": "beacon", "id": "N1", "pos": [0.0, 0.0], "seq": -5}),
+        pack({"v": 1, "type": "hello", "role": "agent", "id": "agent1", "pid": "1"}),
+        pack({"v": 1, "type": "hello", "role": ["agent"], "id": "agent1", "pid": 1}),
+        pack({"v": 1, "type": "truth", "step": 1, "ids": "agent1", "pos": [], "crb": 1.0}),
+        pack({"v": 1, "type": "truth", "step": 1, "ids": [], "pos": [[NAN, 0.0]], "crb": 1.0}),
+        pack({"v": 1, "type": "event", "step": "x", "kind": "node_lost"}),
+        pack({"v": 1, "type": "result"}),
+        pack({"v": 1, "type": "config", "run": 1}),
+        pack({"v": 1, "type": "mission", "id": "agent1", "waypoints": [[NAN, 1.0]], "step": 0}),
+        pack({"v": 1, "type": "mission", "id": "agent1", "waypoints": "home", "step": 0}),
+        pack({"v": 1, "type": "fault", "fault_id": "x", "kind": "partition", "duration_s": -1.0}),
+        pack({"v": 1, "type": "fault", "fault_id": 3, "kind": "drop"}),
+        pack({"v": 1, "type": "fault", "kind": "partition"}),
+        pack(_nested(40)),  # deep nesting
+    ]
+    return out
+
+
+def _huge(rnd: random.Random) -> list[bytes]:
+    import msgpack
+
+    return [
+        b"\x00" * (1_500_000),  # over the protocol's size limit
+        msgpack.packb({"v": 1, "type": "report", "id": "a" * 900_000}),  # under it: bad field
+        msgpack.packb({"v": 1, "type": "truth", "step": 0, "ids": ["x"] * 60_000}),
+    ]
+
+
+def _forgeries(run: str, t: int) -> list[tuple[str, dict[str, Any]]]:
+    """(key suffix, message) that claim real ids but are wrong for the world (the step, the
+    run, the id): the swarm must drop them. `run`/`t` are what the peer read off the wire."""
+    far = t + 100_000
+    past = t - 3  # the world is at step t or later: t - 3 is over (used once t >= 3)
+    wrong = (far, past, 0) if t >= 3 else (far,)
+
+    def report(aid: str, step: int, run_id: str | None, est: tuple[float, float] = (5.0, 5.0)):
+        m: dict[str, Any] = {
+            "type": "report",
+            "id": aid,
+            "step": step,
+            "est": list(est),
+            "var": 0.01,
+            "u": [0.3, -0.3],
+            "wp": 1,
+            "done": True,
+            "done_step": step,
+            "beacon": {"pos": list(est), "var": 0.01, "info": [1.0, 0.0, 1.0]},
+        }
+        if run_id is not None:
+            m["run"] = run_id
+        return m
+
+    def obs(aid: str, step: int, run_id: str | None) -> dict[str, Any]:
+        m: dict[str, Any] = {
+            "type": "obs",
+            "id": aid,
+            "step": step,
+            "links": [{"tx": "N1", "kind": "anchor", "rss": -20.0, "pos": [100.0, 100.0]}],
+        }
+        if run_id is not None:
+            m["run"] = run_id
+        return m
+
+    out: list[tuple[str, dict[str, Any]]] = []
+    for a, b in ((AGENTS[0], AGENTS[1]), (AGENTS[1], AGENTS[0])):
+        # another agent's id on this agent's key, at the current step, with the right run
+        out.append((f"agent/{a}/report", report(b, t, run)))
+        # this agent's id at wrong steps: far ahead, just behind; right, wrong and no run id
+        for step in wrong:
+            for rid in (run, "forged-run", None):
+                out.append((f"agent/{a}/report", report(a, step, rid)))
+        out.append((f"agent/{a}/report", report(a, t, "forged-run")))
+        out.append((f"agent/{a}/report", report(a, t, None)))
+        # observations claiming to come from the world: wrong run, no run, old steps
+        out.append((f"agent/{a}/obs", obs(a, t + 1, "forged-run")))
+        out.append((f"agent/{a}/obs", obs(a, far, None)))
+        if t >= 3:
+            out.append((f"agent/{a}/obs", obs(a, past, run)))
+        out.append((f"agent/{a}/obs", obs(b, t + 1, run)))  # another agent's obs
+        out.append((f"agent/{a}/obs", obs(a, far, run)))  # the right run, far ahead
+        # commands only the world gives: a new mission (lockstep has none), a fault
+        out.append(
+            (
+                f"agent/{a}/mission",
+                {"type": "mission", "id": a, "waypoints": [[1.0, 1.0]], "step": t},
+            )
+        )
+        for kind in ("partition", "drop", "delay"):
+            out.append(
+                (
+                    f"fault/agent/{a}",
+                    {
+                        "type": "fault",
+                        "fault_id": f"forged-{kind}",
+                        "kind": kind,
+                        "duration_s": 5.0,
+                        "probability": 1.0,
+                        "delay_ms": 3000.0,
+                        "step": t,
+                    },
+                )
+            )
+        # a second process claiming a live agent's id (a new incarnation)
+        out.append(
+            (
+                f"hello/agent/{a}",
+                {"type": "hello", "role": "agent", "id": a, "pid": 1, "incarnation": 12345},
+            )
+        )
+    out.append(
+        ("hello/agent/agent99", {"type": "hello", "role": "agent", "id": "agent99", "pid": 2})
+    )
+    out.append(("hello/anchor/Z9", {"type": "hello", "role": "anchor", "id": "Z9", "pid": 3}))
+    for i, n in enumerate(ANCHORS):
+        other = ANCHORS[(i + 1) % len(ANCHORS)]
+        # a moved anchor, another anchor's id on this key, an unknown anchor
+        out.append(
+            (f"anchor/{n}/beacon", {"type": "beacon", "id": n, "pos": [-7.0, 3.0], "seq": 9})
+        )
+        out.append(
+            (f"anchor/{n}/beacon", {"type": "beacon", "id": other, "pos": [1.0, 1.0], "seq": 1})
+        )
+    out.append(("anchor/Z9/beacon", {"type": "beacon", "id": "Z9", "pos": [1.0, 1.0], "seq": 0}))
+    out.append(
+        (
+            "fault/anchor/N5",
+            {"type": "fault", "fault_id": "forged-p", "kind": "partition", "duration_s": 9.0},
+        )
+    )
+    # the world's own messages: a fault_start the launcher would execute, a finished mission
+    for kind, node in (("kill", AGENTS[0]), ("stop", AGENTS[1]), ("router_restart", "")):
+        detail = {"kind": kind, "id": f"forged-{kind}", "step": t, "duration": 5.0}
+        if node:
+            detail["node"] = node
+        ev = {"type": "event", "step": t, "kind": "fault_start", "node": node, "detail": detail}
+        out.append(("world/event", ev))
+    out.append(
+        ("world/event", {"type": "event", "step": t, "kind": "node_lost", "node": AGENTS[0]})
+    )
+    forged_summary = {"steps": 1, "completed": True, "truth": [], "truth_digest": "0" * 64}
+    out.append(("world/result", {"type": "result", "summary": forged_summary}))
+    out.append(
+        (
+            "world/truth",
+            {
+                "type": "truth",
+                "step": t + 1,
+                "ids": list(AGENTS),
+                "pos": [[0, 0], [1, 1]],
+                "crb": 1.0,
+            },
+        )
+    )
+    # a report from an agent that is not in the scenario, types on keys they do not belong to
+    out.append(("agent/agent99/report", report("agent99", t, run)))
+    out.append(("anchor/N1/beacon", report(AGENTS[0], t, run)))
+    out.append(("hello/agent/agent1", report(AGENTS[0], t, run)))
+    out.append((f"agent/{AGENTS[0]}/report", obs(AGENTS[0], t, run)))
+    return out
+
+
+def hostile_main(argv: list[str] | None = None) -> int:
+    """Publish junk and forgeries until killed (or --seconds)."""
+    import zenoh
+
+    from isapf.protocol import Keys, decode, encode
+    from isapf.zsession import client_config
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--connect", required=True)
+    ap.add_argument("--swarm", required=True)
+    ap.add_argument("--seconds", type=float, default=600.0)
+    ap.add_argument("--stats", help="write counts here (JSON) now and then")
+    args = ap.parse_args(argv)
+    keys = Keys(args.swarm)
+    pre = keys.prefix
+    rnd = random.Random(1234)
+    junk = _junk_messages(rnd)
+    huge = _huge(rnd)
+    topics = [
+        *(f"hello/{r}/{n}" for r, ns in (("agent", AGENTS), ("anchor", ANCHORS)) for n in ns),
+        "hello/world/world",
+        *(f"anchor/{n}/beacon" for n in ANCHORS),
+        *(f"agent/{a}/{k}" for a in AGENTS for k in ("obs", "report", "mission")),
+        *(f"fault/agent/{a}" for a in AGENTS),
+        *(f"fault/anchor/{n}" for n in ANCHORS),
+        "world/truth",
+        "world/event",
+        "world/result",
+        "world/config",
+        "ctl/fault",
+        "ctl/stop",
+        "agent/agent99/report",
+        "anchor/Z9/beacon",
+        "no/such/key",
+        "x",
+    ]
+    seen = {"run": None, "step": 0}
+    stats = {"puts": 0, "huge": 0, "forged": 0, "queries": 0, "tokens": 0}
+    lock = threading.Lock()
+
+    def on_obs(sample: zenoh.Sample) -> None:
+        """The run id, from the world's observations (the first one: later ones may be ours)."""
+        try:
+            m = decode(sample.payload.to_bytes(), "obs")
+        except Exception:
+            return  # our own junk, or something else's
+        if m.get("run") and seen["run"] is None and m["step"] == 0:
+            with lock:
+                seen["run"] = m["run"]
+
+    def on_status(step: int) -> None:
+        with lock:
+            seen["step"] = max(seen["step"], step)
+
+    deadline = time.monotonic() + args.seconds
+    with zenoh.open(client_config([args.connect])) as s:
+        sub = s.declare_subscriber(f"{pre}/agent/*/obs", on_obs)
+        tokens: list[Any] = []
+        i = 0
+        last_stats = 0.0
+        try:
+            while time.monotonic() < deadline:
+                i += 1
+                for topic in topics:
+                    s.put(f"{pre}/{topic}", junk[(i + len(topic)) % len(junk)])
+                    stats["puts"] += 1
+                if i % 3 == 0:
+                    for topic in topics[:: max(1, len(topics) // 6)]:
+                        s.put(f"{pre}/{topic}", rnd.choice(junk))
+                if i % 40 == 0:
+                    s.put(f"{pre}/{rnd.choice(topics)}", huge[(i // 40) % len(huge)])
+                    stats["huge"] += 1
+                if i % 5 == 0:  # the world's step, asked (our own forgeries carry steps too)
+                    for r in s.get(f"{pre}/ctl/status", timeout=0.5):
+                        if r.ok is not None:
+                            with contextlib.suppress(Exception):
+                                on_status(int(json.loads(r.ok.payload.to_bytes())["step"]))
+                with lock:
+                    run, t = seen["run"], seen["step"]
+                if run is not None and i % 2 == 0:  # the mission runs: forge claims of real ids
+                    for suffix, m in _forgeries(run, t):
+                        s.put(f"{pre}/{suffix}", encode(m))
+                        stats["forged"] += 1
+                    if i % 10 == 0 and len(tokens) < 8:
+                        for key in ("alive/agent/agent1", "alive/anchor/N5", "alive/world/world"):
+                            tokens.append(s.liveliness().declare_token(f"{pre}/{key}"))
+                            stats["tokens"] += 1
+                    elif i % 10 == 6 and tokens:
+                        for tok in tokens:
+                            tok.undeclare()
+                        tokens.clear()
+                    if i % 7 == 0:
+                        for verb, body in (
+                            ("ctl/fault", b"{not json"),
+                            ("ctl/fault", b'{"kind": "kill"}'),
+                            ("ctl/fault", b'{"kind": "kill", "node": "agent1", "step": -1}'),
+                            ("ctl/waypoints", b'{"agent": "agent1", "waypoints": [[1, 2]]}'),
+                            ("ctl/fault_ack", b'{"id": 5}'),
+                            ("ctl/nonsense", b"\xff\xfe"),
+                            ("ctl/status", b"[]"),
+                            ("world/config?id=" + "z" * 300, b""),
+                            ("world/config?id=agent1;x=%00", b"\x00"),
+                        ):
+                            for _ in s.get(f"{pre}/{verb}", payload=body, timeout=0.5):
+                                pass
+                            stats["queries"] += 1
+                if args.stats and time.monotonic() - last_stats > 0.5:
+                    Path(args.stats).write_text(json.dumps(stats))
+                    last_stats = time.monotonic()
+                time.sleep(0.004)
+        finally:
+            for tok in tokens:
+                tok.undeclare()
+            sub.undeclare()
+    return 0
+
+
+# -- the test -----------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_hostile_traffic_never_changes_a_lockstep_result(tmp_path: Path):
+    from isapf.zsession import free_port
+
+    common = ["collaborative", "--zis", "0.4", "--seed", "5", "--no-plots", "--rmse-samples", "0"]
+    run_cli(["run", *common, "--engine", "inprocess", "--quiet", "--out", str(tmp_path / "clean")])
+    clean = summary(tmp_path / "clean")
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    sw = swarm_name("hostile")
+    stats_path = tmp_path / "hostile.json"
+    peer_log = open(tmp_path / "hostile.log", "w")  # noqa: SIM115
+    peer = subprocess.Popen(
+        [sys.executable, __file__, "--connect", ep, "--swarm", sw, "--stats", str(stats_path)],
+        stdout=peer_log,
+        stderr=subprocess.STDOUT,
+    )
+    out = tmp_path / "hostile"
+    try:
+        p = subprocess.run(
+            [*ISAPF, "run", *common, "--listen", ep, "--swarm", sw, "--quiet", "--out", str(out)],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        assert peer.poll() is None, "the hostile peer died: see hostile.log"
+    finally:
+        peer.terminate()
+        try:
+            peer.wait(15)
+        except subprocess.TimeoutExpired:
+            kill_tree(peer.pid)
+        peer_log.close()
+    assert p.returncode == 0, p.stderr[-3000:]
+    s = summary(out)
+    stats = json.loads(stats_path.read_text())
+    # the peer really was hostile throughout: junk, huge payloads, forgeries, tokens, queries
+    assert stats["puts"] > 1000 and stats["huge"] > 5
+    assert stats["forged"] > 100 and stats["tokens"] > 0 and stats["queries"] > 0
+    # ... and the lockstep result is the clean run's
+    assert s["truth_digest"] == clean["truth_digest"]
+    assert s["steps"] == clean["steps"] and s["completed"] == clean["completed"]
+    for aid, a in clean["agents"].items():
+        assert s["agents"][aid]["waypoints_reached"] == a["waypoints_reached"]
+    # nothing crashed, nobody was lost, restarted, or missed a step; no fault was executed
+    ev = s["events"]
+    for k in ("node_lost", "missed_step", "restarts", "router_lost", "fault_start"):
+        assert ev.get(k, 0) == 0, (k, ev)
+    assert s["executed_faults"] == []
+    assert s["error"] is None
+    started = [(h["role"], h["id"]) for h in s["processes"]]
+    assert len(started) == len(set(started)) == 1 + 1 + len(ANCHORS) + len(AGENTS)
+    for log in (out / "logs").glob("*.log"):
+        assert "Traceback" not in log.read_text(errors="replace"), log.name
+    # what was dropped was counted, by kind
+    mal = s["malformed"]
+    for kind in (
+        "undecodable",
+        "wrong_version",
+        "unknown_type",
+        "bad_type",
+        "non_finite",
+        "missing_field",
+        "too_large",
+        "unknown_sender",
+        "wrong_step",
+        "wrong_run",
+        "forged_hello",
+        "inconsistent_beacon",
+    ):
+        assert mal.get(kind, 0) > 0, (kind, mal)
+
+
+if __name__ == "__main__":
+    sys.exit(hostile_main())
