@@ -235,6 +235,158 @@ SPECS: dict[str, tuple[dict[str, Callable[[Any, str], Any]], tuple[str, ...]]] =
 }
 
 
+# -- fast paths for the per-step messages ------------------------------------------------------
+# The same checks as SPECS, written out for speed; on any failure they return None and the
+# generic validator runs to name the problem (it stays the authority).
+
+
+def _ok_num(x: Any) -> bool:
+    t = type(x)
+    return (t is float and x - x == 0.0) or t is int  # x - x is nan for nan and inf
+
+
+def _ok_vec(v: Any, n: int) -> bool:
+    if type(v) is not list or len(v) != n:
+        return False
+    for x in v:
+        t = type(x)
+        if not ((t is float and x - x == 0.0) or t is int):
+            return False
+    return True
+
+
+def _ok_str(v: Any) -> bool:
+    return type(v) is str and len(v) <= MAX_STR
+
+
+def _ok_step(v: Any) -> bool:
+    return type(v) is int and 0 <= v <= 1 << 62
+
+
+def _fast_obs(m: dict[str, Any]) -> dict[str, Any] | None:
+    links = m.get("links")
+    if not (
+        _ok_str(m.get("id"))
+        and _ok_step(m.get("step"))
+        and type(links) is list
+        and len(links) <= MAX_LINKS
+    ):
+        return None
+    for ln in links:
+        if type(ln) is not dict:
+            return None
+        kind = ln.get("kind")
+        if not (
+            _ok_str(ln.get("tx"))
+            and (kind == "anchor" or kind == "agent")
+            and _ok_num(ln.get("rss"))
+            and _ok_vec(ln.get("pos"), 2)
+        ):
+            return None
+        if "var" in ln and not (_ok_num(ln["var"]) and ln["var"] >= 0):
+            return None
+        if "info" in ln and not _ok_vec(ln["info"], 3):
+            return None
+        if "seq" in ln and not _ok_step(ln["seq"]):
+            return None
+    out = {"id": m["id"], "step": m["step"], "links": links}
+    if "true_pos" in m:
+        tp = m["true_pos"]
+        if tp is not None and not _ok_vec(tp, 2):
+            return None
+        out["true_pos"] = tp
+    if "run" in m:
+        if not _ok_str(m["run"]):
+            return None
+        out["run"] = m["run"]
+    return out
+
+
+def _fast_report(m: dict[str, Any]) -> dict[str, Any] | None:
+    b = m.get("beacon")
+    if not (
+        _ok_str(m.get("id"))
+        and _ok_step(m.get("step"))
+        and _ok_vec(m.get("est"), 2)
+        and _ok_num(m.get("var"))
+        and m["var"] >= 0
+        and _ok_vec(m.get("u"), 2)
+        and _ok_step(m.get("wp"))
+        and type(m.get("done")) is bool
+        and type(b) is dict
+        and _ok_vec(b.get("pos"), 2)
+        and _ok_num(b.get("var"))
+        and b["var"] >= 0
+        and _ok_vec(b.get("info"), 3)
+    ):
+        return None
+    out = {k: m[k] for k in ("id", "step", "est", "var", "u", "wp", "done")}
+    out["beacon"] = {"pos": b["pos"], "var": b["var"], "info": b["info"]}
+    if "forces" in m:
+        f = m["forces"]
+        if not (
+            type(f) is dict
+            and _ok_vec(f.get("a"), 2)
+            and _ok_vec(f.get("r"), 2)
+            and _ok_vec(f.get("is"), 2)
+        ):
+            return None
+        out["forces"] = {"a": f["a"], "r": f["r"], "is": f["is"]}
+    if "refs" in m:
+        if not _ok_step(m["refs"]):
+            return None
+        out["refs"] = m["refs"]
+    if "determined" in m:
+        if type(m["determined"]) is not bool:
+            return None
+        out["determined"] = m["determined"]
+    if "done_step" in m:
+        ds = m["done_step"]
+        if not (type(ds) is int and -1 <= ds <= 1 << 62):
+            return None
+        out["done_step"] = ds
+    if "run" in m:
+        if not _ok_str(m["run"]):
+            return None
+        out["run"] = m["run"]
+    return out
+
+
+def _fast_truth(m: dict[str, Any]) -> dict[str, Any] | None:
+    ids, pos = m.get("ids"), m.get("pos")
+    if not (
+        _ok_step(m.get("step"))
+        and type(ids) is list
+        and len(ids) <= MAX_LINKS
+        and type(pos) is list
+        and len(pos) <= MAX_LINKS
+        and _ok_num(m.get("crb"))
+    ):
+        return None
+    if not all(_ok_str(i) for i in ids) or not all(_ok_vec(q, 2) for q in pos):
+        return None
+    out = {"step": m["step"], "ids": ids, "pos": pos, "crb": m["crb"]}
+    if "links" in m:
+        if not _ok_step(m["links"]):
+            return None
+        out["links"] = m["links"]
+    return out
+
+
+def _fast_beacon(m: dict[str, Any]) -> dict[str, Any] | None:
+    if not (_ok_str(m.get("id")) and _ok_vec(m.get("pos"), 2) and _ok_step(m.get("seq"))):
+        return None
+    out = {"id": m["id"], "pos": m["pos"], "seq": m["seq"]}
+    if "P0" in m:
+        if not _ok_num(m["P0"]):
+            return None
+        out["P0"] = m["P0"]
+    return out
+
+
+_FAST = {"obs": _fast_obs, "report": _fast_report, "truth": _fast_truth, "beacon": _fast_beacon}
+
+
 def encode(msg: dict[str, Any]) -> bytes:
     """Pack a message (adds the version)."""
     m = {"v": VERSION, **msg}
@@ -269,6 +421,12 @@ def decode(
         raise BadMessage("unknown_type", f"type={t!r}"[:80])
     if expect is not None and t not in ((expect,) if isinstance(expect, str) else expect):
         raise BadMessage("unexpected_type", f"type={t!r}")
+    fast = _FAST.get(t)
+    if fast is not None:
+        r = fast(m)
+        if r is not None:
+            r["type"] = t
+            return r
     spec, optional = SPECS[t]
     out = _check_fields(m, spec, optional, t)
     out["type"] = t

@@ -213,3 +213,50 @@ def test_keys_live_under_the_swarm_prefix():
     for bad in ("", "a/b", "a*", "x$"):
         with pytest.raises(ValueError):
             Keys(bad)
+
+
+# -- the fast validators agree with the generic one -----------------------------------------
+
+
+def _generic(m, t=None):
+    from isapf.protocol import SPECS, _check_fields
+
+    t = t or m["type"]
+    spec, optional = SPECS[t]
+    return _check_fields(m, spec, optional, t)
+
+
+@settings(max_examples=400, deadline=None)
+@given(valid)
+def test_fast_paths_equal_generic_on_valid(msg):
+    from isapf.protocol import _FAST
+
+    m = msgpack.unpackb(encode(msg), raw=False)
+    fast = _FAST[m["type"]](m)
+    assert fast is not None
+    assert fast == _generic(m)
+
+
+@settings(max_examples=1000, deadline=None)
+@given(valid, st.data())
+def test_fast_paths_never_accept_what_generic_rejects(msg, data):
+    """Mutate a field (or a link's field): a fast accept implies a generic accept, same value."""
+    from isapf.protocol import _FAST
+
+    m = msgpack.unpackb(encode(msg), raw=False)
+    t = m["type"]
+    fn = _FAST[t]
+    target = m
+    if m["type"] == "obs" and m["links"] and data.draw(st.booleans()):
+        target = m["links"][data.draw(st.integers(0, len(m["links"]) - 1))]
+    elif m["type"] == "report" and data.draw(st.booleans()):
+        target = m["beacon"]
+    key = data.draw(st.sampled_from(sorted(target)))
+    target[key] = data.draw(junk)
+    fast = fn(m)
+    if fast is None:
+        return
+    try:
+        assert fast == _generic(m, t)
+    except BadMessage as e:  # pragma: no cover - this is the failure the test looks for
+        raise AssertionError(f"fast path accepted what the generic rejects: {e}") from None
