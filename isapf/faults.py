@@ -320,6 +320,9 @@ class FaultPlan:
         from world.brain import LinkFaults
 
         ag_alive, an_alive = alive
+        radio = self.active(step, RADIO)
+        if not radio and ag_alive.all() and an_alive.all() and fresh.all():
+            return None  # the fault-free case, on every step: no masks at all
         na, nb = len(self._agent_index), len(self._anchor_index)
         aa = np.zeros((1, na, nb), dtype=bool)
         gg = np.zeros((1, na, na), dtype=bool)
@@ -328,7 +331,7 @@ class FaultPlan:
         aa |= ~ag_alive[None, :, None]
         silent = ~(ag_alive & fresh)
         gg |= silent[None, None, :] | silent[None, :, None] | ~ag_alive[None, :, None]
-        for f in self.active(step, RADIO):
+        for f in radio:
             if f.kind == "anchor_silence":
                 aa[..., self._anchor_index[f.node]] = True  # type: ignore[index]
             elif f.kind == "link_cut":

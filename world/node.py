@@ -150,7 +150,7 @@ class WorldNode(NodeShell):
         self.record = Record()
         self.wcfg = brain.WorldConfig.for_scenario(scen, np.array([self.seed], dtype=np.uint64))
         self._waypoints = {a.id: [list(w) for w in a.waypoints] for a in scen.agents}
-        self._status: dict[str, Any] = {"state": "waiting", "step": 0}
+        self._last_crb: float | None = None
         self._t0 = time.monotonic()
         self._loop_t0: float | None = None
         self.result: dict[str, Any] | None = None
@@ -245,8 +245,7 @@ class WorldNode(NodeShell):
     def control(self, verb: str, body: dict[str, Any]) -> dict[str, Any]:
         """Handle one control command (called from Zenoh's thread; keeps to flags and a queue)."""
         if verb == "status":
-            with self._state_lock:
-                return {"ok": True, **self._status}
+            return {"ok": True, **self.status()}
         if verb == "pause":
             self.paused.set()
             self._enqueue("paused", {})
@@ -652,7 +651,7 @@ class WorldNode(NodeShell):
                 if s.id not in reports and s.report is not None:
                     est[s.index] = s.report["est"]
             self.record.est.append(est)
-            self._update_status(t, crb)
+            self._last_crb = crb
             if self._all_done() or t >= self.max_steps:
                 break
             truth = brain.transition(self.wcfg, t, truth, u, moving)
@@ -816,7 +815,9 @@ class WorldNode(NodeShell):
             elif kind == "fault":
                 self.faults.add_runtime(body)
 
-    def _update_status(self, t: int, crb: float) -> None:
+    def status(self) -> dict[str, Any]:
+        """What `isapf ctl status` says, built when asked (never on the step's hot path)."""
+        t, crb = self.t, self._last_crb
         agents = {}
         for s in self.agents.values():
             r = s.report or {}
@@ -831,17 +832,16 @@ class WorldNode(NodeShell):
                 "missed": s.missed,
             }
         elapsed = time.monotonic() - (self._loop_t0 or time.monotonic())
-        with self._state_lock:
-            self._status = {
-                "state": "paused" if self.paused.is_set() else self.state,
-                "step": t,
-                "max_steps": self.max_steps,
-                "mode": self.wopts.mode,
-                "crb": crb,
-                "steps_per_s": (t + 1) / elapsed if elapsed > 0 else None,
-                "agents": agents,
-                "anchors": {a.id: {"alive": a.alive, "pos": a.pos} for a in self.anchors.values()},
-            }
+        return {
+            "state": "paused" if self.paused.is_set() else self.state,
+            "step": t,
+            "max_steps": self.max_steps,
+            "mode": self.wopts.mode,
+            "crb": crb,
+            "steps_per_s": (t + 1) / elapsed if elapsed > 0 else None,
+            "agents": agents,
+            "anchors": {a.id: {"alive": a.alive, "pos": a.pos} for a in self.anchors.values()},
+        }
 
     # -- result -------------------------------------------------------------------------------
     def nodes(self) -> list[dict[str, Any]]:
