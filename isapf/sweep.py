@@ -3,8 +3,9 @@
 `run_sweep` runs `runs` missions for every (z_is, positions) cell through the batched engine
 (`isapf.engine.simulate`), optionally split over worker processes, and writes:
 
-- ``DIR/runs.jsonl``: one JSON object per finished mission, appended, flushed and fsync'd as
-  soon as the mission finishes, so that a killed sweep loses nothing and `resume` continues it;
+- ``DIR/runs.jsonl``: one JSON object per finished mission, appended and flushed as soon as
+  the mission finishes (fsync'd every 0.25 s and at the end), so that a killed sweep loses
+  nothing and `resume` continues it;
 - ``DIR/sweep_meta.json``: the sweep's identity (scenario, seed, options), checked on resume;
 - ``DIR/sweep.json``: one aggregated row per (z_is, positions);
 - ``DIR/fig4_steps.png`` and ``DIR/crb_min.png``: the Fig. 4 plot and the minimum-CRB plot.
@@ -235,7 +236,12 @@ def read_runs(path: Path) -> tuple[list[dict[str, Any]], int]:
 
 
 class _RunsWriter:
-    """Appends rows to runs.jsonl, each flushed and fsync'd at once."""
+    """Appends rows to runs.jsonl: each row is written and flushed at once (a killed sweep
+    loses nothing), and fsync'd at most every FSYNC_S seconds and at close (an OS crash
+    loses at most that much). Missions finish in bursts; one fsync per row cost ~0.4-4 ms
+    each here, seconds over a 2,000-mission study."""
+
+    FSYNC_S = 0.25
 
     def __init__(self, path: Path, valid_len: int) -> None:
         self.path = path
@@ -243,14 +249,27 @@ class _RunsWriter:
         if self.f.tell() > valid_len:
             self.f.truncate(valid_len)  # drop a truncated last line before appending
             self.f.seek(valid_len)
+        self.synced = time.monotonic()
+        self.dirty = False
 
     def write(self, row: dict[str, Any]) -> None:
         self.f.write((json.dumps(row, sort_keys=True) + "\n").encode())
         self.f.flush()
-        os.fsync(self.f.fileno())
+        self.dirty = True
+        if time.monotonic() - self.synced >= self.FSYNC_S:
+            self.sync()
+
+    def sync(self) -> None:
+        if self.dirty:
+            os.fsync(self.f.fileno())
+            self.dirty = False
+        self.synced = time.monotonic()
 
     def close(self) -> None:
-        self.f.close()
+        try:
+            self.sync()
+        finally:
+            self.f.close()
 
 
 # -- aggregation and plots ------------------------------------------------------------------------
