@@ -90,6 +90,57 @@ def linear_start(
     return p0, ok
 
 
+def _eval(
+    px: np.ndarray,
+    py: np.ndarray,
+    rx: np.ndarray,
+    ry: np.ndarray,
+    d_hat: np.ndarray,
+    w: np.ndarray,
+    qx: np.ndarray,
+    qy: np.ndarray,
+    prior_w: np.ndarray,
+) -> tuple[np.ndarray, ...]:
+    """Cost, step matrix [hxx, hxy, hyy] and right-hand side [gx, gy] at (px, py).
+
+    The matrix is the exact Hessian (Newton: Gauss-Newton's sum of w u u^T minus the residual
+    curvature w r (I - u u^T) / rho) where that is positive definite, else Gauss-Newton's.
+    Newton converges quadratically; Gauss-Newton only linearly on noisy ranges. Written
+    component-wise (x and y arrays of shape (..., L)): fewer, cheaper array operations.
+    """
+    dx = px[..., None] - rx
+    dy = py[..., None] - ry
+    rho = np.sqrt(dx * dx + dy * dy)
+    inv = 1.0 / np.maximum(rho, 1e-9)
+    ux = dx * inv
+    uy = dy * inv
+    res = d_hat - rho
+    wr = w * res
+    ex = px - qx
+    ey = py - qy
+    cost = (wr * res).sum(axis=-1) + prior_w * (ex * ex + ey * ey)
+    wux = w * ux
+    wuy = w * uy
+    nxx = (wux * ux).sum(axis=-1) + prior_w
+    nxy = (wux * uy).sum(axis=-1)
+    nyy = (wuy * uy).sum(axis=-1) + prior_w
+    # Newton: minus the residual curvature sum_i c_i (I - u_i u_i^T), c_i = w_i r_i / rho_i
+    c = wr * inv
+    cux = c * ux
+    cuy = c * uy
+    csum = c.sum(axis=-1)
+    hxx = nxx - csum + (cux * ux).sum(axis=-1)
+    hxy = nxy + (cux * uy).sum(axis=-1)
+    hyy = nyy - csum + (cuy * uy).sum(axis=-1)
+    pd = (hxx > 0) & (hxx * hyy - hxy * hxy > 1e-12 * (hxx + hyy) ** 2)
+    hxx = np.where(pd, hxx, nxx)
+    hxy = np.where(pd, hxy, nxy)
+    hyy = np.where(pd, hyy, nyy)
+    gx = (wr * ux).sum(axis=-1) - prior_w * ex
+    gy = (wr * uy).sum(axis=-1) - prior_w * ey
+    return cost, hxx, hxy, hyy, gx, gy
+
+
 def _cost_and_normal(
     p: np.ndarray,
     ref_pos: np.ndarray,
@@ -98,35 +149,20 @@ def _cost_and_normal(
     prior_pos: np.ndarray,
     prior_w: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Weighted cost, the step's normal matrix and right-hand side at p.
-
-    The matrix is the exact Hessian (Newton: Gauss-Newton's sum of w u u^T minus the residual
-    curvature w r (I - u u^T) / rho) where that is positive definite, else Gauss-Newton's.
-    Newton converges quadratically; Gauss-Newton only linearly on noisy ranges.
-    """
-    diff = p[..., None, :] - ref_pos
-    rho = np.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2)
-    rho_s = np.maximum(rho, 1e-9)
-    u = diff / rho_s[..., None]
-    res = d_hat - rho
-    dp = p - prior_pos
-    cost = (w * res * res).sum(axis=-1) + prior_w * (dp[..., 0] ** 2 + dp[..., 1] ** 2)
-    uu = u[..., :, :, None] * u[..., :, None, :]  # (..., L, 2, 2)
-    N = (w[..., None, None] * uu).sum(axis=-3)
-    N[..., 0, 0] += prior_w
-    N[..., 1, 1] += prior_w
-    # Newton: minus the residual curvature sum_i c_i (I - u_i u_i^T), c_i = w_i r_i / rho_i
-    c = w * res / rho_s
-    H = N + (c[..., None, None] * uu).sum(axis=-3)
-    csum = c.sum(axis=-1)
-    H[..., 0, 0] -= csum
-    H[..., 1, 1] -= csum
-    hxx, hxy, hyy = H[..., 0, 0], H[..., 0, 1], H[..., 1, 1]
-    pd = (hxx > 0) & (hxx * hyy - hxy * hxy > 1e-12 * (hxx + hyy) ** 2)
-    N = np.where(pd[..., None, None], H, N)
-    wu = w[..., None] * u
-    g = (wu * res[..., None]).sum(axis=-2) - prior_w[..., None] * dp
-    return cost, N, g
+    """Cost, the step's 2x2 matrix and right-hand side at p (`_eval` in matrix form)."""
+    cost, hxx, hxy, hyy, gx, gy = _eval(
+        p[..., 0],
+        p[..., 1],
+        ref_pos[..., 0],
+        ref_pos[..., 1],
+        d_hat,
+        w,
+        prior_pos[..., 0],
+        prior_pos[..., 1],
+        prior_w,
+    )
+    N = np.stack([np.stack([hxx, hxy], -1), np.stack([hxy, hyy], -1)], -2)
+    return cost, N, np.stack([gx, gy], -1)
 
 
 #: A step shorter than this (relative to 1 + |p|, in m) ends the iteration for that element.
@@ -144,26 +180,34 @@ def _gauss_newton(
     prior_w: np.ndarray,
     iters: int,
 ) -> np.ndarray:
-    """Newton (Gauss-Newton where the Hessian is not positive definite) with a halving
-    fallback, each element frozen once its step is below _STEP_TOL.
+    """Newton (Gauss-Newton where the Hessian is not positive definite) with step halving,
+    each element frozen once its step is below _STEP_TOL.
 
     Freezing is per element, so an element's result never depends on what else is in the
     batch (nor on when the loop stops for the others).
     """
-    cost, N, g = _cost_and_normal(p, ref_pos, d_hat, w, prior_pos, prior_w)
-    active = np.ones(p.shape[:-1], dtype=bool)
+    rx, ry = ref_pos[..., 0], ref_pos[..., 1]
+    qx, qy = prior_pos[..., 0], prior_pos[..., 1]
+    args = (rx, ry, d_hat, w, qx, qy, prior_w)
+    px, py = p[..., 0], p[..., 1]
+    cost, hxx, hxy, hyy, gx, gy = _eval(px, py, *args)
+    active = np.ones(px.shape, dtype=bool)
     for _ in range(iters):
-        delta, det = _solve2(N, g)
-        delta = np.where((det > 0)[..., None] & np.isfinite(delta), delta, 0.0)
-        delta = np.where(active[..., None], delta, 0.0)
+        det = hxx * hyy - hxy * hxy
+        ok = (det > 0) & active
+        sdet = np.where(ok, det, 1.0)
+        sx = (hyy * gx - hxy * gy) / sdet
+        sy = (hxx * gy - hxy * gx) / sdet
+        good = ok & np.isfinite(sx) & np.isfinite(sy)
+        sx = np.where(good, sx, 0.0)
+        sy = np.where(good, sy, 0.0)
         # converged elements take their (tiny) step without a cost test: at the optimum the
         # cost cannot go down any more and round-off would send them into halving
-        d2 = delta[..., 0] ** 2 + delta[..., 1] ** 2
-        scale = 1.0 + p[..., 0] ** 2 + p[..., 1] ** 2
-        small = d2 < _STEP_TOL**2 * scale
-        p_new = p + delta
-        c_new, N_new, g_new = _cost_and_normal(p_new, ref_pos, d_hat, w, prior_pos, prior_w)
-        worse = active & ~small & ~(c_new <= cost)
+        d2 = sx * sx + sy * sy
+        small = d2 < _STEP_TOL**2 * (1.0 + px * px + py * py)
+        nx, ny = px + sx, py + sy
+        new = _eval(nx, ny, *args)
+        worse = active & ~small & ~(new[0] <= cost)
         # a sub-micron step whose cost went up is round-off at the optimum: converged
         flat = worse & (d2 < _ROUNDOFF_STEP**2)
         small = small | flat
@@ -172,24 +216,21 @@ def _gauss_newton(
         while worse.any() and step > 1e-6:
             # halve the step of each element whose cost went up, until it goes down
             step *= 0.5
-            p_t = p + step * delta
-            c_t, N_t, g_t = _cost_and_normal(p_t, ref_pos, d_hat, w, prior_pos, prior_w)
-            p_new = np.where(worse[..., None], p_t, p_new)
-            c_new = np.where(worse, c_t, c_new)
-            N_new = np.where(worse[..., None, None], N_t, N_new)
-            g_new = np.where(worse[..., None], g_t, g_new)
-            worse = worse & ~(c_t <= cost)
+            tx, ty = px + step * sx, py + step * sy
+            trial = _eval(tx, ty, *args)
+            nx, ny = np.where(worse, tx, nx), np.where(worse, ty, ny)
+            new = tuple(np.where(worse, a, b) for a, b in zip(trial, new))
+            worse = worse & ~(trial[0] <= cost)
         if worse.any():  # no decrease along the step: keep p and stop iterating it
-            p_new = np.where(worse[..., None], p, p_new)
-            c_new = np.where(worse, cost, c_new)
-            N_new = np.where(worse[..., None, None], N, N_new)
-            g_new = np.where(worse[..., None], g, g_new)
+            nx, ny = np.where(worse, px, nx), np.where(worse, py, ny)
+            new = tuple(np.where(worse, a, b) for a, b in zip((cost, hxx, hxy, hyy, gx, gy), new))
             active = active & ~worse
-        p, cost, N, g = p_new, c_new, N_new, g_new
+        px, py = nx, ny
+        cost, hxx, hxy, hyy, gx, gy = new
         active = active & ~small
         if not active.any():
             break
-    return p
+    return np.stack([px, py], axis=-1)
 
 
 def wls_single(
