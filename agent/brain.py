@@ -148,6 +148,10 @@ def is_gradient(cfg: AgentConfig, est: np.ndarray, obs: Obs, onehot: np.ndarray)
     Fb = fisher.fim_blocks(positions, obs.a_pos, aa, gg, p.gamma, extra)
     F = fisher.regularised(fisher.assemble(Fb), cfg.options.prior_info)
     Finv = fisher.inv_spd(F)
+    if cfg.options.gradient == "exact":
+        return fisher.gradient_exact_own(
+            positions, obs.a_pos, aa, gg, Finv, p.gamma, cfg.own, cfg.options.objective
+        )
     g = fisher.gradient(
         positions, obs.a_pos, aa, gg, Finv, p.gamma, cfg.options.gradient, cfg.options.objective
     )

@@ -123,6 +123,12 @@ def _gradient_terms(r: np.ndarray, d2: np.ndarray, m: np.ndarray, B: np.ndarray,
     return -gamma * m[..., None] * g
 
 
+def _gram(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """[[x.x, x.y], [y.x, y.y]] over the last axis: (..., n) rows -> (..., 2, 2)."""
+    xy = (X * Y).sum(-1)
+    return np.stack([np.stack([(X * X).sum(-1), xy], -1), np.stack([xy, (Y * Y).sum(-1)], -1)], -2)
+
+
 def gradient_exact(
     agents: np.ndarray,
     anchors: np.ndarray,
@@ -140,10 +146,11 @@ def gradient_exact(
     ra, d2a, ma = _link_terms(agents[..., :, None, :] - anchors[..., None, :, :], aa)
     rg, d2g, mg = _link_terms(agents[..., :, None, :] - agents[..., None, :, :], gg)
     if objective == "network":
-        Q = split(Finv @ Finv)
-        Qkk = Q[..., idx, idx, :, :]
-        Ba = Qkk[..., :, None, :, :]
-        Bg = Qkk[..., :, None, :, :] + Qkk[..., None, :, :, :] - Q - np.swapaxes(Q, -3, -4)
+        # B = (e_k - e_j)^T F^-2 (e_k - e_j) blockwise, as the Gram matrix of the difference of
+        # F^-1's rows (see gradient_exact_own): no cancellation, positive semi-definite
+        X, Y = Finv[..., :na, :], Finv[..., na:, :]
+        Ba = _gram(X, Y)[..., :, None, :, :]
+        Bg = _gram(X[..., :, None, :] - X[..., None, :, :], Y[..., :, None, :] - Y[..., None, :, :])
     elif objective == "own":
         Ba = (Gkk @ Gkk)[..., :, None, :, :]
         D = Gkk[..., :, None, :, :] - np.swapaxes(G, -3, -4)  # D[m, j] = G_mm - G_jm
@@ -151,6 +158,57 @@ def gradient_exact(
     else:
         raise ValueError(f"objective={objective!r}: expected network or own")
     ga = _gradient_terms(ra, d2a, ma, Ba, gamma).sum(axis=-2)
+    gg_ = _gradient_terms(rg, d2g, mg, Bg, gamma).sum(axis=-2)
+    return ga + gg_
+
+
+def _take_slot(x: np.ndarray, own: np.ndarray, axis: int) -> np.ndarray:
+    """x[..., own, ...] along `axis` (negative), for a per-element slot index `own` (...)."""
+    idx = own.reshape(own.shape + (1,) * (-axis))
+    return np.take_along_axis(x, idx, axis=axis).squeeze(axis)
+
+
+def gradient_exact_own(
+    agents: np.ndarray,
+    anchors: np.ndarray,
+    aa: np.ndarray,
+    gg: np.ndarray,
+    Finv: np.ndarray,
+    gamma: float,
+    own: np.ndarray,
+    objective: str = "network",
+) -> np.ndarray:
+    """Row `own` of `gradient_exact` (..., 2): what one agent needs, in O(Na) blocks.
+
+    Network objective: needs row k of Q = F^-2 (one 2 x 2Na by 2Na x 2Na product) and Q's
+    diagonal blocks (row dot products, F^-1 being symmetric). Own objective: row k of F^-1.
+    """
+    na = agents.shape[-2]
+    xk = _take_slot(Finv, own, -2)  # row x_k of F^-1: (..., 2Na)
+    yk = _take_slot(Finv, own + na, -2)
+    pk = _take_slot(agents, own, -2)  # (..., 2)
+    ra, d2a, ma = _link_terms(pk[..., None, :] - anchors, _take_slot(aa, own, -2))
+    rg, d2g, mg = _link_terms(pk[..., None, :] - agents, _take_slot(gg, own, -2))
+
+    def block(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> np.ndarray:
+        return np.stack([np.stack([a, b], -1), np.stack([c, d], -1)], -2)
+
+    if objective == "network":
+        # B for a link (k, j) is (e_k - e_j)^T F^-2 (e_k - e_j) blockwise: the Gram matrix of
+        # the difference of F^-1's rows, formed before squaring (no cancellation of F^-2
+        # terms, which reach 1e8 when a prior dominates), positive semi-definite by design.
+        X, Y = Finv[..., :na, :], Finv[..., na:, :]  # rows x_j, y_j of F^-1: (..., Na, 2Na)
+        Ba = _gram(xk, yk)
+        Bg = _gram(xk[..., None, :] - X, yk[..., None, :] - Y)
+    elif objective == "own":
+        gkj = block(xk[..., :na], xk[..., na:], yk[..., :na], yk[..., na:])  # G_kj
+        Gkk = _take_slot(gkj, own, -3)
+        Ba = Gkk @ Gkk
+        D = Gkk[..., None, :, :] - np.swapaxes(gkj, -1, -2)  # G_kk - G_jk
+        Bg = D @ np.swapaxes(D, -1, -2)
+    else:
+        raise ValueError(f"objective={objective!r}: expected network or own")
+    ga = _gradient_terms(ra, d2a, ma, Ba[..., None, :, :], gamma).sum(axis=-2)
     gg_ = _gradient_terms(rg, d2g, mg, Bg, gamma).sum(axis=-2)
     return ga + gg_
 
