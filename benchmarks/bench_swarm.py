@@ -1,0 +1,246 @@
+"""Benchmark the distributed swarm (issue 3), every ratio measured in this one run.
+
+- the Zenoh round-trip floor: two processes ping-pong through an `isapf router` process;
+- lockstep steps/s of the collaborative scenario over processes (the world's loop rate),
+  against that floor and against the in-process engine on the same mission;
+- scaling with N agent processes (generated `swarm-N`): steps/s, resident memory per agent
+  process (sampled during the run), and the swarm's start-up time (launch to mission start).
+
+    .venv/bin/python benchmarks/bench_swarm.py [--quick] [--out benchmarks/results/swarm.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import psutil
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = sys.executable
+
+PINGPONG = r"""
+import sys, time, queue, zenoh
+from isapf.zsession import client_config
+role, ep, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+with zenoh.open(client_config([ep])) as s:
+    if role == "pong":
+        pub = s.declare_publisher("bench/pong", congestion_control=zenoh.CongestionControl.BLOCK)
+        sub = s.declare_subscriber("bench/ping", lambda smp: pub.put(smp.payload))
+        tok = s.liveliness().declare_token("bench/alive/pong")
+        time.sleep(float(sys.argv[4]))
+        sub.undeclare(); tok.undeclare(); pub.undeclare()
+    else:
+        q = queue.SimpleQueue()
+        sub = s.declare_subscriber("bench/pong", lambda smp: q.put(smp.payload.to_bytes()))
+        pub = s.declare_publisher("bench/ping", congestion_control=zenoh.CongestionControl.BLOCK)
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and not list(s.liveliness().get("bench/alive/**", timeout=0.5)):
+            time.sleep(0.1)
+        time.sleep(0.3)
+        payload = b"x" * 400   # about the size of an obs message
+        lat = []
+        for i in range(n):
+            t = time.perf_counter(); pub.put(payload); q.get(timeout=10)
+            lat.append(time.perf_counter() - t)
+        sub.undeclare(); pub.undeclare()
+        print(" ".join(f"{x:.9f}" for x in lat))
+"""
+
+
+def zenoh_floor(n: int = 3000) -> dict[str, Any]:
+    """Median round trip of a two-process ping-pong through a router process."""
+    from isapf.zsession import free_port, wait_port
+
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    router = subprocess.Popen([PY, "-m", "isapf.cli", "router", "--listen", ep],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_port("127.0.0.1", port)
+        pong = subprocess.Popen([PY, "-c", PINGPONG, "pong", ep, "0", "60"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        out = subprocess.run([PY, "-c", PINGPONG, "ping", ep, str(n)], capture_output=True,
+                             text=True, timeout=120, check=True).stdout
+        pong.terminate()
+        pong.wait(10)
+    finally:
+        router.terminate()
+        router.wait(10)
+    lat = sorted(float(x) for x in out.split())
+    med = statistics.median(lat)
+    return {"round_trip_median_ms": med * 1e3, "round_trip_p90_ms": lat[int(0.9 * len(lat))] * 1e3,
+            "samples": len(lat),
+            # a lockstep step is two hops (world -> agent -> world): one round trip
+            "floor_steps_per_s": 1.0 / med}
+
+
+class Sampler(threading.Thread):
+    """Samples the resident memory of a launcher's agent processes while it runs."""
+
+    def __init__(self, parent_pid: int) -> None:
+        super().__init__(daemon=True)
+        self.parent = parent_pid
+        self.rss: dict[int, int] = {}
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        while not self.stop.wait(0.25):
+            for p in psutil.process_iter(["pid", "environ", "cmdline", "memory_info"]):
+                try:
+                    env = p.info.get("environ") or {}
+                    cmd = p.info.get("cmdline") or []
+                    if env.get("ISAPF_PARENT_PID") != str(self.parent):
+                        continue
+                    if "-m" in cmd and "agent" in cmd:
+                        rss = p.info["memory_info"].rss
+                        self.rss[p.info["pid"]] = max(self.rss.get(p.info["pid"], 0), rss)
+                except (psutil.Error, TypeError, KeyError):
+                    continue
+
+
+def run_swarm(scenario: str, *, max_steps: int | None, zis: float = 0.3,
+              seed: int = 1) -> dict[str, Any]:
+    """One `isapf run` (processes, lockstep) in a child process; its numbers."""
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d) / "run"
+        argv = [PY, "-m", "isapf.cli", "run", scenario, "--zis", str(zis), "--seed", str(seed),
+                "--out", str(out), "--no-plots", "--quiet", "--rmse-samples", "0",
+                "--join-timeout", "180"]
+        if max_steps:
+            argv += ["--max-steps", str(max_steps)]
+        t0 = time.monotonic()
+        p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        sampler = Sampler(p.pid)
+        sampler.start()
+        _, err = p.communicate(timeout=1800)
+        sampler.stop.set()
+        wall = time.monotonic() - t0
+        if p.returncode != 0:
+            raise RuntimeError(f"isapf run {scenario} failed: {err[-2000:]}")
+        s = json.loads((out / "summary.json").read_text())
+        from isapf.record import read_run
+
+        rec = read_run(out)
+        started = next((e for e in rec.events if e["kind"] == "started"), None)
+        t_launch = None
+        procs = s.get("processes") or []
+        if procs and started is not None:
+            t_launch = started["t"] - min(x["t"] for x in procs)
+    rss = sorted(sampler.rss.values())
+    return {
+        "scenario": scenario,
+        "agents": len(s["agents"]),
+        "steps": s["steps"],
+        "steps_per_s": s["steps_per_s"],
+        "loop_s": s["loop_s"],
+        "wall_s": wall,
+        "startup_s": t_launch,
+        "agent_rss_mb_median": (statistics.median(rss) / 2**20) if rss else None,
+        "agent_rss_mb_max": (rss[-1] / 2**20) if rss else None,
+        "truth_digest": s["truth_digest"],
+        "missed_steps": s["events"].get("missed_step", 0),
+    }
+
+
+def run_inprocess(scenario: str, *, max_steps: int | None, zis: float = 0.3,
+                  seed: int = 1, repeats: int = 3) -> dict[str, Any]:
+    from isapf import engine, scenario as sc
+    from isapf.params import Options
+
+    scen = sc.load(scenario)
+    if max_steps:
+        scen = scen.with_params(max_steps=max_steps)
+    best = None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        r = engine.simulate(scen, Options(), [seed], [zis])[0]
+        dt = time.perf_counter() - t0
+        best = dt if best is None else min(best, dt)
+    return {"steps": r.steps, "steps_per_s": (r.steps + 1) / best, "truth_digest": r.truth_digest}
+
+
+def machine() -> dict[str, Any]:
+    cpu = ""
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"nproc": os.cpu_count(), "cpu": cpu, "python": platform.python_version(),
+            "loadavg_start": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M")}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="fewer steps and sizes")
+    ap.add_argument("--sizes", default="2,8,16,32")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "swarm.json"))
+    a = ap.parse_args()
+    res: dict[str, Any] = {"machine": machine()}
+    print("zenoh round-trip floor ...", flush=True)
+    res["floor"] = zenoh_floor(1000 if a.quick else 3000)
+    print(f"  median RTT {res['floor']['round_trip_median_ms']:.3f} ms -> "
+          f"{res['floor']['floor_steps_per_s']:.0f} steps/s floor", flush=True)
+    print("collaborative over processes ...", flush=True)
+    collab = run_swarm("collaborative", max_steps=None, zis=0.4)
+    inproc = run_inprocess("collaborative", max_steps=None, zis=0.4)
+    assert collab["truth_digest"] == inproc["truth_digest"], "engines disagree"
+    res["collaborative"] = {
+        "processes": collab,
+        "inprocess": inproc,
+        "ratio_to_floor": collab["steps_per_s"] / res["floor"]["floor_steps_per_s"],
+        "ratio_to_inprocess": collab["steps_per_s"] / inproc["steps_per_s"],
+    }
+    print(f"  {collab['steps_per_s']:.0f} steps/s over processes, "
+          f"{inproc['steps_per_s']:.0f} in process", flush=True)
+    res["scaling"] = []
+    for n in [int(x) for x in a.sizes.split(",")]:
+        print(f"swarm-{n} ...", flush=True)
+        r = run_swarm(f"swarm-{n}", max_steps=100 if a.quick else 300)
+        res["scaling"].append(r)
+        print(f"  {r['steps_per_s']:.1f} steps/s, agent RSS {r['agent_rss_mb_median']:.1f} MB, "
+              f"start-up {r['startup_s']:.1f} s", flush=True)
+    res["machine"]["loadavg_end"] = os.getloadavg()
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(res, indent=2))
+    print(markdown(res))
+    return 0
+
+
+def markdown(res: dict[str, Any]) -> str:
+    f, c = res["floor"], res["collaborative"]
+    lines = [
+        "| measurement | value |",
+        "|---|---|",
+        f"| Zenoh round trip, two processes via a router (median) | {f['round_trip_median_ms']:.3f} ms |",
+        f"| round-trip floor for a lockstep step | {f['floor_steps_per_s']:.0f} steps/s |",
+        f"| collaborative, 9 processes, lockstep | {c['processes']['steps_per_s']:.0f} steps/s "
+        f"({c['ratio_to_floor']:.2f} x floor) |",
+        f"| collaborative, in-process engine (same mission, same digest) | "
+        f"{c['inprocess']['steps_per_s']:.0f} steps/s (processes = "
+        f"{c['ratio_to_inprocess']:.2f} x in-process) |",
+        "",
+        "| agents (processes) | steps/s | agent RSS median (MB) | agent RSS max (MB) | start-up (s) |",
+        "|---|---|---|---|---|",
+    ]
+    for r in res["scaling"]:
+        lines.append(f"| {r['agents']} | {r['steps_per_s']:.1f} | {r['agent_rss_mb_median']:.1f} | "
+                     f"{r['agent_rss_mb_max']:.1f} | {r['startup_s']:.1f} |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
