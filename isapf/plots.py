@@ -7,6 +7,7 @@ in its title (scenario, positions, gradient, z_is) and labels its axes in metres
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -14,6 +15,8 @@ from typing import Any
 import numpy as np
 
 from isapf.record import PALETTE, RunRecord, read_run, waypoint_label
+
+log = logging.getLogger("isapf.plots")
 
 #: Colours of the three forces (the paper's Fig. 2).
 FORCE_COLORS = {"a": "tab:red", "r": "tab:green", "is": "tab:blue"}
@@ -343,7 +346,24 @@ def plot_run(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Pat
     """paths.png, crb.png, rmse.png and forces.png of one run (directory or .mcap path)."""
     rec = read_run(run_dir)
     out = Path(out_dir) if out_dir is not None else rec.path.parent
-    return [plot_paths(rec, out), plot_crb(rec, out), plot_rmse(rec, out), plot_forces(rec, out)]
+    made = [plot_paths(rec, out), plot_crb(rec, out), plot_rmse(rec, out), plot_forces(rec, out)]
+    scen = (rec.meta or {}).get("scenario")
+    if isinstance(scen, dict):  # the paper's Fig. 2 for this run's scenario and options
+        try:
+            from isapf.scenario import from_dict
+
+            info = _info(rec)
+            made.append(
+                force_fields(
+                    from_dict(scen, where="recording"),
+                    out / "force_fields.png",
+                    z_is=info["zis"] if info["zis"] else 0.5,
+                    gradient=info["gradient"] if info["gradient"] != "?" else "exact",
+                )
+            )
+        except Exception as e:  # a field plot must never cost the other plots
+            log.warning("force fields of %s not drawn: %s", run_dir, e)
+    return made
 
 
 # -- several runs ---------------------------------------------------------------------------
