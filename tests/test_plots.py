@@ -84,10 +84,16 @@ def test_importing_plots_does_not_import_matplotlib():
     assert out.stdout.strip() == "False"
 
 
-def test_plot_run_writes_four_pngs(run_dir):
+def test_plot_run_writes_its_pngs(run_dir):
     d, _, _ = run_dir
     made = plots.plot_run(d)
-    assert [p.name for p in made] == ["paths.png", "crb.png", "rmse.png", "forces.png"]
+    assert [p.name for p in made] == [
+        "paths.png",
+        "crb.png",
+        "rmse.png",
+        "forces.png",
+        "force_fields.png",
+    ]
     assert all(p.parent == d for p in made)
     for p in made:
         _png_ok(p)
