@@ -102,7 +102,7 @@ def test_plot_run_writes_its_pngs(run_dir):
 def test_plot_run_out_dir_and_mcap_path(run_dir, tmp_path):
     d, _, _ = run_dir
     made = plots.plot_run(d / "recording.mcap", tmp_path / "figs")
-    assert all(p.parent == tmp_path / "figs" for p in made) and len(made) == 4
+    assert all(p.parent == tmp_path / "figs" for p in made) and len(made) == 5
 
 
 def test_plot_run_two_agents_without_summary(tmp_path):
