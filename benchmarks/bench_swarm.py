@@ -45,7 +45,9 @@ with zenoh.open(client_config([ep])) as s:
         sub = s.declare_subscriber("bench/pong", lambda smp: q.put(smp.payload.to_bytes()))
         pub = s.declare_publisher("bench/ping", congestion_control=zenoh.CongestionControl.BLOCK)
         deadline = time.monotonic() + 20
-        while time.monotonic() < deadline and not list(s.liveliness().get("bench/alive/**", timeout=0.5)):
+        while time.monotonic() < deadline:
+            if list(s.liveliness().get("bench/alive/**", timeout=0.5)):
+                break
             time.sleep(0.1)
         time.sleep(0.3)
         payload = b"x" * 400   # about the size of an obs message
@@ -64,14 +66,25 @@ def zenoh_floor(n: int = 3000) -> dict[str, Any]:
 
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    router = subprocess.Popen([PY, "-m", "isapf.cli", "router", "--listen", ep],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    router = subprocess.Popen(
+        [PY, "-m", "isapf.cli", "router", "--listen", ep],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         wait_port("127.0.0.1", port)
-        pong = subprocess.Popen([PY, "-c", PINGPONG, "pong", ep, "0", "60"],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        out = subprocess.run([PY, "-c", PINGPONG, "ping", ep, str(n)], capture_output=True,
-                             text=True, timeout=120, check=True).stdout
+        pong = subprocess.Popen(
+            [PY, "-c", PINGPONG, "pong", ep, "0", "60"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        out = subprocess.run(
+            [PY, "-c", PINGPONG, "ping", ep, str(n)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            check=True,
+        ).stdout
         pong.terminate()
         pong.wait(10)
     finally:
@@ -79,10 +92,13 @@ def zenoh_floor(n: int = 3000) -> dict[str, Any]:
         router.wait(10)
     lat = sorted(float(x) for x in out.split())
     med = statistics.median(lat)
-    return {"round_trip_median_ms": med * 1e3, "round_trip_p90_ms": lat[int(0.9 * len(lat))] * 1e3,
-            "samples": len(lat),
-            # a lockstep step is two hops (world -> agent -> world): one round trip
-            "floor_steps_per_s": 1.0 / med}
+    return {
+        "round_trip_median_ms": med * 1e3,
+        "round_trip_p90_ms": lat[int(0.9 * len(lat))] * 1e3,
+        "samples": len(lat),
+        # a lockstep step is two hops (world -> agent -> world): one round trip
+        "floor_steps_per_s": 1.0 / med,
+    }
 
 
 class Sampler(threading.Thread):
@@ -109,14 +125,31 @@ class Sampler(threading.Thread):
                     continue
 
 
-def run_swarm(scenario: str, *, max_steps: int | None, zis: float = 0.3,
-              seed: int = 1) -> dict[str, Any]:
+def run_swarm(
+    scenario: str, *, max_steps: int | None, zis: float = 0.3, seed: int = 1
+) -> dict[str, Any]:
     """One `isapf run` (processes, lockstep) in a child process; its numbers."""
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "run"
-        argv = [PY, "-m", "isapf.cli", "run", scenario, "--zis", str(zis), "--seed", str(seed),
-                "--out", str(out), "--no-plots", "--quiet", "--rmse-samples", "0",
-                "--join-timeout", "180"]
+        argv = [
+            PY,
+            "-m",
+            "isapf.cli",
+            "run",
+            scenario,
+            "--zis",
+            str(zis),
+            "--seed",
+            str(seed),
+            "--out",
+            str(out),
+            "--no-plots",
+            "--quiet",
+            "--rmse-samples",
+            "0",
+            "--join-timeout",
+            "180",
+        ]
         if max_steps:
             argv += ["--max-steps", str(max_steps)]
         t0 = time.monotonic()
@@ -153,9 +186,11 @@ def run_swarm(scenario: str, *, max_steps: int | None, zis: float = 0.3,
     }
 
 
-def run_inprocess(scenario: str, *, max_steps: int | None, zis: float = 0.3,
-                  seed: int = 1, repeats: int = 3) -> dict[str, Any]:
-    from isapf import engine, scenario as sc
+def run_inprocess(
+    scenario: str, *, max_steps: int | None, zis: float = 0.3, seed: int = 1, repeats: int = 3
+) -> dict[str, Any]:
+    from isapf import engine
+    from isapf import scenario as sc
     from isapf.params import Options
 
     scen = sc.load(scenario)
@@ -173,14 +208,20 @@ def run_inprocess(scenario: str, *, max_steps: int | None, zis: float = 0.3,
 def machine() -> dict[str, Any]:
     cpu = ""
     try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
     except OSError:
         pass
-    return {"nproc": os.cpu_count(), "cpu": cpu, "python": platform.python_version(),
-            "loadavg_start": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M")}
+    return {
+        "nproc": os.cpu_count(),
+        "cpu": cpu,
+        "python": platform.python_version(),
+        "loadavg_start": os.getloadavg(),
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+    }
 
 
 def main() -> int:
@@ -192,8 +233,11 @@ def main() -> int:
     res: dict[str, Any] = {"machine": machine()}
     print("zenoh round-trip floor ...", flush=True)
     res["floor"] = zenoh_floor(1000 if a.quick else 3000)
-    print(f"  median RTT {res['floor']['round_trip_median_ms']:.3f} ms -> "
-          f"{res['floor']['floor_steps_per_s']:.0f} steps/s floor", flush=True)
+    print(
+        f"  median RTT {res['floor']['round_trip_median_ms']:.3f} ms -> "
+        f"{res['floor']['floor_steps_per_s']:.0f} steps/s floor",
+        flush=True,
+    )
     print("collaborative over processes ...", flush=True)
     collab = run_swarm("collaborative", max_steps=None, zis=0.4)
     inproc = run_inprocess("collaborative", max_steps=None, zis=0.4)
@@ -204,15 +248,21 @@ def main() -> int:
         "ratio_to_floor": collab["steps_per_s"] / res["floor"]["floor_steps_per_s"],
         "ratio_to_inprocess": collab["steps_per_s"] / inproc["steps_per_s"],
     }
-    print(f"  {collab['steps_per_s']:.0f} steps/s over processes, "
-          f"{inproc['steps_per_s']:.0f} in process", flush=True)
+    print(
+        f"  {collab['steps_per_s']:.0f} steps/s over processes, "
+        f"{inproc['steps_per_s']:.0f} in process",
+        flush=True,
+    )
     res["scaling"] = []
     for n in [int(x) for x in a.sizes.split(",")]:
         print(f"swarm-{n} ...", flush=True)
         r = run_swarm(f"swarm-{n}", max_steps=100 if a.quick else 300)
         res["scaling"].append(r)
-        print(f"  {r['steps_per_s']:.1f} steps/s, agent RSS {r['agent_rss_mb_median']:.1f} MB, "
-              f"start-up {r['startup_s']:.1f} s", flush=True)
+        print(
+            f"  {r['steps_per_s']:.1f} steps/s, agent RSS {r['agent_rss_mb_median']:.1f} MB, "
+            f"start-up {r['startup_s']:.1f} s",
+            flush=True,
+        )
     res["machine"]["loadavg_end"] = os.getloadavg()
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(res, indent=2))
@@ -225,7 +275,8 @@ def markdown(res: dict[str, Any]) -> str:
     lines = [
         "| measurement | value |",
         "|---|---|",
-        f"| Zenoh round trip, two processes via a router (median) | {f['round_trip_median_ms']:.3f} ms |",
+        "| Zenoh round trip, two processes via a router (median) | "
+        f"{f['round_trip_median_ms']:.3f} ms |",
         f"| round-trip floor for a lockstep step | {f['floor_steps_per_s']:.0f} steps/s |",
         f"| collaborative, 9 processes, lockstep | {c['processes']['steps_per_s']:.0f} steps/s "
         f"({c['ratio_to_floor']:.2f} x floor) |",
@@ -233,12 +284,15 @@ def markdown(res: dict[str, Any]) -> str:
         f"{c['inprocess']['steps_per_s']:.0f} steps/s (processes = "
         f"{c['ratio_to_inprocess']:.2f} x in-process) |",
         "",
-        "| agents (processes) | steps/s | agent RSS median (MB) | agent RSS max (MB) | start-up (s) |",
+        "| agents (processes) | steps/s | agent RSS median (MB) | agent RSS max (MB) "
+        "| start-up (s) |",
         "|---|---|---|---|---|",
     ]
     for r in res["scaling"]:
-        lines.append(f"| {r['agents']} | {r['steps_per_s']:.1f} | {r['agent_rss_mb_median']:.1f} | "
-                     f"{r['agent_rss_mb_max']:.1f} | {r['startup_s']:.1f} |")
+        lines.append(
+            f"| {r['agents']} | {r['steps_per_s']:.1f} | {r['agent_rss_mb_median']:.1f} | "
+            f"{r['agent_rss_mb_max']:.1f} | {r['startup_s']:.1f} |"
+        )
     return "\n".join(lines)
 
 
