@@ -1,0 +1,275 @@
+"""`isapf compose SCENARIO > docker-compose.yml`: a compose deployment of a scenario.
+
+One container per node: the Zenoh router, the world (which also records and writes the run
+directory to a mounted volume), and one service per anchor and per agent of the scenario.
+Every node is configured by ISAPF_* environment variables and connects to the router by its
+service name. A few values are compose-time variables with the generator's values as
+defaults, so that a deployment can change them without regenerating the file:
+
+    ISAPF_SEED, ISAPF_ZIS, ISAPF_MODE   the run (world)
+    ISAPF_SWARM                          key prefix isapf/<swarm>/ (every node)
+    ISAPF_LOG_LEVEL, ISAPF_LEASE_MS      every node
+    ISAPF_RUNS                           host directory of the run directory (world)
+    ISAPF_HOST_PORT                      [ip:]port where the host reaches the router
+    ISAPF_IMAGE                          image of every service
+    ISAPF_UID, ISAPF_GID                 user the world writes the run directory as
+
+The scenario's node ids decide the services; changing the scenario means generating a new
+file (the generator is pure: no I/O besides reading the scenario).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from isapf.scenario import Scenario, load
+from isapf.zsession import DEFAULT_LEASE_MS
+
+ROUTER_PORT = 7447
+#: where a scenario given as a TOML file is mounted in the world's container
+SCENARIO_MOUNT = "/scenarios"
+#: where the world writes the run directory in its container
+RUNS_MOUNT = "/runs"
+
+_YAML_WORDS = {"y", "n", "yes", "no", "true", "false", "on", "off", "null", "~", ""}
+_PLAIN = re.compile(r"^[A-Za-z_/][A-Za-z0-9_./-]*$")
+
+
+def _var(name: str, default: Any) -> str:
+    """A compose-time variable with a default: ${ISAPF_NAME:-default}."""
+    return "${" + name + ":-" + str(default) + "}"
+
+
+def service_names(scen: Scenario) -> dict[tuple[str, str], str]:
+    """(role, node id) -> compose service name: the id in lower case (compose and DNS names),
+    prefixed by the role where that would collide (ids differing only by case, an id named
+    like the router or the world)."""
+    taken = {"router", "world"}
+    out: dict[tuple[str, str], str] = {}
+    for role, ids in (("anchor", scen.anchor_ids), ("agent", scen.agent_ids)):
+        for nid in ids:
+            name = nid.lower()
+            if name in taken:
+                name = f"{role}-{name}"
+            base, n = name, 2
+            while name in taken:
+                name, n = f"{base}-{n}", n + 1
+            taken.add(name)
+            out[(role, nid)] = name
+    return out
+
+
+def compose_dict(
+    scenario: str | Scenario,
+    *,
+    seed: int = 0,
+    zis: float = 0.4,
+    mode: str = "lockstep",
+    swarm: str = "compose",
+    image: str = "isapf:latest",
+    runs: str = "./runs/compose",
+    host_port: str = f"127.0.0.1:{ROUTER_PORT}",
+    lease_ms: int = DEFAULT_LEASE_MS,
+    log_level: str = "INFO",
+    join_timeout: float = 120.0,
+    world_args: Sequence[str] = (),
+    build: bool = True,
+) -> dict[str, Any]:
+    """The compose file as a dict (what `compose_yaml` prints).
+
+    `scenario`: a built-in name, a generated one (swarm-N), or a TOML path; a path is
+    mounted read-only in the world's container (a relative path is relative to the compose
+    file's directory). `world_args`: extra `isapf world` flags (e.g. --max-steps 300,
+    --positions true). `build`: give the router service a build section (Dockerfile at the
+    repository root; every service uses the image it tags).
+    """
+    if mode not in ("lockstep", "realtime"):
+        raise ValueError(f"mode {mode!r}: expected lockstep or realtime")
+    if isinstance(scenario, Scenario):
+        scen, scen_arg = scenario, scenario.name
+    else:
+        scen, scen_arg = load(scenario), scenario
+    scen_file: Path | None = None
+    if not scen.source.startswith(("builtin:", "generated:")):
+        scen_file = Path(scen.source)  # load_file names the scenario by its path
+        if not scen_file.is_file():
+            raise ValueError(f"{scen.name}: {scen.source!r} is not the scenario's file")
+    connect = f"tcp/router:{ROUTER_PORT}"
+    common = {
+        "ISAPF_SWARM": _var("ISAPF_SWARM", swarm),
+        "ISAPF_LEASE_MS": _var("ISAPF_LEASE_MS", int(lease_ms)),
+        "ISAPF_LOG_LEVEL": _var("ISAPF_LOG_LEVEL", log_level),
+    }
+    node_env = {"ISAPF_CONNECT": connect, **common}
+    img = _var("ISAPF_IMAGE", image)
+
+    def service(name: str, command: list[str], env: dict[str, str], **extra: Any) -> dict[str, Any]:
+        # no hostname: the engine names each container's host by its id, so the hostnames in
+        # the nodes' hello messages (the recording) tell which container ran which node
+        s: dict[str, Any] = {"image": img, "command": command, "environment": env}
+        s.update(extra)
+        s["networks"] = ["isapf"]
+        s.setdefault("stop_grace_period", "10s")
+        s["restart"] = "no"
+        return s
+
+    router = service(
+        "router",
+        ["router"],
+        {"ISAPF_LISTEN": f"tcp/0.0.0.0:{ROUTER_PORT}", **common},
+        ports=[_var("ISAPF_HOST_PORT", host_port) + f":{ROUTER_PORT}"],
+    )
+    if build:
+        # one build for every service: they all run the image it tags
+        router = {"build": {"context": ".", "dockerfile": "Dockerfile"}, **router}
+    services: dict[str, Any] = {"router": router}
+
+    world_env = {
+        "ISAPF_SCENARIO": scen_arg,
+        "ISAPF_SEED": _var("ISAPF_SEED", int(seed)),
+        "ISAPF_ZIS": _var("ISAPF_ZIS", f"{float(zis):g}"),
+        "ISAPF_MODE": _var("ISAPF_MODE", mode),
+        "ISAPF_OUT": RUNS_MOUNT,
+        "ISAPF_JOIN_TIMEOUT": f"{float(join_timeout):g}",
+        **node_env,
+    }
+    volumes = [_var("ISAPF_RUNS", runs) + f":{RUNS_MOUNT}"]
+    if scen_file is not None:
+        world_env["ISAPF_SCENARIO"] = f"{SCENARIO_MOUNT}/{scen_file.name}"
+        volumes.append(f"{scen_file.parent.as_posix()}:{SCENARIO_MOUNT}:ro")
+    services["world"] = service(
+        "world",
+        ["world", *world_args],
+        world_env,
+        # the run directory is a bind mount: written as root by default (the image's user
+        # could not write a directory that the engine created); ISAPF_UID/GID to write as you
+        user=_var("ISAPF_UID", 0) + ":" + _var("ISAPF_GID", 0),
+        volumes=volumes,
+        depends_on=["router"],
+        # on SIGTERM the world still writes summary.json and plots
+        stop_grace_period="60s",
+    )
+    # agents wait for the world, anchors for its config: twice the world's join timeout
+    node_join = f"{float(join_timeout) * 2:g}"
+    for (role, nid), name in service_names(scen).items():
+        env = {"ISAPF_ID": nid, **node_env, "ISAPF_JOIN_TIMEOUT": node_join}
+        services[name] = service(name, [role], env, depends_on=["router"])
+    return {"services": services, "networks": {"isapf": {}}}
+
+
+def compose_yaml(scenario: str | Scenario, **kw: Any) -> str:
+    """The docker-compose.yml of a scenario (see `compose_dict` for the options)."""
+    d = compose_dict(scenario, **kw)
+    name = scenario.name if isinstance(scenario, Scenario) else scenario
+    head = [
+        f"# isapf on docker-compose: the {name} scenario, one container per node.",
+        f"# Generated by `isapf compose {name}` (isapf/compose.py): regenerate, do not edit.",
+        "#   docker compose up --build --exit-code-from world   # docker users",
+        "#   containers/build.sh && containers/up.sh            # podman, no registry",
+        "# The run directory (recording.mcap, summary.json, plots) appears in ./runs/compose",
+        "# (ISAPF_RUNS). Compose-time variables: ISAPF_SEED, ISAPF_ZIS, ISAPF_MODE,",
+        "# ISAPF_SWARM, ISAPF_LOG_LEVEL, ISAPF_LEASE_MS, ISAPF_RUNS, ISAPF_HOST_PORT,",
+        "# ISAPF_IMAGE, ISAPF_UID, ISAPF_GID (containers/README.md).",
+    ]
+    return "\n".join(head) + "\n" + _emit(d, 0) + "\n"
+
+
+# -- a small YAML emitter (block style, JSON-quoted scalars where plain ones could mislead) --
+
+
+def _scalar(v: Any) -> str:
+    if isinstance(v, bool) or v is None:
+        return json.dumps(v)
+    if isinstance(v, int | float):
+        return json.dumps(str(v))  # compose wants strings in environments
+    s = str(v)
+    if _PLAIN.match(s) and s.lower() not in _YAML_WORDS:
+        return s
+    return json.dumps(s)
+
+
+def _key(k: str) -> str:
+    return k if _PLAIN.match(k) and k.lower() not in _YAML_WORDS else json.dumps(k)
+
+
+def _emit(v: Any, indent: int) -> str:
+    pad = "  " * indent
+    lines: list[str] = []
+    for k, x in v.items():
+        if isinstance(x, dict):
+            if not x:
+                lines.append(f"{pad}{_key(k)}: {{}}")
+            else:
+                lines.append(f"{pad}{_key(k)}:")
+                lines.append(_emit(x, indent + 1))
+        elif isinstance(x, list | tuple):
+            lines.append(f"{pad}{_key(k)}: [{', '.join(_scalar(e) for e in x)}]")
+        else:
+            lines.append(f"{pad}{_key(k)}: {_scalar(x)}")
+    return "\n".join(lines)
+
+
+# -- command line (wired as `isapf compose` by isapf/cli.py; also `python -m isapf.compose`) --
+
+
+def compose_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="scenario name, swarm-N, or a .toml path")
+    p.add_argument("--seed", type=int, default=0, help="default of ISAPF_SEED")
+    p.add_argument("--zis", type=float, default=0.4, help="default of ISAPF_ZIS")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--swarm", default="compose", help="default of ISAPF_SWARM")
+    p.add_argument("--image", default="isapf:latest", help="default of ISAPF_IMAGE")
+    p.add_argument("--runs", default="./runs/compose", help="default of ISAPF_RUNS")
+    p.add_argument("--host-port", default=f"127.0.0.1:{ROUTER_PORT}", help="[ip:]port")
+    p.add_argument("--lease-ms", type=int, default=DEFAULT_LEASE_MS)
+    p.add_argument("--log-level", default="INFO")
+    p.add_argument("--join-timeout", type=float, default=120.0, help="world's, s (agents x2)")
+    p.add_argument("--no-build", action="store_true", help="no build section (image only)")
+    p.add_argument(
+        "--world-arg",
+        action="append",
+        default=[],
+        help="extra `isapf world` flag (repeatable), e.g. --world-arg=--max-steps=300",
+    )
+    p.set_defaults(func=cmd_compose)
+
+
+def cmd_compose(args: argparse.Namespace) -> int:
+    try:
+        text = compose_yaml(
+            args.scenario,
+            seed=args.seed,
+            zis=args.zis,
+            mode=args.mode,
+            swarm=args.swarm,
+            image=args.image,
+            runs=args.runs,
+            host_port=args.host_port,
+            lease_ms=args.lease_ms,
+            log_level=args.log_level,
+            join_timeout=args.join_timeout,
+            world_args=args.world_arg,
+            build=not args.no_build,
+        )
+    except ValueError as e:  # ScenarioError is a ValueError
+        print(f"isapf compose: {e}", file=sys.stderr)
+        return 2
+    sys.stdout.write(text)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="isapf compose", description=__doc__.splitlines()[0])
+    compose_parser(p)
+    args = p.parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
