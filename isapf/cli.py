@@ -140,8 +140,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.engine == "inprocess":
         if args.mode != "lockstep":
             raise UsageError("--mode realtime needs --engine processes")
-        if args.faults:
-            raise UsageError("--faults needs --engine processes")
         s = run_inprocess(
             scen,
             opts,
@@ -150,6 +148,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             out=out,
             plots=not args.no_plots,
             rmse_samples=args.rmse_samples,
+            faults=_inprocess_faults(scen, args.faults),
         )
     else:
         if opts.estimator == "joint":
@@ -186,6 +185,24 @@ def cmd_run(args: argparse.Namespace) -> int:
             return EXIT_RUNTIME
     _print_run(s, out)
     return 0
+
+
+def _inprocess_faults(scen: Any, faults_file: str | None) -> Any:
+    """The scenario's and --faults' plan for the in-process engine: radio faults only."""
+    from isapf.faults import RADIO, FaultPlan, load_plan_file, parse_plan
+
+    plan = parse_plan(list(scen.faults), scen, where=scen.source)
+    if faults_file:
+        plan += load_plan_file(faults_file, scen)
+    if not plan:
+        return None
+    other = sorted({f.kind for f in plan if f.kind not in RADIO})
+    if other:
+        raise UsageError(
+            f"--engine inprocess applies radio faults only; {', '.join(other)} "
+            "need --engine processes"
+        )
+    return FaultPlan(scen, plan)
 
 
 def _print_run(s: dict[str, Any], out: Path) -> None:

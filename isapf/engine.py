@@ -10,12 +10,14 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from agent import brain as agent_brain
 from isapf import channel
 from isapf.estimators import wls_joint
+from isapf.faults import RADIO, FaultPlan
 from isapf.params import Options
 from isapf.scenario import Scenario
 from world import brain as world_brain
@@ -38,6 +40,7 @@ class MissionResult:
     path_length: np.ndarray  # (Na,)
     final_error: np.ndarray  # (Na,)
     record: dict[str, np.ndarray] | None = None
+    events: list[dict[str, Any]] | None = None
 
     @property
     def truth_digest(self) -> str:
@@ -128,12 +131,28 @@ def simulate(
     *,
     record: bool = False,
     on_done: Callable[[MissionResult], None] | None = None,
+    faults: FaultPlan | None = None,
 ) -> list[MissionResult]:
-    """Run len(seeds) missions in one batch; `on_done` is called as each one finishes."""
+    """Run len(seeds) missions in one batch; `on_done` is called as each one finishes.
+
+    `faults`: a plan of radio faults (the only kind a channel without processes has), applied
+    exactly as the world process applies them; one mission at a time (its keyed draws use the
+    mission's seed).
+    """
     p = scen.params
     B = len(seeds)
     if len(z_is) != B:
         raise ValueError("seeds and z_is must have the same length")
+    if faults is not None:
+        other = [f.kind for f in faults.faults if f.kind not in RADIO]
+        if other:
+            raise ValueError(
+                f"the in-process engine applies radio faults only, not {other[0]!r}"
+                " (network and process faults need --engine processes)"
+            )
+        if B != 1:
+            raise ValueError("faults: one mission at a time")
+        faults.seed = int(seeds[0])
     na = len(scen.agents)
     seeds_a = np.array([int(s) for s in seeds], dtype=np.uint64)
     zis_a = np.asarray(z_is, dtype=np.float64)
@@ -155,6 +174,7 @@ def simulate(
     crb_buf = np.zeros((T, B))
     rec: dict[str, np.ndarray] = {}
     results: list[MissionResult | None] = [None] * B
+    events: list[dict[str, Any]] = []
     with_truth = opts.positions == "true"
 
     t = 0
@@ -162,7 +182,12 @@ def simulate(
         rows = batch.rows
         truth_buf[t, rows] = batch.truth
         crb_buf[t, rows] = world_brain.true_crb(batch.wcfg, batch.truth)
-        obs = world_brain.observe(batch.wcfg, t, batch.truth, batch.beacons, with_truth=with_truth)
+        lf = None
+        if faults is not None:
+            lf = _apply_faults(faults, t, batch, scen, events)
+        obs = world_brain.observe(
+            batch.wcfg, t, batch.truth, batch.beacons, with_truth=with_truth, faults=lf
+        )
         if opts.estimator == "joint" and not with_truth:
             obs = _joint_override(scen, obs, batch)
         batch.state, rep = agent_brain.step(batch.cfg, batch.state, obs)
@@ -190,6 +215,8 @@ def simulate(
                     scen,
                     rec if record else None,
                 )
+                if faults is not None:
+                    res.events = list(events)
                 results[m] = res
                 if on_done is not None:
                     on_done(res)
@@ -208,6 +235,40 @@ def simulate(
             batch = batch.take(np.asarray(~finished))
         t += 1
     return [r for r in results if r is not None]
+
+
+def _apply_faults(
+    plan: FaultPlan, t: int, batch: _Batch, scen: Scenario, events: list[dict[str, Any]]
+) -> world_brain.LinkFaults | None:
+    """This step's radio faults, in the world process's order: transitions (events), anchor
+    beacons (mis-surveyed offsets), then the link masks (every node alive and fresh)."""
+    starts, ends = plan.transitions(t)
+    for f in starts:
+        events.append(
+            {
+                "type": "event",
+                "step": t,
+                "kind": "fault_start",
+                "node": f.node or "",
+                "detail": f.to_dict(),
+            }
+        )
+    for f in ends:
+        events.append(
+            {
+                "type": "event",
+                "step": t,
+                "kind": "fault_end",
+                "node": f.node or "",
+                "detail": {"id": f.id, "kind": f.kind},
+            }
+        )
+    base = scen.anchor_positions()[None]
+    batch.beacons.anchor_pos = np.broadcast_to(
+        plan.anchor_positions(t, base), batch.beacons.anchor_pos.shape
+    ).copy()
+    na, nb = len(scen.agents), len(scen.anchors)
+    return plan.link_faults(t, (np.ones(na, bool), np.ones(nb, bool)), np.ones(na, bool))
 
 
 def _joint_override(scen: Scenario, obs: agent_brain.Obs, batch: _Batch) -> agent_brain.Obs:

@@ -419,7 +419,13 @@ class FaultPlan:
                 d = f.to_dict()
                 d["started_step"] = self._started[f.id]
                 d["ended_step"] = self._ended.get(f.id)
-                d["target"] = f.node or (list(f.between) if f.between else "router")
+                d["target"] = f.node or (
+                    list(f.between)
+                    if f.between
+                    else "router"
+                    if f.kind == "router_restart"
+                    else "all links"
+                )
                 d["applied"] = f.id not in self._not_applied
                 if f.id in self._not_applied:
                     d["why_not"] = self._not_applied[f.id]

@@ -438,7 +438,9 @@ class Launcher:
             "fault_start",
             "fault_end",
         ):
-            msg = f"isapf: step {m['step']}: {m['kind']} {m.get('node', '')}"
+            d = m.get("detail") or {}
+            what = f" ({d['kind']} {d.get('id', '')})" if m["kind"].startswith("fault") else ""
+            msg = f"isapf: step {m['step']}: {m['kind']}{what} {m.get('node', '')}".rstrip()
             if self._progress is not None:
                 self._progress.write(msg, file=sys.stderr)
             else:

@@ -157,14 +157,18 @@ def run_inprocess(
     plots: bool = True,
     rmse_samples: int = 100,
     swarm: str = "inprocess",
+    faults: Any = None,
 ) -> dict[str, Any]:
-    """`isapf run --engine inprocess`: one mission, its recording, summary and plots."""
+    """`isapf run --engine inprocess`: one mission, its recording, summary and plots.
+
+    `faults` (a FaultPlan of radio faults) is applied as the world process would apply it.
+    """
     from isapf.record import RecordWriter
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    res = engine.simulate(scen, opts, [seed], [z_is], record=True)[0]
+    res = engine.simulate(scen, opts, [seed], [z_is], record=True, faults=faults)[0]
     wall = time.monotonic() - t0
     bp, bv = beacons_used(scen, res)
     rmse = (
@@ -179,6 +183,10 @@ def run_inprocess(
     ) as w:
         for topic, msg, t in inprocess_messages(scen, opts, res, swarm):
             w.write(topic, msg, base + t * STEP_NS)
+        from isapf.protocol import Keys
+
+        for ev in res.events or []:
+            w.write(Keys(swarm).event, ev, base + ev["step"] * STEP_NS + 1)
         for t in range(res.steps + 1):
             w.write_metrics(
                 t, float(res.crb[t]), None if rmse is None else float(rmse[t]), base + t * STEP_NS
@@ -198,12 +206,21 @@ def run_inprocess(
         crb=res.crb,
         rmse=rmse,
         nodes=[{"role": "inprocess", "id": "engine", "pid": __import__("os").getpid()}],
+        faults=faults.applied() if faults is not None else [],
+        events=_count_events(res.events),
         extra={"swarm": swarm},
     )
     summary.write(out / "summary.json", s)
     if plots:
         make_plots(out)
     return s
+
+
+def _count_events(events: list[dict[str, Any]] | None) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for e in events or []:
+        out[e["kind"]] = out.get(e["kind"], 0) + 1
+    return out
 
 
 def make_plots(out: Path) -> list[Path]:

@@ -251,3 +251,55 @@ def test_bad_scenario_exits_2(tmp_path: Path):
     assert p.returncode == 2
     assert "anchors[0].pos" in p.stderr
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    "plan", ["link_cut", "link_cut_node", "beacon_loss", "anchor_silence", "anchor_offset"]
+)
+def test_radio_faults_are_reproducible_across_engines(tmp_path: Path, plan: str):
+    """Radio faults are keyed masks on the channel: the in-process engine and the processes
+    apply the same plan to the same bits (truth digest, fault accounting)."""
+    root = Path(__file__).resolve().parents[1]
+    faults = str(root / "examples" / "faults" / f"{plan}.toml")
+    common = [
+        "collaborative",
+        "--zis",
+        "0.4",
+        "--seed",
+        "2",
+        "--faults",
+        faults,
+        "--no-plots",
+        "--rmse-samples",
+        "0",
+        "--quiet",
+        "--max-steps",
+        "500",
+    ]
+    run_cli(["run", *common, "--engine", "inprocess", "--out", str(tmp_path / "in")])
+    run_cli(["run", *common, "--swarm", swarm_name("rf"), "--out", str(tmp_path / "pr")])
+    a, b = summary(tmp_path / "in"), summary(tmp_path / "pr")
+    assert a["truth_digest"] == b["truth_digest"]
+    assert [f["id"] for f in a["faults"]] == [f["id"] for f in b["faults"]]
+    assert [f["started_step"] for f in a["faults"]] == [f["started_step"] for f in b["faults"]]
+    assert a["faults"] and all(f["applied"] for f in a["faults"])
+    assert a["events"].get("fault_start") == b["events"].get("fault_start") >= 1
+
+
+def test_inprocess_refuses_process_faults(tmp_path: Path):
+    root = Path(__file__).resolve().parents[1]
+    p = run_cli(
+        [
+            "run",
+            "collaborative",
+            "--engine",
+            "inprocess",
+            "--faults",
+            str(root / "examples" / "faults" / "kill.toml"),
+            "--out",
+            str(tmp_path / "o"),
+        ],
+        check=False,
+    )
+    assert p.returncode == 2
+    assert "radio faults only" in p.stderr and "kill" in p.stderr
