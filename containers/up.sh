@@ -29,7 +29,12 @@ mkdir -p "$runs"
 world="${project}_world_1"
 
 down() {
+  local t=$SECONDS
   mkdir -p "$runs/logs"
+  # SIGTERM to every node (SIGKILL after 10 s), then keep how each one ended and its log
+  "${pc[@]}" stop -t 10 >/dev/null 2>&1 || true
+  podman ps -a --filter "label=io.podman.compose.project=$project" \
+    --format '{{.Names}} {{.ExitCode}}' >"$runs/exit-codes.txt" 2>/dev/null || true
   for c in $(podman ps -a --filter "label=io.podman.compose.project=$project" \
     --format '{{.Names}}'); do
     podman logs "$c" >"$runs/logs/${c#"${project}"_}.log" 2>&1 || true
@@ -39,6 +44,7 @@ down() {
   for n in $(podman network ls -q --filter "label=io.podman.compose.project=$project"); do
     podman network rm "$n" >/dev/null 2>&1 || true
   done
+  echo "up.sh: torn down in $((SECONDS - t)) s (exit codes: $runs/exit-codes.txt)"
 }
 trap down EXIT
 trap 'exit 130' INT TERM

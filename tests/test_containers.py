@@ -165,6 +165,9 @@ def test_compose_deployment_with_podman(image: str, tmp_path: Path):
     assert len(containers) == len(expected) + 1  # and the router
     for c in containers:
         assert (runs / "logs" / f"{c.removeprefix(project + '_')}.log").is_file()
+    # healthy shutdown: the world ended by itself, every other node on SIGTERM (not SIGKILL)
+    ended = dict(ln.split() for ln in (runs / "exit-codes.txt").read_text().splitlines())
+    assert ended == dict.fromkeys(containers, "0"), ended
 
     # the determinism contract across containers: the in-process engine's ground truth
     run_cli(
