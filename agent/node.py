@@ -243,14 +243,14 @@ class AgentNode(NodeShell):
         return newest
 
     def _world_is_at(self, step: int) -> bool:
-        """Whether the world's status (asked, not read off the wire) is at `step` - 1 or on."""
+        """Whether the world's status (asked, not read off the wire) is at `step` or on."""
         if self.session is None:
             return False
         try:
             for reply in self.session.get(f"{self.keys.prefix}/ctl/status", timeout=1.0):
                 if reply.ok is not None:
                     st = json.loads(reply.ok.payload.to_bytes())
-                    if isinstance(st.get("step"), int) and st["step"] >= step - 1:
+                    if isinstance(st.get("step"), int) and st["step"] >= step:
                         return True
         except Exception as e:
             self.log.debug("status query: %s", e)

@@ -143,6 +143,7 @@ class WorldNode(NodeShell):
         self._acks: dict[str, dict[str, Any]] = {}
         self.router_down = False
         self._router_t0 = 0.0
+        self._unsent: list[dict[str, Any]] = []  # events emitted while the router was away
         self._pending_loss: dict[tuple[str, str], float] = {}
         self._agent_role = {a.id: "agent" for a in scen.agents}
         self._agent_role.update({a.id: "anchor" for a in scen.anchors})
@@ -173,7 +174,9 @@ class WorldNode(NodeShell):
         self.event_counts[kind] += 1
         level = 20 if kind not in ("node_lost", "missed_step", "barrier_timeout") else 30
         self.log.log(level, "event %s %s %s", kind, node, detail or "")
-        if self.session is not None:
+        if self.router_down or kind == "router_lost":
+            self._unsent.append(ev)  # nobody would hear it: published when the router is back
+        elif self.session is not None:
             with contextlib.suppress(Exception):
                 self.put(self.keys.event, ev)
 
@@ -411,6 +414,8 @@ class WorldNode(NodeShell):
         was = slot.alive
         slot.alive = True
         if self.state == "running" and not was:
+            if isinstance(slot, AgentSlot):
+                slot.responsive = True  # wait for it again (e.g. a process that was stopped)
             self.event("node_recovered", nid, role=role)
 
     def _resolve_losses(self) -> None:
@@ -613,18 +618,17 @@ class WorldNode(NodeShell):
             self.record.crb.append(crb)
             self.record.beacon_pos.append(beacons.agent_pos[0].copy())
             self.record.beacon_var.append(beacons.agent_var[0].copy())
-            self.truth_pub.put(
-                encode(
-                    {
-                        "type": "truth",
-                        "step": t,
-                        "ids": list(self.agents),
-                        "pos": truth[0].tolist(),
-                        "crb": crb,
-                        "links": int(obs.a_heard.sum() + obs.n_heard.sum()),
-                    }
-                )
+            truth_msg = encode(
+                {
+                    "type": "truth",
+                    "step": t,
+                    "ids": list(self.agents),
+                    "pos": truth[0].tolist(),
+                    "crb": crb,
+                    "links": int(obs.a_heard.sum() + obs.n_heard.sum()),
+                }
             )
+            self.truth_pub.put(truth_msg)
             expected = set()
             for s in self.agents.values():
                 if s.alive and s.joined:
@@ -632,7 +636,10 @@ class WorldNode(NodeShell):
                     if s.responsive:
                         expected.add(s.id)
 
-            def republish(ids: set[str], obs: Any = obs, beacons: Any = beacons, t: int = t):
+            def republish(
+                ids: set[str], obs: Any = obs, beacons: Any = beacons, t: int = t, m=truth_msg
+            ):
+                self.truth_pub.put(m)  # the recording may have missed it too
                 for aid in sorted(ids):
                     k = self.agents[aid].index
                     self.obs_pub[aid].put(encode(self._obs_message(obs, k, beacons, t)))
@@ -722,6 +729,10 @@ class WorldNode(NodeShell):
                     x.lost_by_router = False
                     self.event("node_lost", x.id, reason="not back after the router")
         self.router_down = False
+        for ev in self._unsent:  # the events of the outage, for the recording
+            with contextlib.suppress(Exception):
+                self.put(self.keys.event, ev)
+        self._unsent.clear()
         self.event("router_recovered", down_s=round(time.monotonic() - self._router_t0, 3))
 
     def _wait_router(self) -> None:
