@@ -79,7 +79,10 @@ def image() -> str:
         pytest.skip(f"cannot build the Debian base image here: {(p.stderr or p.stdout)[-800:]}")
     p = _run(["podman", "run", "--rm", "--network=none", BASE, "true"], 120)
     if p.returncode != 0:
-        pytest.skip(f"podman cannot run containers here: {p.stderr.strip()[-800:]}")
+        pytest.skip(
+            f"podman cannot run containers here (CONTAINERS_CONF={_env()['CONTAINERS_CONF']}; "
+            f"containers/containers.conf is what works here): {p.stderr.strip()[-800:]}"
+        )
     t = time.monotonic()
     p = _run(["bash", str(BUILD)], 1200)
     TIMES["image_s"] = time.monotonic() - t
