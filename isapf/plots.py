@@ -634,3 +634,73 @@ __all__ = [
     "png_size",
     "run_rmse",
 ]
+
+
+def plot_paths_grid(
+    run_dirs: Sequence[str | Path],
+    out_path: str | Path,
+    *,
+    ncols: int = 2,
+    titles: Sequence[str] | None = None,
+    suptitle: str | None = None,
+) -> Path:
+    """Several runs side by side, one map panel each (the paper's Fig. 6: rows true and
+    estimated positions, columns z_is): every agent's true path (solid) and estimate (thin,
+    dashed), waypoints lettered. Panel titles default to positions, z_is and the outcome."""
+    if not run_dirs:
+        raise ValueError("plot_paths_grid needs at least one run directory")
+    recs = [read_run(d) for d in run_dirs]
+    n = len(recs)
+    ncols = max(1, min(ncols, n))
+    nrows = -(-n // ncols)
+    fig = _figure(5.2 * ncols + 1.6, 4.6 * nrows + 0.6)
+    axes = fig.subplots(nrows, ncols, squeeze=False)
+    pts = [r.truth.reshape(-1, 2) for r in recs]
+    for sc in (_scenario_dict(r) for r in recs[:1]):
+        pts += [np.array(a["pos"], float).reshape(-1, 2) for a in sc.get("anchors", [])]
+        for a in sc.get("agents", []):
+            pts += [np.array([a["start"], *a["waypoints"]], float).reshape(-1, 2)]
+    xy = np.concatenate(pts)
+    xy = xy[np.isfinite(xy).all(axis=1)]
+    lo, hi = xy.min(axis=0) - 2.0, xy.max(axis=0) + 2.0
+    for i, ax in enumerate(axes.ravel()):
+        if i >= n:
+            ax.set_visible(False)
+            continue
+        rec = recs[i]
+        info = _info(rec)
+        _draw_map(ax, _scenario_dict(rec))
+        for k, aid in enumerate(rec.agent_ids):
+            c = _agent_color(k)
+            if info["positions"] != "true":
+                ax.plot(rec.est[:, k, 0], rec.est[:, k, 1], ls="--", lw=0.5, color=c, alpha=0.5,
+                        label=f"{aid} estimated" if i == 0 else None)  # fmt: skip
+            ax.plot(rec.truth[:, k, 0], rec.truth[:, k, 1], lw=1.5, color=c,
+                    label=f"{aid} true" if i == 0 else None)  # fmt: skip
+        _map_axes(ax, "box")
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        if titles is not None and i < len(titles):
+            t = titles[i]
+        else:
+            s = rec.summary or {}
+            done = s.get("completed")
+            t = (
+                f"positions: {info['positions']}, {_zis_text(info['zis'])}\n"
+                f"{s.get('steps', rec.steps)} steps"
+                + ("" if done is None else (", completed" if done else ", NOT completed"))
+            )
+        ax.set_title(t, fontsize=9)
+    handles, labels = [], []
+    for ax in axes.ravel():
+        h, lab = ax.get_legend_handles_labels()
+        for hh, ll in zip(h, lab):
+            if ll not in labels:
+                handles.append(hh)
+                labels.append(ll)
+    if handles:
+        fig.legend(handles, labels, loc="outside right upper", fontsize=8)
+    infos = [_info(r) for r in recs]
+    head = f"{_common(infos, 'scenario')}: paths (gradient: {_common(infos, 'gradient')})"
+    fig.suptitle(suptitle or head, fontsize=11)
+    return _save(fig, Path(out_path))
