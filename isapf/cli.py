@@ -391,15 +391,23 @@ def build_parser() -> argparse.ArgumentParser:
         pass
     add_scenarios(sub)
     add_plot(sub)
-    from isapf import nodes_cli
+    from isapf import compose, nodes_cli
 
     nodes_cli.add_parsers(sub)
+    compose.compose_parser(
+        sub.add_parser(
+            "compose",
+            help="print a docker-compose.yml for a scenario (one container per node)",
+            formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        )
+    )
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     from isapf.faults import FaultError
     from isapf.scenario import ScenarioError
+    from isapf.zsession import NoRouter
 
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
@@ -419,6 +427,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ScenarioError, FaultError, UsageError) as e:
         print(f"isapf {args.command}: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except NoRouter as e:
+        print(f"isapf {args.command}: {e}", file=sys.stderr)
+        return EXIT_RUNTIME
     except KeyboardInterrupt:
         print("isapf: interrupted", file=sys.stderr)
         return 130

@@ -362,10 +362,10 @@ class Launcher:
     def open_session(self) -> None:
         from isapf.recorder import Recorder
         from isapf.rundir import meta
-        from isapf.zsession import client_config
+        from isapf.zsession import client_config, connect_session
 
         cfg = client_config([self.endpoint], lease_ms=self.spec.lease_ms)
-        self.session = zenoh.open(cfg)
+        self.session = connect_session(cfg, [self.endpoint], timeout_s=self.spec.join_timeout)
         s = self.spec
         self.recorder = Recorder(
             self.session,

@@ -97,15 +97,18 @@ def cmd_world(args: argparse.Namespace) -> int:
 def _world_with_recorder(node: Any, args: argparse.Namespace) -> int:
     """`isapf world --out DIR`: the world also records and writes the run directory (for
     swarms started by hand)."""
-    import zenoh
 
     from isapf.recorder import Recorder, finish_run
     from isapf.rundir import meta
-    from isapf.zsession import client_config
+    from isapf.zsession import client_config, connect_session
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    session = zenoh.open(client_config(connect_list(args), lease_ms=args.lease_ms))
+    session = connect_session(
+        client_config(connect_list(args), lease_ms=args.lease_ms),
+        connect_list(args),
+        timeout_s=args.join_timeout,
+    )
     t0 = time.monotonic()
     rec = Recorder(
         session,
@@ -250,10 +253,9 @@ def agent_parser(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_ctl(args: argparse.Namespace) -> int:
-    import zenoh
 
     from isapf.protocol import Keys
-    from isapf.zsession import client_config
+    from isapf.zsession import client_config, connect_session
 
     body: dict[str, Any] = {}
     if args.verb == "waypoints":
@@ -265,7 +267,11 @@ def cmd_ctl(args: argparse.Namespace) -> int:
             raise SystemExit("isapf ctl fault: needs KEY=VALUE fields, e.g. kind=kill node=agent1")
         body = _fault_fields(args.points)
     keys = Keys(args.swarm)
-    with zenoh.open(client_config(connect_list(args), lease_ms=args.lease_ms)) as s:
+    with connect_session(
+        client_config(connect_list(args), lease_ms=args.lease_ms),
+        connect_list(args),
+        timeout_s=args.timeout,
+    ) as s:
         replies = list(
             s.get(keys.ctl(args.verb), payload=json.dumps(body).encode(), timeout=args.timeout)
         )

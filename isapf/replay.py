@@ -10,7 +10,7 @@ from pathlib import Path
 import zenoh
 
 from isapf.protocol import encode
-from isapf.zsession import client_config
+from isapf.zsession import client_config, connect_session
 
 log = logging.getLogger("isapf.replay")
 
@@ -35,7 +35,7 @@ def replay(
     if not mcap.exists():
         raise FileNotFoundError(f"{mcap}: no recording")
     n = 0
-    with zenoh.open(client_config(connect, lease_ms=lease_ms)) as s:
+    with connect_session(client_config(connect, lease_ms=lease_ms), connect, timeout_s=30.0) as s:
         t_first: int | None = None
         wall0 = time.monotonic()
         for topic, msg, t_ns in iter_messages(mcap):

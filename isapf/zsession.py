@@ -55,7 +55,10 @@ def client_config(
     c.insert_json5("mode", json.dumps(mode))
     if connect:
         c.insert_json5("connect/endpoints", json.dumps(connect))
-    c.insert_json5("connect/timeout_ms", "-1")
+    # a finite first-connection timeout: NodeShell.open retries, checking for a stop signal
+    # in between (a node blocked in zenoh.open would not see SIGTERM); later reconnections
+    # after a router loss follow connect/retry below
+    c.insert_json5("connect/timeout_ms", "1000")
     c.insert_json5("connect/exit_on_failure", "false")
     c.insert_json5(
         "connect/retry",
@@ -67,9 +70,37 @@ def client_config(
     c.insert_json5("scouting/gossip/enabled", "false")
     c.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
     c.insert_json5("transport/link/tx/keep_alive", "4")
+    # a peer that stops reading (a network partition, a hung process) fills its link's queue;
+    # reliable BLOCK traffic to it then holds everything routed through here: close such a
+    # link after half a lease instead of Zenoh's 5 s (FAULTS.md, network-level partition)
+    c.insert_json5(
+        "transport/link/tx/queue/congestion_control/block/wait_before_close",
+        str(int(lease_ms) * 500),  # microseconds
+    )
     if user is not None and password is not None:
         c.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
     return c
+
+
+class NoRouter(RuntimeError):
+    """No router answered at the endpoints in time."""
+
+
+def connect_session(
+    cfg: zenoh.Config, endpoints: list[str], timeout_s: float = 30.0
+) -> zenoh.Session:
+    """zenoh.open, retried until a router answers or `timeout_s` passes (then NoRouter)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return zenoh.open(cfg)
+        except zenoh.ZError as e:
+            if time.monotonic() >= deadline:
+                raise NoRouter(
+                    f"no Zenoh router answered at {', '.join(endpoints)} within "
+                    f"{timeout_s:g} s ({e})"
+                ) from None
+            time.sleep(0.2)
 
 
 def router_config(
@@ -83,6 +114,13 @@ def router_config(
     c.insert_json5("scouting/gossip/enabled", "false")
     c.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
     c.insert_json5("transport/link/tx/keep_alive", "4")
+    # a peer that stops reading (a network partition, a hung process) fills its link's queue;
+    # reliable BLOCK traffic to it then holds everything routed through here: close such a
+    # link after half a lease instead of Zenoh's 5 s (FAULTS.md, network-level partition)
+    c.insert_json5(
+        "transport/link/tx/queue/congestion_control/block/wait_before_close",
+        str(int(lease_ms) * 500),  # microseconds
+    )
     return c
 
 
@@ -256,9 +294,23 @@ class NodeShell:
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)
 
-    def open(self) -> zenoh.Session:
-        self.session = zenoh.open(self._cfg)
-        return self.session
+    def open(self) -> zenoh.Session | None:
+        """Connect to the router, waiting for it as long as it takes (None if stopped first)."""
+        waited = False
+        while True:
+            try:
+                self.session = zenoh.open(self._cfg)
+                if waited:
+                    self.log.info("connected to the router")
+                return self.session
+            except zenoh.ZError as e:
+                if self.stop.is_set():
+                    return None
+                if not waited:
+                    self.log.info("waiting for a router at %s (%s)", ", ".join(self.connect), e)
+                    waited = True
+                if self.stop.wait(0.2):
+                    return None
 
     def _declare(self, kind: str, spec: Any) -> Any:
         assert self.session is not None
@@ -462,7 +514,8 @@ class NodeShell:
         die_with_parent()
         self.install_signals()
         try:
-            self.open()
+            if self.open() is None:
+                return 0  # stopped while waiting for the router
             return self.run()
         except KeyboardInterrupt:
             return 130
@@ -515,4 +568,5 @@ def setup_logging(level: str, role: str, node_id: str) -> None:
         level=getattr(logging, str(level).upper(), logging.INFO),
         format=f"%(asctime)s {role}/{node_id} %(levelname)s %(message)s",
         stream=sys.stderr,
+        force=True,  # the CLI configured a default before the role was known
     )
