@@ -1,11 +1,14 @@
-# The two commands of the README: `make demo` runs a multi-process swarm on the embedded
-# Zenoh router and writes its run directory; `make test` runs lint, types and every test tier.
+# The two commands of the README: `make demo` runs a multi-process swarm on the embedded Zenoh
+# router and writes its run directory; `make test` runs lint, types and every test tier.
+# Both set up what they need on a fresh machine with Python 3.11: the venv, and (as root,
+# for the network-namespace and container tiers) the Debian packages below.
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
+SYSDEPS := iptables iproute2 podman podman-compose debootstrap docker-compose
 
-.PHONY: demo test lint typecheck unit slow bench clean venv
+.PHONY: demo test lint typecheck unit slow netns containers sysdeps bench clean venv
 
 venv: $(STAMP)
 
@@ -16,7 +19,18 @@ $(STAMP): pyproject.toml
 	rm -f $(VENV)/.installed-*; touch $@
 
 demo: venv
-	$(VENV)/bin/isapf run collaborative --zis 0.4 --out runs/demo
+	$(VENV)/bin/isapf run collaborative --zis 0.4 --seed 1 --out runs/demo
+
+# Debian packages for the netns (iptables, ip) and containers (podman...) tiers; without root
+# or apt the tiers skip and say why.
+sysdeps:
+	@missing=""; for p in $(SYSDEPS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -z "$$missing" ]; then exit 0; fi; \
+	if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	  echo "installing:$$missing"; \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null) \
+	    || echo "warning: could not install$$missing: the tiers that need them will skip"; \
+	else echo "note: not root or no apt: missing$$missing, the netns/containers tiers will skip"; fi
 
 lint: venv
 	$(VENV)/bin/ruff check .
@@ -29,11 +43,19 @@ unit: venv
 	$(PY) -m pytest -q -m "not slow and not containers and not netns"
 
 slow: venv
-	$(PY) -m pytest -q -m "slow or netns"
+	$(PY) -m pytest -q -n 2 -m "slow and not containers and not netns"
 
-test: lint typecheck
+netns: venv sysdeps
+	$(PY) -m pytest -q -m netns --timeout 900
+
+containers: venv sysdeps
+	$(PY) -m pytest -q -m containers --timeout 2400
+
+# (pytest exits 5 when a tier selects no test: not a failure)
+test: lint typecheck sysdeps
 	$(PY) -m pytest -q -n 2 -m "not netns and not containers" --timeout 900
-	$(PY) -m pytest -q -m "netns" --timeout 900
+	$(PY) -m pytest -q -m netns --timeout 900 || test $$? -eq 5
+	$(PY) -m pytest -q -m containers --timeout 2400 || test $$? -eq 5
 
 bench: venv
 	$(PY) benchmarks/run_all.py
