@@ -343,3 +343,40 @@ def test_co_estimated_positions_sometimes_an_agent_cannot_complete():
     scen = scenario.load("collaborative")
     res = engine.simulate(scen, Options(positions="estimated"), list(range(10)), [0.9] * 10)
     assert not all(r.agent_completed.all() for r in res)
+
+
+# -- the figure set --------------------------------------------------------------------------
+
+
+def test_reproduce_cli_parser():
+    import argparse
+
+    from isapf.reproduce import add_parser, cmd_reproduce
+
+    ap = argparse.ArgumentParser(prog="isapf")
+    sub = ap.add_subparsers(dest="command")
+    add_parser(sub)
+    a = ap.parse_args(["reproduce", "--out", "x", "--runs", "7", "--jobs", "1"])
+    assert a.func is cmd_reproduce and a.runs == 7 and a.jobs == 1 and a.out == "x"
+    assert cmd_reproduce(argparse.Namespace(**{**vars(a), "runs": 0})) == 2
+
+
+@pytest.mark.slow
+def test_reproduce_writes_the_figure_set(tmp_path):
+    import json
+
+    from isapf.plots import png_size
+    from isapf.reproduce import reproduce
+
+    out = tmp_path / "figs"
+    n = reproduce(out, runs=2, jobs=1, work_dir=tmp_path / "work", progress=False)
+    for name in n["figures"]:
+        w, h = png_size(out / name)
+        assert 300 < w < 2500 and 200 < h < 2000, name
+    for f in ("fig2_force_fields", "fig3a_paths_true", "fig3d_rmse_estimated", "fig4_steps"):
+        assert f"{f}.png" in n["figures"]
+    saved = json.loads((out / "numbers.json").read_text())
+    assert saved["fig4"]["runs"] == 2 and len(saved["fig4"]["rows"]) == 20
+    # ERRATA 5: the paper's construction is the exact gradient for one agent
+    assert saved["gradient_angles"]["1_agent/paper"]["median_deg"] < 1e-6
+    assert saved["gradient_angles"]["2_agents/paper"]["median_deg"] > 1.0
