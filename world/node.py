@@ -409,6 +409,8 @@ class WorldNode(NodeShell):
         if slot.lost_by_router:
             slot.lost_by_router = False
             slot.alive = True
+            if isinstance(slot, AgentSlot):
+                slot.responsive = True
             self.event_counts["reconnects"] += 1
             return
         was = slot.alive
@@ -635,6 +637,10 @@ class WorldNode(NodeShell):
                     self.obs_pub[s.id].put(encode(self._obs_message(obs, s.index, beacons, t)))
                     if s.responsive:
                         expected.add(s.id)
+            if not expected:
+                # nobody answers: wait (a step timeout) for the agents that may catch up
+                # rather than race to max_steps; with none alive, this paces the world
+                expected = {s.id for s in self.agents.values() if s.alive and s.joined}
 
             def republish(
                 ids: set[str], obs: Any = obs, beacons: Any = beacons, t: int = t, m=truth_msg
@@ -777,7 +783,7 @@ class WorldNode(NodeShell):
             # an agent that died while we waited is no longer expected (unless what looked
             # like its death was the router going away: checked above on the next turn)
             expected = {a for a in expected if self.agents[a].alive}
-            if period is None and expected <= got.keys():
+            if period is None and expected and expected <= got.keys():
                 break
             if now >= deadline or self._should_stop():
                 break
