@@ -340,10 +340,15 @@ def _plot_angles(raw: dict[str, np.ndarray], stats: dict[str, Any], path: Path) 
     from matplotlib.figure import Figure
 
     keys = [k for k in raw if raw[k].size]
-    fig = Figure(figsize=(4.0 * len(keys), 3.8), dpi=100, layout="constrained")
-    axes = fig.subplots(1, len(keys), squeeze=False)[0]
+    ncols = 2
+    nrows = -(-len(keys) // ncols)
+    fig = Figure(figsize=(5.0 * ncols, 3.2 * nrows + 0.5), dpi=100, layout="constrained")
+    grid = fig.subplots(nrows, ncols, squeeze=False)
+    axes = grid.ravel()
+    for ax in axes[len(keys) :]:
+        ax.set_visible(False)
     bins = np.linspace(0, 180, 37)
-    for ax, k in zip(axes, keys, strict=True):
+    for ax, k in zip(axes, keys, strict=False):
         a = raw[k]
         ax.hist(a, bins=bins, color="tab:blue" if "printed" not in k else "tab:red", alpha=0.8)
         ax.axvline(90, color="k", ls=":", lw=1)
@@ -356,10 +361,12 @@ def _plot_angles(raw: dict[str, np.ndarray], stats: dict[str, Any], path: Path) 
         ax.set_xlabel("angle to the exact gradient [deg]")
         ax.set_yscale("log")
         ax.set_xlim(0, 180)
-    axes[0].set_ylabel("count")
+        ax.set_ylabel("count")
     fig.suptitle(
-        "ERRATA 5: the paper's construction (Eqs. 16-19) vs the exact CRB gradient "
-        "(random geometries: 40 m square, 3-5 anchors, all links in range)",
+        "ERRATA 5: the paper's construction (Eqs. 16-19) vs the exact CRB gradient\n"
+        "random geometries (40 m square, 3-5 anchors, all links in range), and the\n"
+        "collaborative mission's linked steps (z_is = 0.4, true positions); blue: paper, "
+        "red: as printed (Eq. 16 typo)",
         fontsize=10,
     )
     path.parent.mkdir(parents=True, exist_ok=True)
