@@ -215,9 +215,13 @@ def main(argv: list[str] | None = None) -> int:
     # 2c. the baseline on the same missions
     base: dict[tuple, baseline.BaselineResult] = {}
 
+    base_cpu_each: dict[tuple, float] = {}
+
     def baseline_subset() -> None:
         for m, z, i in subset:
+            c0 = time.process_time()
             base[(m, z, i)] = baseline.simulate_mission(scen, Options(positions=m), a.seed + i, z)
+            base_cpu_each[(m, z, i)] = time.process_time() - c0
 
     _, base_wall, base_cpu, base_la = timed(baseline_subset)
     print(f"baseline, subset of {n_sub}: {base_wall:.2f} s")
@@ -262,6 +266,10 @@ def main(argv: list[str] | None = None) -> int:
     base_time = {m: sum(base[s].wall_s for s in subset if s[0] == m) for m in MODES}
     per_step = {m: base_time[m] / base_steps[m] for m in MODES}
     base_full_steps = sum(per_step[m] * full_steps[m] for m in MODES)
+    cpu_per_step = {
+        m: sum(base_cpu_each[s] for s in subset if s[0] == m) / base_steps[m] for m in MODES
+    }
+    base_full_cpu = sum(cpu_per_step[m] * full_steps[m] for m in MODES)
     # a second estimate: mean baseline time per cell times the cell's runs
     base_full_cells = sum(
         np.mean([base[(m, z, i)].wall_s for i in range(a.subset)]) * a.runs for m, z in cells
@@ -311,6 +319,10 @@ def main(argv: list[str] | None = None) -> int:
             "baseline_full_study_s": base_full_steps,
             "baseline_full_study_s_by_cell_means": float(base_full_cells),
             **{f"ratio_jobs{j}": base_full_steps / full[j]["wall_s"] for j in jobs_list},
+            "baseline_full_study_cpu_s": base_full_cpu,
+            "note_cpu": "CPU seconds, less sensitive to other load: baseline CPU extrapolated "
+            "as above / the engine's CPU for the whole study (all processes)",
+            **{f"ratio_cpu_jobs{j}": base_full_cpu / full[j]["cpu_s"] for j in jobs_list},
         },
         "agreement": agree,
         "loadavg_end": loadavg(),
@@ -373,6 +385,11 @@ def markdown(res: dict[str, Any]) -> str:
         lines.append(
             f"| ratio baseline / engine, full study, jobs={j} (**extrapolated**) | "
             f"**{x[f'ratio_jobs{j}']:.0f}x** |"
+        )
+    for j in f:
+        lines.append(
+            f"| ratio of CPU time, baseline (extrapolated, {x['baseline_full_study_cpu_s']:.0f} s) "
+            f"/ engine, full study, jobs={j} | {x[f'ratio_cpu_jobs{j}']:.0f}x |"
         )
     for m, g in res["agreement"].items():
         lines.append(
