@@ -391,6 +391,9 @@ def build_parser() -> argparse.ArgumentParser:
         pass
     add_scenarios(sub)
     add_plot(sub)
+    from isapf import reproduce
+
+    reproduce.add_parser(sub)
     from isapf import compose, nodes_cli
 
     nodes_cli.add_parsers(sub)
