@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import socket
 import threading
 import time
 from collections import Counter
@@ -134,6 +135,7 @@ class WorldNode(NodeShell):
         self.agents = {a.id: AgentSlot(a.id, i) for i, a in enumerate(scen.agents)}
         self.anchors = {a.id: AnchorSlot(a.id, i) for i, a in enumerate(scen.anchors)}
         self.others: dict[tuple[str, str], dict[str, Any]] = {}  # hellos of other roles
+        self._hosts: dict[tuple[str, str], str | None] = {}
         self.t = 0
         self.state = "waiting"
         self.paused = threading.Event()
@@ -371,16 +373,23 @@ class WorldNode(NodeShell):
                 self.event_counts["restarts"] += 1
                 self.log.info("agent %s restarted (pid %s)", nid, m["pid"])
             s.pid, s.incarnation, s.joined = m["pid"], m.get("incarnation"), True
+            self._hosts[("agent", nid)] = m.get("host")
             s.lost_since_hello = False
             s.responsive = True
         elif role == "anchor" and nid in self.anchors:
             self.anchors[nid].pid = m["pid"]
+            self._hosts[("anchor", nid)] = m.get("host")
         elif role == "world" and nid == self.node_id and m["pid"] == os.getpid():
             return  # our own hello
         elif role in ("agent", "anchor"):
             self.rejects.add(BadMessage("unknown_sender", f"{role} {nid!r} not in the scenario"))
         else:
-            self.others[(role, nid)] = {"role": role, "id": nid, "pid": m["pid"]}
+            self.others[(role, nid)] = {
+                "role": role,
+                "id": nid,
+                "pid": m["pid"],
+                "host": m.get("host"),
+            }
 
     #: A token's loss is held this long before it counts: when the router goes, every token
     #: vanishes at once, before the session itself notices the router is gone.
@@ -862,9 +871,18 @@ class WorldNode(NodeShell):
 
     # -- result -------------------------------------------------------------------------------
     def nodes(self) -> list[dict[str, Any]]:
-        out = [{"role": "world", "id": self.node_id, "pid": os.getpid()}]
-        out += [{"role": "anchor", "id": a.id, "pid": a.pid} for a in self.anchors.values()]
-        out += [{"role": "agent", "id": a.id, "pid": a.pid} for a in self.agents.values()]
+        """Every node that took part: role, id, pid and host (in containers pids repeat)."""
+        out = [
+            {"role": "world", "id": self.node_id, "pid": os.getpid(), "host": socket.gethostname()}
+        ]
+        out += [
+            {"role": "anchor", "id": a.id, "pid": a.pid, "host": self._hosts.get(("anchor", a.id))}
+            for a in self.anchors.values()
+        ]
+        out += [
+            {"role": "agent", "id": a.id, "pid": a.pid, "host": self._hosts.get(("agent", a.id))}
+            for a in self.agents.values()
+        ]
         out += sorted(self.others.values(), key=lambda d: (d["role"], d["id"]))
         return out
 
