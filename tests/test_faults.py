@@ -169,6 +169,15 @@ def assert_error_back(r: Run, clean: Run, aid: str, t0: int, n: int = 150) -> No
     assert np.nanmean(e) < bound, (aid, t0, float(np.nanmean(e)), bound)
 
 
+def assert_same_as_inprocess(r: Run, tmp_factory: Any, plan: Path, **kw: Any) -> None:
+    """A radio-fault run over processes = the in-process engine with the same plan."""
+    inproc = clean_run(tmp_factory, extra=("--faults", str(plan)), **kw)
+    assert r.s["truth_digest"] == inproc.s["truth_digest"]
+    assert [(f["id"], f["started_step"], f["ended_step"]) for f in r.s["faults"]] == [
+        (f["id"], f["started_step"], f["ended_step"]) for f in inproc.s["faults"]
+    ]
+
+
 def window(clean: Run, start: int = 100, duration: int = 100) -> tuple[int, int]:
     """A radio fault's (step, duration): after the agents have localised, over well before
     the end of the mission (the clean one: a faulted mission can be shorter or longer)."""
@@ -289,6 +298,7 @@ def test_link_cut_between_two_agents(tmp_path: Path, tmp_path_factory: Any):
     )
     # before: the clean run, bit for bit, and the agents heard each other
     assert same_prefix(r, clean, S)
+    assert_same_as_inprocess(r, tmp_path_factory, tmp_path / "run.toml")
     obs = r.messages("obs")
     assert any("agent2" in links_of(obs[("agent1", t)]) for t in range(S))
     # during: not one agent-agent link, in either direction; anchors still heard
@@ -323,6 +333,7 @@ def test_link_cut_of_one_node_dead_reckons(tmp_path: Path, tmp_path_factory: Any
         [{"id": "iso", "kind": "link_cut", "node": "agent1", "step": S, "duration": D}],
     )
     assert same_prefix(r, clean, S)
+    assert_same_as_inprocess(r, tmp_path_factory, tmp_path / "run.toml")
     k = r.k("agent1")
     rec, obs, rep = r.rec, r.messages("obs"), r.messages("report")
     assert_error_back(r, clean, "agent1", S - 50, n=50)
@@ -356,6 +367,7 @@ def test_beacon_loss_is_reproducible(tmp_path: Path, tmp_path_factory: Any):
     # the same seed and plan: the same run (keyed draws), different from the clean one
     assert a.s["truth_digest"] == b.s["truth_digest"]
     assert a.s["truth_digest"] != clean.s["truth_digest"]
+    assert_same_as_inprocess(a, tmp_path_factory, tmp_path / "a.toml")
     assert same_prefix(a, clean, S)
     # during: about half of the links are lost
     obs = a.messages("obs")
@@ -385,6 +397,7 @@ def test_anchor_silence(tmp_path: Path, tmp_path_factory: Any):
         tmp_path, [{"id": "mute", "kind": "anchor_silence", "node": "N5", "step": S, "duration": D}]
     )
     assert same_prefix(r, clean, S)
+    assert_same_as_inprocess(r, tmp_path_factory, tmp_path / "run.toml")
     obs = r.messages("obs")
     heard = lambda t: any("N5" in links_of(obs[(x, t)]) for x in r.ids if (x, t) in obs)  # noqa: E731
     assert all(heard(t) for t in range(S - 20, S))  # the centre anchor: heard by everyone
@@ -415,6 +428,7 @@ def test_anchor_offset_biases_then_recovers(tmp_path: Path, tmp_path_factory: An
         ],
     )
     assert same_prefix(r, clean, S)
+    assert_same_as_inprocess(r, tmp_path_factory, tmp_path / "run.toml")
     obs = r.messages("obs")
 
     def n5(t: int) -> list[list[float]]:
@@ -526,6 +540,12 @@ def test_partition_from_the_router(tmp_path: Path, tmp_path_factory: Any):
     (start,) = r.events("fault_start")
     assert ev_lost["t"] - start["t"] < 3.0  # within the lease
     # it rejoins: reports again at every step, the mission completes
+    # accounting: the fault's wall-clock interval closes (fault_end), the plots shade it
+    from isapf.plots import fault_intervals
+
+    f = fault_entry(r, "part")
+    assert f["ended_step"] is not None and f["ended_step"] > f["started_step"] == S
+    assert fault_intervals(r.rec) == [(S, f["ended_step"], "partition")]
     assert_completed(r)
     absent = set(range(lost - 1, back + 1))
     assert_record_complete(r, absent={"agent1": absent})
@@ -560,17 +580,21 @@ def test_router_restart_equals_the_clean_run(tmp_path: Path, tmp_path_factory: A
 # -- process ------------------------------------------------------------------------------------
 
 
-def _check_recovered_state(r: Run, aid: str, lost: int, back: int) -> None:
-    """The new process resumed from its last report: waypoint and estimate (not the truth)."""
+def _check_recovered_state(r: Run, aid: str, step: int) -> int:
+    """The new process, started at `step` (the old one's last report is step - 1: a process
+    fault lands before its step's observations), resumed from that last report: the same
+    waypoint, and an estimate next to the last one (the robot held still; not the truth).
+    Returns the step of its first report."""
     rep = r.messages("report")
-    before = max(t for (a, t) in rep if a == aid and t < lost + 1)
-    after = min(t for (a, t) in rep if a == aid and t > before)
-    assert after >= back
-    last, first = rep[(aid, before)], rep[(aid, after)]
+    assert (aid, step - 1) in rep
+    after = min(t for (a, t) in rep if a == aid and t >= step)
+    last, first = rep[(aid, step - 1)], rep[(aid, after)]
     assert first["wp"] == last["wp"]  # mission progress kept
-    # the estimate starts from the last one (the robot held still), within a few sigma
     d = math.dist(first["est"], last["beacon"]["pos"])
     assert d < 3.0 * math.sqrt(last["beacon"]["var"]) + 1.0, (first["est"], last["beacon"])
+    pids = [p["pid"] for p in r.s["processes"] if p["id"] == aid]
+    assert len(pids) == 2 and pids[0] != pids[1]  # really a new process
+    return after
 
 
 @pytest.mark.slow
@@ -597,7 +621,7 @@ def test_kill_and_restart_recovers_estimate_and_progress(tmp_path: Path, tmp_pat
     assert not any("agent2" in links_of(obs[("agent1", t)]) for t in range(lost + 1, back))
     assert r.s["events"].get("restarts") == 1
     assert len(r.events("node_recovered", "agent2")) == 1
-    _check_recovered_state(r, "agent2", lost, back)
+    _check_recovered_state(r, "agent2", S)
     assert_completed(r)
     assert_record_complete(r, absent={"agent2": set(range(lost, back + 1))})
     assert_error_back(r, clean, "agent2", back + 30)
@@ -642,11 +666,17 @@ def test_restart_recovers_estimate_and_progress(tmp_path: Path, tmp_path_factory
         extra=LONG,
     )
     assert same_prefix(r, clean, S)
-    lost, back = lost_interval(r, "agent2")
+    # the old process stops (SIGTERM), a new one starts at once: it may be back before the
+    # world's 0.25 s loss debounce runs out (no node_lost then); either way it is a restart,
+    # not a forged hello, and it is sent the step it missed instead of being timed out
     assert r.s["events"].get("restarts") == 1
-    _check_recovered_state(r, "agent2", lost, back)
+    assert "forged_hello" not in r.s["malformed"]
+    assert r.s["events"].get("missed_step", 0) == 0
+    first = _check_recovered_state(r, "agent2", S)
+    assert first - S < 300
     assert_completed(r)
-    assert_record_complete(r, absent={"agent2": set(range(lost - 1, back + 1))})
+    assert_record_complete(r, absent={"agent2": set(range(S, first))})
+    assert_error_back(r, clean, "agent2", first + 30)
 
 
 # -- realtime and runtime faults ----------------------------------------------------------------

@@ -64,6 +64,7 @@ class AgentSlot:
     missed: int = 0
     lost_since_hello: bool = False
     lost_by_router: bool = False
+    resend: bool = False  # a new process that missed this step's observation
 
 
 @dataclass
@@ -371,6 +372,7 @@ class WorldNode(NodeShell):
                     return
                 # a new process: its liveliness token reports the recovery (node_recovered)
                 self.event_counts["restarts"] += 1
+                s.resend = True  # if the world waits for it, it needs this step's obs
                 self.log.info("agent %s restarted (pid %s)", nid, m["pid"])
             s.pid, s.incarnation, s.joined = m["pid"], m.get("incarnation"), True
             self._hosts[("agent", nid)] = m.get("host")
@@ -412,6 +414,8 @@ class WorldNode(NodeShell):
             return
         if not alive:
             self._pending_loss.setdefault((role, nid), time.monotonic())
+            if isinstance(slot, AgentSlot):
+                slot.lost_since_hello = True  # a new incarnation may say hello (a restart)
             return
         if self._pending_loss.pop((role, nid), None) is not None and slot.alive:
             return  # a flap shorter than the debounce
@@ -644,6 +648,7 @@ class WorldNode(NodeShell):
             for s in self.agents.values():
                 if s.alive and s.joined:
                     self.obs_pub[s.id].put(encode(self._obs_message(obs, s.index, beacons, t)))
+                    s.resend = False
                     if s.responsive:
                         expected.add(s.id)
             if not expected:
@@ -796,6 +801,11 @@ class WorldNode(NodeShell):
                 break
             if now >= deadline or self._should_stop():
                 break
+            again = {a for a in expected - got.keys() if self.agents[a].resend}
+            if again and republish is not None:  # restarted within the loss debounce
+                for a in again:
+                    self.agents[a].resend = False
+                republish(again)
             for r in self._drain(min(0.05, max(deadline - now, 0.0))):
                 aid, step = r["id"], r["step"]
                 if step == t and aid not in got:
