@@ -289,6 +289,12 @@ CASES: dict[str, tuple[dict[str, Any], tuple[str, ...], float, Any]] = {
         0.0,
         m_process("agent2", 1.0),
     ),
+    "kill_anchor": (
+        {"kind": "kill", "node": "N5", "restart_after": 0.5, "step": 50},
+        (),
+        0.0,
+        m_process("N5", 0.5),
+    ),
     "stop": (
         {"kind": "stop", "node": "agent2", "duration": 4.0, "step": S},
         (),
