@@ -37,12 +37,7 @@ import numpy as np
 from isapf import engine
 from isapf import scenario as scenario_mod
 from isapf.params import (
-    ATTRACTIONS,
-    ESTIMATORS,
-    GRADIENTS,
-    OBJECTIVES,
     POSITIONS,
-    WEIGHTS,
     Options,
 )
 from isapf.scenario import Scenario
@@ -645,7 +640,6 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def _add_arguments(ap: argparse.ArgumentParser) -> None:
-    d = Options()
     ap.add_argument("scenario", metavar="SCENARIO", help="built-in name or .toml path")
     ap.add_argument("--zis", default="0:0.9:0.1", help="START:STOP:STEP and/or a,b,c")
     ap.add_argument("--runs", type=int, default=100, help="missions per cell (default 100)")
@@ -654,22 +648,10 @@ def _add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--seed", type=int, default=0, help="run i uses seed SEED+i")
     ap.add_argument("--resume", action="store_true", help="continue the sweep in --out")
     ap.add_argument("--out", required=True, help="output directory")
-    try:  # the project's shared method flags, so that `run` and `sweep` spell them alike
-        from isapf.cli import add_option_args
-    except ImportError:
-        add_option_args = None
-    if add_option_args is not None:
-        add_option_args(ap, positions_multi=True)
-    else:
-        ap.add_argument("--gradient", choices=GRADIENTS, default=d.gradient)
-        ap.add_argument("--objective", choices=OBJECTIVES, default=d.objective)
-        ap.add_argument("--estimator", choices=ESTIMATORS, default=d.estimator)
-        ap.add_argument("--weights", choices=WEIGHTS, default=d.weights)
-        ap.add_argument("--attraction", choices=ATTRACTIONS, default=d.attraction)
-        ap.add_argument("--d-star", type=float, default=d.d_star)
-        ap.add_argument("--fade-is", action="store_true", default=d.fade_is)
-        ap.add_argument("--u-max", type=float, default=d.u_max)
-        ap.add_argument("--gn-iters", type=int, default=d.gn_iters)
+    # the project's shared method flags, so that `run` and `sweep` spell them alike
+    from isapf.cli import add_option_args
+
+    add_option_args(ap, positions_multi=True)
     ap.add_argument("--batch", type=int, default=None, help="missions per engine call")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--no-plots", action="store_true", help="skip the PNGs")
