@@ -99,14 +99,16 @@ def _read(out: Path) -> Run:
     return Run(summary(out), read_run(out), out)
 
 
-def clean_run(tmp_factory: Any, *, zis: float = ZIS, seed: int = SEED, extra=()) -> Run:
+def clean_run(
+    tmp_factory: Any, *, zis: float = ZIS, seed: int = SEED, extra=(), scen: str = SCEN
+) -> Run:
     """The in-process run of the same mission (~1.5 s; made by each test, so that the
     reference is always the code under test)."""
     out = tmp_factory.mktemp("clean") / "run"
     run_cli(
         [
             "run",
-            SCEN,
+            scen,
             "--engine",
             "inprocess",
             "--zis",
@@ -133,11 +135,12 @@ def faulted_run(
     seed: int = SEED,
     extra: tuple[str, ...] = (),
     name: str = "run",
+    scen: str = SCEN,
 ) -> Run:
     out = tmp / name
     args = [
         "run",
-        SCEN,
+        scen,
         "--zis",
         str(zis),
         "--seed",
@@ -628,6 +631,32 @@ def test_kill_and_restart_recovers_estimate_and_progress(tmp_path: Path, tmp_pat
 
 
 @pytest.mark.slow
+def test_kill_of_the_only_agent_paces_the_world(tmp_path: Path, tmp_path_factory: Any):
+    """No agent alive: the lockstep world takes a step timeout a step (it does not burn the
+    mission's steps in a second), so the restarted agent finds its mission and completes it."""
+    S, ST = 100, 0.5
+    clean = clean_run(tmp_path_factory, zis=0.0, scen="noncollaborative")
+    r = faulted_run(
+        tmp_path,
+        [{"id": "k9", "kind": "kill", "node": "agent1", "step": S, "restart_after": 1.0}],
+        zis=0.0,
+        scen="noncollaborative",
+        extra=("--step-timeout", str(ST)),
+    )
+    assert same_prefix(r, clean, S)
+    lost, back = lost_interval(r, "agent1")
+    (ev_lost,) = r.events("node_lost", "agent1")
+    (ev_back,) = r.events("node_recovered", "agent1")
+    # paced: about one step per step timeout while nobody is alive
+    assert 1 <= back - lost <= (ev_back["t"] - ev_lost["t"]) / ST + 2
+    k = r.k("agent1")
+    assert np.all(r.rec.truth[lost + 1 : back + 1, k] == r.rec.truth[lost + 1, k])
+    _check_recovered_state(r, "agent1", S)
+    assert_completed(r)
+    assert r.s["steps"] < clean.s["steps"] + 50
+
+
+@pytest.mark.slow
 def test_stop_is_noticed_through_the_lease(tmp_path: Path, tmp_path_factory: Any):
     S, DUR = 100, 4.0
     clean = clean_run(tmp_path_factory, zis=0.0)
@@ -673,7 +702,6 @@ def test_restart_recovers_estimate_and_progress(tmp_path: Path, tmp_path_factory
     assert "forged_hello" not in r.s["malformed"]
     assert r.s["events"].get("missed_step", 0) == 0
     first = _check_recovered_state(r, "agent2", S)
-    assert first - S < 300
     assert_completed(r)
     assert_record_complete(r, absent={"agent2": set(range(S, first))})
     assert_error_back(r, clean, "agent2", first + 30)

@@ -291,7 +291,7 @@ def hostile_main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from isapf.protocol import Keys, decode, encode
-    from isapf.zsession import client_config
+    from isapf.zsession import client_config, connect_session
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--connect", required=True)
@@ -341,7 +341,7 @@ def hostile_main(argv: list[str] | None = None) -> int:
             seen["step"] = max(seen["step"], step)
 
     deadline = time.monotonic() + args.seconds
-    with zenoh.open(client_config([args.connect])) as s:
+    with connect_session(client_config([args.connect]), [args.connect], 60.0) as s:
         sub = s.declare_subscriber(f"{pre}/agent/*/obs", on_obs)
         tokens: list[Any] = []
         i = 0

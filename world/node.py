@@ -147,6 +147,8 @@ class WorldNode(NodeShell):
         self.router_down = False
         self._router_t0 = 0.0
         self._unsent: list[dict[str, Any]] = []  # events emitted while the router was away
+        self._flush_at: float | None = None  # when to publish them (observers reconnected)
+        self._none_alive_since: float | None = None
         self._pending_loss: dict[tuple[str, str], float] = {}
         self._agent_role = {a.id: "agent" for a in scen.agents}
         self._agent_role.update({a.id: "anchor" for a in scen.anchors})
@@ -177,7 +179,7 @@ class WorldNode(NodeShell):
         self.event_counts[kind] += 1
         level = 20 if kind not in ("node_lost", "missed_step", "barrier_timeout") else 30
         self.log.log(level, "event %s %s %s", kind, node, detail or "")
-        if self.router_down or kind == "router_lost":
+        if self.router_down or kind == "router_lost" or self._flush_at is not None:
             self._unsent.append(ev)  # nobody would hear it: published when the router is back
         elif self.session is not None:
             with contextlib.suppress(Exception):
@@ -393,6 +395,10 @@ class WorldNode(NodeShell):
                 "host": m.get("host"),
             }
 
+    #: After a router outage, what observers must see is sent again this much later: the
+    #: clients' reconnect retry period (zsession.client_config, at most 1 s) and a margin.
+    RECONNECT_GRACE_S = 1.2
+
     #: A token's loss is held this long before it counts: when the router goes, every token
     #: vanishes at once, before the session itself notices the router is gone.
     LOSS_DEBOUNCE_S = 0.25
@@ -473,6 +479,12 @@ class WorldNode(NodeShell):
         self._resolve_losses()
         if self.router_down:
             self._check_router_back()
+        if self._flush_at is not None and time.monotonic() >= self._flush_at:
+            self._flush_at = None
+            for ev in self._unsent:  # the events of the outage, for the recording
+                with contextlib.suppress(Exception):
+                    self.put(self.keys.event, ev)
+            self._unsent.clear()
         return out
 
     # -- barrier ------------------------------------------------------------------------------
@@ -749,10 +761,9 @@ class WorldNode(NodeShell):
                     x.lost_by_router = False
                     self.event("node_lost", x.id, reason="not back after the router")
         self.router_down = False
-        for ev in self._unsent:  # the events of the outage, for the recording
-            with contextlib.suppress(Exception):
-                self.put(self.keys.event, ev)
-        self._unsent.clear()
+        # observers (the recorder) have no token to wait for: they reconnect on the nodes'
+        # retry schedule, so the outage's events (and the held step) go out one period later
+        self._flush_at = time.monotonic() + self.RECONNECT_GRACE_S
         self.event("router_recovered", down_s=round(time.monotonic() - self._router_t0, 3))
 
     def _wait_router(self) -> None:
@@ -782,17 +793,30 @@ class WorldNode(NodeShell):
         realtime takes what arrived before the next tick. If the router goes away during a
         lockstep step, the step is held and its observations are sent again afterwards."""
         got: dict[str, dict[str, Any]] = {}
+        resend_at: float | None = None
         if period is None:
             deadline = time.monotonic() + self.wopts.step_timeout
         else:
             deadline = next_tick + period
+        if period is None and not expected:
+            # no agent alive: a step timeout a step, while one may come back (a restart), for
+            # at most join_timeout; then the mission runs out as fast as it goes
+            if self._none_alive_since is None:
+                self._none_alive_since = time.monotonic()
+            if time.monotonic() - self._none_alive_since > self.wopts.join_timeout:
+                deadline = time.monotonic()
+        else:
+            self._none_alive_since = None
         while True:
             if period is None and (self.router_down or not self._router_ok()):
                 self._wait_router()
+                resend_at = time.monotonic() + self.RECONNECT_GRACE_S
+                deadline = resend_at + self.wopts.step_timeout
+                continue
+            if resend_at is not None and time.monotonic() >= resend_at:
+                resend_at = None  # the held step again, for who missed it (and its truth)
                 if republish is not None:
                     republish(expected - got.keys())
-                deadline = time.monotonic() + self.wopts.step_timeout
-                continue
             now = time.monotonic()
             # an agent that died while we waited is no longer expected (unless what looked
             # like its death was the router going away: checked above on the next turn)
