@@ -406,8 +406,21 @@ def _worker(
     tasks: list[Task],
     batch: int,
     queue: Any,
+    parent: int,
 ) -> None:
-    """Worker process entry (spawn): run its share, send each row as it finishes."""
+    """Worker process entry (spawn): run its share, send each row as it finishes.
+
+    Exits by itself when the parent sweep dies (e.g. SIGKILL), instead of running on orphaned.
+    """
+    import threading
+
+    def exit_with_parent() -> None:
+        while True:
+            time.sleep(0.5)
+            if os.getppid() != parent:
+                os._exit(3)
+
+    threading.Thread(target=exit_with_parent, name="parent-watch", daemon=True).start()
     try:
         _run_tasks(
             scen, Options.from_dict(options), tasks, lambda r: queue.put(("row", wid, r)), batch
@@ -438,7 +451,15 @@ def _run_parallel(
             continue
         pr = ctx.Process(
             target=_worker,
-            args=(w, scen, options.to_dict(), share, max(1, min(batch, len(share))), q),
+            args=(
+                w,
+                scen,
+                options.to_dict(),
+                share,
+                max(1, min(batch, len(share))),
+                q,
+                os.getpid(),
+            ),
             name=f"isapf-sweep-{w}",
             daemon=True,
         )

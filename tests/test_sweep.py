@@ -258,6 +258,74 @@ def test_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path):
     assert {k: v["truth_digest"] for k, v in _by_key(rows).items()} == want
 
 
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(d.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.slow
+def test_killed_parallel_sweep_workers_exit_and_resume_with_jobs2(tmp_path):
+    grid = dict(zis_values=[0.0, 0.6], runs=3, positions_list=["estimated"], seed=11)
+    ref = run_sweep(SCEN, **grid, out_dir=tmp_path / "ref", progress=False, plots=False)
+    out = tmp_path / "killed"
+    code = (
+        "from isapf.sweep import run_sweep\n"
+        f"run_sweep({SCEN!r}, {grid['zis_values']!r}, {grid['runs']}, "
+        f"{grid['positions_list']!r}, seed={grid['seed']}, out_dir={str(out)!r}, "
+        "progress=False, plots=False, batch=1, jobs=2)\n"
+    )
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen([sys.executable, "-c", code], env=env, cwd=str(ROOT))
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 120
+        runs = out / RUNS_FILE
+        while time.monotonic() < deadline and proc.poll() is None:
+            if runs.exists() and runs.read_text().count("\n") >= 1:
+                break
+            time.sleep(0.005)
+        assert proc.poll() is None, "the sweep ended before it could be killed"
+        workers = [
+            c for c in _children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()
+        ]
+        assert len(workers) == 2
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        t0 = time.monotonic()
+        while any(_alive(w) for w in workers) and time.monotonic() - t0 < 10:
+            time.sleep(0.05)
+        assert not any(_alive(w) for w in workers), "orphaned workers kept running"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        for w in workers:  # only the workers this test started
+            if _alive(w):
+                os.kill(w, signal.SIGKILL)
+    n_partial = len(_lines(out))
+    assert 1 <= n_partial < 6
+    s = run_sweep(SCEN, **grid, out_dir=out, resume=True, jobs=2, progress=False, plots=False)
+    assert s["missions_run"] == 6 - n_partial and s["rows"] == ref["rows"]
+    want = {k: v["truth_digest"] for k, v in _by_key(_lines(tmp_path / "ref")).items()}
+    assert {k: v["truth_digest"] for k, v in _by_key(_lines(out)).items()} == want
+
+
 def test_options_other_than_positions_reach_the_engine(tmp_path):
     opts = Options(gradient="paper", positions="estimated")
     s = run_sweep(
