@@ -111,14 +111,12 @@ def anchor_information(est: np.ndarray, a_pos: np.ndarray, a_heard: np.ndarray, 
     r = np.where(a_heard[..., None], r, np.array([1.0, 0.0]))
     d2 = r[..., 0] ** 2 + r[..., 1] ** 2
     c = gamma * a_heard / (d2 * d2)
-    return np.stack(
-        [
-            (c * r[..., 0] * r[..., 0]).sum(axis=-1),
-            (c * r[..., 0] * r[..., 1]).sum(axis=-1),
-            (c * r[..., 1] * r[..., 1]).sum(axis=-1),
-        ],
-        axis=-1,
-    )
+    rx, ry = r[..., 0], r[..., 1]
+    out = np.empty((*est.shape[:-1], 3))
+    out[..., 0] = np.add.reduce(c * rx * rx, axis=-1)
+    out[..., 1] = np.add.reduce(c * rx * ry, axis=-1)
+    out[..., 2] = np.add.reduce(c * ry * ry, axis=-1)
+    return out
 
 
 def is_gradient(cfg: AgentConfig, est: np.ndarray, obs: Obs, onehot: np.ndarray) -> np.ndarray:
@@ -141,10 +139,11 @@ def is_gradient(cfg: AgentConfig, est: np.ndarray, obs: Obs, onehot: np.ndarray)
         | (nh[..., :, None] & nh[..., None, :] & near & ~eye)
     )
     info = obs.n_info
-    extra = np.stack(
-        [np.stack([info[..., 0], info[..., 1]], -1), np.stack([info[..., 1], info[..., 2]], -1)],
-        axis=-2,
-    )
+    extra = np.empty((*info.shape[:-1], 2, 2))
+    extra[..., 0, 0] = info[..., 0]
+    extra[..., 0, 1] = info[..., 1]
+    extra[..., 1, 0] = info[..., 1]
+    extra[..., 1, 1] = info[..., 2]
     Fb = fisher.fim_blocks(positions, obs.a_pos, aa, gg, p.gamma, extra)
     F = fisher.regularised(fisher.assemble(Fb), cfg.options.prior_info)
     Finv = fisher.inv_spd(F)
@@ -155,7 +154,7 @@ def is_gradient(cfg: AgentConfig, est: np.ndarray, obs: Obs, onehot: np.ndarray)
     g = fisher.gradient(
         positions, obs.a_pos, aa, gg, Finv, p.gamma, cfg.options.gradient, cfg.options.objective
     )
-    return (g * onehot[..., None]).sum(axis=-2)
+    return np.add.reduce(g * onehot[..., None], axis=-2)
 
 
 def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Report]:
@@ -166,7 +165,7 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
     obs = _canonical(obs, onehot, sens)
 
     # 1. Localize (Eq. 3, per agent), dead-reckon without references.
-    n_refs = obs.a_heard.sum(axis=-1) + obs.n_heard.sum(axis=-1)
+    n_refs = np.add.reduce(obs.a_heard, axis=-1) + np.add.reduce(obs.n_heard, axis=-1)
     if o.positions == "true":
         if obs.true_pos is None:
             raise ValueError("positions=true needs the true position in the observation")
@@ -194,16 +193,15 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
         est, var, determined = e.pos, e.var, e.determined
 
     # 2. Waypoints: reached when within goal_thres of the position the controller uses.
-    idx = np.minimum(state.wp, cfg.waypoints.shape[-2] - 1)
-    goal = np.take_along_axis(cfg.waypoints, idx[..., None, None], axis=-2)[..., 0, :]
-    dist = np.sqrt(((goal - est) ** 2).sum(axis=-1))
+    goal = _waypoint(cfg.waypoints, state.wp)
+    dist = _dist(goal, est)
     reached = ~state.done & (dist <= p.goal_thres)
     wp = state.wp + reached
     done = state.done | (wp >= cfg.n_wp)
     done_step = np.where(done & ~state.done, obs.step, state.done_step)
-    idx = np.minimum(wp, cfg.waypoints.shape[-2] - 1)
-    goal = np.take_along_axis(cfg.waypoints, idx[..., None, None], axis=-2)[..., 0, :]
-    dist = np.sqrt(((goal - est) ** 2).sum(axis=-1))
+    if reached.any():
+        goal = _waypoint(cfg.waypoints, wp)
+        dist = _dist(goal, est)
 
     # 3. Forces (Eq. 7, 9-10, 20) and the command (Eq. 5).
     f_a = controller.attractive(
@@ -259,6 +257,18 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
         n_refs=n_refs,
     )
     return new, rep
+
+
+def _waypoint(waypoints: np.ndarray, wp: np.ndarray) -> np.ndarray:
+    """waypoints[..., min(wp, W-1), :] per element (a one-hot sum: exact, and cheap)."""
+    w = waypoints.shape[-2]
+    oh = (np.arange(w) == np.minimum(wp, w - 1)[..., None]).astype(np.float64)
+    return np.add.reduce(waypoints * oh[..., None], axis=-2)
+
+
+def _dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    d = a - b
+    return np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])
 
 
 def est_shape(obs: Obs) -> tuple[int, ...]:

@@ -56,7 +56,7 @@ def repulsive(
     d = np.maximum(dc - radii, MIN_DISTANCE)
     active = mask & (d <= eta)
     mag = np.where(active, z_r / (d * d) * (1.0 / d - 1.0 / eta), 0.0)
-    return (mag[..., None] * unit(diff)).sum(axis=-2)
+    return np.add.reduce(mag[..., None] * unit(diff), axis=-2)
 
 
 def info_seeking(grad: np.ndarray, z_is: np.ndarray | float) -> np.ndarray:

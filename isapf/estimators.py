@@ -75,15 +75,15 @@ def linear_start(
     |p|^2 and leaves a 2x2 normal system. Returns (p0, ok).
     """
     m = mask.astype(np.float64)
-    n = m.sum(axis=-1)
+    n = np.add.reduce(m, axis=-1)
     nn = np.maximum(n, 1.0)
-    c = (m[..., None] * ref_pos).sum(axis=-2) / nn[..., None]
+    c = np.add.reduce(m[..., None] * ref_pos, axis=-2) / nn[..., None]
     q = ref_pos[..., 0] ** 2 + ref_pos[..., 1] ** 2 - d_hat**2
-    qbar = (m * q).sum(axis=-1) / nn
+    qbar = np.add.reduce(m * q, axis=-1) / nn
     A = 2.0 * (ref_pos - c[..., None, :]) * m[..., None]
     b = (q - qbar[..., None]) * m
-    AtA = (A[..., :, :, None] * A[..., :, None, :]).sum(axis=-3)
-    Atb = (A * b[..., None]).sum(axis=-2)
+    AtA = np.add.reduce(A[..., :, :, None] * A[..., :, None, :], axis=-3)
+    Atb = np.add.reduce(A * b[..., None], axis=-2)
     p0, det = _solve2(AtA, Atb)
     scale = AtA[..., 0, 0] + AtA[..., 1, 1]
     ok = (n >= 3) & (np.abs(det) > _DET_TOL * scale * scale) & np.all(np.isfinite(p0), axis=-1)
@@ -118,26 +118,26 @@ def _eval(
     wr = w * res
     ex = px - qx
     ey = py - qy
-    cost = (wr * res).sum(axis=-1) + prior_w * (ex * ex + ey * ey)
+    cost = np.add.reduce(wr * res, axis=-1) + prior_w * (ex * ex + ey * ey)
     wux = w * ux
     wuy = w * uy
-    nxx = (wux * ux).sum(axis=-1) + prior_w
-    nxy = (wux * uy).sum(axis=-1)
-    nyy = (wuy * uy).sum(axis=-1) + prior_w
+    nxx = np.add.reduce(wux * ux, axis=-1) + prior_w
+    nxy = np.add.reduce(wux * uy, axis=-1)
+    nyy = np.add.reduce(wuy * uy, axis=-1) + prior_w
     # Newton: minus the residual curvature sum_i c_i (I - u_i u_i^T), c_i = w_i r_i / rho_i
     c = wr * inv
     cux = c * ux
     cuy = c * uy
-    csum = c.sum(axis=-1)
-    hxx = nxx - csum + (cux * ux).sum(axis=-1)
-    hxy = nxy + (cux * uy).sum(axis=-1)
-    hyy = nyy - csum + (cuy * uy).sum(axis=-1)
+    csum = np.add.reduce(c, axis=-1)
+    hxx = nxx - csum + np.add.reduce(cux * ux, axis=-1)
+    hxy = nxy + np.add.reduce(cux * uy, axis=-1)
+    hyy = nyy - csum + np.add.reduce(cuy * uy, axis=-1)
     pd = (hxx > 0) & (hxx * hyy - hxy * hxy > 1e-12 * (hxx + hyy) ** 2)
     hxx = np.where(pd, hxx, nxx)
     hxy = np.where(pd, hxy, nxy)
     hyy = np.where(pd, hyy, nyy)
-    gx = (wr * ux).sum(axis=-1) - prior_w * ex
-    gy = (wr * uy).sum(axis=-1) - prior_w * ey
+    gx = np.add.reduce(wr * ux, axis=-1) - prior_w * ex
+    gy = np.add.reduce(wr * uy, axis=-1) - prior_w * ey
     return cost, hxx, hxy, hyy, gx, gy
 
 
@@ -274,7 +274,7 @@ def wls_single(
     rho = np.maximum(np.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2), 1e-9)
     u = diff / rho[..., None]
     wu = w_iv[..., None] * u
-    J = (wu[..., :, :, None] * u[..., :, None, :]).sum(axis=-3)
+    J = np.add.reduce(wu[..., :, :, None] * u[..., :, None, :], axis=-3)
     prior_info = np.where(ok, 0.0, prior_w_full)
     J[..., 0, 0] += prior_info + 1e-9
     J[..., 1, 1] += prior_info + 1e-9
@@ -318,7 +318,7 @@ def wls_joint(
     anc = np.broadcast_to(anchors[..., None, :, :], (*m_aa.shape, 2))
     p0, ok = linear_start(anc, d_aa, m_aa)
     P = np.where(ok[..., None], p0, prior_pos)
-    nlinks = m_aa.sum(axis=-1) + m_gg.sum(axis=-1)
+    nlinks = np.add.reduce(m_aa, axis=-1) + np.add.reduce(m_gg, axis=-1)
     prior_w = np.where(nlinks >= 3, 0.0, 1.0 / (0.5 * np.maximum(prior_var, 1e-12)))
     idx = np.arange(na)
 
@@ -335,16 +335,16 @@ def wls_joint(
         cost = (
             (w_aa * resa**2).sum(axis=(-1, -2))
             + 0.5 * (w_gg * resg**2).sum(axis=(-1, -2))
-            + (prior_w * (dp[..., 0] ** 2 + dp[..., 1] ** 2)).sum(axis=-1)
+            + np.add.reduce(prior_w * (dp[..., 0] ** 2 + dp[..., 1] ** 2), axis=-1)
         )
-        Ma = ((w_aa[..., None] * ua)[..., :, None] * ua[..., None, :]).sum(axis=-3)
+        Ma = np.add.reduce((w_aa[..., None] * ua)[..., :, None] * ua[..., None, :], axis=-3)
         Mg = (w_gg[..., None, None] * ug[..., :, None]) * ug[..., None, :]
         Nb = -Mg
-        own = Ma + Mg.sum(axis=-3) + prior_w[..., None, None] * np.eye(2)
+        own = Ma + np.add.reduce(Mg, axis=-3) + prior_w[..., None, None] * np.eye(2)
         Nb[..., idx, idx, :, :] = own
         g = (
-            (w_aa[..., None] * ua * resa[..., None]).sum(axis=-2)
-            + (w_gg[..., None] * ug * resg[..., None]).sum(axis=-2)
+            np.add.reduce(w_aa[..., None] * ua * resa[..., None], axis=-2)
+            + np.add.reduce(w_gg[..., None] * ug * resg[..., None], axis=-2)
             - prior_w[..., None] * dp
         )
         return cost, Nb, g

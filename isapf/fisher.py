@@ -65,7 +65,7 @@ def fim_blocks(
     rg, d2g, mg = _link_terms(agents[..., :, None, :] - agents[..., None, :, :], gg)
     cg = gamma * mg / (d2g * d2g)
     Mg = (cg[..., None, None] * rg[..., :, None]) * rg[..., None, :]  # (..., Na, Na, 2, 2)
-    own = Ma.sum(axis=-3) + Mg.sum(axis=-3)
+    own = np.add.reduce(Ma, axis=-3) + np.add.reduce(Mg, axis=-3)
     if extra is not None:
         own = own + extra
     Fb = -Mg
@@ -116,7 +116,7 @@ def trace(A: np.ndarray) -> np.ndarray:
 
 def _gradient_terms(r: np.ndarray, d2: np.ndarray, m: np.ndarray, B: np.ndarray, gamma: float):
     """-gamma (2 B r / d^4 - 4 (r^T B r) r / d^6): the gradient of tr(B M) w.r.t. r (errata 5)."""
-    Br = (B * r[..., None, :]).sum(axis=-1)
+    Br = np.add.reduce(B * r[..., None, :], axis=-1)
     rBr = r[..., 0] * Br[..., 0] + r[..., 1] * Br[..., 1]
     d4 = d2 * d2
     g = 2.0 * Br / d4[..., None] - (4.0 * rBr / (d4 * d2))[..., None] * r
@@ -125,8 +125,14 @@ def _gradient_terms(r: np.ndarray, d2: np.ndarray, m: np.ndarray, B: np.ndarray,
 
 def _gram(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
     """[[x.x, x.y], [y.x, y.y]] over the last axis: (..., n) rows -> (..., 2, 2)."""
-    xy = (X * Y).sum(-1)
-    return np.stack([np.stack([(X * X).sum(-1), xy], -1), np.stack([xy, (Y * Y).sum(-1)], -1)], -2)
+    xy = np.add.reduce(X * Y, axis=-1)
+    return np.stack(
+        [
+            np.stack([np.add.reduce(X * X, axis=-1), xy], -1),
+            np.stack([xy, np.add.reduce(Y * Y, axis=-1)], -1),
+        ],
+        -2,
+    )
 
 
 def gradient_exact(
@@ -162,10 +168,29 @@ def gradient_exact(
     return ga + gg_
 
 
-def _take_slot(x: np.ndarray, own: np.ndarray, axis: int) -> np.ndarray:
-    """x[..., own, ...] along `axis` (negative), for a per-element slot index `own` (...)."""
-    idx = own.reshape(own.shape + (1,) * (-axis))
-    return np.take_along_axis(x, idx, axis=axis).squeeze(axis)
+def _link_grad_sum(
+    rx: np.ndarray,
+    ry: np.ndarray,
+    m: np.ndarray,
+    bxx: np.ndarray,
+    bxy: np.ndarray,
+    byy: np.ndarray,
+    gamma: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """sum over links of -gamma m (2 B r / d^4 - 4 (r^T B r) r / d^6), in components (errata 5).
+
+    rx, ry, m (..., L); B's entries broadcast against them. Masked links must have a safe r.
+    """
+    d2 = np.maximum(rx * rx + ry * ry, MIN_D2)
+    brx = bxx * rx + bxy * ry
+    bry = bxy * rx + byy * ry
+    rbr = rx * brx + ry * bry
+    d4 = d2 * d2
+    c1 = (-2.0 * gamma) * m / d4
+    c2 = (4.0 * gamma) * m * rbr / (d4 * d2)
+    gx = np.add.reduce(c1 * brx + c2 * rx, axis=-1)
+    gy = np.add.reduce(c1 * bry + c2 * ry, axis=-1)
+    return gx, gy
 
 
 def gradient_exact_own(
@@ -180,37 +205,55 @@ def gradient_exact_own(
 ) -> np.ndarray:
     """Row `own` of `gradient_exact` (..., 2): what one agent needs, in O(Na) blocks.
 
-    Network objective: needs row k of Q = F^-2 (one 2 x 2Na by 2Na x 2Na product) and Q's
-    diagonal blocks (row dot products, F^-1 being symmetric). Own objective: row k of F^-1.
+    Network objective: B for a link (k, j) is (e_k - e_j)^T F^-2 (e_k - e_j) blockwise, the
+    Gram matrix of the difference of F^-1's rows, formed before squaring (no cancellation of
+    F^-2 terms, which reach 1e8 when a prior dominates), positive semi-definite by design; for
+    an anchor link, the Gram matrix of row k. Own objective: from row k of F^-1. Written in
+    components, and the slot selected with a one-hot mask (adding zeros is exact).
     """
     na = agents.shape[-2]
-    xk = _take_slot(Finv, own, -2)  # row x_k of F^-1: (..., 2Na)
-    yk = _take_slot(Finv, own + na, -2)
-    pk = _take_slot(agents, own, -2)  # (..., 2)
-    ra, d2a, ma = _link_terms(pk[..., None, :] - anchors, _take_slot(aa, own, -2))
-    rg, d2g, mg = _link_terms(pk[..., None, :] - agents, _take_slot(gg, own, -2))
-
-    def block(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> np.ndarray:
-        return np.stack([np.stack([a, b], -1), np.stack([c, d], -1)], -2)
-
+    oh = (np.arange(na) == own[..., None]).astype(np.float64)  # (..., Na)
+    X, Y = Finv[..., :na, :], Finv[..., na:, :]  # rows x_j, y_j of F^-1: (..., Na, 2Na)
+    xk = np.add.reduce(X * oh[..., :, None], axis=-2)  # row x_k: (..., 2Na)
+    yk = np.add.reduce(Y * oh[..., :, None], axis=-2)
+    px = np.add.reduce(agents[..., 0] * oh, axis=-1)
+    py = np.add.reduce(agents[..., 1] * oh, axis=-1)
+    ma = np.add.reduce(aa * oh[..., :, None], axis=-2)  # k's anchor links (0/1): (..., Nb)
+    mg = np.add.reduce(gg * oh[..., :, None], axis=-2)  # k's agent links: (..., Na)
+    ax = np.where(ma > 0, px[..., None] - anchors[..., 0], 1.0)
+    ay = np.where(ma > 0, py[..., None] - anchors[..., 1], 0.0)
+    gx_ = np.where(mg > 0, px[..., None] - agents[..., 0], 1.0)
+    gy_ = np.where(mg > 0, py[..., None] - agents[..., 1], 0.0)
     if objective == "network":
-        # B for a link (k, j) is (e_k - e_j)^T F^-2 (e_k - e_j) blockwise: the Gram matrix of
-        # the difference of F^-1's rows, formed before squaring (no cancellation of F^-2
-        # terms, which reach 1e8 when a prior dominates), positive semi-definite by design.
-        X, Y = Finv[..., :na, :], Finv[..., na:, :]  # rows x_j, y_j of F^-1: (..., Na, 2Na)
-        Ba = _gram(xk, yk)
-        Bg = _gram(xk[..., None, :] - X, yk[..., None, :] - Y)
+        axx = np.add.reduce(xk * xk, axis=-1)[..., None]
+        axy = np.add.reduce(xk * yk, axis=-1)[..., None]
+        ayy = np.add.reduce(yk * yk, axis=-1)[..., None]
+        Dx = xk[..., None, :] - X
+        Dy = yk[..., None, :] - Y
+        gxx = np.add.reduce(Dx * Dx, axis=-1)
+        gxy = np.add.reduce(Dx * Dy, axis=-1)
+        gyy = np.add.reduce(Dy * Dy, axis=-1)
     elif objective == "own":
-        gkj = block(xk[..., :na], xk[..., na:], yk[..., :na], yk[..., na:])  # G_kj
-        Gkk = _take_slot(gkj, own, -3)
-        Ba = Gkk @ Gkk
-        D = Gkk[..., None, :, :] - np.swapaxes(gkj, -1, -2)  # G_kk - G_jk
-        Bg = D @ np.swapaxes(D, -1, -2)
+        # G_kj blocks from row k: G_kj = [[xk[j], xk[Na+j]], [yk[j], yk[Na+j]]]
+        a, b, c, d = xk[..., :na], xk[..., na:], yk[..., :na], yk[..., na:]
+        kxx, kxy, kyx, kyy = (np.add.reduce(v * oh, axis=-1)[..., None] for v in (a, b, c, d))
+        # anchors: B = G_kk G_kk
+        axx = kxx * kxx + kxy * kyx
+        axy = kxx * kxy + kxy * kyy
+        ayy = kyx * kxy + kyy * kyy
+        # agents: D = G_kk - G_jk = G_kk - G_kj^T; B = D D^T
+        d11, d12, d21, d22 = kxx - a, kxy - c, kyx - b, kyy - d
+        gxx = d11 * d11 + d12 * d12
+        gxy = d11 * d21 + d12 * d22
+        gyy = d21 * d21 + d22 * d22
     else:
         raise ValueError(f"objective={objective!r}: expected network or own")
-    ga = _gradient_terms(ra, d2a, ma, Ba[..., None, :, :], gamma).sum(axis=-2)
-    gg_ = _gradient_terms(rg, d2g, mg, Bg, gamma).sum(axis=-2)
-    return ga + gg_
+    g1x, g1y = _link_grad_sum(ax, ay, ma, axx, axy, ayy, gamma)
+    g2x, g2y = _link_grad_sum(gx_, gy_, mg, gxx, gxy, gyy, gamma)
+    out = np.empty((*px.shape, 2))
+    out[..., 0] = g1x + g2x
+    out[..., 1] = g1y + g2y
+    return out
 
 
 def _paper_derivatives(
@@ -246,7 +289,7 @@ def _paper_derivatives(
     mats = []
     for a_term, g_term in zip(ea, eg):
         M = -g_term  # k != l: minus the pair term, H_k(l) via the mask
-        M[..., idx, idx] = a_term.sum(axis=-1) + g_term.sum(axis=-1)
+        M[..., idx, idx] = np.add.reduce(a_term, axis=-1) + np.add.reduce(g_term, axis=-1)
         mats.append(M)
     xx_x, xy_x, yy_x, xx_y, xy_y, yy_y = mats
 
@@ -287,8 +330,8 @@ def gradient_paper(
         raise ValueError(f"objective={objective!r}: expected network or own")
     F2 = Finv @ Finv
     # tr(F^-2 R_k D) = sum over the two rows {k, k+Na} of (D F^-2)[r, r]
-    Px = (Fdx * np.swapaxes(F2, -1, -2)).sum(axis=-1)  # (..., 2Na): row-wise dot
-    Py = (Fdy * np.swapaxes(F2, -1, -2)).sum(axis=-1)
+    Px = np.add.reduce(Fdx * np.swapaxes(F2, -1, -2), axis=-1)  # (..., 2Na): row-wise dot
+    Py = np.add.reduce(Fdy * np.swapaxes(F2, -1, -2), axis=-1)
     cx = -(Px[..., idx] + Px[..., idx + na])
     cy = -(Py[..., idx] + Py[..., idx + na])
     return np.stack([cx, cy], axis=-1)
