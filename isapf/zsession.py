@@ -70,6 +70,10 @@ def client_config(
     c.insert_json5("scouting/gossip/enabled", "false")
     c.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
     c.insert_json5("transport/link/tx/keep_alive", "4")
+    # no shared-memory transport: its 16 MB pool per process (for messages over 3 KB, e.g. a
+    # 32-agent swarm's observations) is counted in every node's memory, and a swarm's nodes
+    # may sit on other hosts anyway
+    c.insert_json5("transport/shared_memory/enabled", "false")
     # a peer that stops reading (a network partition, a hung process) fills its link's queue;
     # reliable BLOCK traffic to it then holds everything routed through here: close such a
     # link after half a lease instead of Zenoh's 5 s (FAULTS.md, network-level partition)
@@ -114,6 +118,10 @@ def router_config(
     c.insert_json5("scouting/gossip/enabled", "false")
     c.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
     c.insert_json5("transport/link/tx/keep_alive", "4")
+    # no shared-memory transport: its 16 MB pool per process (for messages over 3 KB, e.g. a
+    # 32-agent swarm's observations) is counted in every node's memory, and a swarm's nodes
+    # may sit on other hosts anyway
+    c.insert_json5("transport/shared_memory/enabled", "false")
     # a peer that stops reading (a network partition, a hung process) fills its link's queue;
     # reliable BLOCK traffic to it then holds everything routed through here: close such a
     # link after half a lease instead of Zenoh's 5 s (FAULTS.md, network-level partition)
