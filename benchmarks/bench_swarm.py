@@ -126,7 +126,12 @@ class Sampler(threading.Thread):
 
 
 def run_swarm(
-    scenario: str, *, max_steps: int | None, zis: float = 0.3, seed: int = 1
+    scenario: str,
+    *,
+    max_steps: int | None,
+    zis: float = 0.3,
+    seed: int = 1,
+    extra: list[str] | None = None,
 ) -> dict[str, Any]:
     """One `isapf run` (processes, lockstep) in a child process; its numbers."""
     with tempfile.TemporaryDirectory() as d:
@@ -150,6 +155,7 @@ def run_swarm(
             "--join-timeout",
             "180",
         ]
+        argv += extra or []
         if max_steps:
             argv += ["--max-steps", str(max_steps)]
         t0 = time.monotonic()
@@ -242,8 +248,12 @@ def main() -> int:
     collab = run_swarm("collaborative", max_steps=None, zis=0.4)
     inproc = run_inprocess("collaborative", max_steps=None, zis=0.4)
     assert collab["truth_digest"] == inproc["truth_digest"], "engines disagree"
+    # the same swarm with agents that do almost nothing (true positions: no estimation; z_is 0:
+    # no information-seeking gradient): what transport, world, router and recorder allow
+    light = run_swarm("collaborative", max_steps=None, zis=0.0, extra=["--positions", "true"])
     res["collaborative"] = {
         "processes": collab,
+        "light_agents": light,
         "inprocess": inproc,
         "ratio_to_floor": collab["steps_per_s"] / res["floor"]["floor_steps_per_s"],
         "ratio_to_inprocess": collab["steps_per_s"] / inproc["steps_per_s"],
@@ -280,6 +290,8 @@ def markdown(res: dict[str, Any]) -> str:
         f"| round-trip floor for a lockstep step | {f['floor_steps_per_s']:.0f} steps/s |",
         f"| collaborative, 9 processes, lockstep | {c['processes']['steps_per_s']:.0f} steps/s "
         f"({c['ratio_to_floor']:.2f} x floor) |",
+        "| same swarm, agents without estimation or IS gradient (true positions, z_is 0) | "
+        f"{c['light_agents']['steps_per_s']:.0f} steps/s |",
         f"| collaborative, in-process engine (same mission, same digest) | "
         f"{c['inprocess']['steps_per_s']:.0f} steps/s (processes = "
         f"{c['ratio_to_inprocess']:.2f} x in-process) |",
