@@ -8,7 +8,6 @@ per observation and publishes its report, which is also its beacon for the next 
 from __future__ import annotations
 
 import json
-import time
 from typing import Any
 
 import numpy as np
@@ -130,27 +129,6 @@ class AgentNode(NodeShell):
         self.steps = 0
         self._last_report: bytes | None = None
 
-    def fetch_config(self) -> dict[str, Any] | None:
-        """Ask the world for the mission (retrying until it answers or we are stopped)."""
-        assert self.session is not None
-        deadline = time.monotonic() + self.join_timeout
-        last = 0.0
-        while not self.stop.is_set() and time.monotonic() < deadline:
-            for reply in self.session.get(
-                f"{self.keys.prefix}/world/config?id={self.node_id}", timeout=1.0
-            ):
-                if reply.ok is None:
-                    continue
-                try:
-                    return decode(reply.ok.payload.to_bytes(), "config")
-                except BadMessage as e:
-                    self.rejects.add(e, "world/config")
-            if time.monotonic() - last > 5:
-                self.log.info("waiting for the world of swarm %r", self.keys.swarm)
-                last = time.monotonic()
-            time.sleep(0.1)
-        return None
-
     def configure(self, cfg: dict[str, Any]) -> None:
         self.run_id = cfg["run"]
         self.mode = cfg.get("mode", "lockstep")
@@ -187,7 +165,7 @@ class AgentNode(NodeShell):
         assert self.session is not None
         self.subscribe(self.keys.obs(self.node_id), self.inbox.callback)
         self.subscribe(f"{self.keys.prefix}/agent/{self.node_id}/mission", self.inbox.callback)
-        cfg = self.fetch_config()
+        cfg = self.fetch_config(self.join_timeout)
         if cfg is None:
             if self.stop.is_set():
                 return 0

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
-from isapf.protocol import BadMessage, decode, encode
+from isapf.protocol import encode
 from isapf.zsession import NodeShell
 
 
@@ -33,25 +32,13 @@ class AnchorNode(NodeShell):
         """--pos if given, else the scenario's position for this id (from the world)."""
         if self.pos is not None:
             return self.pos
-        assert self.session is not None
-        deadline = time.monotonic() + self.join_timeout
-        while not self.stop.is_set() and time.monotonic() < deadline:
-            for reply in self.session.get(
-                f"{self.keys.prefix}/world/config?id={self.node_id}", timeout=1.0
-            ):
-                if reply.ok is None:
-                    continue
-                try:
-                    cfg = decode(reply.ok.payload.to_bytes(), "config")
-                except BadMessage as e:
-                    self.log.warning("bad config reply: %s", e)
-                    continue
-                for a in cfg["scenario"].get("anchors", []):
-                    if a.get("id") == self.node_id:
-                        return float(a["pos"][0]), float(a["pos"][1])
-                raise SystemExit(f"anchor id {self.node_id!r} is not in the world's scenario")
-            time.sleep(0.1)
-        return None
+        cfg = self.fetch_config(self.join_timeout)
+        if cfg is None:
+            return None
+        for a in cfg["scenario"].get("anchors", []):
+            if a.get("id") == self.node_id:
+                return float(a["pos"][0]), float(a["pos"][1])
+        raise SystemExit(f"anchor id {self.node_id!r} is not in the world's scenario")
 
     def beacon(self) -> None:
         msg = {"type": "beacon", "id": self.node_id, "pos": list(self.pos or ()), "seq": self.seq}

@@ -40,6 +40,25 @@ def env(name: str, default: str | None = None) -> str | None:
     return os.environ.get(ENV_PREFIX + name.upper(), default)
 
 
+def _transport(c: zenoh.Config, lease_ms: int) -> None:
+    """Settings every isapf session shares (clients and routers)."""
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", "false")
+    c.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    c.insert_json5("transport/link/tx/keep_alive", "4")
+    # no shared-memory transport: its 16 MB pool per process (for messages over 3 KB, e.g. a
+    # 32-agent swarm's observations) is counted in every node's memory, and a swarm's nodes
+    # may sit on other hosts anyway
+    c.insert_json5("transport/shared_memory/enabled", "false")
+    # a peer that stops reading (a network partition, a hung process) fills its link's queue;
+    # reliable BLOCK traffic to it then holds everything routed through here: close such a
+    # link after half a lease instead of Zenoh's 5 s (FAULTS.md, network-level partition)
+    c.insert_json5(
+        "transport/link/tx/queue/congestion_control/block/wait_before_close",
+        str(int(lease_ms) * 500),  # microseconds
+    )
+
+
 def client_config(
     connect: list[str],
     *,
@@ -66,21 +85,7 @@ def client_config(
     )
     if listen:
         c.insert_json5("listen/endpoints", json.dumps(listen))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("scouting/gossip/enabled", "false")
-    c.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
-    c.insert_json5("transport/link/tx/keep_alive", "4")
-    # no shared-memory transport: its 16 MB pool per process (for messages over 3 KB, e.g. a
-    # 32-agent swarm's observations) is counted in every node's memory, and a swarm's nodes
-    # may sit on other hosts anyway
-    c.insert_json5("transport/shared_memory/enabled", "false")
-    # a peer that stops reading (a network partition, a hung process) fills its link's queue;
-    # reliable BLOCK traffic to it then holds everything routed through here: close such a
-    # link after half a lease instead of Zenoh's 5 s (FAULTS.md, network-level partition)
-    c.insert_json5(
-        "transport/link/tx/queue/congestion_control/block/wait_before_close",
-        str(int(lease_ms) * 500),  # microseconds
-    )
+    _transport(c, lease_ms)
     if user is not None and password is not None:
         c.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
     return c
@@ -114,21 +119,7 @@ def router_config(
     c = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     c.insert_json5("mode", '"router"')
     c.insert_json5("listen/endpoints", json.dumps(listen))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("scouting/gossip/enabled", "false")
-    c.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
-    c.insert_json5("transport/link/tx/keep_alive", "4")
-    # no shared-memory transport: its 16 MB pool per process (for messages over 3 KB, e.g. a
-    # 32-agent swarm's observations) is counted in every node's memory, and a swarm's nodes
-    # may sit on other hosts anyway
-    c.insert_json5("transport/shared_memory/enabled", "false")
-    # a peer that stops reading (a network partition, a hung process) fills its link's queue;
-    # reliable BLOCK traffic to it then holds everything routed through here: close such a
-    # link after half a lease instead of Zenoh's 5 s (FAULTS.md, network-level partition)
-    c.insert_json5(
-        "transport/link/tx/queue/congestion_control/block/wait_before_close",
-        str(int(lease_ms) * 500),  # microseconds
-    )
+    _transport(c, lease_ms)
     return c
 
 
@@ -361,6 +352,30 @@ class NodeShell:
 
     def publisher(self, key: str) -> Pub:
         return self._record("pub", Pub(self, key))
+
+    def fetch_config(self, timeout_s: float) -> dict[str, Any] | None:
+        """Ask the world for the run's configuration (retrying until it answers, `timeout_s`
+        passes, or we are stopped); a bad reply is logged and asked again."""
+        from isapf.protocol import BadMessage, decode
+
+        assert self.session is not None
+        deadline = time.monotonic() + timeout_s
+        last = 0.0
+        while not self.stop.is_set() and time.monotonic() < deadline:
+            for reply in self.session.get(
+                f"{self.keys.prefix}/world/config?id={self.node_id}", timeout=1.0
+            ):
+                if reply.ok is None:
+                    continue
+                try:
+                    return decode(reply.ok.payload.to_bytes(), "config")
+                except BadMessage as e:
+                    self.log.warning("bad config reply: %s", e)
+            if time.monotonic() - last > 5:
+                self.log.info("waiting for the world of swarm %r", self.keys.swarm)
+                last = time.monotonic()
+            self.stop.wait(0.1)
+        return None
 
     def hello_message(self) -> dict[str, Any]:
         return {
