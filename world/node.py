@@ -30,25 +30,6 @@ from isapf.scenario import Scenario
 from isapf.zsession import Inbox, NodeShell
 from world import brain
 
-#: Kinds of the world's events (counted in the summary; recorded at their steps).
-EVENT_KINDS = (
-    "started",
-    "node_joined",
-    "node_lost",
-    "node_recovered",
-    "missed_step",
-    "late_report",
-    "fault_start",
-    "fault_end",
-    "paused",
-    "resumed",
-    "stopped",
-    "waypoints_changed",
-    "router_lost",
-    "barrier_timeout",
-    "finished",
-)
-
 
 @dataclass
 class AgentSlot:
@@ -100,7 +81,6 @@ class Record:
     crb: list[float] = field(default_factory=list)
     beacon_pos: list[np.ndarray] = field(default_factory=list)
     beacon_var: list[np.ndarray] = field(default_factory=list)
-    est: list[np.ndarray] = field(default_factory=list)
 
 
 class WorldNode(NodeShell):
@@ -202,7 +182,6 @@ class WorldNode(NodeShell):
         self.queryable(f"{k.prefix}/ctl/*", self._on_ctl)
         self.obs_pub = {a: self.publisher(k.obs(a)) for a in self.agents}
         self.truth_pub = self.publisher(k.truth)
-        self.mission_pub = {a: self.publisher(f"{k.prefix}/agent/{a}/mission") for a in self.agents}
 
     def config_message(self, agent_id: str | None = None) -> dict[str, Any]:
         """What a node needs to run: scenario, options, seed, z_is, and (on a restart) the
@@ -679,17 +658,11 @@ class WorldNode(NodeShell):
             reports = self._collect(t, expected, period, next_tick, republish)
             u = np.zeros((1, na, 2))
             moving = np.zeros((1, na), dtype=bool)
-            est = np.full((na, 2), np.nan)
             for aid, r in reports.items():
                 s = self.agents[aid]
                 s.report, s.last_step = r, t
                 u[0, s.index] = r["u"]
                 moving[0, s.index] = not r["done"]
-                est[s.index] = r["est"]
-            for s in self.agents.values():
-                if s.id not in reports and s.report is not None:
-                    est[s.index] = s.report["est"]
-            self.record.est.append(est)
             self._last_crb = crb
             if self._all_done() or t >= self.max_steps:
                 break
