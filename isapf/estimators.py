@@ -1,10 +1,11 @@
-"""Position estimators: weighted least squares by batched Gauss-Newton (Eq. 3, errata 9).
+"""Position estimators: batched weighted least squares (Eq. 3, errata 9).
 
 `wls_single` is the per-agent (distributed) form each agent process runs: its own position
 from ranges to references (anchors, and neighbours whose reported variance enters the
-weights). `wls_joint` is the paper's joint problem over all agents (Eq. 3), used by the
-in-process engine's `--estimator joint`. Both are vectorised over any leading dimensions, so
-that "a hundred location estimations at every location" is one call.
+weights), by damped Newton steps (Gauss-Newton's where the Hessian is not positive definite).
+`wls_joint` is the paper's joint problem over all agents (Eq. 3), by damped Gauss-Newton,
+used by the in-process engine's `--estimator joint`. Both are vectorised over any leading
+dimensions, so that "a hundred location estimations at every location" is one call.
 
 Variances here are traces of 2x2 covariances (m^2, the same units as the CRB); a reference's
 per-axis position variance is taken as var / 2.
@@ -15,6 +16,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from isapf.fisher import assemble, inv_spd
 
 #: Relative determinant below which a linear start is treated as degenerate (collinear refs).
 _DET_TOL = 1e-9
@@ -53,17 +56,6 @@ def _solve2(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     x0 = (d * b[..., 0] - c * b[..., 1]) / safe
     x1 = (a * b[..., 1] - A[..., 1, 0] * b[..., 0]) / safe
     return np.stack([x0, x1], axis=-1), det
-
-
-def _inv2(A: np.ndarray) -> np.ndarray:
-    a, b, c, d = A[..., 0, 0], A[..., 0, 1], A[..., 1, 0], A[..., 1, 1]
-    det = a * d - b * c
-    out = np.empty_like(A)
-    out[..., 0, 0] = d / det
-    out[..., 0, 1] = -b / det
-    out[..., 1, 0] = -c / det
-    out[..., 1, 1] = a / det
-    return out
 
 
 def linear_start(
@@ -139,30 +131,6 @@ def _eval(
     gx = np.add.reduce(wr * ux, axis=-1) - prior_w * ex
     gy = np.add.reduce(wr * uy, axis=-1) - prior_w * ey
     return cost, hxx, hxy, hyy, gx, gy
-
-
-def _cost_and_normal(
-    p: np.ndarray,
-    ref_pos: np.ndarray,
-    d_hat: np.ndarray,
-    w: np.ndarray,
-    prior_pos: np.ndarray,
-    prior_w: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Cost, the step's 2x2 matrix and right-hand side at p (`_eval` in matrix form)."""
-    cost, hxx, hxy, hyy, gx, gy = _eval(
-        p[..., 0],
-        p[..., 1],
-        ref_pos[..., 0],
-        ref_pos[..., 1],
-        d_hat,
-        w,
-        prior_pos[..., 0],
-        prior_pos[..., 1],
-        prior_w,
-    )
-    N = np.stack([np.stack([hxx, hxy], -1), np.stack([hxy, hyy], -1)], -2)
-    return cost, N, np.stack([gx, gy], -1)
 
 
 #: A step shorter than this (relative to 1 + |p|, in m) ends the iteration for that element.
@@ -245,7 +213,7 @@ def wls_single(
     weights: str = "inverse-variance",
     iters: int = 20,
 ) -> Estimate:
-    """Per-agent WLS by Gauss-Newton from a linear LS start (Eq. 3 for one agent, errata 9).
+    """Per-agent WLS by damped Newton from a linear LS start (Eq. 3 for one agent, errata 9).
 
     ref_pos (..., L, 2), ref_var/d_hat/mask (..., L); prior_pos (..., 2), prior_var (...).
     When the ranges do not determine the position (fewer than three non-collinear
@@ -258,14 +226,13 @@ def wls_single(
     ref_pos = np.where(mask[..., None], ref_pos, 0.0)
     ref_var = np.where(mask, ref_var, 0.0)
     w = range_weights(d_hat, ref_var, S, weights) * mask
-    w_iv = range_weights(d_hat, ref_var, S) * mask
+    # the covariance below always uses inverse-variance weights (the same array by default)
+    w_iv = w if weights == "inverse-variance" else range_weights(d_hat, ref_var, S) * mask
 
     p0, ok = linear_start(ref_pos, d_hat, mask)
     prior_var = np.maximum(prior_var, 1e-12)
     prior_w_full = 1.0 / (0.5 * prior_var)
-    prior_w = np.where(ok, 0.0, prior_w_full)
-    if weights == "paper":
-        prior_w = np.where(ok, 0.0, np.sqrt(prior_w_full))
+    prior_w = np.where(ok, 0.0, np.sqrt(prior_w_full) if weights == "paper" else prior_w_full)
     p = np.where(ok[..., None], p0, prior_pos)
     p = _gauss_newton(p, ref_pos, d_hat, w, prior_pos, prior_w, iters)
 
@@ -278,7 +245,7 @@ def wls_single(
     prior_info = np.where(ok, 0.0, prior_w_full)
     J[..., 0, 0] += prior_info + 1e-9
     J[..., 1, 1] += prior_info + 1e-9
-    cov = _inv2(J)
+    cov = inv_spd(J)
     finite = np.all(np.isfinite(p), axis=-1) & np.all(np.isfinite(cov), axis=(-1, -2))
     pos = np.where(finite[..., None], p, prior_pos)
     var = np.where(finite, cov[..., 0, 0] + cov[..., 1, 1], prior_var)
@@ -349,8 +316,6 @@ def wls_joint(
         )
         return cost, Nb, g
 
-    from isapf.fisher import assemble
-
     for _ in range(iters):
         cost, Nb, g = system(P)
         N = assemble(Nb) + 1e-12 * np.eye(2 * na)
@@ -374,6 +339,7 @@ def wls_joint(
         P = newP
 
     # Variance of each agent: trace of its block of the inverse normal matrix (inverse-variance).
+    # `system` reads w_aa and w_gg from this scope, so rebinding them here changes its weights.
     w_aa = range_weights(d_aa, np.zeros_like(d_aa), S) * m_aa
     w_gg = range_weights(d_gg, np.zeros_like(d_gg), S) * m_gg
     _, Nb, _ = system(P)
