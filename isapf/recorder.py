@@ -125,11 +125,10 @@ class Recorder:
         self._thread.join(timeout=30)
 
     def write_metrics(self, crb: np.ndarray, rmse: np.ndarray | None) -> None:
-        base = time.time_ns()
+        """Record step t's CRB and RMSE at the log time of step t's truth message, so that
+        metrics computed after the run line up with the mission on Foxglove's timeline."""
         for t in range(len(crb)):
-            self.writer.write_metrics(
-                t, float(crb[t]), None if rmse is None else float(rmse[t]), base
-            )
+            self.writer.write_metrics(t, float(crb[t]), None if rmse is None else float(rmse[t]))
 
     def close(self) -> None:
         if self._closed:

@@ -577,6 +577,37 @@ def test_metrics_default_to_the_time_of_their_truth(tmp_path):
     assert times == {0: 1000, 1: 1010, 2: 1020, 3: 1030, 4: 1040, 5: 1040}
 
 
+def test_recorder_metrics_take_the_time_of_their_truth(tmp_path):
+    """isapf.recorder.Recorder (the processes' recorder) writes the metrics after the run:
+    each step's metrics still carry the log time of that step's truth message."""
+    from types import SimpleNamespace
+
+    from isapf.recorder import Recorder
+
+    class Session:  # what Recorder uses of a zenoh.Session
+        def declare_subscriber(self, key, callback):
+            self.callback = callback
+            return SimpleNamespace(undeclare=lambda: None)
+
+    keys = protocol.Keys("m")
+    session = Session()
+    rec = Recorder(session, keys, tmp_path / "r.mcap", meta={"swarm": "m"}).start()
+    for s in range(4):
+        truth = {"type": "truth", "step": s, "ids": ["a"], "pos": [[s, 0.0]], "crb": 1.0}
+        payload = SimpleNamespace(to_bytes=lambda m=truth: protocol.encode(m))
+        session.callback(SimpleNamespace(key_expr=keys.truth, payload=payload))
+        time.sleep(0.002)  # distinct log times
+    rec.stop_listening()
+    rec.write_metrics(np.ones(4), np.full(4, 0.5))
+    rec.close()
+    times: dict[str, dict[int, int]] = {"truth": {}, "metrics": {}}
+    for topic, m, ns in record.iter_messages(tmp_path / "r.mcap"):
+        if topic.startswith("isapf/"):
+            times[m["type"]][m["step"]] = ns
+    assert len(set(times["truth"].values())) == 4
+    assert times["metrics"] == times["truth"]
+
+
 def test_meta_with_odd_values_and_bad_compression(tmp_path):
     with pytest.raises(ValueError):
         record.RecordWriter(tmp_path / "x.mcap", meta={}, compression="brotli")
