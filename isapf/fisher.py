@@ -111,10 +111,13 @@ def regularised(F: np.ndarray, prior_info: float) -> np.ndarray:
 
 
 def trace(A: np.ndarray) -> np.ndarray:
+    """Trace over the last two axes (batched)."""
     return np.trace(A, axis1=-2, axis2=-1)
 
 
-def _gradient_terms(r: np.ndarray, d2: np.ndarray, m: np.ndarray, B: np.ndarray, gamma: float):
+def _gradient_terms(
+    r: np.ndarray, d2: np.ndarray, m: np.ndarray, B: np.ndarray, gamma: float
+) -> np.ndarray:
     """-gamma (2 B r / d^4 - 4 (r^T B r) r / d^6): the gradient of tr(B M) w.r.t. r (errata 5)."""
     Br = np.add.reduce(B * r[..., None, :], axis=-1)
     rBr = r[..., 0] * Br[..., 0] + r[..., 1] * Br[..., 1]
@@ -145,10 +148,7 @@ def gradient_exact(
     objective: str = "network",
 ) -> np.ndarray:
     """Closed-form gradient (..., Na, 2) of tr(F^-1) (network) or tr of each own block (own)."""
-    G = split(Finv)  # (..., Na, Na, 2, 2)
     na = agents.shape[-2]
-    idx = np.arange(na)
-    Gkk = G[..., idx, idx, :, :]  # (..., Na, 2, 2)
     ra, d2a, ma = _link_terms(agents[..., :, None, :] - anchors[..., None, :, :], aa)
     rg, d2g, mg = _link_terms(agents[..., :, None, :] - agents[..., None, :, :], gg)
     if objective == "network":
@@ -158,6 +158,9 @@ def gradient_exact(
         Ba = _gram(X, Y)[..., :, None, :, :]
         Bg = _gram(X[..., :, None, :] - X[..., None, :, :], Y[..., :, None, :] - Y[..., None, :, :])
     elif objective == "own":
+        G = split(Finv)  # (..., Na, Na, 2, 2)
+        idx = np.arange(na)
+        Gkk = G[..., idx, idx, :, :]  # (..., Na, 2, 2)
         Ba = (Gkk @ Gkk)[..., :, None, :, :]
         D = Gkk[..., :, None, :, :] - np.swapaxes(G, -3, -4)  # D[m, j] = G_mm - G_jm
         Bg = D @ np.swapaxes(D, -1, -2)
