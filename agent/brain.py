@@ -7,7 +7,7 @@ scenario's anchors (sorted by id) and agents (sorted by id; an agent's own slot 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -56,7 +56,7 @@ class Obs:
     n_rss: np.ndarray  # (..., Na)
     n_heard: np.ndarray  # (..., Na) bool
     true_pos: np.ndarray | None = None  # (..., 2), only in "true positions" runs
-    est_override: tuple[np.ndarray, np.ndarray] | None = field(default=None)
+    est_override: tuple[np.ndarray, np.ndarray] | None = None  # (est, var) of the joint WLS
 
 
 @dataclass(frozen=True)
@@ -92,7 +92,7 @@ def initial_state(cfg: AgentConfig, start: np.ndarray) -> AgentState:
     )
 
 
-def _canonical(obs: Obs, onehot: np.ndarray, sens: float) -> Obs:
+def _canonical(obs: Obs, onehot: np.ndarray) -> Obs:
     """Make what unheard slots hold irrelevant, so that the transport (arrays in process,
     messages over Zenoh) cannot change a result. The estimator and the link terms mask by
     the heard flags themselves; what enters the Fisher matrix unmasked is fixed here."""
@@ -105,7 +105,9 @@ def _canonical(obs: Obs, onehot: np.ndarray, sens: float) -> Obs:
     )
 
 
-def anchor_information(est: np.ndarray, a_pos: np.ndarray, a_heard: np.ndarray, gamma: float):
+def anchor_information(
+    est: np.ndarray, a_pos: np.ndarray, a_heard: np.ndarray, gamma: float
+) -> np.ndarray:
     """Own information from anchor links at the estimate, [xx, xy, yy] (errata 3)."""
     r = est[..., None, :] - a_pos
     r = np.where(a_heard[..., None], r, np.array([1.0, 0.0]))
@@ -160,9 +162,8 @@ def is_gradient(cfg: AgentConfig, est: np.ndarray, obs: Obs, onehot: np.ndarray)
 def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Report]:
     """One lockstep step: localize at step t, update the waypoint, command u(t)."""
     p, o = cfg.params, cfg.options
-    sens = channel.sensitivity(p)
     onehot = np.arange(cfg.n_agents) == cfg.own[..., None]
-    obs = _canonical(obs, onehot, sens)
+    obs = _canonical(obs, onehot)
 
     # 1. Localize (Eq. 3, per agent), dead-reckon without references.
     n_refs = np.add.reduce(obs.a_heard, axis=-1) + np.add.reduce(obs.n_heard, axis=-1)
@@ -272,4 +273,5 @@ def _dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def est_shape(obs: Obs) -> tuple[int, ...]:
+    """The agents' leading shape (...) of an observation."""
     return obs.a_rss.shape[:-1]
