@@ -439,4 +439,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # `python -m isapf.cli`: run the imported module's main, not this __main__ copy, whose
+    # UsageError would not be the one that nodes_cli raises (it imports isapf.cli)
+    from isapf.cli import main as _main
+
+    sys.exit(_main())

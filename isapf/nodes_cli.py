@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from isapf.cli import UsageError
 from isapf.zsession import add_connection_args, connect_list, env, setup_logging
 
 
@@ -57,7 +58,7 @@ def router_parser(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_world(args: argparse.Namespace) -> int:
-    from isapf.cli import UsageError, load_scenario, options_from
+    from isapf.cli import load_scenario, options_from
     from isapf.faults import FaultPlan, load_plan_file, parse_plan
     from world.node import WorldNode, WorldOptions
 
@@ -200,7 +201,7 @@ def cmd_anchor(args: argparse.Namespace) -> int:
     from anchor.node import AnchorNode
 
     if not args.id:
-        raise SystemExit("isapf anchor: --id is required (or ISAPF_ID)")
+        raise UsageError("--id is required (or ISAPF_ID)")
     setup_logging(args.log_level, "anchor", args.id)
     pos = tuple(args.pos) if args.pos else None
     node = AnchorNode(
@@ -234,7 +235,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     from agent.node import AgentNode
 
     if not args.id:
-        raise SystemExit("isapf agent: --id is required (or ISAPF_ID)")
+        raise UsageError("--id is required (or ISAPF_ID)")
     setup_logging(args.log_level, "agent", args.id)
     node = AgentNode(
         args.id, args.swarm, connect_list(args), join_timeout=args.join_timeout, **_node_kw(args)
@@ -260,11 +261,11 @@ def cmd_ctl(args: argparse.Namespace) -> int:
     body: dict[str, Any] = {}
     if args.verb == "waypoints":
         if not args.agent or not args.points:
-            raise SystemExit("isapf ctl waypoints: needs --agent ID and points X,Y ...")
+            raise UsageError("waypoints: needs --agent ID and points X,Y ...")
         body = {"agent": args.agent, "waypoints": [_point(p) for p in args.points]}
     elif args.verb == "fault":
         if not args.points:
-            raise SystemExit("isapf ctl fault: needs KEY=VALUE fields, e.g. kind=kill node=agent1")
+            raise UsageError("fault: needs KEY=VALUE fields, e.g. kind=kill node=agent1")
         body = _fault_fields(args.points)
     keys = Keys(args.swarm)
     with connect_session(
@@ -297,7 +298,7 @@ def _point(text: str) -> list[float]:
     try:
         x, y = (float(v) for v in text.split(","))
     except ValueError:
-        raise SystemExit(f"isapf ctl: {text!r} is not a point X,Y") from None
+        raise UsageError(f"{text!r} is not a point X,Y") from None
     return [x, y]
 
 
@@ -305,7 +306,7 @@ def _fault_fields(items: list[str]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for it in items:
         if "=" not in it:
-            raise SystemExit(f"isapf ctl fault: {it!r} is not KEY=VALUE")
+            raise UsageError(f"fault: {it!r} is not KEY=VALUE")
         k, v = it.split("=", 1)
         try:
             out[k] = json.loads(v)
@@ -334,14 +335,17 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from isapf.replay import replay
 
     setup_logging(args.log_level, "replay", "replay")
-    n = replay(
-        Path(args.dir),
-        connect_list(args),
-        swarm=args.swarm,
-        speed=args.speed,
-        lease_ms=args.lease_ms,
-        topics=args.topic,
-    )
+    try:
+        n = replay(
+            Path(args.dir),
+            connect_list(args),
+            swarm=args.swarm,
+            speed=args.speed,
+            lease_ms=args.lease_ms,
+            topics=args.topic,
+        )
+    except FileNotFoundError as e:  # raised before connecting: a bad argument
+        raise UsageError(str(e)) from None
     print(f"replayed {n} messages")
     return 0
 
