@@ -59,7 +59,9 @@ def seed_shape(cfg: WorldConfig) -> np.ndarray:
     return cfg.seed[..., None, None]
 
 
-def measure(cfg: WorldConfig, t: int, truth: np.ndarray, faults: LinkFaults | None = None):
+def measure(
+    cfg: WorldConfig, t: int, truth: np.ndarray, faults: LinkFaults | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """RSS samples of every link at the true positions of step t, and which ones are heard.
 
     Returns (a_rss (..., Na, Nb), a_heard, g_rss (..., Na, Na), g_heard).
@@ -122,7 +124,7 @@ def transition(
     cfg: WorldConfig, t: int, truth: np.ndarray, u: np.ndarray, moving: np.ndarray
 ) -> np.ndarray:
     """Truth at t+1 (Eq. 4). Robots that hold still (done, or no command) do not drift."""
-    s = cfg.seed[..., None, None]
+    s = seed_shape(cfg)
     noise = rng.normal(s, rng.TRANSITION, t, cfg.agent_keys[:, None], np.arange(2)[None, :])
     new = controller.transition(truth, u, noise, cfg.params.sigma_tr)
     return np.where(moving[..., None], new, truth)
