@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -52,7 +52,7 @@ def truth_digest(truth: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(truth, dtype=np.float64).tobytes()).hexdigest()
 
 
-#: Per-step fields kept for a full record (single runs): name -> report attribute.
+#: Per-step fields kept for a full record (single runs): report attributes ...
 RECORD_FIELDS = (
     "info",
     "est",
@@ -68,6 +68,8 @@ RECORD_FIELDS = (
     "n_refs",
     "determined",
 )
+#: ... and observation attributes (what the recording's obs messages are made of).
+OBS_RECORD_FIELDS = ("a_heard", "n_heard", "n_pos", "n_var", "n_info", "a_rss", "n_rss", "a_pos")
 
 
 @dataclass
@@ -84,8 +86,6 @@ class _Batch:
 
     def take(self, keep: np.ndarray) -> _Batch:
         """The rows in `keep` (per-mission arrays only; shared arrays stay as they are)."""
-        from dataclasses import replace
-
         st = self.state
         return _Batch(
             rows=self.rows[keep],
@@ -212,7 +212,6 @@ def simulate(
                     batch,
                     rep,
                     int(i),
-                    scen,
                     rec if record else None,
                 )
                 if faults is not None:
@@ -273,8 +272,6 @@ def _apply_faults(
 
 def _joint_override(scen: Scenario, obs: agent_brain.Obs, batch: _Batch) -> agent_brain.Obs:
     """The paper's joint estimator (Eq. 3): all agents of a mission solved together."""
-    from dataclasses import replace
-
     p = scen.params
     d_aa = channel.distance(obs.a_rss, p)
     d_gg = channel.distance(obs.n_rss, p)
@@ -302,21 +299,10 @@ def _record(
     rep: agent_brain.Report,
     obs: agent_brain.Obs,
 ) -> None:
-    for name in RECORD_FIELDS:
-        v = np.asarray(getattr(rep, name))
-        if name not in rec:
-            rec[name] = np.zeros((T, B, *v.shape[1:]), dtype=v.dtype)
-        rec[name][t, rows] = v
-    for name, v in (
-        ("a_heard", obs.a_heard),
-        ("n_heard", obs.n_heard),
-        ("n_pos", obs.n_pos),
-        ("n_var", obs.n_var),
-        ("n_info", obs.n_info),
-        ("a_rss", obs.a_rss),
-        ("n_rss", obs.n_rss),
-        ("a_pos", obs.a_pos),
-    ):
+    """Store step t of the report's RECORD_FIELDS and the observation's OBS_RECORD_FIELDS."""
+    fields = [(name, np.asarray(getattr(rep, name))) for name in RECORD_FIELDS]
+    fields += [(name, getattr(obs, name)) for name in OBS_RECORD_FIELDS]
+    for name, v in fields:
         if name not in rec:
             rec[name] = np.zeros((T, B, *v.shape[1:]), dtype=v.dtype)
         rec[name][t, rows] = v
@@ -332,7 +318,6 @@ def _result(
     batch: _Batch,
     rep: agent_brain.Report,
     i: int,
-    scen: Scenario,
     rec: dict[str, np.ndarray] | None,
 ) -> MissionResult:
     done = rep.done[i]
