@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import tomllib
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -94,8 +94,6 @@ class Scenario:
         return np.array([entity_key(i) for i in self.anchor_ids], dtype=np.uint64)
 
     def with_params(self, **kw: Any) -> Scenario:
-        from dataclasses import replace
-
         return replace(self, params=self.params.with_(**kw))
 
     def to_dict(self) -> dict[str, Any]:
@@ -132,6 +130,16 @@ def _point(v: Any, where: str, fname: str) -> tuple[float, float]:
             raise _err(where, fname, f"coordinates must be finite, got {c!r}")
         out.append(float(c))
     return out[0], out[1]
+
+
+def _table(v: Any, where: str, fname: str, known: tuple[str, ...]) -> dict[str, Any]:
+    """v as a table whose every key is in `known`."""
+    if not isinstance(v, dict):
+        raise _err(where, fname, "expected a table")
+    for k in v:
+        if k not in known:
+            raise _err(where, f"{fname}.{k}", f"unknown field (known: {', '.join(known)})")
+    return v
 
 
 def _ident(v: Any, where: str, fname: str) -> str:
@@ -204,11 +212,7 @@ def from_dict(raw: dict[str, Any], where: str = "<scenario>") -> Scenario:
     seen: dict[str, str] = {}
     for i, a in enumerate(anchors_raw):
         f = f"anchors[{i}]"
-        if not isinstance(a, dict):
-            raise _err(where, f, "expected a table")
-        for k in a:
-            if k not in ("id", "pos"):
-                raise _err(where, f"{f}.{k}", "unknown field (known: id, pos)")
+        a = _table(a, where, f, ("id", "pos"))
         aid = _ident(a.get("id"), where, f"{f}.id")
         if aid in seen:
             raise _err(where, f"{f}.id", f"duplicate id {aid!r} (also {seen[aid]})")
@@ -221,11 +225,7 @@ def from_dict(raw: dict[str, Any], where: str = "<scenario>") -> Scenario:
     agents = []
     for i, a in enumerate(agents_raw):
         f = f"agents[{i}]"
-        if not isinstance(a, dict):
-            raise _err(where, f, "expected a table")
-        for k in a:
-            if k not in ("id", "start", "waypoints"):
-                raise _err(where, f"{f}.{k}", "unknown field (known: id, start, waypoints)")
+        a = _table(a, where, f, ("id", "start", "waypoints"))
         gid = _ident(a.get("id"), where, f"{f}.id")
         if gid in seen:
             raise _err(where, f"{f}.id", f"duplicate id {gid!r} (also {seen[gid]})")
@@ -245,13 +245,9 @@ def from_dict(raw: dict[str, Any], where: str = "<scenario>") -> Scenario:
     if not isinstance(raw.get("obstacles", []), list):
         raise _err(where, "obstacles", "expected an array of tables [[obstacles]]")
     obstacles = []
-    for i, o in enumerate(raw.get("obstacles", []) or []):
+    for i, o in enumerate(raw.get("obstacles", [])):
         f = f"obstacles[{i}]"
-        if not isinstance(o, dict):
-            raise _err(where, f, "expected a table")
-        for k in o:
-            if k not in ("pos", "radius"):
-                raise _err(where, f"{f}.{k}", "unknown field (known: pos, radius)")
+        o = _table(o, where, f, ("pos", "radius"))
         r = o.get("radius", 0.0)
         if isinstance(r, bool) or not isinstance(r, int | float) or not (0 <= r < 1e6):
             raise _err(where, f"{f}.radius", f"expected a number >= 0, got {r!r}")
@@ -300,7 +296,7 @@ def _builtin_files() -> dict[str, Any]:
     return {p.name[:-5]: p for p in root.iterdir() if p.name.endswith(".toml")}
 
 
-def swarm(n: int, seed: int = 0) -> Scenario:
+def swarm(n: int) -> Scenario:
     """A generated scenario for scaling studies: n agents start on a circle of radius 20 m and
     cross to the antipodal point, with 8 anchors around and 1 at the centre."""
     if n < 1 or n > 512:
