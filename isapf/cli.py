@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,20 @@ EXIT_RUNTIME = 3
 
 class UsageError(ValueError):
     """Bad flags or files: exit code 2 with a message naming what is wrong."""
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Each flag's default after its help, unless there is none to show (None, False, "", [])
+    or the help already says it ("(default ...", "default: ...", "..., default)")."""
+
+    _SAYS_DEFAULT = re.compile(r"\(default\b|\bdefault[:)]")
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        d = action.default
+        nothing = d is None or d is False or d == "" or d == []
+        if nothing or self._SAYS_DEFAULT.search(action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
 
 
 def add_option_args(p: argparse.ArgumentParser, *, positions_multi: bool = False) -> None:
@@ -238,7 +253,7 @@ def add_run(sub: Any) -> None:
         description="Run one mission and write its run directory: summary.json, "
         "recording.mcap (every message, Foxglove-readable) and plots. By default every agent "
         "and anchor is its own process on an embedded Zenoh router.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("scenario", help="a built-in scenario (isapf scenarios), swarm-N, or a .toml")
     p.add_argument(
@@ -401,7 +416,10 @@ def build_parser() -> argparse.ArgumentParser:
         sub.add_parser(
             "compose",
             help="print a docker-compose.yml for a scenario (one container per node)",
-            formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+            description="Print a docker-compose.yml that runs the scenario with one container "
+            "per node: the router, the world (which writes the run directory), every anchor "
+            "and every agent. The flags set the defaults of its ISAPF_* compose variables.",
+            formatter_class=HelpFormatter,
         )
     )
     return p

@@ -223,14 +223,27 @@ def compose_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario name, swarm-N, or a .toml path")
     p.add_argument("--seed", type=int, default=0, help="default of ISAPF_SEED")
     p.add_argument("--zis", type=float, default=0.4, help="default of ISAPF_ZIS")
-    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument(
+        "--mode", choices=("lockstep", "realtime"), default="lockstep", help="default of ISAPF_MODE"
+    )
     p.add_argument("--swarm", default="compose", help="default of ISAPF_SWARM")
     p.add_argument("--image", default="isapf:latest", help="default of ISAPF_IMAGE")
     p.add_argument("--runs", default="./runs/compose", help="default of ISAPF_RUNS")
-    p.add_argument("--host-port", default=f"127.0.0.1:{ROUTER_PORT}", help="[ip:]port")
-    p.add_argument("--lease-ms", type=int, default=DEFAULT_LEASE_MS)
-    p.add_argument("--log-level", default="INFO")
-    p.add_argument("--join-timeout", type=float, default=120.0, help="world's, s (agents x2)")
+    p.add_argument(
+        "--host-port",
+        default=f"127.0.0.1:{ROUTER_PORT}",
+        help="default of ISAPF_HOST_PORT: [ip:]port where the host reaches the router",
+    )
+    p.add_argument(
+        "--lease-ms", type=int, default=DEFAULT_LEASE_MS, help="default of ISAPF_LEASE_MS"
+    )
+    p.add_argument("--log-level", default="INFO", help="default of ISAPF_LOG_LEVEL")
+    p.add_argument(
+        "--join-timeout",
+        type=float,
+        default=120.0,
+        help="the world's join timeout, s (anchors and agents wait twice as long)",
+    )
     p.add_argument("--no-build", action="store_true", help="no build section (image only)")
     p.add_argument(
         "--world-arg",
@@ -266,7 +279,11 @@ def cmd_compose(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="isapf compose", description=__doc__.splitlines()[0])
+    from isapf.cli import HelpFormatter
+
+    p = argparse.ArgumentParser(
+        prog="isapf compose", description=__doc__.splitlines()[0], formatter_class=HelpFormatter
+    )
     compose_parser(p)
     args = p.parse_args(argv)
     return int(args.func(args))

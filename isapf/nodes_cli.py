@@ -1,5 +1,5 @@
 """Command lines of the node roles (`isapf router|world|anchor|agent`, `python -m <role>`),
-of the control plane (`isapf ctl`), and of `isapf record` / `isapf replay`.
+of the control plane (`isapf ctl`), and of `isapf replay`.
 
 Every flag has an ISAPF_* environment default where a compose file would set it.
 """
@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from isapf.cli import UsageError
+from isapf.cli import HelpFormatter, UsageError
 from isapf.zsession import add_connection_args, connect_list, env, setup_logging
 
 
@@ -44,13 +44,22 @@ def router_parser(p: argparse.ArgumentParser) -> None:
         help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; env "
         "ISAPF_LISTEN, default tcp/127.0.0.1:7447)",
     )
-    p.add_argument("--lease-ms", type=int, default=int(env("lease_ms", "2500") or 2500))
+    p.add_argument(
+        "--lease-ms",
+        type=int,
+        default=int(env("lease_ms", "2500") or 2500),
+        help="transport lease: a silent peer is declared gone after this (env ISAPF_LEASE_MS)",
+    )
     p.add_argument(
         "--zenoh-config",
         default=env("zenoh_config"),
         help="a Zenoh JSON5 config to start from (ACL, auth, TLS)",
     )
-    p.add_argument("--log-level", default=env("log_level", "INFO"))
+    p.add_argument(
+        "--log-level",
+        default=env("log_level", "INFO"),
+        help="DEBUG, INFO, WARNING (env ISAPF_LOG_LEVEL)",
+    )
     p.set_defaults(func=cmd_router)
 
 
@@ -159,16 +168,37 @@ def world_parser(p: argparse.ArgumentParser) -> None:
         help="scenario name or .toml (env ISAPF_SCENARIO)",
     )
     add_connection_args(p)
-    p.add_argument("--seed", type=int, default=int(env("seed", "0") or 0))
-    p.add_argument("--zis", type=float, default=float(env("zis", "0") or 0))
-    p.add_argument("--mode", choices=("lockstep", "realtime"), default=env("mode", "lockstep"))
-    p.add_argument("--rate", type=float, default=float(env("rate", "10") or 10))
-    p.add_argument("--max-steps", type=int)
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=int(env("seed", "0") or 0),
+        help="run seed: all noise is keyed by it (env ISAPF_SEED)",
+    )
+    p.add_argument(
+        "--zis",
+        type=float,
+        default=float(env("zis", "0") or 0),
+        help="information-seeking weight z_is (env ISAPF_ZIS)",
+    )
+    p.add_argument(
+        "--mode",
+        choices=("lockstep", "realtime"),
+        default=env("mode", "lockstep"),
+        help="lockstep: reproducible, as fast as the swarm answers; realtime: ticks at "
+        "--rate (env ISAPF_MODE)",
+    )
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=float(env("rate", "10") or 10),
+        help="realtime tick rate, Hz (env ISAPF_RATE)",
+    )
+    p.add_argument("--max-steps", type=int, help="mission duration limit (default: scenario's)")
     p.add_argument(
         "--join-timeout",
         type=float,
         default=float(env("join_timeout", "60") or 60),
-        help="seconds to wait for every agent and anchor of the scenario",
+        help="seconds to wait for every agent and anchor of the scenario (env ISAPF_JOIN_TIMEOUT)",
     )
     p.add_argument(
         "--step-timeout",
@@ -176,7 +206,7 @@ def world_parser(p: argparse.ArgumentParser) -> None:
         default=2.0,
         help="lockstep deadline for an agent's report (s)",
     )
-    p.add_argument("--faults", default=env("faults"), help="fault plan TOML")
+    p.add_argument("--faults", default=env("faults"), help="fault plan TOML (env ISAPF_FAULTS)")
     p.add_argument("--paused", action="store_true", help="start paused (isapf ctl resume)")
     p.add_argument(
         "--fault-executor",
@@ -187,9 +217,9 @@ def world_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--out",
         default=env("out"),
-        help="also record and write the run directory here (hand-started swarms)",
+        help="also record and write the run directory here (hand-started swarms; env ISAPF_OUT)",
     )
-    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--no-plots", action="store_true", help="with --out: skip the plots")
     add_option_args(p)
     p.set_defaults(func=cmd_world)
 
@@ -226,7 +256,12 @@ def anchor_parser(p: argparse.ArgumentParser) -> None:
         help="surveyed position (default: the scenario's, asked from the world)",
     )
     p.add_argument("--rate", type=float, default=5.0, help="beacons per second")
-    p.add_argument("--join-timeout", type=float, default=float(env("join_timeout", "120") or 120))
+    p.add_argument(
+        "--join-timeout",
+        type=float,
+        default=float(env("join_timeout", "120") or 120),
+        help="seconds to wait for the world's configuration (env ISAPF_JOIN_TIMEOUT)",
+    )
     add_connection_args(p)
     p.set_defaults(func=cmd_anchor)
 
@@ -245,7 +280,12 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
 def agent_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--id", default=env("id"), help="agent id (env ISAPF_ID)")
-    p.add_argument("--join-timeout", type=float, default=float(env("join_timeout", "120") or 120))
+    p.add_argument(
+        "--join-timeout",
+        type=float,
+        default=float(env("join_timeout", "120") or 120),
+        help="seconds to wait for the world's configuration (env ISAPF_JOIN_TIMEOUT)",
+    )
     add_connection_args(p)
     p.set_defaults(func=cmd_agent)
 
@@ -316,14 +356,21 @@ def _fault_fields(items: list[str]) -> dict[str, Any]:
 
 
 def ctl_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("verb", choices=("status", "pause", "resume", "stop", "waypoints", "fault"))
+    p.add_argument(
+        "verb",
+        choices=("status", "pause", "resume", "stop", "waypoints", "fault"),
+        help="status: step, state, rate, each agent; waypoints: new waypoints for an agent "
+        "(realtime only); fault: inject a fault (FAULTS.md)",
+    )
     p.add_argument(
         "points",
         nargs="*",
         help="for waypoints: X,Y ...; for fault: KEY=VALUE ... (kind=..., node=...)",
     )
     p.add_argument("--agent", help="for waypoints: the agent id")
-    p.add_argument("--timeout", type=float, default=3.0)
+    p.add_argument(
+        "--timeout", type=float, default=3.0, help="seconds to wait for the router and the world"
+    )
     add_connection_args(p)
     p.set_defaults(func=cmd_ctl)
 
@@ -364,7 +411,8 @@ def replay_parser(p: argparse.ArgumentParser) -> None:
 
 
 def add_parsers(sub: Any) -> None:
-    fmt = argparse.ArgumentDefaultsHelpFormatter
+    fmt = HelpFormatter
+
     router_parser(
         sub.add_parser("router", help="run a Zenoh router for a swarm", formatter_class=fmt)
     )

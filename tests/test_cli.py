@@ -33,3 +33,22 @@ def test_replay_of_a_missing_recording_exits_2(tmp_path: Path):
     assert p.returncode == 2, p.stderr
     assert "isapf replay:" in p.stderr and "no recording" in p.stderr
     assert "Traceback" not in p.stderr
+
+
+def test_every_help_reads_well():
+    """`isapf COMMAND --help`: every flag explained, no "(default: None)", no default said
+    twice, and the defaults that exist are shown."""
+    from isapf.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    for name, p in sub.choices.items():
+        text = p.format_help()
+        for junk in ("(default: None)", "(default: False)", "(default: )", "(default: [])"):
+            assert junk not in text, (name, junk)
+        fmt = p._get_formatter()
+        for a in p._actions:
+            assert a.help, f"isapf {name} {a.option_strings or a.dest}: no help"
+            assert fmt._expand_help(a).count("(default") <= 1, (name, a.dest)
+    run = " ".join(sub.choices["run"].format_help().split())
+    assert "--zis ZIS information-seeking weight z_is (default: 0.0)" in run
+    assert "--max-steps MAX_STEPS mission duration limit (default: scenario's) " in run
