@@ -7,6 +7,7 @@ publish, so that `isapf plot` and `isapf replay` treat both engines' recordings 
 from __future__ import annotations
 
 import logging
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -15,6 +16,7 @@ import numpy as np
 
 from isapf import engine, metrics, summary
 from isapf.params import Options
+from isapf.protocol import Keys
 from isapf.scenario import Scenario
 
 log = logging.getLogger("isapf.rundir")
@@ -35,8 +37,6 @@ def inprocess_messages(
     scen: Scenario, opts: Options, res: engine.MissionResult, swarm: str
 ) -> list[tuple[str, dict[str, Any], int]]:
     """(topic, message, step) for every message an equivalent process run would publish."""
-    from isapf.protocol import Keys
-
     k = Keys(swarm)
     rec = res.record
     assert rec is not None
@@ -183,10 +183,9 @@ def run_inprocess(
     ) as w:
         for topic, msg, t in inprocess_messages(scen, opts, res, swarm):
             w.write(topic, msg, base + t * STEP_NS)
-        from isapf.protocol import Keys
-
+        event_key = Keys(swarm).event
         for ev in res.events or []:
-            w.write(Keys(swarm).event, ev, base + ev["step"] * STEP_NS + 1)
+            w.write(event_key, ev, base + ev["step"] * STEP_NS + 1)
         for t in range(res.steps + 1):
             w.write_metrics(
                 t, float(res.crb[t]), None if rmse is None else float(rmse[t]), base + t * STEP_NS
@@ -205,7 +204,7 @@ def run_inprocess(
         truth=res.truth,
         crb=res.crb,
         rmse=rmse,
-        nodes=[{"role": "inprocess", "id": "engine", "pid": __import__("os").getpid()}],
+        nodes=[{"role": "inprocess", "id": "engine", "pid": os.getpid()}],
         faults=faults.applied() if faults is not None else [],
         events=_count_events(res.events),
         extra={"swarm": swarm},
