@@ -36,10 +36,7 @@ import numpy as np
 
 from isapf import engine
 from isapf import scenario as scenario_mod
-from isapf.params import (
-    POSITIONS,
-    Options,
-)
+from isapf.params import POSITIONS, Options
 from isapf.scenario import Scenario
 
 RUNS_FILE = "runs.jsonl"
@@ -445,7 +442,7 @@ def _run_parallel(
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     shares = [list(tasks[w::jobs]) for w in range(jobs)]
-    procs = []
+    procs = {}  # worker id -> process
     for w, share in enumerate(shares):
         if not share:
             continue
@@ -463,17 +460,16 @@ def _run_parallel(
             name=f"isapf-sweep-{w}",
             daemon=True,
         )
-        procs.append(pr)
+        procs[w] = pr
     try:
-        for pr in procs:
+        for pr in procs.values():
             pr.start()
-        pending = {int(pr.name.rsplit("-", 1)[1]) for pr in procs}
+        pending = set(procs)
         while pending:
             try:
                 kind, wid, payload = q.get(timeout=1.0)
             except queue_mod.Empty:
-                for pr in procs:
-                    wid = int(pr.name.rsplit("-", 1)[1])
+                for wid, pr in procs.items():
                     if wid in pending and not pr.is_alive() and q.empty():
                         raise RuntimeError(
                             f"sweep worker {wid} died (exit code {pr.exitcode})"
@@ -485,10 +481,10 @@ def _run_parallel(
                 pending.discard(wid)
             else:
                 raise RuntimeError(f"sweep worker {wid} failed:\n{payload}")
-        for pr in procs:
+        for pr in procs.values():
             pr.join()
     finally:
-        for pr in procs:
+        for pr in procs.values():
             if pr.is_alive():
                 pr.terminate()
                 pr.join(5)
