@@ -12,9 +12,13 @@ import logging
 import re
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from isapf.params import ATTRACTIONS, ESTIMATORS, GRADIENTS, OBJECTIVES, POSITIONS, WEIGHTS, Options
+
+if TYPE_CHECKING:
+    from isapf.faults import Fault, FaultPlan
+    from isapf.scenario import Scenario
 
 EXIT_BAD_INPUT = 2
 EXIT_RUNTIME = 3
@@ -107,10 +111,11 @@ def add_option_args(p: argparse.ArgumentParser, *, positions_multi: bool = False
     )
 
 
-def options_from(args: argparse.Namespace, positions: str | None = None) -> Options:
+def options_from(args: argparse.Namespace) -> Options:
+    """The method's Options from the flags of `add_option_args`."""
     try:
         return Options(
-            positions=positions or args.positions,
+            positions=args.positions,
             gradient=args.gradient,
             objective=args.objective,
             estimator=args.estimator,
@@ -125,7 +130,8 @@ def options_from(args: argparse.Namespace, positions: str | None = None) -> Opti
         raise UsageError(str(e)) from None
 
 
-def load_scenario(name: str, max_steps: int | None = None):
+def load_scenario(name: str, max_steps: int | None = None) -> Scenario:
+    """A scenario by name or path, with --max-steps applied."""
     from isapf.scenario import load
 
     scen = load(name)
@@ -140,14 +146,12 @@ def load_scenario(name: str, max_steps: int | None = None):
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from isapf.faults import run_plan
     from isapf.launcher import Launcher, LaunchError, LaunchSpec
     from isapf.rundir import run_inprocess
 
     scen = load_scenario(args.scenario, args.max_steps)
-    if args.faults:
-        from isapf.faults import load_plan_file
-
-        load_plan_file(args.faults, scen)  # validate before anything starts
+    faults = run_plan(scen, args.faults)  # validated before anything starts
     opts = options_from(args)
     out = Path(args.out or f"runs/{scen.name}-z{args.zis:g}-s{args.seed}-{args.engine}")
     if not 0.0 <= args.zis <= 10.0:
@@ -163,7 +167,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             out=out,
             plots=not args.no_plots,
             rmse_samples=args.rmse_samples,
-            faults=_inprocess_faults(scen, args.faults),
+            faults=_inprocess_faults(scen, faults),
         )
     else:
         if opts.estimator == "joint":
@@ -202,13 +206,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _inprocess_faults(scen: Any, faults_file: str | None) -> Any:
-    """The scenario's and --faults' plan for the in-process engine: radio faults only."""
-    from isapf.faults import RADIO, FaultPlan, load_plan_file, parse_plan
+def _inprocess_faults(scen: Scenario, plan: list[Fault]) -> FaultPlan | None:
+    """The run's fault plan for the in-process engine: radio faults only."""
+    from isapf.faults import RADIO, FaultPlan
 
-    plan = parse_plan(list(scen.faults), scen, where=scen.source)
-    if faults_file:
-        plan += load_plan_file(faults_file, scen)
     if not plan:
         return None
     other = sorted({f.kind for f in plan if f.kind not in RADIO})

@@ -210,9 +210,15 @@ def parse_fault(raw: Any, scen: Scenario, where: str, index: int = 0) -> Fault:
     return f
 
 
-def parse_plan(raw: list[Any], scen: Scenario, *, where: str = "", prefix: str = "faults"):
-    """A list of fault tables -> list[Fault]; raises ScenarioError-compatible FaultError."""
+def parse_plan(
+    raw: list[Any], scen: Scenario, *, where: str = "", prefix: str = "faults"
+) -> list[Fault]:
+    """A list of fault tables -> list[Fault]; a bad one raises ScenarioError naming `where`
+    (the file) and the field (e.g. faults[2].node)."""
     from isapf.scenario import ScenarioError
+
+    def error(msg: str) -> ScenarioError:
+        return ScenarioError(f"{where}: {msg}" if where else msg)
 
     out = []
     seen: set[str] = set()
@@ -220,15 +226,34 @@ def parse_plan(raw: list[Any], scen: Scenario, *, where: str = "", prefix: str =
         try:
             f = parse_fault(r, scen, f"{prefix}[{i}]", i)
         except FaultError as e:
-            raise ScenarioError(f"{where}: {e}" if where else str(e)) from None
+            raise error(str(e)) from None
         if f.id in seen:
-            raise ScenarioError(f"{where}: {prefix}[{i}].id: duplicate fault id {f.id!r}")
+            raise error(f"{prefix}[{i}].id: duplicate fault id {f.id!r}")
         seen.add(f.id)
         out.append(f)
     return out
 
 
+def run_plan(scen: Scenario, faults_file: str | Path | None = None) -> list[Fault]:
+    """The faults of a run: the scenario's [[faults]], then those of a `--faults` file; a
+    fault id may not be in both (the second would never start)."""
+    from isapf.scenario import ScenarioError
+
+    plan = parse_plan(list(scen.faults), scen, where=scen.source)
+    if faults_file:
+        ids = {f.id for f in plan}
+        for i, f in enumerate(load_plan_file(faults_file, scen)):
+            if f.id in ids:
+                raise ScenarioError(
+                    f"{faults_file}: faults[{i}].id: {f.id!r} is also the id of a fault of "
+                    f"the scenario ({scen.source}): give one of them another id"
+                )
+            plan.append(f)
+    return plan
+
+
 def load_plan_file(path: str | Path, scen: Scenario) -> list[Fault]:
+    """The faults of a fault plan TOML (`--faults FILE`: an array of [[faults]] tables)."""
     from isapf.scenario import ScenarioError
 
     p = Path(path)

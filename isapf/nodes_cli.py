@@ -68,7 +68,7 @@ def router_parser(p: argparse.ArgumentParser) -> None:
 
 def cmd_world(args: argparse.Namespace) -> int:
     from isapf.cli import load_scenario, options_from
-    from isapf.faults import FaultPlan, load_plan_file, parse_plan
+    from isapf.faults import FaultPlan, run_plan
     from world.node import WorldNode, WorldOptions
 
     setup_logging(args.log_level, "world", "world")
@@ -76,9 +76,7 @@ def cmd_world(args: argparse.Namespace) -> int:
     opts = options_from(args)
     if opts.estimator == "joint":
         raise UsageError("--estimator joint is centralised: use --engine inprocess")
-    faults = parse_plan(list(scen.faults), scen, where=scen.source)
-    if args.faults:
-        faults += load_plan_file(args.faults, scen)
+    faults = run_plan(scen, args.faults)
     wopts = WorldOptions(
         mode=args.mode,
         rate=args.rate,

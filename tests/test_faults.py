@@ -280,6 +280,31 @@ def test_bad_plans_name_the_field(tmp_path: Path):
             load_plan_file(p, scen)
 
 
+def test_a_fault_id_in_the_scenario_and_the_plan_file_is_refused(tmp_path: Path):
+    """Scenario [[faults]] and --faults FILE together: the ids must differ (the default ids,
+    kind-index, collide easily), or the second fault would silently never start."""
+    from isapf.faults import run_plan
+    from isapf.scenario import ScenarioError, load
+
+    stop = {"kind": "stop", "node": "agent1", "step": 5}
+    builtin = Path(__file__).resolve().parents[1] / "isapf" / "scenarios" / f"{SCEN}.toml"
+    scen_file = tmp_path / "with_faults.toml"
+    scen_file.write_text(
+        builtin.read_text() + "\n" + write_plan(tmp_path / "s.toml", [stop]).read_text()
+    )
+    scen = load(str(scen_file))
+    plan = write_plan(tmp_path / "plan.toml", [{**stop, "node": "agent2"}])
+    with pytest.raises(ScenarioError, match=r"plan.toml: faults\[0\].id: 'stop-0' is also"):
+        run_plan(scen, plan)
+    ok = write_plan(tmp_path / "ok.toml", [{**stop, "node": "agent2", "id": "other"}])
+    got = [(f.id, f.node) for f in run_plan(scen, ok)]
+    assert got == [("stop-0", "agent1"), ("other", "agent2")]
+    out = tmp_path / "o"
+    p = run_cli(["run", str(scen_file), "--faults", str(plan), "--out", str(out)], check=False)
+    assert p.returncode == 2 and "is also the id" in p.stderr
+    assert not out.exists()
+
+
 # -- radio ------------------------------------------------------------------------------------
 
 
