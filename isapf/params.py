@@ -60,10 +60,13 @@ ATTRACTIONS = ("conic", "combined")
 
 @dataclass(frozen=True)
 class Options:
-    """How a run computes: which gradient, estimator and controller variants (all paper by default).
+    """How a run computes: which gradient, estimator and controller variants.
 
-    The errata-6 remedies (`attraction="combined"`, `fade_is`, `u_max`) are off by default so
-    that the paper's plain form is what a run reproduces.
+    The defaults are the paper's method with its errata fixed: the exact gradient (errata 5)
+    and inverse-variance weights (errata 9); `gradient="paper"` (Steps 1-3, Eq. 16 corrected)
+    or `"paper-printed"`, and `weights="paper"`, select the paper's own constructions. The
+    errata-6 remedies (`attraction="combined"`, `fade_is`, `u_max`) are off by default so
+    that the paper's plain controller is what a run reproduces.
     """
 
     positions: str = "estimated"
@@ -75,7 +78,7 @@ class Options:
     d_star: float = 1.0  # m: quadratic-attraction radius and IS fade radius
     fade_is: bool = False
     u_max: float = 0.0  # m per step; 0 = no saturation
-    gn_iters: int = 20
+    gn_iters: int = 20  # at most this many WLS iterations per estimate
     prior_info: float = PRIOR_INFO
 
     def __post_init__(self) -> None:
