@@ -89,7 +89,9 @@ def _opt(check: Callable[[Any, str], Any]) -> Callable[[Any, str], Any]:
     return inner
 
 
-def _map(spec: dict[str, Callable[[Any, str], Any]], optional: tuple[str, ...] = ()):
+def _map(
+    spec: dict[str, Callable[[Any, str], Any]], optional: tuple[str, ...] = ()
+) -> Callable[[Any, str], dict[str, Any]]:
     def inner(v: Any, name: str) -> dict[str, Any]:
         if not isinstance(v, dict):
             raise BadMessage("bad_type", f"{name}: expected a map")
@@ -114,19 +116,30 @@ def _check_fields(
     return out
 
 
+def _vec2(x: Any, n: str) -> list[float]:
+    return _vec(x, n, 2)
+
+
+def _vec3(x: Any, n: str) -> list[float]:
+    return _vec(x, n, 3)
+
+
+_link_fields = _map(
+    {
+        "tx": _str,
+        "kind": _str,
+        "rss": _num,
+        "pos": _vec2,
+        "var": _nonneg,
+        "info": _vec3,
+        "seq": _int,
+    },
+    optional=("info", "var", "seq"),
+)
+
+
 def _link(v: Any, name: str) -> dict[str, Any]:
-    m = _map(
-        {
-            "tx": _str,
-            "kind": _str,
-            "rss": _num,
-            "pos": lambda x, n: _vec(x, n, 2),
-            "var": _nonneg,
-            "info": lambda x, n: _vec(x, n, 3),
-            "seq": lambda x, n: _int(x, n),
-        },
-        optional=("info", "var", "seq"),
-    )(v, name)
+    m = _link_fields(v, name)
     if m["kind"] not in ("anchor", "agent"):
         raise BadMessage("bad_value", f"{name}.kind: {m['kind']!r}")
     return m
@@ -138,14 +151,6 @@ def _links(v: Any, name: str) -> list[dict[str, Any]]:
     if len(v) > MAX_LINKS:
         raise BadMessage("too_long", f"{name}: {len(v)} links")
     return [_link(x, f"{name}[{i}]") for i, x in enumerate(v)]
-
-
-def _vec2(x: Any, n: str) -> list[float]:
-    return _vec(x, n, 2)
-
-
-def _vec3(x: Any, n: str) -> list[float]:
-    return _vec(x, n, 3)
 
 
 def _any(x: Any, n: str) -> Any:
