@@ -26,7 +26,8 @@ DPI = 110
 # -- helpers --------------------------------------------------------------------------------
 
 
-def _figure(w: float, h: float):
+def _figure(w: float, h: float) -> Any:
+    """A matplotlib Figure (Agg, no pyplot state)."""
     from matplotlib.figure import Figure
 
     return Figure(figsize=(w, h), dpi=DPI, layout="constrained")
@@ -251,6 +252,16 @@ def run_rmse(rec: RunRecord) -> tuple[np.ndarray, str]:
     return np.sqrt(err2.sum(axis=-1) / na), "error of this run sqrt(mean_k |p - p_hat|^2)"
 
 
+def _error_axes(ax: Any, rec: RunRecord, title: str, legend_loc: str) -> None:
+    """An error-along-the-mission panel: faults, losses and arrivals marked, labels, legend."""
+    _decorate_time(ax, rec)
+    ax.set_xlabel("step")
+    ax.set_ylabel("RMS position error [m]")
+    ax.grid(True, alpha=0.3)
+    _legend(ax, ax, loc=legend_loc, fontsize=8)
+    ax.set_title(title, fontsize=10, pad=14)
+
+
 # -- one run --------------------------------------------------------------------------------
 
 
@@ -283,12 +294,7 @@ def plot_crb(rec: RunRecord, out: Path) -> Path:
         ax.plot(steps, rec.rmse, color="tab:purple", lw=1.0, alpha=0.8, label="RMSE (recorded)")
         series.append(rec.rmse)
     _log_if_wide(ax, *series)
-    _decorate_time(ax, rec)
-    ax.set_xlabel("step")
-    ax.set_ylabel("RMS position error [m]")
-    ax.grid(True, alpha=0.3)
-    _legend(ax, ax, loc="best", fontsize=8)
-    ax.set_title(_title(info, "CRB along the mission"), fontsize=10, pad=14)
+    _error_axes(ax, rec, _title(info, "CRB along the mission"), legend_loc="best")
     return _save(fig, out / "crb.png")
 
 
@@ -307,12 +313,7 @@ def plot_rmse(rec: RunRecord, out: Path) -> Path:
     ax.plot(steps, rmse, color="tab:purple", lw=1.2, label=label)
     ax.plot(steps, rec.crb, color="k", ls=":", lw=1.2, label="CRB bound")
     _log_if_wide(ax, rmse, rec.crb)
-    _decorate_time(ax, rec)
-    ax.set_xlabel("step")
-    ax.set_ylabel("RMS position error [m]")
-    ax.grid(True, alpha=0.3)
-    _legend(ax, ax, loc="upper right", fontsize=8)
-    ax.set_title(_title(info, "localization error along the mission"), fontsize=10, pad=14)
+    _error_axes(ax, rec, _title(info, "localization error along the mission"), "upper right")
     return _save(fig, out / "rmse.png")
 
 
@@ -629,6 +630,7 @@ __all__ = [
     "plot_crb",
     "plot_forces",
     "plot_paths",
+    "plot_paths_grid",
     "plot_rmse",
     "plot_run",
     "png_size",
@@ -656,10 +658,10 @@ def plot_paths_grid(
     fig = _figure(5.2 * ncols + 1.6, 4.6 * nrows + 0.6)
     axes = fig.subplots(nrows, ncols, squeeze=False)
     pts = [r.truth.reshape(-1, 2) for r in recs]
-    for sc in (_scenario_dict(r) for r in recs[:1]):
-        pts += [np.array(a["pos"], float).reshape(-1, 2) for a in sc.get("anchors", [])]
-        for a in sc.get("agents", []):
-            pts += [np.array([a["start"], *a["waypoints"]], float).reshape(-1, 2)]
+    sc = _scenario_dict(recs[0])  # one extent: every run's path and the first run's map
+    pts += [np.array(a["pos"], float).reshape(-1, 2) for a in sc.get("anchors", [])]
+    for a in sc.get("agents", []):
+        pts += [np.array([a["start"], *a["waypoints"]], float).reshape(-1, 2)]
     xy = np.concatenate(pts)
     xy = xy[np.isfinite(xy).all(axis=1)]
     lo, hi = xy.min(axis=0) - 2.0, xy.max(axis=0) + 2.0

@@ -346,7 +346,7 @@ def schema_names() -> dict[str, str]:
 # -- Foxglove SceneUpdate schema (inlined: no $ref) -----------------------------------------
 
 
-def _fx_obj(title: str, props: dict[str, Any], required: list[str] | None = None):
+def _fx_obj(title: str, props: dict[str, Any], required: list[str] | None = None) -> dict[str, Any]:
     return {
         "title": title,
         "type": "object",
@@ -582,7 +582,9 @@ def _entity(eid: str, ns: int, **prims: list[dict[str, Any]]) -> dict[str, Any]:
     return e
 
 
-def _text(x: float, y: float, text: str, rgb, size: float = 14.0) -> dict[str, Any]:
+def _text(
+    x: float, y: float, text: str, rgb: tuple[float, float, float], size: float = 14.0
+) -> dict[str, Any]:
     return {
         "pose": _pose(x, y, 0.6),
         "billboard": True,
@@ -986,7 +988,8 @@ class RunRecord:
 
 
 def find_mcap(run_dir_or_mcap_path: str | Path) -> Path:
-    """The recording of a run directory (run.mcap, else the only/first *.mcap), or the path."""
+    """The recording of a run directory (recording.mcap, else the first *.mcap by name), or
+    the path itself."""
     p = Path(run_dir_or_mcap_path)
     if p.is_dir():
         if (p / MCAP_NAME).is_file():

@@ -29,9 +29,9 @@ def replay(
     With `swarm`, topics `isapf/<old>/...` are re-published as `isapf/<swarm>/...`, so a replay
     never collides with a live swarm of the same name. `speed` 0 = as fast as possible.
     """
-    from isapf.record import iter_messages
+    from isapf.record import MCAP_NAME, iter_messages
 
-    mcap = path / "recording.mcap" if path.is_dir() else path
+    mcap = path / MCAP_NAME if path.is_dir() else path
     if not mcap.exists():
         raise FileNotFoundError(f"{mcap}: no recording")
     n = 0
