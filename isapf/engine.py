@@ -242,26 +242,14 @@ def _apply_faults(
     """This step's radio faults, in the world process's order: transitions (events), anchor
     beacons (mis-surveyed offsets), then the link masks (every node alive and fresh)."""
     starts, ends = plan.transitions(t)
-    for f in starts:
-        events.append(
-            {
-                "type": "event",
-                "step": t,
-                "kind": "fault_start",
-                "node": f.node or "",
-                "detail": f.to_dict(),
-            }
-        )
-    for f in ends:
-        events.append(
-            {
-                "type": "event",
-                "step": t,
-                "kind": "fault_end",
-                "node": f.node or "",
-                "detail": {"id": f.id, "kind": f.kind},
-            }
-        )
+    ev = {"type": "event", "step": t}
+    events.extend(
+        {**ev, "kind": "fault_start", "node": f.node or "", "detail": f.to_dict()} for f in starts
+    )
+    events.extend(
+        {**ev, "kind": "fault_end", "node": f.node or "", "detail": {"id": f.id, "kind": f.kind}}
+        for f in ends
+    )
     base = scen.anchor_positions()[None]
     batch.beacons.anchor_pos = np.broadcast_to(
         plan.anchor_positions(t, base), batch.beacons.anchor_pos.shape
