@@ -93,6 +93,6 @@ def mc_rmse(
                 weights=opts.weights,
                 iters=opts.gn_iters,
             ).pos
-        err2 = ((est - truth[ts][:, None]) ** 2).sum(-1).sum(-1)  # (c, S)
+        err2 = ((est - tr) ** 2).sum(-1).sum(-1)  # (c, S)
         out[ts] = np.sqrt(err2.mean(axis=1) / na)
     return out
