@@ -27,6 +27,7 @@ from isapf import rng
 
 if TYPE_CHECKING:
     from isapf.scenario import Scenario
+    from world.brain import LinkFaults
 
 RADIO = ("link_cut", "beacon_loss", "anchor_silence", "anchor_offset")
 NETWORK = ("delay", "drop", "partition", "router_restart")
@@ -340,8 +341,11 @@ class FaultPlan:
             apos[..., self._anchor_index[f.node], :] += np.array(f.offset)  # type: ignore[index]
         return apos
 
-    def link_faults(self, step: int, alive: tuple[np.ndarray, np.ndarray], fresh: np.ndarray):
-        """Cut masks for this step: dead or silent transmitters, and radio faults."""
+    def link_faults(
+        self, step: int, alive: tuple[np.ndarray, np.ndarray], fresh: np.ndarray
+    ) -> LinkFaults | None:
+        """Cut masks for this step: dead or silent transmitters, and radio faults (None:
+        nothing is cut)."""
         from world.brain import LinkFaults
 
         ag_alive, an_alive = alive
@@ -354,8 +358,8 @@ class FaultPlan:
         # a node whose process is gone (or whose beacon is stale) transmits nothing
         aa |= ~an_alive[None, None, :]
         aa |= ~ag_alive[None, :, None]
-        silent = ~(ag_alive & fresh)
-        gg |= silent[None, None, :] | silent[None, :, None] | ~ag_alive[None, :, None]
+        silent = ~(ag_alive & fresh)  # (a dead agent is silent: it neither sends nor hears)
+        gg |= silent[None, None, :] | silent[None, :, None]
         for f in radio:
             if f.kind == "anchor_silence":
                 aa[..., self._anchor_index[f.node]] = True  # type: ignore[index]

@@ -20,6 +20,12 @@ import subprocess
 import uuid
 from dataclasses import dataclass, field
 
+#: The iptables rules of NetNS.block, per chain: drop every packet not on the loopback.
+_DROP = {
+    "INPUT": ("!", "-i", "lo", "-j", "DROP"),
+    "OUTPUT": ("!", "-o", "lo", "-j", "DROP"),
+}
+
 
 class NetnsError(RuntimeError):
     """A namespace, link or rule could not be set up (the message has the command's stderr)."""
@@ -94,15 +100,14 @@ class NetNS:
 
     def block(self) -> None:
         """Drop every packet into and out of the namespace (except its loopback)."""
-        for chain in ("INPUT", "OUTPUT"):
-            self.run(["iptables", "-I", chain, "1", "!", "-i" if chain == "INPUT" else "-o",
-                      "lo", "-j", "DROP"])  # fmt: skip
+        for chain, rule in _DROP.items():
+            self.run(["iptables", "-I", chain, "1", *rule])
         self.blocked = True
 
     def unblock(self) -> None:
-        for chain in ("INPUT", "OUTPUT"):
-            self.run(["iptables", "-D", chain, "!", "-i" if chain == "INPUT" else "-o",
-                      "lo", "-j", "DROP"], check=False)  # fmt: skip
+        """Remove the rules of `block` (quietly if they are not there)."""
+        for chain, rule in _DROP.items():
+            self.run(["iptables", "-D", chain, *rule], check=False)
         self.blocked = False
 
     def delete(self) -> None:
