@@ -50,6 +50,7 @@ from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
+import orjson
 from mcap.records import Attachment, Chunk, Footer, Metadata, Schema
 from mcap.records import Channel as McapChannel
 from mcap.records import Message as McapMessage
@@ -523,11 +524,16 @@ def _jsonable(x: Any) -> Any:
 
 
 def dumps(msg: Any) -> bytes:
-    """Compact JSON; floats as repr (exact float64 round trip), NaN/inf as null."""
+    """Compact JSON; floats shortest round-trip (exact float64), NaN/inf as null.
+
+    orjson: the recorder encodes every message of the run, and the standard library's encoder
+    was 40 % of its time (benchmarks/bench_swarm.py). What orjson refuses (keys that are not
+    strings, integers beyond 64 bits, other types) goes through `_jsonable` first.
+    """
     try:
-        return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
-    except (TypeError, ValueError):
-        return json.dumps(_jsonable(msg), separators=(",", ":"), allow_nan=False).encode()
+        return orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY)
+    except TypeError:
+        return orjson.dumps(_jsonable(msg))
 
 
 # -- Foxglove scene building ----------------------------------------------------------------
@@ -756,12 +762,17 @@ class _FlushingFile:
 
     def __init__(self, path: Path) -> None:
         self._f = open(path, "wb")  # noqa: SIM115 - closed by RecordWriter.close
+        self._pos = 0
 
     def write(self, data: bytes) -> int:
-        return self._f.write(data)
+        n = self._f.write(data)
+        self._pos += n
+        return n
 
     def tell(self) -> int:
-        return self._f.tell()
+        """The bytes written so far, counted: the file's own tell() is an lseek system call
+        per message (it released the GIL, and the recorder thread then waited to get it back)."""
+        return self._pos
 
     def flush(self) -> None:
         self._f.flush()
