@@ -1,7 +1,8 @@
 """The agent's brain: localize, follow waypoints, compute the IS-APF command (pure, no I/O).
 
-Batched over any leading dimensions: the agent process runs it with one agent, the in-process
-engine with every agent of every mission at once, so both compute the same bits. Slots: the
+Batched over any leading dimensions: the in-process engine runs it with every agent of every
+mission at once; the agent process runs `agent.scalar.step`, the same operations in the same
+order on Python floats for its one agent, so both compute the same bits. Slots: the
 scenario's anchors (sorted by id) and agents (sorted by id; an agent's own slot is masked).
 """
 

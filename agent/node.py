@@ -2,7 +2,8 @@
 
 It subscribes to its own observations, gets the mission configuration from the world (and,
 after a restart, its last reported state: estimate, variance, waypoint), runs one brain step
-per observation and publishes its report, which is also its beacon for the next step.
+per observation (`agent.scalar`: the brain's bits in Python floats, 4x faster for one
+agent) and publishes its report, which is also its beacon for the next step.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from agent import brain
+from agent import brain, scalar
 from isapf.engine import agent_config
 from isapf.params import Options
 from isapf.protocol import BadMessage, Rejects, decode, encode
@@ -236,7 +237,7 @@ class AgentNode(NodeShell):
 
     def _step(self, m: dict[str, Any]) -> None:
         obs = obs_from_message(m, self.scen, self.anchor_slot, self.agent_slot, self.rejects)
-        self.state, rep = brain.step(self.cfg, self.state, obs)
+        self.state, rep = scalar.step(self.cfg, self.state, obs)
         self.last_step = m["step"]
         self._last_report = encode(report_message(self.node_id, rep, self.state, self.run_id))
         self.report_pub.put(self._last_report)

@@ -1,0 +1,200 @@
+"""agent.scalar.step gives bit-for-bit what agent.brain.step gives for one agent.
+
+The agent process runs the scalar step; the in-process engine runs the batched numpy brain.
+The swarm's equivalence tests compare truth digests; these tests compare every field of the
+state and report, on real missions' observations and on random (also degenerate) ones.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from agent import brain, scalar
+from isapf import engine, scenario
+from isapf.params import Options, Params
+
+FIELDS = ("a_pos", "a_rss", "a_heard", "n_pos", "n_var", "n_info", "n_rss", "n_heard", "true_pos")
+
+
+def _bits(x: Any) -> tuple[tuple[int, ...], str, bytes]:
+    a = np.asarray(x)
+    return a.shape, a.dtype.str, a.tobytes()
+
+
+def assert_same(cfg: brain.AgentConfig, state: brain.AgentState, obs: brain.Obs) -> None:
+    s1, r1 = brain.step(cfg, state, obs)
+    s2, r2 = scalar.step(cfg, state, obs)
+    assert r1.step == r2.step
+    for name in vars(r1):
+        if name != "step":
+            assert _bits(getattr(r1, name)) == _bits(getattr(r2, name)), (
+                name,
+                getattr(r1, name),
+                getattr(r2, name),
+            )
+    for name in vars(s1):
+        assert _bits(getattr(s1, name)) == _bits(getattr(s2, name)), name
+
+
+def _mission_steps(name: str, opts: Options, z: float, seed: int, every: int):
+    """(scenario, [(obs, state)]) of the batched brain over an in-process mission."""
+    scen = scenario.load(name)
+    log: list[tuple[brain.Obs, brain.AgentState]] = []
+    orig = engine.agent_brain.step
+
+    def spy(cfg, state, obs):
+        if obs.step % every == 0:
+            log.append((obs, state))
+        return orig(cfg, state, obs)
+
+    engine.agent_brain.step = spy
+    try:
+        engine.simulate(scen, opts, [seed], [z])
+    finally:
+        engine.agent_brain.step = orig
+    return scen, log
+
+
+def _slice(a: Any, k: int) -> Any:
+    return None if a is None else np.ascontiguousarray(a[0, k : k + 1])
+
+
+@pytest.mark.parametrize(
+    ("name", "kw", "z"),
+    [
+        ("collaborative", {}, 0.4),
+        ("noncollaborative", {}, 0.9),
+        ("collaborative", {"positions": "true"}, 0.4),
+        ("collaborative", {"weights": "paper", "objective": "own"}, 0.9),
+        ("collaborative", {"attraction": "combined", "fade_is": True, "u_max": 0.1}, 0.4),
+        ("swarm-4", {}, 0.4),  # 13 references: numpy's 8-way pairwise sums
+    ],
+)
+def test_scalar_equals_brain_on_missions(name: str, kw: dict[str, Any], z: float) -> None:
+    opts = Options(**kw)
+    scen, log = _mission_steps(name, opts, z, seed=3, every=3)
+    assert len(log) > 50
+    for k in range(len(scen.agents)):
+        cfg = engine.agent_config(scen, opts, np.array([z]), (1,), np.array([k]))
+        assert scalar.supports(cfg, log[0][0])
+        for obs, state in log:
+            o = brain.Obs(step=obs.step, **{f: _slice(getattr(obs, f), k) for f in FIELDS})
+            s = brain.AgentState(**{f: _slice(v, k) for f, v in vars(state).items()})
+            assert_same(cfg, s, o)
+
+
+def _cfg(na: int, k: int, wps: np.ndarray, opts: Options, z: float) -> brain.AgentConfig:
+    return brain.AgentConfig(
+        params=Params(),
+        options=opts,
+        own=np.array([k]),
+        n_agents=na,
+        waypoints=wps[None],
+        n_wp=np.array([len(wps)]),
+        obstacles=np.array([[5.0, 5.0]]),
+        radii=np.array([1.0]),
+        z_is=np.array([z]),
+    )
+
+
+coord = st.floats(-40.0, 40.0, allow_nan=False)
+
+
+@st.composite
+def situations(draw: Any) -> tuple[brain.AgentConfig, brain.AgentState, brain.Obs]:
+    nb = draw(st.integers(0, 9))
+    na = draw(st.integers(1, 10))
+    k = draw(st.integers(0, na - 1))
+    rnd = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    spread = draw(st.sampled_from([0.01, 1.0, 15.0]))
+    here = np.array([draw(coord), draw(coord)])
+    a_pos = here + rnd.normal(0.0, spread, (nb, 2))
+    if nb >= 3 and draw(st.booleans()):  # collinear anchors: a degenerate linear start
+        a_pos[:, 1] = a_pos[0, 1]
+    n_pos = here + rnd.normal(0.0, spread, (na, 2))
+    if na > 1 and draw(st.booleans()):  # a neighbour on top of the agent
+        n_pos[(k + 1) % na] = here
+    a_rss = rnd.uniform(-110.0, -20.0, nb)
+    n_rss = rnd.uniform(-110.0, -20.0, na)
+    a_heard = rnd.random(nb) < draw(st.sampled_from([0.0, 0.5, 1.0]))
+    n_heard = rnd.random(na) < draw(st.sampled_from([0.0, 0.5, 1.0]))
+    n_var = rnd.uniform(0.0, 4.0, na)
+    info = rnd.uniform(0.0, 3.0, (na, 3))
+    info[:, 1] = rnd.uniform(-0.5, 0.5, na)
+    opts = Options(
+        positions=draw(st.sampled_from(["estimated", "true"])),
+        weights=draw(st.sampled_from(["inverse-variance", "paper"])),
+        objective=draw(st.sampled_from(["network", "own"])),
+        attraction=draw(st.sampled_from(["conic", "combined"])),
+        fade_is=draw(st.booleans()),
+        u_max=draw(st.sampled_from([0.0, 0.05])),
+        gn_iters=draw(st.sampled_from([1, 3, 20])),
+    )
+    wps = here + rnd.normal(0.0, draw(st.sampled_from([0.05, 10.0])), (3, 2))
+    cfg = _cfg(na, k, wps, opts, draw(st.sampled_from([0.0, 0.4, 0.9])))
+    prior = here + rnd.normal(0.0, 0.5, 2)
+    pvar = draw(st.sampled_from([0.0, 2e-6, 0.3]))
+    state = brain.AgentState(
+        est=prior[None].copy(),
+        var=np.array([pvar]),
+        wp=np.array([draw(st.integers(0, 3))]),
+        done=np.array([draw(st.booleans())]),
+        beacon_pos=prior[None].copy(),
+        beacon_var=np.array([pvar]),
+        done_step=np.array([-1]),
+    )
+    obs = brain.Obs(
+        step=draw(st.integers(0, 2000)),
+        a_pos=a_pos[None],
+        a_rss=a_rss[None],
+        a_heard=a_heard[None],
+        n_pos=n_pos[None],
+        n_var=n_var[None],
+        n_info=info[None],
+        n_rss=n_rss[None],
+        n_heard=n_heard[None],
+        true_pos=here[None].copy() if opts.positions == "true" else None,
+    )
+    return cfg, state, obs
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(situations())
+def test_scalar_equals_brain_on_random_situations(sit: Any) -> None:
+    cfg, state, obs = sit
+    if scalar.supports(cfg, obs):
+        assert_same(cfg, state, obs)
+
+
+def test_unsupported_configurations_use_the_brain() -> None:
+    """The paper's gradient constructions and many references go to brain.step (same bits)."""
+    scen = scenario.load("collaborative")
+    for kw in ({"gradient": "paper"}, {"gradient": "paper-printed"}):
+        opts = Options(**kw)
+        _, log = _mission_steps("collaborative", opts, 0.4, seed=1, every=50)
+        cfg = engine.agent_config(scen, opts, np.array([0.4]), (1,), np.array([0]))
+        obs, state = log[3]
+        o = brain.Obs(step=obs.step, **{f: _slice(getattr(obs, f), 0) for f in FIELDS})
+        s = brain.AgentState(**{f: _slice(v, 0) for f, v in vars(state).items()})
+        assert not scalar.supports(cfg, o)
+        assert_same(cfg, s, o)
+    big = scenario.load(f"swarm-{scalar.MAX_REFS}")
+    cfg = engine.agent_config(big, Options(), np.array([0.4]), (1,), np.array([0]))
+    nb = len(big.anchors)
+    o = brain.Obs(
+        step=0,
+        a_pos=np.zeros((1, nb, 2)),
+        a_rss=np.zeros((1, nb)),
+        a_heard=np.zeros((1, nb), bool),
+        n_pos=np.zeros((1, cfg.n_agents, 2)),
+        n_var=np.zeros((1, cfg.n_agents)),
+        n_info=np.zeros((1, cfg.n_agents, 3)),
+        n_rss=np.zeros((1, cfg.n_agents)),
+        n_heard=np.zeros((1, cfg.n_agents), bool),
+    )
+    assert not scalar.supports(cfg, o)
