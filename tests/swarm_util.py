@@ -37,6 +37,23 @@ def run_cli(
     return p
 
 
+def open_client(endpoint: str, timeout: float = 30.0) -> Any:
+    """A Zenoh client session on `endpoint`, retried until the router there accepts it: a
+    router process just started may take seconds to listen on a loaded machine."""
+    import zenoh
+
+    from isapf.zsession import client_config
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return zenoh.open(client_config([endpoint]))
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
 def summary(out: Path) -> dict[str, Any]:
     return json.loads((Path(out) / "summary.json").read_text())
 

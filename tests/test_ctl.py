@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 import pytest
-from swarm_util import ISAPF, kill_tree, run_cli, summary, swarm_name, wait_gone
+from swarm_util import ISAPF, kill_tree, open_client, run_cli, summary, swarm_name, wait_gone
 
 pytestmark = pytest.mark.slow
 
@@ -219,14 +219,10 @@ def test_replay_republishes_a_recording(tmp_path: Path):
         [*ISAPF, "router", "--listen", ep], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
     try:
-        time.sleep(0.5)
-        import zenoh
-
         from isapf.protocol import Keys, decode
-        from isapf.zsession import client_config
 
         got: list[dict] = []
-        with zenoh.open(client_config([ep])) as s:
+        with open_client(ep) as s:
             sub = s.declare_subscriber(
                 Keys(sw).truth, lambda smp: got.append(decode(smp.payload.to_bytes()))
             )

@@ -619,6 +619,14 @@ class WorldNode(NodeShell):
             obs = brain.observe(
                 self.wcfg, t, truth, beacons, with_truth=self.opts.positions == "true", faults=lf
             )
+            expected = set()
+            for s in self.agents.values():
+                if s.alive and s.joined:
+                    self.obs_pub[s.id].put(encode(self._obs_message(obs, s.index, beacons, t)))
+                    s.resend = False
+                    if s.responsive:
+                        expected.add(s.id)
+            # the agents are computing now: the ground-truth bookkeeping is off their path
             crb = float(brain.true_crb(self.wcfg, truth)[0])
             self.record.truth.append(truth[0].copy())
             self.record.crb.append(crb)
@@ -635,13 +643,6 @@ class WorldNode(NodeShell):
                 }
             )
             self.truth_pub.put(truth_msg)
-            expected = set()
-            for s in self.agents.values():
-                if s.alive and s.joined:
-                    self.obs_pub[s.id].put(encode(self._obs_message(obs, s.index, beacons, t)))
-                    s.resend = False
-                    if s.responsive:
-                        expected.add(s.id)
             if not expected:
                 # nobody answers: wait (a step timeout) for the agents that may catch up
                 # rather than race to max_steps; with none alive, this paces the world
