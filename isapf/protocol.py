@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,6 +22,8 @@ VERSION = 1
 MAX_PAYLOAD = 1 << 20
 MAX_LINKS = 4096
 MAX_STR = 256
+#: At most this many kinds in a node's `malformed` counts (a report's or a beacon's).
+MAX_KINDS = 64
 
 log = logging.getLogger("isapf.protocol")
 
@@ -169,6 +171,19 @@ def _points(v: Any, name: str) -> list[list[float]]:
     return [_vec2(x, f"{name}[{i}]") for i, x in enumerate(v)]
 
 
+def _counts(v: Any, name: str) -> dict[str, int]:
+    if not isinstance(v, dict):
+        raise BadMessage("bad_type", f"{name}: expected a map of kind -> count")
+    if len(v) > MAX_KINDS:
+        raise BadMessage("too_long", f"{name}: {len(v)} kinds")
+    return {_str(k, f"{name} key"): _int(n, f"{name}.{k}") for k, n in v.items()}
+
+
+#: A node's own dropped-message counts, cumulative since its process started (the world sums
+#: them over a node's incarnations: a restarted process counts from zero).
+_malformed = _map({"incarnation": _int, "counts": _counts})
+
+
 # -- message types ----------------------------------------------------------------------------
 
 SPECS: dict[str, tuple[dict[str, Callable[[Any, str], Any]], tuple[str, ...]]] = {
@@ -177,8 +192,8 @@ SPECS: dict[str, tuple[dict[str, Callable[[Any, str], Any]], tuple[str, ...]]] =
         ("host", "version", "incarnation"),
     ),
     "beacon": (
-        {"id": _str, "pos": _vec2, "P0": _num, "seq": _int},
-        ("P0",),
+        {"id": _str, "pos": _vec2, "P0": _num, "seq": _int, "malformed": _malformed},
+        ("P0", "malformed"),
     ),
     "obs": (
         {"id": _str, "step": _int, "links": _links, "true_pos": _opt(_vec2), "run": _str},
@@ -199,8 +214,9 @@ SPECS: dict[str, tuple[dict[str, Callable[[Any, str], Any]], tuple[str, ...]]] =
             "determined": _bool,
             "done_step": lambda x, n: _int(x, n, -1),
             "run": _str,
+            "malformed": _malformed,
         },
-        ("forces", "refs", "determined", "done_step", "run"),
+        ("forces", "refs", "determined", "done_step", "run", "malformed"),
     ),
     "truth": (
         {"step": _int, "ids": _ids, "pos": _points, "crb": _num, "links": _int},
@@ -266,6 +282,19 @@ def _ok_str(v: Any) -> bool:
 
 def _ok_step(v: Any) -> bool:
     return type(v) is int and 0 <= v <= 1 << 62
+
+
+def _fast_malformed(v: Any, out: dict[str, Any]) -> bool:
+    """Check a `malformed` field and copy it into `out`; False if it is invalid."""
+    if type(v) is not dict or not _ok_step(v.get("incarnation")):
+        return False
+    c = v.get("counts")
+    if type(c) is not dict or len(c) > MAX_KINDS:
+        return False
+    if not all(_ok_str(k) and _ok_step(n) for k, n in c.items()):
+        return False
+    out["malformed"] = {"incarnation": v["incarnation"], "counts": c}
+    return True
 
 
 def _fast_obs(m: dict[str, Any]) -> dict[str, Any] | None:
@@ -354,6 +383,8 @@ def _fast_report(m: dict[str, Any]) -> dict[str, Any] | None:
         if not _ok_str(m["run"]):
             return None
         out["run"] = m["run"]
+    if "malformed" in m and not _fast_malformed(m["malformed"], out):
+        return None
     return out
 
 
@@ -386,6 +417,8 @@ def _fast_beacon(m: dict[str, Any]) -> dict[str, Any] | None:
         if not _ok_num(m["P0"]):
             return None
         out["P0"] = m["P0"]
+    if "malformed" in m and not _fast_malformed(m["malformed"], out):
+        return None
     return out
 
 
@@ -462,6 +495,20 @@ class Rejects:
     @property
     def total(self) -> int:
         return sum(self.counts.values())
+
+    def field(self, incarnation: int) -> dict[str, Any] | None:
+        """The `malformed` field of a report or beacon (None while nothing was dropped)."""
+        if not self.counts:
+            return None
+        return {"incarnation": incarnation, "counts": dict(self.counts.most_common(MAX_KINDS))}
+
+
+def sum_counts(maps: Iterable[Mapping[str, int]]) -> Counter[str]:
+    """Kind -> count maps added up (summary.json's `malformed` from `malformed_by_node`)."""
+    total: Counter[str] = Counter()
+    for m in maps:
+        total.update(m)
+    return total
 
 
 class Keys:

@@ -18,6 +18,12 @@ vec3 = st.lists(finite, min_size=3, max_size=3)
 ident = st.text(alphabet="abcdefghijklmnopqrstuvwxyz0123456789_-", min_size=1, max_size=12)
 step = st.integers(min_value=0, max_value=10**6)
 
+malformed = st.fixed_dictionaries(
+    {
+        "incarnation": st.integers(0, 2**31),
+        "counts": st.dictionaries(ident, st.integers(0, 10**9), max_size=6),
+    }
+)
 link = st.fixed_dictionaries(
     {"tx": ident, "kind": st.sampled_from(["anchor", "agent"]), "rss": finite, "pos": vec2},
     optional={"var": nonneg, "info": vec3},
@@ -43,10 +49,12 @@ report = st.fixed_dictionaries(
         "refs": st.integers(0, 100),
         "determined": st.booleans(),
         "done_step": st.integers(-1, 10**6),
+        "malformed": malformed,
     },
 )
 beacon = st.fixed_dictionaries(
-    {"type": st.just("beacon"), "id": ident, "pos": vec2, "seq": st.integers(0, 10**9)}
+    {"type": st.just("beacon"), "id": ident, "pos": vec2, "seq": st.integers(0, 10**9)},
+    optional={"malformed": malformed},
 )
 truth = st.fixed_dictionaries(
     {
@@ -117,6 +125,19 @@ def test_mutated_fields_are_rejected_or_valid(msg, data):
         check(out)
 
 
+_GOOD_REPORT = {
+    "type": "report",
+    "id": "a",
+    "step": 1,
+    "est": [0, 0],
+    "var": 0,
+    "u": [0, 0],
+    "wp": 0,
+    "done": False,
+    "beacon": {"pos": [0, 0], "var": 0, "info": [0, 0, 0]},
+}
+
+
 @pytest.mark.parametrize(
     "bad,kind",
     [
@@ -171,6 +192,41 @@ def test_bad_messages_name_their_kind(bad, kind):
     with pytest.raises(BadMessage) as e:
         decode(msgpack.packb(bad))
     assert e.value.kind == kind
+
+
+_BEACON = {"v": VERSION, "type": "beacon", "id": "a", "pos": [0, 0], "seq": 1}
+
+
+@pytest.mark.parametrize(
+    "field,kind",
+    [
+        ([1, 2], "bad_type"),
+        ({"counts": {"bad_type": 1}}, "missing_field"),
+        ({"incarnation": -1, "counts": {}}, "out_of_range"),
+        ({"incarnation": 1, "counts": {"bad_type": -1}}, "out_of_range"),
+        ({"incarnation": 1, "counts": {"bad_type": 1.5}}, "bad_type"),
+        ({"incarnation": 1, "counts": {"x" * 1000: 1}}, "too_long"),
+        ({"incarnation": 1, "counts": {f"k{i}": 1 for i in range(65)}}, "too_long"),
+        ({"incarnation": 1, "counts": "bad_type=1"}, "bad_type"),
+    ],
+)
+def test_a_nodes_malformed_counts_are_validated(field, kind):
+    """The counts an agent or anchor sends along are checked like every other field."""
+    for base in (_BEACON, {**_GOOD_REPORT, "v": VERSION}):
+        with pytest.raises(BadMessage) as e:
+            decode(msgpack.packb({**base, "malformed": field}))
+        assert e.value.kind == kind, base["type"]
+    ok = {"incarnation": 7, "counts": {"bad_type": 3, "wrong_run": 1}}
+    assert decode(msgpack.packb({**_BEACON, "malformed": ok}))["malformed"] == ok
+
+
+def test_rejects_field_is_none_until_something_is_dropped():
+    r = Rejects()
+    assert r.field(5) is None
+    r.add(BadMessage("bad_type", "x"))
+    r.add(BadMessage("bad_type", "x"))
+    assert r.field(5) == {"incarnation": 5, "counts": {"bad_type": 2}}
+    decode(encode({**_GOOD_REPORT, "malformed": r.field(5)}))  # valid on the wire
 
 
 def test_huge_payload_is_dropped_unread():
@@ -251,6 +307,10 @@ def test_fast_paths_never_accept_what_generic_rejects(msg, data):
         target = m["links"][data.draw(st.integers(0, len(m["links"]) - 1))]
     elif m["type"] == "report" and data.draw(st.booleans()):
         target = m["beacon"]
+    if "malformed" in m and data.draw(st.booleans()):  # a node's counts, or one of them
+        target = m["malformed"]
+        if target["counts"] and data.draw(st.booleans()):
+            target = target["counts"]
     key = data.draw(st.sampled_from(sorted(target)))
     target[key] = data.draw(junk)
     fast = fn(m)
