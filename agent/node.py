@@ -124,7 +124,6 @@ class AgentNode(NodeShell):
     ) -> None:
         super().__init__(node_id, swarm, connect, **kw)
         self.inbox = Inbox()
-        self.rejects = Rejects(self.log)
         self.join_timeout = join_timeout
         self.steps = 0
         self._last_report: bytes | None = None
@@ -238,7 +237,11 @@ class AgentNode(NodeShell):
         obs = obs_from_message(m, self.scen, self.anchor_slot, self.agent_slot, self.rejects)
         self.state, rep = brain.step(self.cfg, self.state, obs)
         self.last_step = m["step"]
-        self._last_report = encode(report_message(self.node_id, rep, self.state, self.run_id))
+        msg = report_message(self.node_id, rep, self.state, self.run_id)
+        dropped = self.rejects.field(self.incarnation)
+        if dropped is not None:  # the world adds them up (summary.json: malformed_by_node)
+            msg["malformed"] = dropped
+        self._last_report = encode(msg)
         self.report_pub.put(self._last_report)
         self.steps += 1
 

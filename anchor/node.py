@@ -41,7 +41,15 @@ class AnchorNode(NodeShell):
         raise SystemExit(f"anchor id {self.node_id!r} is not in the world's scenario")
 
     def beacon(self) -> None:
-        msg = {"type": "beacon", "id": self.node_id, "pos": list(self.pos or ()), "seq": self.seq}
+        msg: dict[str, Any] = {
+            "type": "beacon",
+            "id": self.node_id,
+            "pos": list(self.pos or ()),
+            "seq": self.seq,
+        }
+        dropped = self.rejects.field(self.incarnation)
+        if dropped is not None:  # the world adds them up (summary.json: malformed_by_node)
+            msg["malformed"] = dropped
         self.pub.put(encode(msg))
         self.seq += 1
 

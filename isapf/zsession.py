@@ -281,7 +281,9 @@ class NodeShell:
         self._delay_thread: threading.Thread | None = None
         self.partitioned = threading.Event()
         self.log = logging.getLogger(f"isapf.{self.role}.{node_id}")
-        self.fault_rejects = Rejects(self.log)  # bad fault commands: counted, logged once a kind
+        #: dropped messages (bad fault commands here; the node's own inputs in subclasses),
+        #: counted per kind, logged once a kind; agents and anchors send the counts along
+        self.rejects = Rejects(self.log)
         self.incarnation = int(time.time() * 1000) % (1 << 31)
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -455,7 +457,7 @@ class NodeShell:
         try:
             m = decode(sample.payload.to_bytes(), "fault")
         except BadMessage as e:
-            self.fault_rejects.add(e, str(sample.key_expr))
+            self.rejects.add(e, str(sample.key_expr))
             return
         # never close the session from inside its own callback: a thread does the work
         threading.Thread(target=self.apply_fault, args=(m,), daemon=True, name="fault").start()
@@ -466,7 +468,7 @@ class NodeShell:
         if not fault_confirmed(self.session, self.keys, m["fault_id"], kind, self.node_id):
             from isapf.protocol import BadMessage
 
-            self.fault_rejects.add(BadMessage("unconfirmed_fault", f"{m['fault_id']} ({kind})"))
+            self.rejects.add(BadMessage("unconfirmed_fault", f"{m['fault_id']} ({kind})"))
             return
         self.log.warning(
             "fault %s: %s for %s s",
