@@ -115,6 +115,19 @@ def _obj(
     }
 
 
+_MALFORMED = _obj(
+    {
+        "incarnation": _int("the sending process's incarnation (as in its hello)"),
+        "counts": {
+            "type": "object",
+            "additionalProperties": {"type": "integer", "minimum": 0},
+            "maxProperties": 64,
+            "description": "messages this process dropped, per kind, since it started",
+        },
+    },
+    ["incarnation", "counts"],
+    "the sender's own dropped-message counts (sent once it has dropped one)",
+)
 _INFO = "own anchor Fisher information at the estimate [Fxx, Fxy, Fyy], m^-2"
 _LINK = _obj(
     {
@@ -153,6 +166,7 @@ _MESSAGES: dict[str, tuple[str, str, dict[str, Any], list[str]]] = {
             "pos": _vec(2, "surveyed position [x, y], m"),
             "P0": _num("received power at the reference distance d0, dB"),
             "seq": _int("beacon sequence number"),
+            "malformed": _MALFORMED,
         },
         ["id", "pos", "seq"],
     ),
@@ -212,6 +226,7 @@ _MESSAGES: dict[str, tuple[str, str, dict[str, Any], list[str]]] = {
             "determined": _bool("ranges alone fixed the estimate (>= 3 references)"),
             "done_step": _int("step at which the mission was completed, -1 if not", -1),
             "run": _str("run id"),
+            "malformed": _MALFORMED,
         },
         ["id", "step", "est", "var", "u", "wp", "done", "beacon"],
     ),

@@ -20,7 +20,7 @@ import zenoh
 
 from isapf import metrics, summary
 from isapf.params import Options
-from isapf.protocol import MAX_PAYLOAD, BadMessage, Keys, Rejects, decode
+from isapf.protocol import MAX_PAYLOAD, BadMessage, Keys, Rejects, decode, sum_counts
 from isapf.scenario import Scenario
 
 log = logging.getLogger("isapf.recorder")
@@ -172,7 +172,8 @@ def finish_run(
         agents = res["agents"]
         steps, completed = res["steps"], res["completed"]
         faults, events = res.get("faults", []), dict(res.get("events", {}))
-        malformed = dict(res.get("malformed", {}))
+        # per node since the world counted the agents' and anchors' too; before, its own only
+        by_node = dict(res.get("malformed_by_node") or {"world": res.get("malformed", {})})
         more = {
             "loop_s": res.get("loop_s"),
             "steps_per_s": res.get("steps_per_s"),
@@ -185,14 +186,13 @@ def finish_run(
         truth = np.array([rec.truth[t] for t in steps_seen], dtype=np.float64).reshape(-1, na, 2)
         crb = np.array([rec.crb[t] for t in steps_seen])
         rmse = None
-        nodes, agents, faults, events, malformed = [], {}, [], {}, {}
+        nodes, agents, faults, events, by_node = [], {}, [], {}, {}
         steps, completed = (steps_seen[-1] if steps_seen else 0), False
         more = {"aborted": "world lost; summary from the recording"}
     if extra_nodes:
         have = {(n["role"], n["id"]) for n in nodes}
         nodes += [n for n in extra_nodes if (n["role"], n["id"]) not in have]
-    malformed_all = Counter(malformed)
-    malformed_all.update(rec.rejects.counts)
+    by_node["recorder"] = dict(rec.rejects.counts)
     s = summary.build(
         scen=scen,
         opts=opts,
@@ -212,7 +212,8 @@ def finish_run(
         events=events,
         extra={
             **more,
-            "malformed": dict(malformed_all),
+            "malformed": dict(sum_counts(by_node.values())),
+            "malformed_by_node": by_node,
             "recorded": dict(rec.counts),
             **(extra or {}),
         },

@@ -25,7 +25,7 @@ import zenoh
 from isapf.engine import truth_digest
 from isapf.faults import FaultPlan
 from isapf.params import Options
-from isapf.protocol import BadMessage, Rejects, decode, encode
+from isapf.protocol import BadMessage, decode, encode, sum_counts
 from isapf.scenario import Scenario
 from isapf.zsession import Inbox, NodeShell
 from world import brain
@@ -110,7 +110,8 @@ class WorldNode(NodeShell):
         self.faults.seed = int(seed)
         self.faults.set_realtime(wopts.mode == "realtime")
         self.inbox = Inbox()
-        self.rejects = Rejects(self.log)
+        #: what each agent and anchor says it dropped: id -> incarnation -> kind -> count
+        self.node_malformed: dict[str, dict[int, dict[str, int]]] = {}
         self.events: list[dict[str, Any]] = []
         self.event_counts: Counter[str] = Counter()
         self.agents = {a.id: AgentSlot(a.id, i) for i, a in enumerate(scen.agents)}
@@ -329,6 +330,8 @@ class WorldNode(NodeShell):
                 return None
             a.seq = max(a.seq, m["seq"])
             a.pos = pos
+            if "malformed" in m:
+                self._note_malformed(a.id, m["malformed"])
         elif t == "report" and len(parts) >= 4 and parts[-1] == "report":
             slot = self.agents.get(parts[-2])
             if slot is None or m["id"] != slot.id:
@@ -341,6 +344,29 @@ class WorldNode(NodeShell):
         else:
             self.rejects.add(BadMessage("unexpected_type", f"{t} on {key}"), key)
         return None
+
+    #: Incarnations (processes) of one node whose counts are kept; more are not counted.
+    MAX_INCARNATIONS = 64
+
+    def _note_malformed(self, nid: str, field: dict[str, Any]) -> None:
+        """A node's own counts (cumulative in its process): the highest seen per kind, kept
+        per incarnation so that a restarted process, counting from zero, adds to them."""
+        incs = self.node_malformed.setdefault(nid, {})
+        inc = field["incarnation"]
+        if inc not in incs and len(incs) >= self.MAX_INCARNATIONS:
+            return
+        cur = incs.setdefault(inc, {})
+        for kind, n in field["counts"].items():
+            if n > cur.get(kind, 0):
+                cur[kind] = n
+
+    def malformed_by_node(self) -> dict[str, dict[str, int]]:
+        """Dropped messages per node and kind: the world's own, then each anchor's and agent's
+        (summed over its processes); a node that dropped nothing has an empty map."""
+        out = {self.node_id: dict(self.rejects.counts)}
+        for nid in [*self.anchors, *self.agents]:
+            out[nid] = dict(sum_counts(self.node_malformed.get(nid, {}).values()))
+        return out
 
     def _on_hello(self, m: dict[str, Any]) -> None:
         role, nid = m["role"], m["id"]
@@ -807,6 +833,8 @@ class WorldNode(NodeShell):
                 aid, step = r["id"], r["step"]
                 if step == t and aid not in got:
                     got[aid] = r
+                    if "malformed" in r:  # only from a report taken for the step
+                        self._note_malformed(aid, r["malformed"])
                     if not self.agents[aid].responsive:
                         self.agents[aid].responsive = True
                         self.event("node_recovered", aid, role="agent", reason="responsive")
@@ -915,6 +943,7 @@ class WorldNode(NodeShell):
                 "final_error": fe,
             }
         wall = time.monotonic() - (self._loop_t0 or self._t0)
+        by_node = self.malformed_by_node()
         return {
             "steps": steps,
             "completed": bool(completed and not aborted),
@@ -927,7 +956,8 @@ class WorldNode(NodeShell):
             "agents": agents,
             "nodes": self.nodes(),
             "events": dict(self.event_counts),
-            "malformed": dict(self.rejects.counts),
+            "malformed": dict(sum_counts(by_node.values())),
+            "malformed_by_node": by_node,
             "faults": self.faults.applied(),
             "mode": self.wopts.mode,
             "loop_s": wall,
