@@ -31,6 +31,8 @@ from typing import Any
 import pytest
 from swarm_util import ISAPF, kill_tree, run_cli, summary, swarm_name
 
+from isapf.protocol import sum_counts
+
 AGENTS = ("agent1", "agent2")
 ANCHORS = ("N1", "N2", "N3", "N4", "N5")
 NAN, INF = math.nan, math.inf
@@ -477,6 +479,55 @@ def test_hostile_traffic_never_changes_a_lockstep_result(tmp_path: Path):
         "inconsistent_beacon",
     ):
         assert mal.get(kind, 0) > 0, (kind, mal)
+    # ... per node: the agents and anchors sent theirs along (reports, beacons); the totals
+    # are the sum of every node's
+    by = s["malformed_by_node"]
+    assert set(by) == {"world", "recorder", *ANCHORS, *AGENTS}, sorted(by)
+    assert dict(sum_counts(by.values())) == mal
+    for aid in AGENTS:
+        # junk on its obs/mission keys, forged obs, a mission in lockstep, forged faults
+        for kind in ("undecodable", "wrong_version", "wrong_run", "unexpected_type"):
+            assert by[aid].get(kind, 0) > 0, (aid, kind, by[aid])
+        assert by[aid].get("unconfirmed_fault", 0) > 0, (aid, by[aid])
+    for n in ANCHORS:  # junk on its fault key
+        assert sum(by[n].values()) > 0, (n, by[n])
+    assert by["N5"].get("unconfirmed_fault", 0) > 0, by["N5"]
+    assert by["world"].get("forged_hello", 0) > 0 and by["recorder"].get("undecodable", 0) > 0
+
+
+def test_the_world_adds_up_a_nodes_counts_over_its_processes():
+    """A node's counts are cumulative in its process: the world keeps the highest per kind
+    (a late message never lowers them) and adds up the processes (a restart starts at 0)."""
+    from isapf.cli import load_scenario
+    from isapf.params import Options
+    from isapf.protocol import encode
+    from world.node import WorldNode, WorldOptions
+
+    w = WorldNode(
+        load_scenario("collaborative"),
+        Options(),
+        seed=1,
+        z_is=0.4,
+        wopts=WorldOptions(),
+        swarm="unit",
+        connect=[],
+    )
+    w._note_malformed("agent1", {"incarnation": 11, "counts": {"bad_type": 3}})
+    w._note_malformed("agent1", {"incarnation": 11, "counts": {"bad_type": 5, "wrong_run": 1}})
+    w._note_malformed("agent1", {"incarnation": 11, "counts": {"bad_type": 4}})  # a late one
+    w._note_malformed("agent1", {"incarnation": 12, "counts": {"bad_type": 2}})  # restarted
+    # an anchor's come with its beacons, through the decoder
+    beacon = {"type": "beacon", "id": "N1", "pos": [0.0, 0.0], "seq": 0}
+    key = w.keys.beacon("N1")
+    w._handle(key, encode({**beacon, "malformed": {"incarnation": 3, "counts": {"too_large": 1}}}))
+    w._handle(key, encode({**beacon, "malformed": {"incarnation": 3, "counts": {"x": -1}}}))
+    by = w.malformed_by_node()
+    assert by["agent1"] == {"bad_type": 7, "wrong_run": 1}
+    assert by["N1"] == {"too_large": 1} and by["agent2"] == {}
+    assert by["world"] == {"out_of_range": 1}  # the beacon with a bad count was dropped
+    res = w.build_result(completed=False)
+    assert res["malformed_by_node"] == by
+    assert res["malformed"] == {"bad_type": 7, "wrong_run": 1, "too_large": 1, "out_of_range": 1}
 
 
 if __name__ == "__main__":
