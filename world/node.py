@@ -729,10 +729,23 @@ class WorldNode(NodeShell):
                 if ack is not None:
                     if not ack.get("ok", True):
                         self.faults.not_applied(f.id, str(ack.get("error")))
+                    elif f.kind == "router_restart":
+                        self._hold_until_router_gone(f.id, deadline)
                     return
                 self._drain(0.02)
             self.faults.not_applied(f.id, "the executor did not acknowledge it")
             self.log.warning("fault %s was not acknowledged by the launcher", f.id)
+
+    def _hold_until_router_gone(self, fid: str, deadline: float) -> None:
+        """A router_restart is acknowledged before the kill (the world could not hear it
+        after): hold the step until the router is gone, so that the outage lands on its step
+        and no step traffic is in flight when it dies (what the recorder lost of a step the
+        world had finished would never be sent again)."""
+        while time.monotonic() < deadline and not self._should_stop():
+            if not self._router_ok():
+                return
+            self._drain(0.005)
+        self.log.warning("fault %s: the router did not go away after the ack", fid)
 
     def _router_ok(self) -> bool:
         try:
