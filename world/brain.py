@@ -59,25 +59,38 @@ def seed_shape(cfg: WorldConfig) -> np.ndarray:
     return cfg.seed[..., None, None]
 
 
+def rss_noise(cfg: WorldConfig, t: int) -> tuple[np.ndarray, np.ndarray]:
+    """Step t's standard-normal RSS noise, agent-anchor (..., Na, Nb) and agent-agent
+    (..., Na, Na): keyed draws that do not depend on positions, so the world process can
+    draw them ahead, while the agents compute."""
+    s = seed_shape(cfg)
+    ka, kb = rng.pair_keys(cfg.agent_keys[:, None], cfg.anchor_keys[None, :])
+    ga, gb = rng.pair_keys(cfg.agent_keys[:, None], cfg.agent_keys[None, :])
+    return rng.normal(s, rng.RSS, t, ka, kb), rng.normal(s, rng.RSS, t, ga, gb)
+
+
 def measure(
-    cfg: WorldConfig, t: int, truth: np.ndarray, faults: LinkFaults | None = None
+    cfg: WorldConfig,
+    t: int,
+    truth: np.ndarray,
+    faults: LinkFaults | None = None,
+    noise: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """RSS samples of every link at the true positions of step t, and which ones are heard.
 
-    Returns (a_rss (..., Na, Nb), a_heard, g_rss (..., Na, Na), g_heard).
+    `noise`: `rss_noise(cfg, t)` if already drawn. Returns (a_rss (..., Na, Nb), a_heard,
+    g_rss (..., Na, Na), g_heard).
     """
     p = cfg.params
     sens = channel.sensitivity(p)
-    s = seed_shape(cfg)
-    ka, kb = rng.pair_keys(cfg.agent_keys[:, None], cfg.anchor_keys[None, :])
+    a_noise, g_noise = rss_noise(cfg, t) if noise is None else noise
     na = truth.shape[-2]
     ra = truth[..., :, None, :] - cfg.anchors
     da = np.sqrt(ra[..., 0] ** 2 + ra[..., 1] ** 2)
-    a_rss = channel.sample(np.maximum(da, 1e-3), rng.normal(s, rng.RSS, t, ka, kb), p)
-    ga, gb = rng.pair_keys(cfg.agent_keys[:, None], cfg.agent_keys[None, :])
+    a_rss = channel.sample(np.maximum(da, 1e-3), a_noise, p)
     rg = truth[..., :, None, :] - truth[..., None, :, :]
     dg = np.sqrt(rg[..., 0] ** 2 + rg[..., 1] ** 2)
-    g_rss = channel.sample(np.maximum(dg, 1e-3), rng.normal(s, rng.RSS, t, ga, gb), p)
+    g_rss = channel.sample(np.maximum(dg, 1e-3), g_noise, p)
     a_heard = a_rss >= sens
     g_heard = (g_rss >= sens) & ~np.eye(na, dtype=bool)
     if faults is not None:
@@ -96,9 +109,10 @@ def observe(
     *,
     with_truth: bool,
     faults: LinkFaults | None = None,
+    noise: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> Obs:
     """Every agent's observation at step t, batched as (..., Na, ...)."""
-    a_rss, a_heard, g_rss, g_heard = measure(cfg, t, truth, faults)
+    a_rss, a_heard, g_rss, g_heard = measure(cfg, t, truth, faults, noise)
     na = truth.shape[-2]
     nb = cfg.anchors.shape[0]
     lead = truth.shape[:-2]
@@ -120,12 +134,25 @@ def observe(
     )
 
 
-def transition(
-    cfg: WorldConfig, t: int, truth: np.ndarray, u: np.ndarray, moving: np.ndarray
-) -> np.ndarray:
-    """Truth at t+1 (Eq. 4). Robots that hold still (done, or no command) do not drift."""
+def transition_noise(cfg: WorldConfig, t: int) -> np.ndarray:
+    """Step t's standard-normal motion noise (..., Na, 2), keyed by (agent, axis)."""
     s = seed_shape(cfg)
-    noise = rng.normal(s, rng.TRANSITION, t, cfg.agent_keys[:, None], np.arange(2)[None, :])
+    return rng.normal(s, rng.TRANSITION, t, cfg.agent_keys[:, None], np.arange(2)[None, :])
+
+
+def transition(
+    cfg: WorldConfig,
+    t: int,
+    truth: np.ndarray,
+    u: np.ndarray,
+    moving: np.ndarray,
+    noise: np.ndarray | None = None,
+) -> np.ndarray:
+    """Truth at t+1 (Eq. 4). Robots that hold still (done, or no command) do not drift.
+
+    `noise`: `transition_noise(cfg, t)` if already drawn."""
+    if noise is None:
+        noise = transition_noise(cfg, t)
     new = controller.transition(truth, u, noise, cfg.params.sigma_tr)
     return np.where(moving[..., None], new, truth)
 

@@ -620,6 +620,7 @@ class WorldNode(NodeShell):
         period = 1.0 / self.wopts.rate if self.wopts.mode == "realtime" else None
         next_tick = time.monotonic()
         t = 0
+        rss_next = (0, brain.rss_noise(self.wcfg, 0))  # (step, its RSS noise)
         while True:
             self.t = t
             self._apply_commands()
@@ -643,7 +644,13 @@ class WorldNode(NodeShell):
             beacons, fresh = self._beacons(t)
             lf = self.faults.link_faults(t, self._alive_mask(), fresh)
             obs = brain.observe(
-                self.wcfg, t, truth, beacons, with_truth=self.opts.positions == "true", faults=lf
+                self.wcfg,
+                t,
+                truth,
+                beacons,
+                with_truth=self.opts.positions == "true",
+                faults=lf,
+                noise=rss_next[1] if rss_next[0] == t else None,
             )
             expected = set()
             for s in self.agents.values():
@@ -669,6 +676,9 @@ class WorldNode(NodeShell):
                 }
             )
             self.truth_pub.put(truth_msg)
+            # keyed draws of this step's motion and the next step's RSS, also while they compute
+            motion = brain.transition_noise(self.wcfg, t)
+            rss_next = (t + 1, brain.rss_noise(self.wcfg, t + 1))
             if not expected:
                 # nobody answers: wait (a step timeout) for the agents that may catch up
                 # rather than race to max_steps; with none alive, this paces the world
@@ -693,7 +703,7 @@ class WorldNode(NodeShell):
             self._last_crb = crb
             if self._all_done() or t >= self.max_steps:
                 break
-            truth = brain.transition(self.wcfg, t, truth, u, moving)
+            truth = brain.transition(self.wcfg, t, truth, u, moving, motion)
             t += 1
             if period is not None:
                 next_tick += period
