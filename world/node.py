@@ -83,6 +83,41 @@ class Record:
     beacon_var: list[np.ndarray] = field(default_factory=list)
 
 
+@dataclass
+class _ObsLists:
+    """One step's observations and beacons as Python lists, built once for all the agents'
+    messages (indexing numpy arrays element by element was most of the world's time at 32
+    agents). tolist() gives the same floats that float() of each element gives."""
+
+    anchor_ids: list[str]
+    agent_ids: list[str]
+    a_heard: list[list[bool]]
+    a_rss: list[list[float]]
+    a_pos: list[list[float]]
+    n_heard: list[list[bool]]
+    n_rss: list[list[float]]
+    g_pos: list[list[float]]
+    g_var: list[float]
+    g_info: list[list[float]]
+    true_pos: list[list[float]] | None
+
+    @classmethod
+    def of(cls, obs: Any, beacons: brain.Beacons, scen: Scenario) -> _ObsLists:
+        return cls(
+            anchor_ids=[a.id for a in scen.anchors],
+            agent_ids=[g.id for g in scen.agents],
+            a_heard=obs.a_heard[0].tolist(),
+            a_rss=obs.a_rss[0].tolist(),
+            a_pos=beacons.anchor_pos[0].tolist(),
+            n_heard=obs.n_heard[0].tolist(),
+            n_rss=obs.n_rss[0].tolist(),
+            g_pos=beacons.agent_pos[0].tolist(),
+            g_var=beacons.agent_var[0].tolist(),
+            g_info=beacons.agent_info[0].tolist(),
+            true_pos=None if obs.true_pos is None else obs.true_pos[0].tolist(),
+        )
+
+
 class WorldNode(NodeShell):
     role = "world"
 
@@ -130,6 +165,7 @@ class WorldNode(NodeShell):
         self._unsent: list[dict[str, Any]] = []  # events emitted while the router was away
         self._flush_at: float | None = None  # when to publish them (observers reconnected)
         self._none_alive_since: float | None = None
+        self._obs_cache: tuple[Any, Any, _ObsLists] | None = None
         self._pending_loss: dict[tuple[str, str], float] = {}
         self._agent_role = {a.id: "agent" for a in scen.agents}
         self._agent_role.update({a.id: "anchor" for a in scen.anchors})
@@ -578,38 +614,43 @@ class WorldNode(NodeShell):
         return brain.Beacons(apos, pos, var, info), fresh
 
     def _obs_message(self, obs: Any, k: int, beacons: brain.Beacons, t: int) -> dict[str, Any]:
-        links = []
-        for j, a in enumerate(self.scen.anchors):
-            if obs.a_heard[0, k, j]:
+        """Agent k's `obs` message: every link it hears, with the transmitter's beacon."""
+        c = self._obs_cache
+        if c is None or c[0] is not obs or c[1] is not beacons:
+            c = self._obs_cache = (obs, beacons, _ObsLists.of(obs, beacons, self.scen))
+        L = c[2]
+        links: list[dict[str, Any]] = []
+        for j, heard in enumerate(L.a_heard[k]):
+            if heard:
                 links.append(
                     {
-                        "tx": a.id,
+                        "tx": L.anchor_ids[j],
                         "kind": "anchor",
-                        "rss": float(obs.a_rss[0, k, j]),
-                        "pos": [float(v) for v in beacons.anchor_pos[0, j]],
+                        "rss": L.a_rss[k][j],
+                        "pos": L.a_pos[j],
                     }
                 )
-        for j, g in enumerate(self.scen.agents):
-            if obs.n_heard[0, k, j]:
+        for j, heard in enumerate(L.n_heard[k]):
+            if heard:
                 links.append(
                     {
-                        "tx": g.id,
+                        "tx": L.agent_ids[j],
                         "kind": "agent",
-                        "rss": float(obs.n_rss[0, k, j]),
-                        "pos": [float(v) for v in beacons.agent_pos[0, j]],
-                        "var": float(beacons.agent_var[0, j]),
-                        "info": [float(v) for v in beacons.agent_info[0, j]],
+                        "rss": L.n_rss[k][j],
+                        "pos": L.g_pos[j],
+                        "var": L.g_var[j],
+                        "info": L.g_info[j],
                     }
                 )
         msg: dict[str, Any] = {
             "type": "obs",
-            "id": self.scen.agents[k].id,
+            "id": L.agent_ids[k],
             "step": t,
             "links": links,
             "run": self.run_id,
         }
-        if obs.true_pos is not None:
-            msg["true_pos"] = [float(v) for v in obs.true_pos[0, k]]
+        if L.true_pos is not None:
+            msg["true_pos"] = L.true_pos[k]
         return msg
 
     def mission(self) -> None:
