@@ -404,14 +404,38 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+#: Kinds whose times are wall-clock (process and network faults): also measured in realtime.
+REALTIME_KINDS = ("kill", "kill_anchor", "stop", "restart", "partition", "router_restart")
+
+
+def fault_step(kind: str) -> int:
+    """The lockstep step at which a case's fault starts."""
+    return int(CASES[kind][0].get("step", S))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--kinds", help="comma-separated subset of: " + ", ".join(CASES) + ", netns")
     ap.add_argument("--no-netns", action="store_true", help="skip the namespace partition")
-    ap.add_argument("--out", default=str(RESULTS))
+    ap.add_argument("--out", default=None, help=f"results file (default {RESULTS.name})")
+    ap.add_argument(
+        "--realtime",
+        type=float,
+        metavar="HZ",
+        help="run the process and network faults in realtime mode at HZ, each fault at a time "
+        f"(the lockstep start step / HZ); kinds: {', '.join(REALTIME_KINDS)}",
+    )
     args = ap.parse_args(argv)
-    kinds = args.kinds.split(",") if args.kinds else [*CASES, "netns"]
+    if args.out is None:
+        args.out = str(RESULTS if not args.realtime else RESULTS.with_name("faults_realtime.json"))
+    if args.realtime:
+        kinds = args.kinds.split(",") if args.kinds else list(REALTIME_KINDS)
+        bad = [k for k in kinds if k not in REALTIME_KINDS]
+        if bad:
+            ap.error(f"--realtime: {', '.join(bad)} not measured in realtime mode")
+    else:
+        kinds = args.kinds.split(",") if args.kinds else [*CASES, "netns"]
     if args.no_netns and "netns" in kinds:
         kinds.remove("netns")
     results: dict[str, Any] = {}
@@ -433,6 +457,10 @@ def main(argv: list[str] | None = None) -> int:
                         rows.append(netns_partition(tmp, seed))
                     else:
                         fault, extra, zis, measure = CASES[kind]
+                        if args.realtime:
+                            fault = {k: v for k, v in fault.items() if k != "step"}
+                            fault["time"] = fault_step(kind) / args.realtime
+                            extra = (*extra, "--mode", "realtime", "--rate", str(args.realtime))
                         s, rec = run_swarm(
                             tmp,
                             f"{kind}-{i}",
@@ -455,6 +483,7 @@ def main(argv: list[str] | None = None) -> int:
         "load": os.getloadavg(),
         "scenario": SCEN,
         "start_step": S,
+        "mode": f"realtime {args.realtime:g} Hz" if args.realtime else "lockstep",
         "command": " ".join(["benchmarks/bench_faults.py", *(argv or sys.argv[1:])]),
         "results": results,
     }

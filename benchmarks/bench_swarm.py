@@ -211,6 +211,58 @@ def run_inprocess(
     return {"steps": r.steps, "steps_per_s": (r.steps + 1) / best, "truth_digest": r.truth_digest}
 
 
+def brain_step(scenario: str = "collaborative", zis: float = 0.4, seed: int = 1) -> dict[str, Any]:
+    """One agent's brain step as the agent process runs it (agent.scalar) against the batched
+    numpy brain it replaced (agent.brain at leading shape (1,)), on every observation of the
+    mission, with the bits compared."""
+    import numpy as np
+
+    from agent import brain, scalar
+    from isapf import engine
+    from isapf import scenario as sc
+    from isapf.params import Options
+
+    scen, opts = sc.load(scenario), Options()
+    seen: list[tuple[Any, Any]] = []
+    orig = engine.agent_brain.step
+
+    def spy(cfg: Any, state: Any, obs: Any) -> Any:
+        seen.append((obs, state))
+        return orig(cfg, state, obs)
+
+    engine.agent_brain.step = spy
+    try:
+        engine.simulate(scen, opts, [seed], [zis])
+    finally:
+        engine.agent_brain.step = orig
+    fields = ("a_pos", "a_rss", "a_heard", "n_pos", "n_var", "n_info", "n_rss", "n_heard")
+    items = []
+    for k in range(len(scen.agents)):
+        cfg = engine.agent_config(scen, opts, np.array([zis]), (1,), np.array([k]))
+        for obs, st in seen:
+            o = brain.Obs(step=obs.step, **{f: getattr(obs, f)[0, k : k + 1] for f in fields})
+            items.append(
+                (cfg, brain.AgentState(**{f: v[0, k : k + 1] for f, v in vars(st).items()}), o)
+            )
+    out: dict[str, Any] = {"scenario": scenario, "steps": len(items)}
+    for name, fn in (("numpy_ms", brain.step), ("scalar_ms", scalar.step)):
+        best = None
+        for _ in range(3):
+            t0 = time.perf_counter()
+            for cfg, st, o in items:
+                fn(cfg, st, o)
+            dt = (time.perf_counter() - t0) / len(items) * 1e3
+            best = dt if best is None else min(best, dt)
+        out[name] = best
+    out["same_bits"] = all(
+        np.asarray(brain.step(c, s_, o)[1].u).tobytes()
+        == np.asarray(scalar.step(c, s_, o)[1].u).tobytes()
+        for c, s_, o in items
+    )
+    out["ratio"] = out["numpy_ms"] / out["scalar_ms"]
+    return out
+
+
 def machine() -> dict[str, Any]:
     cpu = ""
     try:
@@ -234,6 +286,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="fewer steps and sizes")
     ap.add_argument("--sizes", default="2,8,16,32")
+    ap.add_argument(
+        "--repeats", type=int, default=3, help="collaborative runs (the median is reported)"
+    )
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "swarm.json"))
     a = ap.parse_args()
     res: dict[str, Any] = {"machine": machine()}
@@ -244,10 +299,21 @@ def main() -> int:
         f"{res['floor']['floor_steps_per_s']:.0f} steps/s floor",
         flush=True,
     )
-    print("collaborative over processes ...", flush=True)
-    collab = run_swarm("collaborative", max_steps=None, zis=0.4)
+    print("agent brain step ...", flush=True)
+    res["brain_step"] = bs = brain_step()
+    print(
+        f"  numpy brain {bs['numpy_ms']:.3f} ms, scalar {bs['scalar_ms']:.3f} ms "
+        f"({bs['ratio']:.1f}x, same bits: {bs['same_bits']})",
+        flush=True,
+    )
+    print(f"collaborative over processes ({a.repeats} runs) ...", flush=True)
+    runs = [run_swarm("collaborative", max_steps=None, zis=0.4) for _ in range(a.repeats)]
+    rates = sorted(r["steps_per_s"] for r in runs)
+    collab = dict(runs[0])
+    collab["steps_per_s"] = statistics.median(rates)
+    collab["steps_per_s_runs"] = rates
     inproc = run_inprocess("collaborative", max_steps=None, zis=0.4)
-    assert collab["truth_digest"] == inproc["truth_digest"], "engines disagree"
+    assert all(r["truth_digest"] == inproc["truth_digest"] for r in runs), "engines disagree"
     # the same swarm with agents that do almost nothing (true positions: no estimation; z_is 0:
     # no information-seeking gradient): what transport, world, router and recorder allow
     light = run_swarm("collaborative", max_steps=None, zis=0.0, extra=["--positions", "true"])
@@ -288,8 +354,13 @@ def markdown(res: dict[str, Any]) -> str:
         "| Zenoh round trip, two processes via a router (median) | "
         f"{f['round_trip_median_ms']:.3f} ms |",
         f"| round-trip floor for a lockstep step | {f['floor_steps_per_s']:.0f} steps/s |",
-        f"| collaborative, 9 processes, lockstep | {c['processes']['steps_per_s']:.0f} steps/s "
-        f"({c['ratio_to_floor']:.2f} x floor) |",
+        "| one agent's brain step: numpy brain (batched code at shape (1,)) / agent.scalar | "
+        f"{res['brain_step']['numpy_ms']:.3f} / {res['brain_step']['scalar_ms']:.3f} ms "
+        f"({res['brain_step']['ratio']:.1f}x; same bits: {res['brain_step']['same_bits']}) |",
+        f"| collaborative, 9 processes, lockstep (median of "
+        f"{len(c['processes']['steps_per_s_runs'])}) | {c['processes']['steps_per_s']:.0f} steps/s "
+        f"(runs: {', '.join(f'{x:.0f}' for x in c['processes']['steps_per_s_runs'])}; "
+        f"{c['ratio_to_floor']:.2f} x floor) |",
         "| same swarm, agents without estimation or IS gradient (true positions, z_is 0) | "
         f"{c['light_agents']['steps_per_s']:.0f} steps/s |",
         f"| collaborative, in-process engine (same mission, same digest) | "
