@@ -110,10 +110,19 @@ def test_collaborative_nodes_have_distinct_pids(tmp_path: Path):
 
 
 def test_ctrl_c_stops_everything_and_keeps_the_record(tmp_path: Path):
-    """SIGINT to the launcher mid-mission: no orphans, a readable recording, a summary."""
+    """SIGINT to the launcher mid-mission: no orphans, a readable recording, a summary.
+
+    The mission is paused (ctl) before the signal, so that it cannot end first on a fast
+    swarm (it is ~2,000 lockstep steps, a few seconds).
+    """
+    import json
+
     from isapf.record import read_run
+    from isapf.zsession import free_port
 
     out = tmp_path / "run"
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    sw = swarm_name("int")
     proc = subprocess.Popen(
         [
             *ISAPF,
@@ -127,8 +136,10 @@ def test_ctrl_c_stops_everything_and_keeps_the_record(tmp_path: Path):
             "--rmse-samples",
             "0",
             "--quiet",
+            "--listen",
+            ep,
             "--swarm",
-            swarm_name("int"),
+            sw,
             "--out",
             str(out),
         ],
@@ -136,6 +147,16 @@ def test_ctrl_c_stops_everything_and_keeps_the_record(tmp_path: Path):
         stderr=subprocess.PIPE,
         text=True,
     )
+
+    def ctl(verb: str) -> dict:
+        p = subprocess.run(
+            [*ISAPF, "ctl", verb, "--connect", ep, "--swarm", sw],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+        return json.loads(p.stdout) if p.returncode == 0 else {}
+
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
@@ -144,6 +165,11 @@ def test_ctrl_c_stops_everything_and_keeps_the_record(tmp_path: Path):
             ).stat().st_size > 50_000:
                 break
             time.sleep(0.2)
+        assert ctl("pause"), "the world did not answer ctl pause"
+        deadline = time.monotonic() + 30
+        while ctl("status").get("state") != "paused" and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert proc.poll() is None, "the mission ended before it could be interrupted"
         kids = descendants_of_env(proc.pid)
         assert len(kids) >= 9  # router, world, 5 anchors, 2 agents
         proc.send_signal(signal.SIGINT)
