@@ -77,9 +77,9 @@ def test_iptables_partition_is_noticed_survived_and_healed(netns_ok: None, tmp_p
                     "collaborative",
                     *common,
                     "--zis",
-                    "0.0",
-                    "--seed",
-                    "3",
+                    "0.9",  # seed 2: agent1's mission is ~3,150 steps, so it is still
+                    "--seed",  # moving when agent2 is cut off, even on a fast swarm
+                    "2",
                     "--max-steps",
                     "6000",
                     "--out",
@@ -135,7 +135,13 @@ def test_iptables_partition_is_noticed_survived_and_healed(netns_ok: None, tmp_p
     (back,) = ev["node_recovered"]
     assert back["step"] - lost["step"] > 20
     k1, k2 = rec.agent_ids.index("agent1"), rec.agent_ids.index("agent2")
-    assert np.linalg.norm(rec.truth[back["step"], k1] - rec.truth[lost["step"], k1]) > 0.5
+    # the other agent reported at every step of the outage and moved on with its mission
+    # (which it was still on when agent2 was lost; it may finish during the outage)
+    d1 = rec.done[lost["step"] : back["step"], k1]
+    assert not np.isnan(d1).any() and d1[0] == 0.0
+    end = lost["step"] + (int(np.argmax(d1 == 1.0)) if (d1 == 1.0).any() else len(d1))
+    steps1 = np.linalg.norm(np.diff(rec.truth[lost["step"] : end + 1, k1], axis=0), axis=-1)
+    assert np.all(steps1 > 0.0) and steps1.sum() > 0.5  # its commands applied at every step
     tr = rec.truth[lost["step"] + 1 : back["step"] + 1, k2]
     assert np.all(tr == tr[0])
     # healed: back after the link returned, reporting again, the mission completes
