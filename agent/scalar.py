@@ -116,7 +116,8 @@ def _eval(
     """estimators._eval for one element."""
     if len(rx) >= 8:
         return _eval_lists(px, py, rx, ry, d, w, qx, qy, pw)
-    # fewer than 8 terms: numpy's pairwise sum is a running sum from 0.0
+    # fewer than 8 terms: numpy's pairwise sum is a running sum from 0.0. The loop body is
+    # _eval_lists' on purpose: accumulating in place, not in lists, halved the whole step
     s_cost = s_nxx = s_nxy = s_nyy = s_c = s_cxx = s_cxy = s_cyy = s_gx = s_gy = 0.0
     for rxi, ryi, di, wi in zip(rx, ry, d, w, strict=True):
         dx = px - rxi
