@@ -63,6 +63,16 @@ def test_iptables_partition_is_noticed_survived_and_healed(netns_ok: None, tmp_p
 
     sw = swarm_name("netns")
     out = tmp_path / "run"
+    # the collaborative scenario with agent1 crossing the square six times (~2,000 steps), so
+    # that it is still on its mission when agent2 is cut off, however fast the swarm runs
+    import isapf
+
+    text = (Path(isapf.__file__).parent / "scenarios" / "collaborative.toml").read_text()
+    legs = "[37.0, 20.0], [4.0, 22.0], " * 5 + "[37.0, 20.0], [20.0, 6.0]"
+    long = text.replace("waypoints = [[37.0, 20.0], [20.0, 6.0]]", f"waypoints = [{legs}]")
+    assert long != text
+    scen = tmp_path / "long.toml"
+    scen.write_text(long)
     with netns.NetNS.create() as ns:
         try:
             ep = f"tcp/{ns.host_ip}:{free_port(ns.host_ip)}"
@@ -74,12 +84,12 @@ def test_iptables_partition_is_noticed_survived_and_healed(netns_ok: None, tmp_p
                 [
                     *ISAPF,
                     "world",
-                    "collaborative",
+                    str(scen),
                     *common,
                     "--zis",
-                    "0.9",  # seed 2: agent1's mission is ~3,150 steps, so it is still
-                    "--seed",  # moving when agent2 is cut off, even on a fast swarm
-                    "2",
+                    "0.0",
+                    "--seed",
+                    "3",
                     "--max-steps",
                     "6000",
                     "--out",
