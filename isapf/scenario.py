@@ -142,11 +142,18 @@ def _table(v: Any, where: str, fname: str, known: tuple[str, ...]) -> dict[str, 
     return v
 
 
+#: Names of the swarm's other processes: an agent or anchor by one of these names would be
+#: confused with them in summary.json (`malformed_by_node`, `nodes`) and in the logs.
+RESERVED_IDS = frozenset({"world", "router", "recorder", "launcher"})
+
+
 def _ident(v: Any, where: str, fname: str) -> str:
     if not isinstance(v, str) or not v:
         raise _err(where, fname, f"expected a non-empty string id, got {v!r}")
     if not all(ch.isalnum() or ch in "-_" for ch in v):
         raise _err(where, fname, f"id {v!r} may hold only letters, digits, '-' and '_'")
+    if v in RESERVED_IDS:
+        raise _err(where, fname, f"id {v!r} is reserved: it names a process of the swarm")
     return v
 
 

@@ -250,6 +250,8 @@ class NodeShell:
     """
 
     role = "node"
+    #: Fault commands confirmed with the world at once; more are dropped (`fault_flood`).
+    MAX_FAULT_CHECKS = 4
 
     def __init__(
         self,
@@ -275,6 +277,9 @@ class NodeShell:
         self._announced = False
         self._lock = threading.RLock()
         self.net = NetFaults()
+        # fault commands being confirmed with the world at once: forged ones would otherwise
+        # start a thread each (2 s of waiting) and pile up under a flood
+        self._fault_checks = threading.BoundedSemaphore(self.MAX_FAULT_CHECKS)
         self._delayed: list[tuple[float, int, Pub, bytes]] = []
         self._delay_cv = threading.Condition()
         self._delay_seq = 0
@@ -459,13 +464,25 @@ class NodeShell:
         except BadMessage as e:
             self.rejects.add(e, str(sample.key_expr))
             return
+        if not self._fault_checks.acquire(blocking=False):
+            self.rejects.add(
+                BadMessage("fault_flood", f"{m['fault_id']}: {self.MAX_FAULT_CHECKS} pending")
+            )
+            return
         # never close the session from inside its own callback: a thread does the work
         threading.Thread(target=self.apply_fault, args=(m,), daemon=True, name="fault").start()
 
     def apply_fault(self, m: dict[str, Any]) -> None:
-        """delay / drop for `duration_s` (or until the end), partition for `duration_s`."""
+        """delay / drop for `duration_s` (or until the end), partition for `duration_s`.
+
+        Called with one of `_fault_checks` taken (by `_on_fault`); frees it once the world has
+        answered whether it started this fault."""
         kind, dur = m["kind"], m.get("duration_s")
-        if not fault_confirmed(self.session, self.keys, m["fault_id"], kind, self.node_id):
+        try:
+            ok = fault_confirmed(self.session, self.keys, m["fault_id"], kind, self.node_id)
+        finally:
+            self._fault_checks.release()
+        if not ok:
             from isapf.protocol import BadMessage
 
             self.rejects.add(BadMessage("unconfirmed_fault", f"{m['fault_id']} ({kind})"))

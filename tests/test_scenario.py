@@ -192,6 +192,8 @@ BAD = {
     "agent id equals anchor id": (_replace('id = "alpha"', 'id = "B3"'), "agents[1].id"),
     "bad id characters": (_replace('id = "B1"', 'id = "B 1"'), "anchors[1].id"),
     "empty id": (_replace('id = "zeta"', 'id = ""'), "agents[0].id"),
+    "reserved agent id": (_replace('id = "zeta"', 'id = "world"'), "agents[0].id"),
+    "reserved anchor id": (_replace('id = "B1"', 'id = "recorder"'), "anchors[1].id"),
     "numeric id": (_replace('id = "zeta"', "id = 7"), "agents[0].id"),
     "unknown anchor field": (
         _replace("pos = [10.0, 0.0]", "pos = [10.0, 0.0]\nheight = 2"),
