@@ -129,7 +129,8 @@ def test_generator_options():
 def test_scenario_file_is_mounted(tmp_path: Path):
     src = (ROOT / "isapf" / "scenarios" / "noncollaborative.toml").read_text()
     f = tmp_path / "mine.toml"
-    f.write_text(src.replace('"A1"', '"world"').replace('"A2"', '"a1"').replace('"A3"', '"A1"'))
+    # ("world" itself is a reserved id; "World" is not, and clashes once lower-cased)
+    f.write_text(src.replace('"A1"', '"World"').replace('"A2"', '"a1"').replace('"A3"', '"A1"'))
     d = compose.compose_dict(str(f))
     check_deployment(d, str(f))
     w = d["services"]["world"]
@@ -137,7 +138,7 @@ def test_scenario_file_is_mounted(tmp_path: Path):
     assert f"{tmp_path.as_posix()}:/scenarios:ro" in w["volumes"]
     # ids that clash with the router/world or with each other once lower-cased
     names = compose.service_names(load(str(f)))
-    assert names[("anchor", "world")] == "anchor-world"
+    assert names[("anchor", "World")] == "anchor-world"
     assert len(set(names.values())) == len(names)
     assert {names[("anchor", "a1")], names[("anchor", "A1")]} == {"a1", "anchor-a1"}
 
