@@ -484,6 +484,9 @@ class Launcher:
         finally:
             signal.signal(signal.SIGTERM, old_term)
             if self._progress is not None:
+                last = self.recorder.last_truth if self.recorder is not None else None
+                if last is not None:  # the bar ends where the mission did (it is throttled)
+                    self._progress.update(int(last["step"]) - self._progress.n)
                 self._progress.close()
             wall = time.monotonic() - t0
             self.procs.stop_all(order=("agent", "anchor", "world"))
