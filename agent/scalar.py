@@ -359,6 +359,10 @@ def _wls(
     return px, py, c00 + c11, ok
 
 
+def _sq(x: float) -> float:
+    return x * x
+
+
 def _unit(x: float, y: float) -> tuple[float, float]:
     """controller.unit for one vector."""
     n = _sqrt(x * x + y * y)
@@ -575,20 +579,20 @@ def step(
     wp = int(state.wp[0])
     was_done = bool(state.done[0])
     gx, gy = wps[min(wp, len(wps) - 1)]
-    dist = _sqrt((gx - ex) * (gx - ex) + (gy - ey) * (gy - ey))
+    dist = _sqrt(_sq(gx - ex) + _sq(gy - ey))
     reached = not was_done and dist <= p.goal_thres
     wp += reached
     done = was_done or wp >= n_wp
     done_step = int(obs.step) if done and not was_done else int(state.done_step[0])
     if reached:
         gx, gy = wps[min(wp, len(wps) - 1)]
-        dist = _sqrt((gx - ex) * (gx - ex) + (gy - ey) * (gy - ey))
+        dist = _sqrt(_sq(gx - ex) + _sq(gy - ey))
 
     # forces and command
     dx, dy = gx - ex, gy - ey
     ux, uy = _unit(dx, dy)
     fax, fay = p.z_a * ux, p.z_a * uy
-    if o.attraction == "combined" and _sqrt(dx * dx + dy * dy) < o.d_star:
+    if o.attraction == "combined" and dist < o.d_star:
         fax, fay = p.z_a * dx / o.d_star, p.z_a * dy / o.d_star
     z_r, eta = p.z_r, p.eta_thres
     r1 = _repulsive(ex, ey, [q[0] for q in n_pos], [q[1] for q in n_pos], n_heard, z_r, eta)

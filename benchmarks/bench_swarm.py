@@ -224,17 +224,7 @@ def brain_step(scenario: str = "collaborative", zis: float = 0.4, seed: int = 1)
 
     scen, opts = sc.load(scenario), Options()
     seen: list[tuple[Any, Any]] = []
-    orig = engine.agent_brain.step
-
-    def spy(cfg: Any, state: Any, obs: Any) -> Any:
-        seen.append((obs, state))
-        return orig(cfg, state, obs)
-
-    engine.agent_brain.step = spy
-    try:
-        engine.simulate(scen, opts, [seed], [zis])
-    finally:
-        engine.agent_brain.step = orig
+    engine.simulate(scen, opts, [seed], [zis], on_observe=lambda o, st: seen.append((o, st)))
     fields = ("a_pos", "a_rss", "a_heard", "n_pos", "n_var", "n_info", "n_rss", "n_heard")
     items = []
     for k in range(len(scen.agents)):

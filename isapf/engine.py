@@ -132,8 +132,12 @@ def simulate(
     record: bool = False,
     on_done: Callable[[MissionResult], None] | None = None,
     faults: FaultPlan | None = None,
+    on_observe: Callable[[agent_brain.Obs, agent_brain.AgentState], None] | None = None,
 ) -> list[MissionResult]:
     """Run len(seeds) missions in one batch; `on_done` is called as each one finishes.
+
+    `on_observe(obs, state)`: called with what the agents' brain step is given, every step
+    (the batched arrays; e.g. to replay one agent's inputs through `agent.scalar`).
 
     `faults`: a plan of radio faults (the only kind a channel without processes has), applied
     exactly as the world process applies them; one mission at a time (its keyed draws use the
@@ -190,6 +194,8 @@ def simulate(
         )
         if opts.estimator == "joint" and not with_truth:
             obs = _joint_override(scen, obs, batch)
+        if on_observe is not None:
+            on_observe(obs, batch.state)
         batch.state, rep = agent_brain.step(batch.cfg, batch.state, obs)
         if record:
             _record(rec, T, B, t, rows, rep, obs)

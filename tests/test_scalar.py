@@ -45,18 +45,12 @@ def _mission_steps(name: str, opts: Options, z: float, seed: int, every: int):
     """(scenario, [(obs, state)]) of the batched brain over an in-process mission."""
     scen = scenario.load(name)
     log: list[tuple[brain.Obs, brain.AgentState]] = []
-    orig = engine.agent_brain.step
 
-    def spy(cfg, state, obs):
+    def keep(obs: brain.Obs, state: brain.AgentState) -> None:
         if obs.step % every == 0:
             log.append((obs, state))
-        return orig(cfg, state, obs)
 
-    engine.agent_brain.step = spy
-    try:
-        engine.simulate(scen, opts, [seed], [z])
-    finally:
-        engine.agent_brain.step = orig
+    engine.simulate(scen, opts, [seed], [z], on_observe=keep)
     return scen, log
 
 

@@ -165,7 +165,6 @@ class WorldNode(NodeShell):
         self._unsent: list[dict[str, Any]] = []  # events emitted while the router was away
         self._flush_at: float | None = None  # when to publish them (observers reconnected)
         self._none_alive_since: float | None = None
-        self._obs_cache: tuple[Any, Any, _ObsLists] | None = None
         self._pending_loss: dict[tuple[str, str], float] = {}
         self._agent_role = {a.id: "agent" for a in scen.agents}
         self._agent_role.update({a.id: "anchor" for a in scen.anchors})
@@ -613,12 +612,8 @@ class WorldNode(NodeShell):
                 fresh[s.index] = s.alive and s.last_step == t - 1
         return brain.Beacons(apos, pos, var, info), fresh
 
-    def _obs_message(self, obs: Any, k: int, beacons: brain.Beacons, t: int) -> dict[str, Any]:
+    def _obs_message(self, L: _ObsLists, k: int, t: int) -> dict[str, Any]:
         """Agent k's `obs` message: every link it hears, with the transmitter's beacon."""
-        c = self._obs_cache
-        if c is None or c[0] is not obs or c[1] is not beacons:
-            c = self._obs_cache = (obs, beacons, _ObsLists.of(obs, beacons, self.scen))
-        L = c[2]
         links: list[dict[str, Any]] = []
         for j, heard in enumerate(L.a_heard[k]):
             if heard:
@@ -693,10 +688,11 @@ class WorldNode(NodeShell):
                 faults=lf,
                 noise=rss_next[1] if rss_next[0] == t else None,
             )
+            lists = _ObsLists.of(obs, beacons, self.scen)
             expected = set()
             for s in self.agents.values():
                 if s.alive and s.joined:
-                    self.obs_pub[s.id].put(encode(self._obs_message(obs, s.index, beacons, t)))
+                    self.obs_pub[s.id].put(encode(self._obs_message(lists, s.index, t)))
                     s.resend = False
                     if s.responsive:
                         expected.add(s.id)
@@ -725,13 +721,11 @@ class WorldNode(NodeShell):
                 # rather than race to max_steps; with none alive, this paces the world
                 expected = {s.id for s in self.agents.values() if s.alive and s.joined}
 
-            def republish(
-                ids: set[str], obs: Any = obs, beacons: Any = beacons, t: int = t, m=truth_msg
-            ):
+            def republish(ids: set[str], lists: _ObsLists = lists, t: int = t, m=truth_msg):
                 self.truth_pub.put(m)  # the recording may have missed it too
                 for aid in sorted(ids):
                     k = self.agents[aid].index
-                    self.obs_pub[aid].put(encode(self._obs_message(obs, k, beacons, t)))
+                    self.obs_pub[aid].put(encode(self._obs_message(lists, k, t)))
 
             reports = self._collect(t, expected, period, next_tick, republish)
             u = np.zeros((1, na, 2))
