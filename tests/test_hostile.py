@@ -512,10 +512,14 @@ def test_the_world_adds_up_a_nodes_counts_over_its_processes():
         swarm="unit",
         connect=[],
     )
-    w._note_malformed("agent1", {"incarnation": 11, "counts": {"bad_type": 3}})
-    w._note_malformed("agent1", {"incarnation": 11, "counts": {"bad_type": 5, "wrong_run": 1}})
-    w._note_malformed("agent1", {"incarnation": 11, "counts": {"bad_type": 4}})  # a late one
-    w._note_malformed("agent1", {"incarnation": 12, "counts": {"bad_type": 2}})  # restarted
+    w.presence.note_malformed("agent1", {"incarnation": 11, "counts": {"bad_type": 3}})
+    w.presence.note_malformed(
+        "agent1", {"incarnation": 11, "counts": {"bad_type": 5, "wrong_run": 1}}
+    )
+    w.presence.note_malformed(
+        "agent1", {"incarnation": 11, "counts": {"bad_type": 4}}
+    )  # a late one
+    w.presence.note_malformed("agent1", {"incarnation": 12, "counts": {"bad_type": 2}})  # restarted
     # an anchor's come with its beacons, through the decoder
     beacon = {"type": "beacon", "id": "N1", "pos": [0.0, 0.0], "seq": 0}
     key = w.keys.beacon("N1")

@@ -1,0 +1,116 @@
+"""Collecting a step's reports: lockstep waits for every expected agent (or the deadline),
+realtime takes what came before the next tick; a lockstep step is held while the router is
+away and its observations are sent again afterwards."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+from isapf.protocol import BadMessage, Rejects
+from world.events import EventLog
+from world.presence import Presence
+from world.recovery import RECONNECT_GRACE_S, RouterWatch
+from world.state import WorldOptions
+
+
+class Collector:
+    def __init__(
+        self,
+        wopts: WorldOptions,
+        presence: Presence,
+        events: EventLog,
+        router: RouterWatch,
+        rejects: Rejects,
+        drain: Callable[[float], list[dict[str, Any]]],
+        should_stop: Callable[[], bool],
+    ) -> None:
+        self.wopts = wopts
+        self.presence = presence
+        self.agents = presence.agents
+        self.events = events
+        self.router = router
+        self.rejects = rejects
+        self._drain = drain
+        self._should_stop = should_stop
+        self._none_alive_since: float | None = None
+
+    def collect(
+        self,
+        t: int,
+        expected: set[str],
+        period: float | None,
+        next_tick: float,
+        republish: Callable[[set[str]], None] | None = None,
+    ) -> dict[str, dict[str, Any]]:
+        """Reports for step t: lockstep waits for every expected agent (or the deadline);
+        realtime takes what arrived before the next tick. If the router goes away during a
+        lockstep step, the step is held and its observations are sent again afterwards."""
+        got: dict[str, dict[str, Any]] = {}
+        resend_at: float | None = None
+        if period is None:
+            deadline = time.monotonic() + self.wopts.step_timeout
+        else:
+            deadline = next_tick + period
+        if period is None and not expected:
+            # no agent alive: a step timeout a step, while one may come back (a restart), for
+            # at most join_timeout; then the mission runs out as fast as it goes
+            if self._none_alive_since is None:
+                self._none_alive_since = time.monotonic()
+            if time.monotonic() - self._none_alive_since > self.wopts.join_timeout:
+                deadline = time.monotonic()
+        else:
+            self._none_alive_since = None
+        while True:
+            if period is None and (self.router.down or not self.router.ok()):
+                self.router.wait(self._drain, self._should_stop)
+                resend_at = time.monotonic() + RECONNECT_GRACE_S
+                deadline = resend_at + self.wopts.step_timeout
+                continue
+            if resend_at is not None and time.monotonic() >= resend_at:
+                resend_at = None  # the held step again, for who missed it (and its truth)
+                if republish is not None:
+                    republish(expected - got.keys())
+            now = time.monotonic()
+            # an agent that died while we waited is no longer expected (unless what looked
+            # like its death was the router going away: checked above on the next turn)
+            expected = {a for a in expected if self.agents[a].alive}
+            if period is None and expected and expected <= got.keys():
+                break
+            if now >= deadline or self._should_stop():
+                break
+            again = {a for a in expected - got.keys() if self.agents[a].resend}
+            if again and republish is not None:  # restarted within the loss debounce
+                for a in again:
+                    self.agents[a].resend = False
+                republish(again)
+            for r in self._drain(min(0.05, max(deadline - now, 0.0))):
+                self._take(r, t, got)
+        for aid in expected - got.keys():
+            s = self.agents[aid]
+            s.missed += 1
+            if period is None:
+                s.responsive = False
+            self.events.emit("missed_step", aid, mode=self.wopts.mode)
+        return got
+
+    def _take(self, r: dict[str, Any], t: int, got: dict[str, dict[str, Any]]) -> None:
+        """One report that came while collecting step t."""
+        aid, step = r["id"], r["step"]
+        slot = self.agents[aid]
+        if step == t and aid not in got:
+            got[aid] = r
+            if "malformed" in r:  # only from a report taken for the step
+                self.presence.note_malformed(aid, r["malformed"])
+            if not slot.responsive:
+                slot.responsive = True
+                self.events.emit("node_recovered", aid, role="agent", reason="responsive")
+        elif step == t:
+            self.events.counts["duplicate_report"] += 1
+        elif step < t:
+            self.events.counts["late_report"] += 1
+            if not slot.responsive:
+                slot.responsive = True
+        else:
+            self.rejects.add(BadMessage("wrong_step", f"{aid} step {step} at {t}"))

@@ -1,0 +1,102 @@
+"""Fault execution: a fault's start is recorded and handed to its executor (the world's own
+radio masks are in the plan already; a node gets a fault command; the launcher acks)."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from typing import Any
+
+from isapf.faults import Fault, FaultPlan
+from world.control import Control
+from world.events import EventLog
+from world.recovery import RouterWatch
+
+
+class FaultRunner:
+    def __init__(
+        self,
+        plan: FaultPlan,
+        events: EventLog,
+        control: Control,
+        router: RouterWatch,
+        put: Callable[[str, dict[str, Any]], None],
+        prefix: str,
+        roles: dict[str, str],
+        executor: str,
+        ack_timeout: float,
+        log: logging.Logger,
+    ) -> None:
+        self.plan = plan
+        self.events = events
+        self.control = control
+        self.router = router
+        self._put = put
+        self.prefix = prefix
+        self.roles = roles  # node id -> "agent" | "anchor"
+        self.executor = executor
+        self.ack_timeout = ack_timeout
+        self.log = log
+
+    def start(
+        self,
+        f: Fault,
+        step: int,
+        drain: Callable[[float], Any],
+        should_stop: Callable[[], bool],
+    ) -> None:
+        """Record a fault's start and have its executor apply it (world: radio masks, already
+        in the plan; node: a fault command on its key; launcher: wait for its ack)."""
+        self.events.emit("fault_start", f.node or "", detail=f.to_dict())
+        if f.executor == "node":
+            role = self.roles.get(f.node or "", "agent")
+            msg = {
+                "type": "fault",
+                "fault_id": f.id,
+                "kind": f.kind,
+                "step": int(step),
+                "duration_s": f.duration,
+                "delay_ms": f.delay_ms,
+                "probability": f.probability,
+            }
+            self._put(f"{self.prefix}/fault/{role}/{f.node}", msg)
+        elif f.executor == "launcher":
+            if not self.executor:
+                self.log.warning(
+                    "fault %s (%s) needs a launcher to execute it: not applied", f.id, f.kind
+                )
+                self.plan.not_applied(f.id, "no executor (start the swarm with isapf run)")
+                return
+            deadline = time.monotonic() + self.ack_timeout
+            while time.monotonic() < deadline and not should_stop():
+                ack = self.control.take_ack(f.id)
+                if ack is not None:
+                    if not ack.get("ok", True):
+                        self.plan.not_applied(f.id, str(ack.get("error")))
+                    elif f.kind == "router_restart":
+                        self._hold_until_router_gone(f.id, deadline, drain, should_stop)
+                    return
+                drain(0.02)
+            self.plan.not_applied(f.id, "the executor did not acknowledge it")
+            self.log.warning("fault %s was not acknowledged by the launcher", f.id)
+
+    def end(self, f: Fault) -> None:
+        self.events.emit("fault_end", f.node or "", detail={"id": f.id, "kind": f.kind})
+
+    def _hold_until_router_gone(
+        self,
+        fid: str,
+        deadline: float,
+        drain: Callable[[float], Any],
+        should_stop: Callable[[], bool],
+    ) -> None:
+        """A router_restart is acknowledged before the kill (the world could not hear it
+        after): hold the step until the router is gone, so that the outage lands on its step
+        and no step traffic is in flight when it dies (what the recorder lost of a step the
+        world had finished would never be sent again)."""
+        while time.monotonic() < deadline and not should_stop():
+            if not self.router.ok():
+                return
+            drain(0.005)
+        self.log.warning("fault %s: the router did not go away after the ack", fid)

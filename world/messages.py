@@ -1,0 +1,162 @@
+"""What the world sends each step: every agent's `obs` (the links it hears, with the
+transmitters' beacons) and the `truth`; and the beacons as the brain takes them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from isapf.faults import FaultPlan
+from isapf.params import Options
+from isapf.scenario import Scenario
+from world import brain
+from world.presence import Presence
+from world.state import AgentSlot
+
+
+@dataclass
+class ObsLists:
+    """One step's observations and beacons as Python lists, built once for all the agents'
+    messages (indexing numpy arrays element by element was most of the world's time at 32
+    agents). tolist() gives the same floats that float() of each element gives."""
+
+    anchor_ids: list[str]
+    agent_ids: list[str]
+    a_heard: list[list[bool]]
+    a_rss: list[list[float]]
+    a_pos: list[list[float]]
+    n_heard: list[list[bool]]
+    n_rss: list[list[float]]
+    g_pos: list[list[float]]
+    g_var: list[float]
+    g_info: list[list[float]]
+    true_pos: list[list[float]] | None
+
+    @classmethod
+    def of(cls, obs: Any, beacons: brain.Beacons, scen: Scenario) -> ObsLists:
+        return cls(
+            anchor_ids=[a.id for a in scen.anchors],
+            agent_ids=[g.id for g in scen.agents],
+            a_heard=obs.a_heard[0].tolist(),
+            a_rss=obs.a_rss[0].tolist(),
+            a_pos=beacons.anchor_pos[0].tolist(),
+            n_heard=obs.n_heard[0].tolist(),
+            n_rss=obs.n_rss[0].tolist(),
+            g_pos=beacons.agent_pos[0].tolist(),
+            g_var=beacons.agent_var[0].tolist(),
+            g_info=beacons.agent_info[0].tolist(),
+            true_pos=None if obs.true_pos is None else obs.true_pos[0].tolist(),
+        )
+
+
+def config_message(
+    scen: Scenario,
+    opts: Options,
+    *,
+    run_id: str,
+    seed: int,
+    z_is: float,
+    mode: str,
+    step: int,
+    waypoints: list[list[float]] | None = None,
+    slot: AgentSlot | None = None,
+) -> dict[str, Any]:
+    """What a node needs to run: scenario, options, seed, z_is, and (on a restart) the
+    agent's last reported state, so that it recovers its estimate and mission progress."""
+    msg: dict[str, Any] = {
+        "type": "config",
+        "run": run_id,
+        "scenario": scen.to_dict(),
+        "options": opts.to_dict(),
+        "seed": seed,
+        "z_is": z_is,
+        "mode": mode,
+        "step": int(step),
+    }
+    if slot is not None:
+        msg["waypoints"] = waypoints
+        if slot.report is not None:
+            msg["resume"] = slot.report
+    return msg
+
+
+def obs_message(L: ObsLists, k: int, t: int, run_id: str) -> dict[str, Any]:
+    """Agent k's `obs` message: every link it hears, with the transmitter's beacon."""
+    links: list[dict[str, Any]] = []
+    for j, heard in enumerate(L.a_heard[k]):
+        if heard:
+            links.append(
+                {
+                    "tx": L.anchor_ids[j],
+                    "kind": "anchor",
+                    "rss": L.a_rss[k][j],
+                    "pos": L.a_pos[j],
+                }
+            )
+    for j, heard in enumerate(L.n_heard[k]):
+        if heard:
+            links.append(
+                {
+                    "tx": L.agent_ids[j],
+                    "kind": "agent",
+                    "rss": L.n_rss[k][j],
+                    "pos": L.g_pos[j],
+                    "var": L.g_var[j],
+                    "info": L.g_info[j],
+                }
+            )
+    msg: dict[str, Any] = {
+        "type": "obs",
+        "id": L.agent_ids[k],
+        "step": t,
+        "links": links,
+        "run": run_id,
+    }
+    if L.true_pos is not None:
+        msg["true_pos"] = L.true_pos[k]
+    return msg
+
+
+def truth_message(
+    t: int, ids: list[str], truth: np.ndarray, crb: float, obs: Any
+) -> dict[str, Any]:
+    """The step's ground truth for observers (the recorder)."""
+    return {
+        "type": "truth",
+        "step": t,
+        "ids": ids,
+        "pos": truth[0].tolist(),
+        "crb": crb,
+        "links": int(obs.a_heard.sum() + obs.n_heard.sum()),
+    }
+
+
+def beacons_of(
+    presence: Presence, faults: FaultPlan, scen: Scenario, t: int
+) -> tuple[brain.Beacons, np.ndarray]:
+    """The beacons as the nodes last sent them (anchors' positions after the plan's offsets;
+    an agent's from its last report, or its start) and which agents' are of the last step."""
+    na = len(presence.agents)
+    nb = len(presence.anchors)
+    apos = np.zeros((1, nb, 2))
+    for a in presence.anchors.values():
+        apos[0, a.index] = a.pos if a.pos is not None else (0.0, 0.0)
+    apos = faults.anchor_positions(t, apos)
+    pos = np.zeros((1, na, 2))
+    var = np.zeros((1, na))
+    info = np.zeros((1, na, 3))
+    fresh = np.zeros(na, dtype=bool)
+    starts = scen.starts()
+    v0 = 2.0 * scen.params.sigma_tr**2
+    for s in presence.agents.values():
+        r = s.report
+        if r is None:
+            pos[0, s.index], var[0, s.index] = starts[s.index], v0
+            fresh[s.index] = t == 0 and s.alive
+        else:
+            b = r["beacon"]
+            pos[0, s.index], var[0, s.index], info[0, s.index] = b["pos"], b["var"], b["info"]
+            fresh[s.index] = s.alive and s.last_step == t - 1
+    return brain.Beacons(apos, pos, var, info), fresh

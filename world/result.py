@@ -1,0 +1,97 @@
+"""The world's result (the summary's source): truth and its digest, per-agent outcomes, the
+nodes that took part, event and drop counts, the faults as applied."""
+
+from __future__ import annotations
+
+import os
+import socket
+from typing import Any
+
+import numpy as np
+
+from isapf.engine import truth_digest
+from isapf.protocol import sum_counts
+from world.presence import Presence
+from world.state import Record
+
+
+def nodes(presence: Presence) -> list[dict[str, Any]]:
+    """Every node that took part: role, id, pid and host (in containers pids repeat)."""
+    p = presence
+    out = [{"role": "world", "id": p.node_id, "pid": os.getpid(), "host": socket.gethostname()}]
+    out += [
+        {"role": "anchor", "id": a.id, "pid": a.pid, "host": p.hosts.get(("anchor", a.id))}
+        for a in p.anchors.values()
+    ]
+    out += [
+        {"role": "agent", "id": a.id, "pid": a.pid, "host": p.hosts.get(("agent", a.id))}
+        for a in p.agents.values()
+    ]
+    out += sorted(p.others.values(), key=lambda d: (d["role"], d["id"]))
+    return out
+
+
+def agent_outcomes(
+    presence: Presence, record: Record, waypoints: dict[str, list[list[float]]]
+) -> tuple[np.ndarray, int, dict[str, dict[str, Any]]]:
+    """The truth (steps+1, Na, 2), the step count and each agent's outcome."""
+    truth = np.array(record.truth).reshape(-1, len(presence.agents), 2)
+    steps = max(len(record.truth) - 1, 0)
+    agents = {}
+    for s in presence.agents.values():
+        r = s.report or {}
+        tr = truth[:, s.index]
+        path = float(np.sqrt((np.diff(tr, axis=0) ** 2).sum(axis=-1)).sum()) if len(tr) else 0.0
+        done = bool(r.get("done", False))
+        fe = float(np.sqrt(((np.array(r["est"]) - tr[-1]) ** 2).sum())) if r and len(tr) else None
+        agents[s.id] = {
+            "completed": done,
+            "steps": int(_done_step(r, record)) if done else steps,
+            "path_length": path,
+            "waypoints_reached": int(min(r.get("wp", 0), len(waypoints[s.id]))),
+            "final_error": fe,
+        }
+    return truth, steps, agents
+
+
+def _done_step(report: dict[str, Any], record: Record) -> int:
+    """The step at which an agent completed its mission (its mission duration)."""
+    ds = int(report.get("done_step", -1))
+    return ds if ds >= 0 else len(record.truth) - 1
+
+
+def build_result(
+    presence: Presence,
+    record: Record,
+    waypoints: dict[str, list[list[float]]],
+    *,
+    completed: bool,
+    aborted: str | None,
+    events: dict[str, int],
+    faults: list[dict[str, Any]],
+    mode: str,
+    wall: float,
+    run_id: str,
+) -> dict[str, Any]:
+    truth, steps, agents = agent_outcomes(presence, record, waypoints)
+    by_node = presence.malformed_by_node()
+    return {
+        "steps": steps,
+        "completed": bool(completed and not aborted),
+        "aborted": aborted,
+        "truth": truth.tolist(),
+        "truth_digest": truth_digest(truth),
+        "crb": record.crb,
+        "beacon_pos": np.array(record.beacon_pos).tolist(),
+        "beacon_var": np.array(record.beacon_var).tolist(),
+        "agents": agents,
+        "nodes": nodes(presence),
+        "events": events,
+        "malformed": dict(sum_counts(by_node.values())),
+        "malformed_by_node": by_node,
+        "faults": faults,
+        "mode": mode,
+        "loop_s": wall,
+        "steps_per_s": (steps + 1) / wall if wall > 0 else None,
+        "run": run_id,
+    }

@@ -1,0 +1,60 @@
+"""What the world's concerns share: the slots of the nodes, the world's options, the record."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+
+@dataclass
+class AgentSlot:
+    id: str
+    index: int
+    joined: bool = False
+    alive: bool = False
+    pid: int | None = None
+    incarnation: int | None = None
+    last_step: int = -1  # last step it reported
+    report: dict[str, Any] | None = None  # its last valid report
+    responsive: bool = True
+    missed: int = 0
+    lost_since_hello: bool = False
+    lost_by_router: bool = False
+    resend: bool = False  # a new process that missed this step's observation
+
+
+@dataclass
+class AnchorSlot:
+    id: str
+    index: int
+    pos: tuple[float, float] | None = None
+    seq: int = -1
+    alive: bool = False
+    pid: int | None = None
+    lost_by_router: bool = False
+
+
+@dataclass
+class WorldOptions:
+    mode: str = "lockstep"
+    rate: float = 10.0
+    step_timeout: float = 2.0
+    join_timeout: float = 30.0
+    start_paused: bool = False
+    max_steps: int | None = None
+    #: who executes process/router faults: "launcher" (isapf run) or "" (nobody: they are
+    #: recorded as not applied)
+    fault_executor: str = ""
+    fault_ack_timeout: float = 5.0
+
+
+@dataclass
+class Record:
+    """What the world keeps of the mission for its result (the summary's source)."""
+
+    truth: list[np.ndarray] = field(default_factory=list)
+    crb: list[float] = field(default_factory=list)
+    beacon_pos: list[np.ndarray] = field(default_factory=list)
+    beacon_var: list[np.ndarray] = field(default_factory=list)
