@@ -1,145 +1,24 @@
 """The `isapf` command: run, sweep, scenarios, plot, replay, ctl, and the node roles.
 
-Exit codes: 0 done (a mission that did not complete is a result, not an error), 2 bad input
-(the message names the field or flag), 3 the swarm could not run, 130 interrupted.
+The top of the house: nothing imports this module. Each command module exposes
+`add_parser(sub)` and is listed in `build_parser`; exit codes and error handling are in
+isapf/cmdline.py, every shared option in isapf/options.py.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import logging
-import re
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from isapf.params import ATTRACTIONS, ESTIMATORS, GRADIENTS, OBJECTIVES, POSITIONS, WEIGHTS, Options
+from isapf import options
+from isapf.cmdline import EXIT_RUNTIME, HelpFormatter, UsageError, load_scenario, run_parser
 
 if TYPE_CHECKING:
     from isapf.faults import Fault, FaultPlan
     from isapf.scenario import Scenario
-
-EXIT_BAD_INPUT = 2
-EXIT_RUNTIME = 3
-
-
-class UsageError(ValueError):
-    """Bad flags or files: exit code 2 with a message naming what is wrong."""
-
-
-class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Each flag's default after its help, unless there is none to show (None, False, "", [])
-    or the help already says it ("(default ...", "default: ...", "..., default)")."""
-
-    _SAYS_DEFAULT = re.compile(r"\(default\b|\bdefault[:)]")
-
-    def _get_help_string(self, action: argparse.Action) -> str | None:
-        d = action.default
-        nothing = d is None or d is False or d == "" or d == []
-        if nothing or self._SAYS_DEFAULT.search(action.help or ""):
-            return action.help
-        return super()._get_help_string(action)
-
-
-def add_option_args(p: argparse.ArgumentParser, *, positions_multi: bool = False) -> None:
-    """The method's options, shared by run, world and sweep."""
-    g = p.add_argument_group("method options (defaults reproduce the paper)")
-    if not positions_multi:
-        g.add_argument(
-            "--positions",
-            choices=POSITIONS,
-            default="estimated",
-            help="controller fed by estimated positions (default) or the true ones "
-            "(the paper's ideal conditions)",
-        )
-    g.add_argument(
-        "--gradient",
-        choices=GRADIENTS,
-        default="exact",
-        help="CRB gradient: exact closed form (errata 5, default), the paper's "
-        "construction (paper), or as printed with the Eq. 16 typo (paper-printed)",
-    )
-    g.add_argument(
-        "--objective",
-        choices=OBJECTIVES,
-        default="network",
-        help="information-seeking objective: the network's CRB (default) or the agent's own block",
-    )
-    g.add_argument(
-        "--estimator",
-        choices=ESTIMATORS,
-        default="distributed",
-        help="per-agent WLS (default, what agent processes run) or the paper's "
-        "joint Eq. 3 (in-process engine only)",
-    )
-    g.add_argument(
-        "--weights",
-        choices=WEIGHTS,
-        default="inverse-variance",
-        help="WLS weights: inverse variance (errata 9, default) or the paper's 1/w",
-    )
-    g.add_argument(
-        "--attraction",
-        choices=ATTRACTIONS,
-        default="conic",
-        help="conic (paper) or combined conic/quadratic within --d-star (errata 6)",
-    )
-    g.add_argument(
-        "--d-star",
-        type=float,
-        default=1.0,
-        help="radius (m) of the quadratic attraction and of --fade-is",
-    )
-    g.add_argument(
-        "--fade-is",
-        action="store_true",
-        help="fade z_is by min(1, distance to goal / d*) (errata 6)",
-    )
-    g.add_argument(
-        "--u-max",
-        type=float,
-        default=0.0,
-        help="saturate the step to this length in m (0 = off, the paper)",
-    )
-    g.add_argument(
-        "--gn-iters",
-        type=int,
-        default=20,
-        help="at most this many Gauss-Newton iterations per estimate (each one "
-        "stops when its step is below 1e-9 m)",
-    )
-
-
-def options_from(args: argparse.Namespace) -> Options:
-    """The method's Options from the flags of `add_option_args`."""
-    try:
-        return Options(
-            positions=args.positions,
-            gradient=args.gradient,
-            objective=args.objective,
-            estimator=args.estimator,
-            weights=args.weights,
-            attraction=args.attraction,
-            d_star=args.d_star,
-            fade_is=args.fade_is,
-            u_max=args.u_max,
-            gn_iters=args.gn_iters,
-        )
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-
-
-def load_scenario(name: str, max_steps: int | None = None) -> Scenario:
-    """A scenario by name or path, with --max-steps applied."""
-    from isapf.scenario import load
-
-    scen = load(name)
-    if max_steps is not None:
-        if max_steps < 1:
-            raise UsageError(f"--max-steps {max_steps}: must be >= 1")
-        scen = scen.with_params(max_steps=max_steps)
-    return scen
 
 
 # -- run --------------------------------------------------------------------------------------
@@ -150,12 +29,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     from isapf.launcher import Launcher, LaunchError, LaunchSpec
     from isapf.rundir import run_inprocess
 
-    scen = load_scenario(args.scenario, args.max_steps)
+    scen = load_scenario(args.scenario)
+    options.resolve(args, "run", scen)  # flag, else ISAPF_*, else the file's [params]
+    if args.max_steps is not None:
+        scen = scen.with_params(max_steps=args.max_steps)
     faults = run_plan(scen, args.faults)  # validated before anything starts
-    opts = options_from(args)
-    out = Path(args.out or f"runs/{scen.name}-z{args.zis:g}-s{args.seed}-{args.engine}")
-    if not 0.0 <= args.zis <= 10.0:
-        raise UsageError(f"--zis {args.zis}: expected a weight in [0, 10]")
+    opts = options.options_from(args)
+    out = Path(args.out or f"runs/{scen.name}-z{args.z_is:g}-s{args.seed}-{args.engine}")
     if args.engine == "inprocess":
         if args.mode != "lockstep":
             raise UsageError("--mode realtime needs --engine processes")
@@ -163,7 +43,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             scen,
             opts,
             seed=args.seed,
-            z_is=args.zis,
+            z_is=args.z_is,
             out=out,
             plots=not args.no_plots,
             rmse_samples=args.rmse_samples,
@@ -177,7 +57,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             scenario_arg=args.scenario,
             opts=opts,
             seed=args.seed,
-            z_is=args.zis,
+            z_is=args.z_is,
             out=out,
             mode=args.mode,
             rate=args.rate,
@@ -264,32 +144,10 @@ def add_run(sub: Any) -> None:
         help="processes: one OS process per node over Zenoh; inprocess: the same "
         "brains wired directly (fast, same result for the same seed)",
     )
-    p.add_argument("--zis", type=float, default=0.0, help="information-seeking weight z_is")
-    p.add_argument("--seed", type=int, default=0, help="run seed (all noise is keyed by it)")
     p.add_argument("--out", help="run directory (default runs/<scenario>-z<zis>-s<seed>-<engine>)")
-    p.add_argument("--max-steps", type=int, help="mission duration limit (default: scenario's)")
-    p.add_argument(
-        "--mode",
-        choices=("lockstep", "realtime"),
-        default="lockstep",
-        help="lockstep: reproducible, as fast as the swarm answers; realtime: the "
-        "world ticks at --rate and a late command is not applied",
-    )
-    p.add_argument("--rate", type=float, default=10.0, help="realtime tick rate (Hz)")
     p.add_argument("--listen", help="embedded router endpoint (default tcp/127.0.0.1:<free port>)")
     p.add_argument("--connect", help="join an existing router instead of starting one")
     p.add_argument("--swarm", help="swarm name (key prefix isapf/<swarm>/); default: random")
-    p.add_argument("--faults", help="a fault plan TOML (see examples/faults/)")
-    p.add_argument(
-        "--join-timeout", type=float, default=60.0, help="seconds to wait for every node to join"
-    )
-    p.add_argument(
-        "--step-timeout",
-        type=float,
-        default=2.0,
-        help="lockstep deadline (s) for an agent's report",
-    )
-    p.add_argument("--lease-ms", type=int, default=2500, help="Zenoh transport lease (ms)")
     p.add_argument("--timeout", type=float, help="give up after this many seconds")
     p.add_argument(
         "--restart",
@@ -297,16 +155,9 @@ def add_run(sub: Any) -> None:
         default="never",
         help="restart policy for an agent or anchor process that dies",
     )
-    p.add_argument(
-        "--rmse-samples",
-        type=int,
-        default=100,
-        help="Monte-Carlo estimates per step for the RMSE (0 = skip)",
-    )
     p.add_argument("--no-plots", action="store_true", help="skip the plots")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--log-level", default="WARNING", help="log level of the node processes")
-    add_option_args(p)
+    options.add_args(p, "run")
     p.set_defaults(func=cmd_run)
 
 
@@ -398,68 +249,21 @@ def build_parser() -> argparse.ArgumentParser:
         "anchor processes over Eclipse Zenoh, an in-process engine, sweeps and plots.",
     )
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    add_run(sub)
-    try:
-        from isapf import sweep
+    from isapf import compose, nodes_cli, reproduce, sweep
 
-        sweep.add_parser(sub)
-    except ImportError:  # pragma: no cover - during development
-        pass
+    add_run(sub)
+    sweep.add_parser(sub)
     add_scenarios(sub)
     add_plot(sub)
-    from isapf import reproduce
-
     reproduce.add_parser(sub)
-    from isapf import compose, nodes_cli
-
     nodes_cli.add_parsers(sub)
-    compose.compose_parser(
-        sub.add_parser(
-            "compose",
-            help="print a docker-compose.yml for a scenario (one container per node)",
-            description="Print a docker-compose.yml that runs the scenario with one container "
-            "per node: the router, the world (which writes the run directory), every anchor "
-            "and every agent. The flags set the defaults of its ISAPF_* compose variables.",
-            formatter_class=HelpFormatter,
-        )
-    )
+    compose.add_parser(sub)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    from isapf.faults import FaultError
-    from isapf.scenario import ScenarioError
-    from isapf.zsession import NoRouter
-
-    parser = build_parser()
-    args, extra = parser.parse_known_args(argv)
-    if extra:
-        # `isapf ctl waypoints --agent a1 --connect E 10,10 20,5`: argparse leaves positionals
-        # that follow options; the verbs that take them get them back
-        if getattr(args, "command", None) == "ctl" and not any(x.startswith("-") for x in extra):
-            args.points = [*args.points, *extra]
-        else:
-            parser.error(f"unrecognized arguments: {' '.join(extra)}")
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return EXIT_BAD_INPUT
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        return int(args.func(args) or 0)
-    except (ScenarioError, FaultError, UsageError) as e:
-        print(f"isapf {args.command}: {e}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except NoRouter as e:
-        print(f"isapf {args.command}: {e}", file=sys.stderr)
-        return EXIT_RUNTIME
-    except KeyboardInterrupt:
-        print("isapf: interrupted", file=sys.stderr)
-        return 130
+    return run_parser(build_parser(), argv)
 
 
 if __name__ == "__main__":
-    # `python -m isapf.cli`: run the imported module's main, not this __main__ copy, whose
-    # UsageError would not be the one that nodes_cli raises (it imports isapf.cli)
-    from isapf.cli import main as _main
-
-    sys.exit(_main())
+    sys.exit(main())

@@ -163,7 +163,7 @@ def simulate(
     starts = np.broadcast_to(scen.starts(), (B, na, 2)).copy()
     lead = (B, na)
     cfg = agent_config(scen, opts, zis_a[:, None], lead, np.arange(na))
-    wcfg = world_brain.WorldConfig.for_scenario(scen, seeds_a)
+    wcfg = world_brain.WorldConfig.for_scenario(scen, seeds_a, opts)
     state = agent_brain.initial_state(cfg, starts)
     beacons = world_brain.Beacons(
         anchor_pos=np.broadcast_to(scen.anchor_positions(), (B, len(scen.anchors), 2)).copy(),

@@ -23,6 +23,7 @@ from typing import Any
 
 import zenoh
 
+from isapf.options import BY_NAME, argv_for
 from isapf.params import Options
 from isapf.protocol import Keys
 from isapf.scenario import Scenario
@@ -266,22 +267,11 @@ class FaultExecutor:
 
 
 def node_argv(role: str, *args: str) -> list[str]:
-    """Command line of a node process (`python -m <role> ...`)."""
-    mod = {"router": "isapf.router"}.get(role, role)
-    return [sys.executable, "-m", mod, *args]
-
-
-def _common(swarm: str, connect: str, lease_ms: int, log_level: str) -> list[str]:
-    return [
-        "--swarm",
-        swarm,
-        "--connect",
-        connect,
-        "--lease-ms",
-        str(lease_ms),
-        "--log-level",
-        log_level,
-    ]
+    """Command line of a node process (`python -m <role> ...`; the router's is
+    `python -m isapf.nodes_cli router ...`)."""
+    if role == "router":
+        return [sys.executable, "-m", "isapf.nodes_cli", "router", *args]
+    return [sys.executable, "-m", role, *args]
 
 
 @dataclass
@@ -299,17 +289,33 @@ class LaunchSpec:
     listen: str | None = None
     connect: str | None = None
     swarm: str | None = None
-    join_timeout: float = 60.0
-    step_timeout: float = 2.0
-    lease_ms: int = 2500
+    join_timeout: float = BY_NAME["join_timeout"].default
+    step_timeout: float = BY_NAME["step_timeout"].default
+    lease_ms: int = BY_NAME["lease_ms"].default
     faults_file: str | None = None
     plots: bool = True
     progress: bool = True
     rmse_samples: int = 100
-    log_level: str = "WARNING"
+    log_level: str = BY_NAME["log_level"].default_for("run")
     max_steps: int | None = None
     timeout: float | None = None
     restart: str = "never"
+
+    def values(self) -> dict[str, Any]:
+        """The table's option values of this run (isapf/options.py): what the nodes get."""
+        return {
+            **self.opts.to_dict(),
+            "seed": self.seed,
+            "z_is": self.z_is,
+            "mode": self.mode,
+            "rate": self.rate,
+            "max_steps": self.max_steps,
+            "join_timeout": self.join_timeout,
+            "step_timeout": self.step_timeout,
+            "lease_ms": self.lease_ms,
+            "faults": self.faults_file,
+            "log_level": self.log_level,
+        }
 
 
 class Launcher:
@@ -341,15 +347,7 @@ class Launcher:
         self.procs.start(
             "router",
             "router",
-            node_argv(
-                "router",
-                "--listen",
-                listen,
-                "--lease-ms",
-                str(self.spec.lease_ms),
-                "--log-level",
-                self.spec.log_level,
-            ),
+            node_argv("router", "--listen", listen, *argv_for("router", self.spec.values())),
         )
         hp = endpoint_hostport(listen)
         if hp is not None and not wait_port(hp[0], hp[1], timeout=15.0):
@@ -385,34 +383,15 @@ class Launcher:
 
     def start_nodes(self) -> None:
         s = self.spec
-        common = _common(self.swarm, self.endpoint, s.lease_ms, s.log_level)
-        world_args = [
-            s.scenario_arg,
-            *common,
-            "--seed",
-            str(s.seed),
-            "--zis",
-            repr(s.z_is),
-            "--mode",
-            s.mode,
-            "--rate",
-            repr(s.rate),
-            "--join-timeout",
-            repr(s.join_timeout),
-            "--step-timeout",
-            repr(s.step_timeout),
-            *options_argv(s.opts),
-        ]
-        if s.max_steps is not None:
-            world_args += ["--max-steps", str(s.max_steps)]
-        if s.faults_file:
-            world_args += ["--faults", s.faults_file]
+        values = s.values()
+        conn = ["--swarm", self.swarm, "--connect", self.endpoint]
+        world_args = [s.scenario_arg, *conn, *argv_for("world", values)]
         world_args += ["--fault-executor", "launcher"]
         self.procs.start("world", "world", node_argv("world", *world_args))
-        for a in s.scen.anchors:
-            self.procs.start("anchor", a.id, node_argv("anchor", "--id", a.id, *common))
-        for g in s.scen.agents:
-            self.procs.start("agent", g.id, node_argv("agent", "--id", g.id, *common))
+        for role, nodes in (("anchor", s.scen.anchors), ("agent", s.scen.agents)):
+            role_args = argv_for(role, values)
+            for n in nodes:
+                self.procs.start(role, n.id, node_argv(role, "--id", n.id, *conn, *role_args))
 
     # -- progress ----------------------------------------------------------------------------
     def _on_message(self, key: str, m: dict[str, Any]) -> None:
@@ -586,30 +565,3 @@ class Launcher:
                 pass
         if self.recorder is not None:
             self.recorder.result_event.wait(3.0)
-
-
-def options_argv(o: Options) -> list[str]:
-    """The options as world flags (the world hands them to the agents)."""
-    argv = [
-        "--positions",
-        o.positions,
-        "--gradient",
-        o.gradient,
-        "--objective",
-        o.objective,
-        "--estimator",
-        o.estimator,
-        "--weights",
-        o.weights,
-        "--attraction",
-        o.attraction,
-        "--d-star",
-        repr(o.d_star),
-        "--u-max",
-        repr(o.u_max),
-        "--gn-iters",
-        str(o.gn_iters),
-    ]
-    if o.fade_is:
-        argv.append("--fade-is")
-    return argv

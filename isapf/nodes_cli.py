@@ -1,7 +1,8 @@
 """Command lines of the node roles (`isapf router|world|anchor|agent`, `python -m <role>`),
 of the control plane (`isapf ctl`), and of `isapf replay`.
 
-Every flag has an ISAPF_* environment default where a compose file would set it.
+Every shared flag comes from the table of options (isapf/options.py), with its ISAPF_*
+environment default (what a compose file sets).
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from isapf.cli import HelpFormatter, UsageError
+from isapf import options
+from isapf.cmdline import HelpFormatter, UsageError, load_scenario, run_parser
 from isapf.zsession import add_connection_args, connect_list, env, setup_logging
 
 
@@ -32,6 +34,7 @@ def _node_kw(args: argparse.Namespace) -> dict[str, Any]:
 def cmd_router(args: argparse.Namespace) -> int:
     from isapf.router import run_router
 
+    options.resolve(args, "router")
     setup_logging(args.log_level, "router", "router")
     listen = args.listen or [x for x in (env("listen") or "tcp/127.0.0.1:7447").split(",") if x]
     return run_router(listen, lease_ms=args.lease_ms, config_file=args.zenoh_config)
@@ -45,21 +48,11 @@ def router_parser(p: argparse.ArgumentParser) -> None:
         "ISAPF_LISTEN, default tcp/127.0.0.1:7447)",
     )
     p.add_argument(
-        "--lease-ms",
-        type=int,
-        default=int(env("lease_ms", "2500") or 2500),
-        help="transport lease: a silent peer is declared gone after this (env ISAPF_LEASE_MS)",
-    )
-    p.add_argument(
         "--zenoh-config",
         default=env("zenoh_config"),
         help="a Zenoh JSON5 config to start from (ACL, auth, TLS)",
     )
-    p.add_argument(
-        "--log-level",
-        default=env("log_level", "INFO"),
-        help="DEBUG, INFO, WARNING (env ISAPF_LOG_LEVEL)",
-    )
+    options.add_args(p, "router")
     p.set_defaults(func=cmd_router)
 
 
@@ -67,13 +60,17 @@ def router_parser(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_world(args: argparse.Namespace) -> int:
-    from isapf.cli import load_scenario, options_from
     from isapf.faults import FaultPlan, run_plan
     from world.node import WorldNode, WorldOptions
 
+    if not args.scenario:
+        raise UsageError("a scenario is required (or ISAPF_SCENARIO)")
+    scen = load_scenario(args.scenario)
+    options.resolve(args, "world", scen)  # flag, else ISAPF_*, else the file's [params]
     setup_logging(args.log_level, "world", "world")
-    scen = load_scenario(args.scenario, args.max_steps)
-    opts = options_from(args)
+    if args.max_steps is not None:
+        scen = scen.with_params(max_steps=args.max_steps)
+    opts = options.options_from(args)
     if opts.estimator == "joint":
         raise UsageError("--estimator joint is centralised: use --engine inprocess")
     faults = run_plan(scen, args.faults)
@@ -90,7 +87,7 @@ def cmd_world(args: argparse.Namespace) -> int:
         scen,
         opts,
         seed=args.seed,
-        z_is=args.zis,
+        z_is=args.z_is,
         wopts=wopts,
         faults=FaultPlan(scen, faults),
         swarm=args.swarm,
@@ -157,8 +154,6 @@ def _world_with_recorder(node: Any, args: argparse.Namespace) -> int:
 
 
 def world_parser(p: argparse.ArgumentParser) -> None:
-    from isapf.cli import add_option_args
-
     p.add_argument(
         "scenario",
         nargs="?",
@@ -166,45 +161,6 @@ def world_parser(p: argparse.ArgumentParser) -> None:
         help="scenario name or .toml (env ISAPF_SCENARIO)",
     )
     add_connection_args(p)
-    p.add_argument(
-        "--seed",
-        type=int,
-        default=int(env("seed", "0") or 0),
-        help="run seed: all noise is keyed by it (env ISAPF_SEED)",
-    )
-    p.add_argument(
-        "--zis",
-        type=float,
-        default=float(env("zis", "0") or 0),
-        help="information-seeking weight z_is (env ISAPF_ZIS)",
-    )
-    p.add_argument(
-        "--mode",
-        choices=("lockstep", "realtime"),
-        default=env("mode", "lockstep"),
-        help="lockstep: reproducible, as fast as the swarm answers; realtime: ticks at "
-        "--rate (env ISAPF_MODE)",
-    )
-    p.add_argument(
-        "--rate",
-        type=float,
-        default=float(env("rate", "10") or 10),
-        help="realtime tick rate, Hz (env ISAPF_RATE)",
-    )
-    p.add_argument("--max-steps", type=int, help="mission duration limit (default: scenario's)")
-    p.add_argument(
-        "--join-timeout",
-        type=float,
-        default=float(env("join_timeout", "60") or 60),
-        help="seconds to wait for every agent and anchor of the scenario (env ISAPF_JOIN_TIMEOUT)",
-    )
-    p.add_argument(
-        "--step-timeout",
-        type=float,
-        default=2.0,
-        help="lockstep deadline for an agent's report (s)",
-    )
-    p.add_argument("--faults", default=env("faults"), help="fault plan TOML (env ISAPF_FAULTS)")
     p.add_argument("--paused", action="store_true", help="start paused (isapf ctl resume)")
     p.add_argument(
         "--fault-executor",
@@ -218,7 +174,7 @@ def world_parser(p: argparse.ArgumentParser) -> None:
         help="also record and write the run directory here (hand-started swarms; env ISAPF_OUT)",
     )
     p.add_argument("--no-plots", action="store_true", help="with --out: skip the plots")
-    add_option_args(p)
+    options.add_args(p, "world")
     p.set_defaults(func=cmd_world)
 
 
@@ -230,6 +186,7 @@ def cmd_anchor(args: argparse.Namespace) -> int:
 
     if not args.id:
         raise UsageError("--id is required (or ISAPF_ID)")
+    options.resolve(args, "anchor")
     setup_logging(args.log_level, "anchor", args.id)
     pos = tuple(args.pos) if args.pos else None
     node = AnchorNode(
@@ -254,13 +211,8 @@ def anchor_parser(p: argparse.ArgumentParser) -> None:
         help="surveyed position (default: the scenario's, asked from the world)",
     )
     p.add_argument("--rate", type=float, default=5.0, help="beacons per second")
-    p.add_argument(
-        "--join-timeout",
-        type=float,
-        default=float(env("join_timeout", "120") or 120),
-        help="seconds to wait for the world's configuration (env ISAPF_JOIN_TIMEOUT)",
-    )
     add_connection_args(p)
+    options.add_args(p, "anchor")
     p.set_defaults(func=cmd_anchor)
 
 
@@ -269,6 +221,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
     if not args.id:
         raise UsageError("--id is required (or ISAPF_ID)")
+    options.resolve(args, "agent")
     setup_logging(args.log_level, "agent", args.id)
     node = AgentNode(
         args.id, args.swarm, connect_list(args), join_timeout=args.join_timeout, **_node_kw(args)
@@ -278,13 +231,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
 def agent_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--id", default=env("id"), help="agent id (env ISAPF_ID)")
-    p.add_argument(
-        "--join-timeout",
-        type=float,
-        default=float(env("join_timeout", "120") or 120),
-        help="seconds to wait for the world's configuration (env ISAPF_JOIN_TIMEOUT)",
-    )
     add_connection_args(p)
+    options.add_args(p, "agent")
     p.set_defaults(func=cmd_agent)
 
 
@@ -296,6 +244,7 @@ def cmd_ctl(args: argparse.Namespace) -> int:
     from isapf.protocol import Keys
     from isapf.zsession import client_config, connect_session
 
+    options.resolve(args, "ctl")
     body: dict[str, Any] = {}
     if args.verb == "waypoints":
         if not args.agent or not args.points:
@@ -370,6 +319,7 @@ def ctl_parser(p: argparse.ArgumentParser) -> None:
         "--timeout", type=float, default=3.0, help="seconds to wait for the router and the world"
     )
     add_connection_args(p)
+    options.add_args(p, "ctl")
     p.set_defaults(func=cmd_ctl)
 
 
@@ -379,6 +329,7 @@ def ctl_parser(p: argparse.ArgumentParser) -> None:
 def cmd_replay(args: argparse.Namespace) -> int:
     from isapf.replay import replay
 
+    options.resolve(args, "replay")
     setup_logging(args.log_level, "replay", "replay")
     try:
         n = replay(
@@ -405,6 +356,7 @@ def replay_parser(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--topic", action="append", help="only these topics (glob, repeatable)")
     add_connection_args(p)
+    options.add_args(p, "replay")
     p.set_defaults(func=cmd_replay, swarm=None)
 
 
@@ -434,7 +386,12 @@ def add_parsers(sub: Any) -> None:
 
 
 def role_main(role: str, argv: list[str] | None = None) -> int:
-    """`python -m world|anchor|agent`: the same as `isapf <role>`."""
-    from isapf.cli import main
+    """`python -m world|anchor|agent` (and the launcher's router): the same as `isapf <role>`."""
+    p = argparse.ArgumentParser(prog="isapf")
+    add_parsers(p.add_subparsers(dest="command", metavar="COMMAND"))
+    return run_parser(p, [role, *(sys.argv[1:] if argv is None else argv)])
 
-    return main([role, *(sys.argv[1:] if argv is None else argv)])
+
+if __name__ == "__main__":
+    # `python -m isapf.nodes_cli ROLE ...` (how the launcher starts the router)
+    sys.exit(role_main(sys.argv[1] if len(sys.argv) > 1 else "", sys.argv[2:]))

@@ -1,6 +1,7 @@
-"""Simulation parameters (Table I) and the controller/estimator options (errata 6, 9).
+"""Simulation parameters (Table I); the run's `Options` are defined in isapf/options.py.
 
-Plain frozen dataclasses: a scenario carries its `Params`; a run carries its `Options`.
+Plain frozen dataclasses: a scenario carries its `Params`; a run carries its `Options`
+(re-exported here, with the choices and PRIOR_INFO, for the modules that import them here).
 """
 
 from __future__ import annotations
@@ -9,10 +10,29 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
-#: Information (m^-2) added to every Fisher matrix's diagonal so that a geometry with fewer
-#: than three non-collinear references stays finite (errata 3): a prior of std 100 m, which
-#: changes a well-posed CRB by ~1e-5 relative.
-PRIOR_INFO = 1e-4
+from isapf.options import (
+    ATTRACTIONS,
+    ESTIMATORS,
+    GRADIENTS,
+    OBJECTIVES,
+    POSITIONS,
+    PRIOR_INFO,
+    WEIGHTS,
+    Options,
+)
+
+__all__ = [
+    "ATTRACTIONS",
+    "ESTIMATORS",
+    "GRADIENTS",
+    "OBJECTIVES",
+    "PARAM_NAMES",
+    "POSITIONS",
+    "PRIOR_INFO",
+    "WEIGHTS",
+    "Options",
+    "Params",
+]
 
 
 @dataclass(frozen=True)
@@ -48,65 +68,6 @@ class Params:
 
     def with_(self, **kw: Any) -> Params:
         return replace(self, **kw)
-
-
-GRADIENTS = ("exact", "paper", "paper-printed")
-OBJECTIVES = ("network", "own")
-POSITIONS = ("estimated", "true")
-ESTIMATORS = ("distributed", "joint")
-WEIGHTS = ("inverse-variance", "paper")
-ATTRACTIONS = ("conic", "combined")
-
-
-@dataclass(frozen=True)
-class Options:
-    """How a run computes: which gradient, estimator and controller variants.
-
-    The defaults are the paper's method with its errata fixed: the exact gradient (errata 5)
-    and inverse-variance weights (errata 9); `gradient="paper"` (Steps 1-3, Eq. 16 corrected)
-    or `"paper-printed"`, and `weights="paper"`, select the paper's own constructions. The
-    errata-6 remedies (`attraction="combined"`, `fade_is`, `u_max`) are off by default so
-    that the paper's plain controller is what a run reproduces.
-    """
-
-    positions: str = "estimated"
-    gradient: str = "exact"
-    objective: str = "network"
-    estimator: str = "distributed"
-    weights: str = "inverse-variance"
-    attraction: str = "conic"
-    d_star: float = 1.0  # m: quadratic-attraction radius and IS fade radius
-    fade_is: bool = False
-    u_max: float = 0.0  # m per step; 0 = no saturation
-    gn_iters: int = 20  # at most this many WLS iterations per estimate
-    prior_info: float = PRIOR_INFO
-
-    def __post_init__(self) -> None:
-        for name, allowed in (
-            ("positions", POSITIONS),
-            ("gradient", GRADIENTS),
-            ("objective", OBJECTIVES),
-            ("estimator", ESTIMATORS),
-            ("weights", WEIGHTS),
-            ("attraction", ATTRACTIONS),
-        ):
-            value = getattr(self, name)
-            if value not in allowed:
-                raise ValueError(f"option {name}={value!r}: expected one of {', '.join(allowed)}")
-        if self.d_star <= 0:
-            raise ValueError(f"option d_star={self.d_star}: must be > 0")
-        if self.u_max < 0:
-            raise ValueError(f"option u_max={self.u_max}: must be >= 0")
-        if self.gn_iters < 1:
-            raise ValueError(f"option gn_iters={self.gn_iters}: must be >= 1")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> Options:
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in names})
 
 
 PARAM_NAMES = tuple(f.name for f in fields(Params))

@@ -17,6 +17,8 @@ from typing import Any
 
 import msgpack
 
+from isapf import options as opt_table
+
 VERSION = 1
 #: Payloads above this are dropped unread (a hostile "huge payload").
 MAX_PAYLOAD = 1 << 20
@@ -159,6 +161,27 @@ def _any(x: Any, n: str) -> Any:
     return x
 
 
+def _option(name: str) -> Callable[[Any, str], Any]:
+    """A field that is the table's option `name` (isapf/options.py): its type and range."""
+    row = opt_table.BY_NAME[name]
+
+    def check(v: Any, n: str) -> Any:
+        try:
+            return opt_table.check(row, v, n)
+        except opt_table.UsageError as e:
+            raise BadMessage("bad_option", str(e)) from None
+
+    return check
+
+
+def _options(v: Any, name: str) -> dict[str, Any]:
+    """The method's options: known keys only, each in its range (isapf/options.py)."""
+    try:
+        return opt_table.Options.from_dict(v, where=name).to_dict()
+    except opt_table.UsageError as e:
+        raise BadMessage("bad_option", str(e)) from None
+
+
 def _ids(v: Any, name: str) -> list[str]:
     if not isinstance(v, list) or len(v) > MAX_LINKS:
         raise BadMessage("bad_type", f"{name}: expected a list of ids")
@@ -231,10 +254,10 @@ SPECS: dict[str, tuple[dict[str, Callable[[Any, str], Any]], tuple[str, ...]]] =
         {
             "run": _str,
             "scenario": _any,
-            "options": _any,
-            "seed": _int,
-            "z_is": _num,
-            "mode": _str,
+            "options": _options,
+            "seed": _option("seed"),
+            "z_is": _option("z_is"),
+            "mode": _option("mode"),
             "step": _int,
             "waypoints": _any,
             "resume": _any,

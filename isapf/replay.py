@@ -10,7 +10,7 @@ from pathlib import Path
 import zenoh
 
 from isapf.protocol import encode
-from isapf.zsession import client_config, connect_session
+from isapf.zsession import DEFAULT_LEASE_MS, client_config, connect_session
 
 log = logging.getLogger("isapf.replay")
 
@@ -21,7 +21,7 @@ def replay(
     *,
     swarm: str | None = None,
     speed: float = 1.0,
-    lease_ms: int = 2500,
+    lease_ms: int = DEFAULT_LEASE_MS,
     topics: list[str] | None = None,
 ) -> int:
     """Publish every recorded protocol message in log-time order; returns how many.

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from isapf import engine, fisher, plots, scenario
-from isapf.params import PRIOR_INFO, Options
+from isapf.params import GRADIENTS, PRIOR_INFO, Options
 from isapf.scenario import Scenario
 
 NC, CO = "noncollaborative", "collaborative"
@@ -51,7 +51,6 @@ CO_CRB_ZIS = (0.0, 0.4, 0.7, 0.8)
 CO_PATH_ZIS = (0.0, 0.4)
 #: Weights of the gradient-mode path comparison (one agent: z_is 0.6; two agents: 0.4).
 GRAD_ZIS = {NC: 0.6, CO: 0.4}
-GRADIENTS = ("exact", "paper", "paper-printed")
 #: The errata-6 variants: label -> Options fields (estimated and true positions).
 E6_VARIANTS: dict[str, dict[str, Any]] = {
     "paper (conic, plain z_is)": {},

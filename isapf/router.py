@@ -10,12 +10,14 @@ from typing import Any
 
 import zenoh
 
-from isapf.zsession import die_with_parent, router_config
+from isapf.zsession import DEFAULT_LEASE_MS, die_with_parent, router_config
 
 log = logging.getLogger("isapf.router")
 
 
-def run_router(listen: list[str], *, lease_ms: int = 2500, config_file: str | None = None) -> int:
+def run_router(
+    listen: list[str], *, lease_ms: int = DEFAULT_LEASE_MS, config_file: str | None = None
+) -> int:
     """Run a router until SIGINT/SIGTERM; always closes the session."""
     die_with_parent()
     stop = threading.Event()
@@ -37,6 +39,6 @@ def run_router(listen: list[str], *, lease_ms: int = 2500, config_file: str | No
 
 
 if __name__ == "__main__":
-    from isapf.cli import main
+    from isapf.nodes_cli import role_main
 
-    sys.exit(main(["router", *sys.argv[1:]]))
+    sys.exit(role_main("router"))

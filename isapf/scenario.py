@@ -16,8 +16,12 @@ from typing import Any
 
 import numpy as np
 
+from isapf.options import BY_NAME, TOML_KEYS, UsageError, check
 from isapf.params import PARAM_NAMES, Params
 from isapf.rng import entity_key
+
+#: [params] keys that are run options, not Table I parameters (z_is is both: a Params field)
+OPTION_KEYS = tuple(k for k in TOML_KEYS if k not in PARAM_NAMES)
 
 
 class ScenarioError(ValueError):
@@ -56,6 +60,9 @@ class Scenario:
     reconstruction: bool = False
     faults: tuple[dict[str, Any], ...] = ()
     source: str = ""
+    #: the run options its [params] sets (isapf/options.py TOML_KEYS): their defaults for a
+    #: run of this scenario (a flag or ISAPF_* variable still wins)
+    options: tuple[tuple[str, Any], ...] = ()
 
     # -- arrays used by the engines ------------------------------------------------------
     @property
@@ -108,7 +115,7 @@ class Scenario:
                 for a in self.agents
             ],
             "obstacles": [{"pos": list(o.pos), "radius": o.radius} for o in self.obstacles],
-            "params": self.params.to_dict(),
+            "params": {**self.params.to_dict(), **dict(self.options)},
         }
 
 
@@ -162,6 +169,7 @@ _NONNEG = {"z_a", "z_r", "z_is", "sigma_tr"}
 
 
 def parse_params(raw: Any, where: str) -> Params:
+    """Table I's parameters of a [params] table (see `parse_options` for the rest)."""
     if raw is None:
         return Params()
     if not isinstance(raw, dict):
@@ -169,8 +177,11 @@ def parse_params(raw: Any, where: str) -> Params:
     kw: dict[str, Any] = {}
     for k, v in raw.items():
         fname = f"params.{k}"
+        if k in OPTION_KEYS:
+            continue
         if k not in PARAM_NAMES:
-            raise _err(where, fname, f"unknown parameter (known: {', '.join(PARAM_NAMES)})")
+            known = ", ".join((*PARAM_NAMES, *OPTION_KEYS))
+            raise _err(where, fname, f"unknown parameter (known: {known})")
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
             raise _err(where, fname, f"expected a finite number, got {v!r}")
         if k == "max_steps":
@@ -181,8 +192,27 @@ def parse_params(raw: Any, where: str) -> Params:
             raise _err(where, fname, f"must be > 0, got {v!r}")
         if k in _NONNEG and v < 0:
             raise _err(where, fname, f"must be >= 0, got {v!r}")
+        if k in BY_NAME:  # z_is: also a run option, with the option's range
+            try:
+                check(BY_NAME[k], v, f"{where}: {fname}")
+            except UsageError as e:
+                raise ScenarioError(str(e)) from None
         kw[k] = float(v) if k != "max_steps" else v
     return Params(**kw)
+
+
+def parse_options(raw: Any, where: str) -> tuple[tuple[str, Any], ...]:
+    """The run options a [params] table sets (the table's TOML keys), each validated."""
+    if not isinstance(raw, dict):
+        return ()
+    out = []
+    for k, v in raw.items():
+        if k in OPTION_KEYS:
+            try:
+                out.append((k, check(BY_NAME[k], v, f"{where}: params.{k}")))
+            except UsageError as e:
+                raise ScenarioError(str(e)) from None
+    return tuple(out)
 
 
 def from_dict(raw: dict[str, Any], where: str = "<scenario>") -> Scenario:
@@ -261,6 +291,7 @@ def from_dict(raw: dict[str, Any], where: str = "<scenario>") -> Scenario:
         obstacles.append(Obstacle(_point(o.get("pos"), where, f"{f}.pos"), float(r)))
 
     params = parse_params(raw.get("params"), where)
+    opts = parse_options(raw.get("params"), where)
     faults_raw = raw.get("faults", [])
     if not isinstance(faults_raw, list) or not all(isinstance(x, dict) for x in faults_raw):
         raise _err(where, "faults", "expected an array of tables [[faults]]")
@@ -274,6 +305,7 @@ def from_dict(raw: dict[str, Any], where: str = "<scenario>") -> Scenario:
         reconstruction=recon,
         faults=tuple(faults_raw),
         source=where,
+        options=opts,
     )
     if scen.faults:
         from isapf.faults import parse_plan

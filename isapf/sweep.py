@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from isapf import engine
+from isapf import options as options_table
 from isapf import scenario as scenario_mod
 from isapf.params import POSITIONS, Options
 from isapf.scenario import Scenario
@@ -662,32 +663,32 @@ def _add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--runs", type=int, default=100, help="missions per cell (default 100)")
     ap.add_argument("--positions", default="true,estimated", help="true,estimated")
     ap.add_argument("--jobs", type=int, default=1, help="worker processes (0 = all cores)")
-    ap.add_argument("--seed", type=int, default=0, help="run i uses seed SEED+i")
     ap.add_argument("--resume", action="store_true", help="continue the sweep in --out")
     ap.add_argument("--out", required=True, help="output directory")
-    # the project's shared method flags, so that `run` and `sweep` spell them alike
-    from isapf.cli import add_option_args
-
-    add_option_args(ap, positions_multi=True)
+    # the table's flags (isapf/options.py): `run` and `sweep` spell them alike; run i of
+    # every cell uses seed SEED+i
+    options_table.add_args(ap, "sweep")
     ap.add_argument("--batch", type=int, default=None, help="missions per engine call")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--no-plots", action="store_true", help="skip the PNGs")
 
 
-def options_from_args(args: argparse.Namespace) -> Options:
-    """Options from the method flags present on `args` (defaults for absent ones)."""
-    d = Options().to_dict()
-    d.pop("positions")
-    return Options(**{k: getattr(args, k, v) for k, v in d.items()})
+def options_from_args(args: argparse.Namespace, scen: Scenario | None = None) -> Options:
+    """The sweep's Options: each flag, else its ISAPF_* variable, else the scenario file's
+    [params] key, else the default (positions is the sweep's own axis)."""
+    options_table.resolve(args, "sweep", scen)
+    return options_table.options_from(args, positions="estimated")
 
 
 def main(args: argparse.Namespace) -> int:
     """``isapf sweep``: returns the exit code (2 for a bad flag or directory)."""
     try:
         zis = parse_zis(args.zis)
+        for z in zis:  # the table's range of z_is (isapf/options.py)
+            options_table.check(options_table.BY_NAME["z_is"], z, "--zis")
         positions = parse_positions(args.positions)
         jobs = args.jobs if args.jobs > 0 else (os.cpu_count() or 1)
-        opts = options_from_args(args)
+        opts = options_from_args(args, scenario_mod.load(args.scenario))
         summary = run_sweep(
             args.scenario,
             zis,

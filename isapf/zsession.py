@@ -27,11 +27,12 @@ from typing import Any
 import zenoh
 
 from isapf import __version__
+from isapf.options import BY_NAME
 from isapf.protocol import Keys, Rejects, encode
 
 log = logging.getLogger("isapf.zenoh")
 
-DEFAULT_LEASE_MS = 2500
+DEFAULT_LEASE_MS: int = BY_NAME["lease_ms"].default
 ENV_PREFIX = "ISAPF_"
 
 
@@ -567,7 +568,8 @@ class NodeShell:
 
 
 def add_connection_args(p: Any) -> None:
-    """--connect/--swarm/--lease-ms, with ISAPF_* environment defaults (compose)."""
+    """--connect/--swarm/--user/--password/--zenoh-config, with ISAPF_* environment defaults
+    (compose); --lease-ms and --log-level come from the table of options (isapf/options.py)."""
     p.add_argument(
         "--connect",
         action="append",
@@ -580,12 +582,6 @@ def add_connection_args(p: Any) -> None:
         default=env("swarm", "default"),
         help="swarm name: every key lives under isapf/<swarm>/ (env ISAPF_SWARM)",
     )
-    p.add_argument(
-        "--lease-ms",
-        type=int,
-        default=int(env("lease_ms", str(DEFAULT_LEASE_MS)) or DEFAULT_LEASE_MS),
-        help="transport lease: a silent peer is declared gone after this (env ISAPF_LEASE_MS)",
-    )
     p.add_argument("--user", default=env("user"), help="Zenoh user (env ISAPF_USER)")
     p.add_argument("--password", default=env("password"), help="Zenoh password (ISAPF_PASSWORD)")
     p.add_argument(
@@ -593,7 +589,6 @@ def add_connection_args(p: Any) -> None:
         default=env("zenoh_config"),
         help="a Zenoh JSON5 config file to start from",
     )
-    p.add_argument("--log-level", default=env("log_level", "INFO"), help="DEBUG, INFO, WARNING")
 
 
 def connect_list(args: Any) -> list[str]:

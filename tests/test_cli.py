@@ -50,5 +50,6 @@ def test_every_help_reads_well():
             assert a.help, f"isapf {name} {a.option_strings or a.dest}: no help"
             assert fmt._expand_help(a).count("(default") <= 1, (name, a.dest)
     run = " ".join(sub.choices["run"].format_help().split())
-    assert "--zis ZIS information-seeking weight z_is (default: 0.0)" in run
-    assert "--max-steps MAX_STEPS mission duration limit (default: scenario's) " in run
+    assert "--zis ZIS information-seeking weight z_is (Eq. 20), in [0, 2]" in run
+    assert "(default: 0.0; env ISAPF_ZIS)" in run
+    assert "--max-steps MAX_STEPS mission duration limit (default: the scenario's; env" in run

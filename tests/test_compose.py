@@ -24,6 +24,10 @@ from isapf.scenario import load
 
 ROOT = Path(__file__).resolve().parent.parent
 COMPOSE_FILE = ROOT / "docker-compose.yml"
+#: how the committed docker-compose.yml is generated: a demo with information seeking on,
+#: and a join timeout that leaves containers time to start on a slow host
+COMMITTED: dict[str, Any] = {"scenario": "collaborative", "zis": 0.4, "join_timeout": 120.0}
+COMMITTED_FLAGS = ["--zis", "0.4", "--join-timeout", "120"]
 ROUTER = "tcp/router:7447"
 DOCKER_COMPOSE = shutil.which("docker-compose")
 needs_docker_compose = pytest.mark.skipif(
@@ -70,9 +74,11 @@ def check_deployment(d: dict[str, Any], scenario: str) -> None:
 
 
 def test_committed_file_is_the_generated_one():
-    """docker-compose.yml is `isapf compose collaborative` (regenerate it, do not edit it)."""
-    assert COMPOSE_FILE.read_text() == compose.compose_yaml("collaborative"), (
-        "docker-compose.yml is stale: python -m isapf.compose collaborative > docker-compose.yml"
+    """docker-compose.yml is `isapf compose collaborative --zis 0.4 --join-timeout 120`
+    (regenerate it, do not edit it)."""
+    assert COMPOSE_FILE.read_text() == compose.compose_yaml(**COMMITTED), (
+        "docker-compose.yml is stale: isapf compose collaborative --zis 0.4 --join-timeout 120 "
+        "> docker-compose.yml"
     )
 
 
@@ -94,7 +100,7 @@ def test_collaborative_services_and_defaults():
     w = d["services"]["world"]["environment"]
     assert w["ISAPF_SCENARIO"] == "collaborative"
     assert w["ISAPF_SEED"] == "${ISAPF_SEED:-0}"
-    assert w["ISAPF_ZIS"] == "${ISAPF_ZIS:-0.4}"
+    assert w["ISAPF_ZIS"] == "${ISAPF_ZIS:-0}"  # the table's default (isapf/options.py)
     assert w["ISAPF_MODE"] == "${ISAPF_MODE:-lockstep}"
     assert d["services"]["world"]["volumes"][0] == "${ISAPF_RUNS:-./runs/compose}:/runs"
     assert d["networks"] == {"isapf": {}}
@@ -150,7 +156,7 @@ def test_bad_scenario_exits_2(capsys):
 
 def test_module_prints_the_file():
     p = subprocess.run(
-        [sys.executable, "-m", "isapf.compose", "collaborative"],
+        [sys.executable, "-m", "isapf.compose", "collaborative", *COMMITTED_FLAGS],
         capture_output=True,
         text=True,
         timeout=60,

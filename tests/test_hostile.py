@@ -498,7 +498,7 @@ def test_hostile_traffic_never_changes_a_lockstep_result(tmp_path: Path):
 def test_the_world_adds_up_a_nodes_counts_over_its_processes():
     """A node's counts are cumulative in its process: the world keeps the highest per kind
     (a late message never lowers them) and adds up the processes (a restart starts at 0)."""
-    from isapf.cli import load_scenario
+    from isapf.cmdline import load_scenario
     from isapf.params import Options
     from isapf.protocol import encode
     from world.node import WorldNode, WorldOptions

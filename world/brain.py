@@ -13,7 +13,7 @@ import numpy as np
 
 from agent.brain import Obs
 from isapf import channel, controller, fisher, rng
-from isapf.params import PRIOR_INFO, Params
+from isapf.params import Options, Params
 from isapf.scenario import Scenario
 
 
@@ -24,15 +24,19 @@ class WorldConfig:
     agent_keys: np.ndarray  # (Na,) uint64
     anchor_keys: np.ndarray  # (Nb,) uint64
     anchors: np.ndarray  # (Nb, 2) true (surveyed) anchor positions
+    prior_info: float = Options.prior_info  # the run's Options.prior_info (ERRATA E3)
 
     @classmethod
-    def for_scenario(cls, scen: Scenario, seed: np.ndarray | int) -> WorldConfig:
+    def for_scenario(
+        cls, scen: Scenario, seed: np.ndarray | int, opts: Options | None = None
+    ) -> WorldConfig:
         return cls(
             params=scen.params,
             seed=np.asarray(seed, dtype=np.uint64),
             agent_keys=scen.agent_keys(),
             anchor_keys=scen.anchor_keys(),
             anchors=scen.anchor_positions(),
+            prior_info=(opts or Options()).prior_info,
         )
 
 
@@ -162,6 +166,6 @@ def true_crb(cfg: WorldConfig, truth: np.ndarray) -> np.ndarray:
     aa, gg = fisher.link_masks(truth, cfg.anchors, cfg.params.sens_range)
     F = fisher.regularised(
         fisher.assemble(fisher.fim_blocks(truth, cfg.anchors, aa, gg, cfg.params.gamma)),
-        PRIOR_INFO,
+        cfg.prior_info,
     )
     return np.sqrt(fisher.trace(fisher.inv_spd(F)) / truth.shape[-2])

@@ -170,7 +170,9 @@ class WorldNode(NodeShell):
         self._agent_role.update({a.id: "anchor" for a in scen.anchors})
         self.run_id = f"{swarm}-{os.getpid()}-{int(time.time())}"
         self.record = Record()
-        self.wcfg = brain.WorldConfig.for_scenario(scen, np.array([self.seed], dtype=np.uint64))
+        self.wcfg = brain.WorldConfig.for_scenario(
+            scen, np.array([self.seed], dtype=np.uint64), opts
+        )
         self._waypoints = {a.id: [list(w) for w in a.waypoints] for a in scen.agents}
         self._last_crb: float | None = None
         self._t0 = time.monotonic()
