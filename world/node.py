@@ -110,7 +110,9 @@ class WorldNode(NodeShell):
         )
         self.run_id = f"{swarm}-{os.getpid()}-{int(time.time())}"
         self.record = Record()
-        self.wcfg = brain.WorldConfig.for_scenario(scen, np.array([self.seed], dtype=np.uint64))
+        self.wcfg = brain.WorldConfig.for_scenario(
+            scen, np.array([self.seed], dtype=np.uint64), opts
+        )
         self.waypoints = {a.id: [list(w) for w in a.waypoints] for a in scen.agents}
         self.last_crb: float | None = None
         self._t0 = time.monotonic()
