@@ -15,6 +15,7 @@ import numpy as np
 
 from agent import brain, scalar
 from isapf.engine import agent_config
+from isapf.options import in_effect
 from isapf.params import Options
 from isapf.protocol import BadMessage, Rejects, decode, encode
 from isapf.scenario import Scenario, from_dict
@@ -143,6 +144,8 @@ class AgentNode(NodeShell):
             )
         self.k = scen.agent_ids.index(self.node_id)
         opts = Options.from_dict(cfg["options"])
+        configured = {**opts.to_dict(), "seed": cfg["seed"], "z_is": cfg["z_is"], "mode": self.mode}
+        self.log.info("configured by the world %s", in_effect(configured))
         self.cfg = agent_config(scen, opts, np.array([cfg["z_is"]]), (1,), np.array([self.k]))
         self.anchor_slot = {a: i for i, a in enumerate(scen.anchor_ids)}
         self.agent_slot = {a: i for i, a in enumerate(scen.agent_ids)}

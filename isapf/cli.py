@@ -29,6 +29,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from isapf.launcher import Launcher, LaunchError, LaunchSpec
     from isapf.rundir import run_inprocess
 
+    options.check_flags(args, "run")
     scen = load_scenario(args.scenario)
     options.resolve(args, "run", scen)  # flag, else ISAPF_*, else the file's [params]
     if args.max_steps is not None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import time
 from pathlib import Path
@@ -17,6 +18,14 @@ from typing import Any
 from isapf import options
 from isapf.cmdline import HelpFormatter, UsageError, load_scenario, run_parser
 from isapf.zsession import add_connection_args, connect_list, env, setup_logging
+
+
+def _start(args: argparse.Namespace, role: str, node_id: str, scen: Any = None) -> None:
+    """Resolve the role's options (flag, else ISAPF_*, else the scenario file's [params],
+    else the default), set up its log and say there what it runs with."""
+    values = options.resolve(args, role, scen)
+    setup_logging(args.log_level, role, node_id)
+    logging.getLogger(f"isapf.{role}").info("options in effect %s", options.in_effect(values))
 
 
 def _node_kw(args: argparse.Namespace) -> dict[str, Any]:
@@ -34,8 +43,7 @@ def _node_kw(args: argparse.Namespace) -> dict[str, Any]:
 def cmd_router(args: argparse.Namespace) -> int:
     from isapf.router import run_router
 
-    options.resolve(args, "router")
-    setup_logging(args.log_level, "router", "router")
+    _start(args, "router", "router")
     listen = args.listen or [x for x in (env("listen") or "tcp/127.0.0.1:7447").split(",") if x]
     return run_router(listen, lease_ms=args.lease_ms, config_file=args.zenoh_config)
 
@@ -63,11 +71,11 @@ def cmd_world(args: argparse.Namespace) -> int:
     from isapf.faults import FaultPlan, run_plan
     from world.node import WorldNode, WorldOptions
 
+    options.check_flags(args, "world")
     if not args.scenario:
         raise UsageError("a scenario is required (or ISAPF_SCENARIO)")
     scen = load_scenario(args.scenario)
-    options.resolve(args, "world", scen)  # flag, else ISAPF_*, else the file's [params]
-    setup_logging(args.log_level, "world", "world")
+    _start(args, "world", "world", scen)
     if args.max_steps is not None:
         scen = scen.with_params(max_steps=args.max_steps)
     opts = options.options_from(args)
@@ -186,8 +194,7 @@ def cmd_anchor(args: argparse.Namespace) -> int:
 
     if not args.id:
         raise UsageError("--id is required (or ISAPF_ID)")
-    options.resolve(args, "anchor")
-    setup_logging(args.log_level, "anchor", args.id)
+    _start(args, "anchor", args.id)
     pos = tuple(args.pos) if args.pos else None
     node = AnchorNode(
         args.id,
@@ -221,8 +228,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
     if not args.id:
         raise UsageError("--id is required (or ISAPF_ID)")
-    options.resolve(args, "agent")
-    setup_logging(args.log_level, "agent", args.id)
+    _start(args, "agent", args.id)
     node = AgentNode(
         args.id, args.swarm, connect_list(args), join_timeout=args.join_timeout, **_node_kw(args)
     )
@@ -329,8 +335,7 @@ def ctl_parser(p: argparse.ArgumentParser) -> None:
 def cmd_replay(args: argparse.Namespace) -> int:
     from isapf.replay import replay
 
-    options.resolve(args, "replay")
-    setup_logging(args.log_level, "replay", "replay")
+    _start(args, "replay", "replay")
     try:
         n = replay(
             Path(args.dir),

@@ -12,6 +12,7 @@ one row (docs/ARCHITECTURE.md, "Options").
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 from collections.abc import Iterable, Mapping
@@ -136,13 +137,13 @@ def parse_text(o: Opt, text: str, where: str) -> Any:
             return False
         raise UsageError(f"{where}={text!r}: expected 1/0, true/false, yes/no or on/off")
     if o.kind is str:
-        return check(o, t, f"{where}=")
+        return check(o, t, where)
     try:
         v: Any = int(t) if o.kind is int else float(t)
     except ValueError:
         kind = "a whole number" if o.kind is int else "a number"
         raise UsageError(f"{where}={text!r}: expected {kind}") from None
-    return check(o, v, f"{where}=")
+    return check(o, v, where)
 
 
 def format_value(o: Opt, v: Any) -> str:
@@ -476,6 +477,19 @@ def resolve(
         setattr(args, o.name, val)
         out[o.name] = val
     return out
+
+
+def check_flags(args: argparse.Namespace, command: str) -> None:
+    """The flags given on the command line, before anything else is read (a scenario)."""
+    for o in rows(command):
+        v = getattr(args, o.name, None)
+        if v is not None:
+            check(o, v, o.flag_name)
+
+
+def in_effect(values: Mapping[str, Any]) -> str:
+    """The option values a process runs with, as one JSON line (its log says it)."""
+    return json.dumps(dict(values), sort_keys=True)
 
 
 def options_from(args: argparse.Namespace, **fixed: Any) -> Options:
