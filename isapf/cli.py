@@ -172,6 +172,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         if opts.estimator == "joint":
             raise UsageError("--estimator joint is centralised: it needs --engine inprocess")
+        if args.tls and not args.secure:
+            raise UsageError("--tls: needs --secure")
+        if args.secure and args.connect:
+            raise UsageError(
+                "--secure: secures the embedded router; to join a router of your own, "
+                "give it `isapf secrets` files (--connect with --zenoh-config per node)"
+            )
         spec = LaunchSpec(
             scen=scen,
             scenario_arg=args.scenario,
@@ -195,6 +202,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             max_steps=args.max_steps,
             timeout=args.timeout,
             restart=args.restart,
+            secure=args.secure,
+            tls=args.tls,
         )
         try:
             s = Launcher(spec).run()
@@ -278,6 +287,13 @@ def add_run(sub: Any) -> None:
     p.add_argument("--rate", type=float, default=10.0, help="realtime tick rate (Hz)")
     p.add_argument("--listen", help="embedded router endpoint (default tcp/127.0.0.1:<free port>)")
     p.add_argument("--connect", help="join an existing router instead of starting one")
+    p.add_argument(
+        "--secure",
+        action="store_true",
+        help="fresh credentials in the run directory (secrets/), a default-deny ACL on the "
+        "embedded router, every node logs in as itself (SECURITY.md)",
+    )
+    p.add_argument("--tls", action="store_true", help="with --secure: mutual TLS as well")
     p.add_argument("--swarm", help="swarm name (key prefix isapf/<swarm>/); default: random")
     p.add_argument("--faults", help="a fault plan TOML (see examples/faults/)")
     p.add_argument(
@@ -413,6 +429,9 @@ def build_parser() -> argparse.ArgumentParser:
     from isapf import compose, nodes_cli
 
     nodes_cli.add_parsers(sub)
+    from isapf import secrets
+
+    secrets.add_parser(sub)
     compose.compose_parser(
         sub.add_parser(
             "compose",

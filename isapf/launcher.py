@@ -310,6 +310,8 @@ class LaunchSpec:
     max_steps: int | None = None
     timeout: float | None = None
     restart: str = "never"
+    secure: bool = False
+    tls: bool = False
 
 
 class Launcher:
@@ -325,6 +327,7 @@ class Launcher:
         self._stop = threading.Event()
         self.faults = FaultExecutor(self)
         self.endpoint = ""
+        self.secrets: Any = None  # isapf.secrets.Secrets of a --secure run
         self._last_bar = 0.0
         # redraw a few times a second on a terminal, every 10 s in a log file
         self._bar_interval = 0.2 if sys.stderr.isatty() else 10.0
@@ -336,8 +339,17 @@ class Launcher:
         if self.spec.connect:
             self.endpoint = self.spec.connect
             return
-        listen = self.spec.listen or f"tcp/127.0.0.1:{free_port()}"
+        proto = "tls" if self.spec.tls else "tcp"
+        listen = self.spec.listen or f"{proto}/127.0.0.1:{free_port()}"
         self.endpoint = listen
+        secured: list[str] = []
+        if self.spec.secure:
+            from isapf.secrets import generate
+
+            self.secrets = generate(
+                Path(self.spec.out) / "secrets", self.spec.scen, self.swarm, tls=self.spec.tls
+            )
+            secured = ["--zenoh-config", str(self.secrets.router())]
         self.procs.start(
             "router",
             "router",
@@ -349,6 +361,7 @@ class Launcher:
                 str(self.spec.lease_ms),
                 "--log-level",
                 self.spec.log_level,
+                *secured,
             ),
         )
         hp = endpoint_hostport(listen)
@@ -364,7 +377,9 @@ class Launcher:
         from isapf.rundir import meta
         from isapf.zsession import client_config, connect_session
 
-        cfg = client_config([self.endpoint], lease_ms=self.spec.lease_ms)
+        cfg = client_config(
+            [self.endpoint], lease_ms=self.spec.lease_ms, config_file=self._creds("recorder")
+        )
         self.session = connect_session(cfg, [self.endpoint], timeout_s=self.spec.join_timeout)
         s = self.spec
         self.recorder = Recorder(
@@ -408,11 +423,35 @@ class Launcher:
         if s.faults_file:
             world_args += ["--faults", s.faults_file]
         world_args += ["--fault-executor", "launcher"]
-        self.procs.start("world", "world", node_argv("world", *world_args))
+        self.procs.start("world", "world", node_argv("world", *world_args, *self._login("world")))
         for a in s.scen.anchors:
-            self.procs.start("anchor", a.id, node_argv("anchor", "--id", a.id, *common))
+            argv = node_argv("anchor", "--id", a.id, *common, *self._login("anchor", a.id))
+            self.procs.start("anchor", a.id, argv)
         for g in s.scen.agents:
-            self.procs.start("agent", g.id, node_argv("agent", "--id", g.id, *common))
+            argv = node_argv("agent", "--id", g.id, *common, *self._login("agent", g.id))
+            self.procs.start("agent", g.id, argv)
+
+    def _creds(self, role: str, node_id: str | None = None) -> str | None:
+        """A node's client config file in a secured run (None otherwise)."""
+        return None if self.secrets is None else str(self.secrets.client(role, node_id))
+
+    def _login(self, role: str, node_id: str | None = None) -> list[str]:
+        f = self._creds(role, node_id)
+        return [] if f is None else ["--zenoh-config", f]
+
+    def secured(self) -> dict[str, Any] | None:
+        """What summary.json records of a secured run: TLS or not, the ACL's denials."""
+        if self.secrets is None:
+            return None
+        from isapf.router import count_denials
+
+        return {
+            "acl": "default-deny",
+            "auth": "user/password",
+            "tls": self.spec.tls,
+            "secrets": "secrets/",
+            "acl_denied": count_denials(self.procs.log_dir / "router-router.log"),
+        }
 
     # -- progress ----------------------------------------------------------------------------
     def _on_message(self, key: str, m: dict[str, Any]) -> None:
@@ -516,6 +555,7 @@ class Launcher:
                         "interrupted": interrupted,
                         "processes": self.procs.history,
                         "executed_faults": self.faults.applied,
+                        "secured": self.secured(),
                     },
                 )
             if self.session is not None:

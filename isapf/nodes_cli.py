@@ -34,7 +34,14 @@ def cmd_router(args: argparse.Namespace) -> int:
 
     setup_logging(args.log_level, "router", "router")
     listen = args.listen or [x for x in (env("listen") or "tcp/127.0.0.1:7447").split(",") if x]
-    return run_router(listen, lease_ms=args.lease_ms, config_file=args.zenoh_config)
+    connect = args.connect or [x for x in (env("router_connect") or "").split(",") if x]
+    return run_router(
+        listen,
+        lease_ms=args.lease_ms,
+        config_file=args.zenoh_config,
+        connect=connect,
+        acl_log=args.acl_log,
+    )
 
 
 def router_parser(p: argparse.ArgumentParser) -> None:
@@ -45,6 +52,13 @@ def router_parser(p: argparse.ArgumentParser) -> None:
         "ISAPF_LISTEN, default tcp/127.0.0.1:7447)",
     )
     p.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="link to another router, e.g. tcp/10.0.0.1:7447 (one router per host; "
+        "repeatable; env ISAPF_ROUTER_CONNECT, comma-separated)",
+    )
+    p.add_argument(
         "--lease-ms",
         type=int,
         default=int(env("lease_ms", "2500") or 2500),
@@ -53,7 +67,14 @@ def router_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--zenoh-config",
         default=env("zenoh_config"),
-        help="a Zenoh JSON5 config to start from (ACL, auth, TLS)",
+        help="a Zenoh JSON5 config to start from (ACL, auth, TLS: see `isapf secrets`)",
+    )
+    p.add_argument(
+        "--acl-log",
+        choices=("count", "detail", "off"),
+        default=env("acl_log", "count"),
+        help="with an ACL: log one line per denied message (count), every ACL decision "
+        "with subject and key (detail, slow), or nothing (env ISAPF_ACL_LOG)",
     )
     p.add_argument(
         "--log-level",
@@ -307,7 +328,7 @@ def cmd_ctl(args: argparse.Namespace) -> int:
         body = _fault_fields(args.points)
     keys = Keys(args.swarm)
     with connect_session(
-        client_config(connect_list(args), lease_ms=args.lease_ms),
+        client_config(connect_list(args), **_node_kw(args)),
         connect_list(args),
         timeout_s=args.timeout,
     ) as s:

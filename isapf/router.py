@@ -1,11 +1,18 @@
-"""The embedded Zenoh router (`isapf router`, `python -m isapf.router`)."""
+"""The embedded Zenoh router (`isapf router`, `python -m isapf.router`).
+
+With an ACL in its config (`isapf secrets`), the router logs one line per message its ACL
+denies ("Msg intercepted!", counted by `count_denials`); `acl_log="detail"` logs every ACL
+decision with the subject and the key instead (for debugging a policy: it costs).
+"""
 
 from __future__ import annotations
 
+import json
 import logging
 import signal
 import sys
 import threading
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -14,8 +21,41 @@ from isapf.zsession import die_with_parent, router_config
 
 log = logging.getLogger("isapf.router")
 
+#: What the ACL's interceptor logs for each message it denies (eclipse-zenoh 1.10).
+DENIED = "Msg intercepted!"
+_ACL = "zenoh::net::routing::interceptor"
+ACL_LOG = {
+    "count": f"warn,{_ACL}=trace,{_ACL}::access_control=info",
+    "detail": f"warn,{_ACL}=trace",
+    "off": "error",
+}
 
-def run_router(listen: list[str], *, lease_ms: int = 2500, config_file: str | None = None) -> int:
+
+def acl_enabled(cfg: zenoh.Config) -> bool:
+    """Whether a router config enables the access control."""
+    try:
+        return bool(json.loads(cfg.get_json("access_control/enabled")))
+    except Exception:
+        return False
+
+
+def count_denials(log_path: str | Path) -> int | None:
+    """Messages the router's ACL denied, read off its log (None without a log)."""
+    try:
+        with open(log_path, errors="replace") as f:
+            return sum(DENIED in line for line in f)
+    except OSError:
+        return None
+
+
+def run_router(
+    listen: list[str],
+    *,
+    lease_ms: int = 2500,
+    config_file: str | None = None,
+    connect: list[str] | None = None,
+    acl_log: str = "count",
+) -> int:
     """Run a router until SIGINT/SIGTERM; always closes the session."""
     die_with_parent()
     stop = threading.Event()
@@ -25,10 +65,20 @@ def run_router(listen: list[str], *, lease_ms: int = 2500, config_file: str | No
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
-    session = zenoh.open(router_config(listen, lease_ms=lease_ms, config_file=config_file))
+    cfg = router_config(listen, lease_ms=lease_ms, config_file=config_file, connect=connect)
+    secured = acl_enabled(cfg)
+    if secured:
+        zenoh.init_log_from_env_or(ACL_LOG[acl_log])
+    session = zenoh.open(cfg)
     try:
         log.info("router %s listening on %s", session.zid(), ", ".join(listen))
-        print(f"isapf router listening on {', '.join(listen)}", file=sys.stderr, flush=True)
+        links = f", linked to {', '.join(connect)}" if connect else ""
+        acl = ", ACL on (denials logged)" if secured else ""
+        print(
+            f"isapf router listening on {', '.join(listen)}{links}{acl}",
+            file=sys.stderr,
+            flush=True,
+        )
         while not stop.wait(0.5):
             pass
     finally:

@@ -113,12 +113,25 @@ def connect_session(
 
 
 def router_config(
-    listen: list[str], *, lease_ms: int = DEFAULT_LEASE_MS, config_file: str | None = None
+    listen: list[str],
+    *,
+    lease_ms: int = DEFAULT_LEASE_MS,
+    config_file: str | None = None,
+    connect: list[str] | None = None,
 ) -> zenoh.Config:
-    """The embedded router's config: listens on explicit endpoints, no scouting."""
+    """The embedded router's config: listens on explicit endpoints, no scouting; `connect`
+    links it to other routers (one per host), retried until they answer."""
     c = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     c.insert_json5("mode", '"router"')
     c.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect:
+        c.insert_json5("connect/endpoints", json.dumps(connect))
+        c.insert_json5("connect/timeout_ms", "0")  # do not wait: retry in the background
+        c.insert_json5("connect/exit_on_failure", "false")
+        c.insert_json5(
+            "connect/retry",
+            json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}),
+        )
     _transport(c, lease_ms)
     return c
 

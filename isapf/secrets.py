@@ -1,0 +1,499 @@
+"""`isapf secrets DIR --scenario SCEN`: credentials and a default-deny ACL for a swarm.
+
+Writes, owner-only (files 0600, the directory 0700):
+
+    router.json5          the router's Zenoh config: user/password dictionary, the ACL
+                          (router-<name>.json5 per router with --router, for linked routers)
+    passwords.txt         the dictionary the router checks user/password logins against
+    world.json5           one client config per node: its own user/password (and, with
+    recorder.json5        --tls, its certificate, key and the CA, inline): each works as
+    observer.json5        `--zenoh-config FILE` for the node's command
+    anchor-<id>.json5
+    agent-<id>.json5
+    secrets.json          what was generated (no secret in it)
+
+The ACL (SECURITY.md) is default-deny and names each node by its user (and, with --tls,
+also by its certificate's common name). What a node may receive is allowed on the router's
+EGRESS, key by key, so a wider subscription (`isapf/**`) does not get around it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import datetime as dt
+import ipaddress
+import json
+import os
+import secrets as _rand
+import sys
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from isapf.scenario import Scenario
+
+#: Every message kind the Zenoh ACL knows (eclipse-zenoh 1.10).
+ALL_MESSAGES = (
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "reply",
+    "declare_queryable",
+    "liveliness_token",
+    "liveliness_query",
+    "declare_liveliness_subscriber",
+)
+#: ctl verbs that only read (what the observer may ask without control).
+READ_VERBS = ("status",)
+PASSWORDS = "passwords.txt"
+MANIFEST = "secrets.json"
+
+
+@dataclass
+class Node:
+    """One client of the router: its role, id, user name and password."""
+
+    role: str  # world, recorder, observer, anchor, agent
+    id: str
+    user: str
+    password: str = field(repr=False)
+
+    @property
+    def file(self) -> str:
+        return f"{self.user}.json5"
+
+
+def node_user(role: str, node_id: str) -> str:
+    """The user name (and file stem, and certificate CN) of a node."""
+    return role if role in ("world", "recorder", "observer") else f"{role}-{node_id}"
+
+
+def router_user(name: str) -> str:
+    return "router" if name == "router" else f"router-{name}"
+
+
+def nodes_of(scen: Scenario) -> list[Node]:
+    """Every client of a scenario's swarm, each with a fresh random password."""
+
+    def mk(role: str, nid: str) -> Node:
+        return Node(role, nid, node_user(role, nid), _rand.token_urlsafe(24))
+
+    out = [mk("world", "world"), mk("recorder", "recorder"), mk("observer", "observer")]
+    out += [mk("anchor", a) for a in scen.anchor_ids]
+    out += [mk("agent", g) for g in scen.agent_ids]
+    return out
+
+
+# -- the ACL ------------------------------------------------------------------------------------
+
+
+def _rules_of(n: Node, p: str, control: bool) -> list[tuple[list[str], str, list[str]]]:
+    """(messages, flow, key expressions) a node is allowed; everything else is denied."""
+    if n.role == "world":
+        # the world owns the truth: it may put obs, missions, faults and world/**
+        return [(list(ALL_MESSAGES), f, [f"{p}/**"]) for f in ("ingress", "egress")]
+    if n.role in ("recorder", "observer"):
+        reads = [f"{p}/ctl/status", f"{p}/world/config", f"{p}/world/result"]
+        if n.role == "recorder":  # the launcher: stops the run, acknowledges process faults
+            queries = [*reads, f"{p}/ctl/stop", f"{p}/ctl/fault_ack"]
+        else:
+            queries = [*reads, f"{p}/ctl/*"] if control else reads
+        return [
+            (["declare_subscriber"], "ingress", [f"{p}/**"]),
+            (["declare_queryable"], "egress", [f"{p}/**"]),
+            (["put"], "egress", [f"{p}/**"]),
+            (["declare_liveliness_subscriber", "liveliness_query"], "ingress", [f"{p}/alive/**"]),
+            (["liveliness_token", "reply"], "egress", [f"{p}/alive/**"]),
+            (["query"], "ingress", queries),
+            (["reply"], "egress", queries),
+        ]
+    r, i = n.role, n.id
+    own_in = [f"{p}/fault/{r}/{i}"]
+    puts = [f"{p}/hello/{r}/{i}"]
+    queries = [f"{p}/world/config", f"{p}/ctl/fault_check"]
+    if r == "agent":
+        own_in += [f"{p}/agent/{i}/obs", f"{p}/agent/{i}/mission"]
+        puts.append(f"{p}/agent/{i}/report")
+        queries.append(f"{p}/ctl/status")  # to verify a step jump (agent/node.py)
+    else:
+        puts.append(f"{p}/anchor/{i}/beacon")
+    return [
+        # others' subscriptions and queryables (their key expressions, never data): without
+        # them a publisher would see nobody interested and drop its puts at the source
+        (["declare_subscriber", "declare_queryable"], "egress", [f"{p}/**"]),
+        (["put"], "ingress", puts),
+        (["liveliness_token"], "ingress", [f"{p}/alive/{r}/{i}"]),
+        # any subscription may be declared (isapf/** too): what is delivered is decided on
+        # the EGRESS, message by message, and only the node's own inputs pass there
+        (["declare_subscriber"], "ingress", [f"{p}/**"]),
+        (["put"], "egress", own_in),
+        (["query"], "ingress", queries),
+        (["reply"], "egress", queries),
+    ]
+
+
+def acl(
+    nodes: Sequence[Node],
+    swarm: str,
+    *,
+    routers: Sequence[str] = ("router",),
+    tls: bool = False,
+    control: bool = True,
+    router_zids: Sequence[str] = (),
+) -> dict[str, Any]:
+    """The router's access_control section: default deny, one policy per node."""
+    p = f"isapf/{swarm}"
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for n in nodes:
+        ids = []
+        for k, (msgs, flow, keys) in enumerate(_rules_of(n, p, control)):
+            rid = f"{n.user}.{k}"
+            rules.append(
+                {
+                    "id": rid,
+                    "messages": msgs,
+                    "flows": [flow],
+                    "permission": "allow",
+                    "key_exprs": keys,
+                }
+            )
+            ids.append(rid)
+        subj: dict[str, Any] = {"id": n.user, "usernames": [n.user]}
+        if tls:  # both must match: the login and the certificate
+            subj["cert_common_names"] = [n.user]
+        subjects.append(subj)
+        policies.append({"id": n.user, "rules": ids, "subjects": [n.user]})
+    # linked routers: everything of the swarm; a router that accepted our connection has no
+    # user on our side, so it is named by its certificate (TLS) or its Zenoh id (no TLS)
+    rusers = [router_user(r) for r in routers]
+    rules.append(
+        {
+            "id": "routers",
+            "messages": list(ALL_MESSAGES),
+            "flows": ["ingress", "egress"],
+            "permission": "allow",
+            "key_exprs": [f"{p}/**"],
+        }
+    )
+    subjects.append({"id": "routers-login", "usernames": rusers})
+    rsubj = ["routers-login"]
+    if tls:
+        subjects.append({"id": "routers-cert", "cert_common_names": rusers})
+        rsubj.append("routers-cert")
+    elif router_zids:
+        subjects.append({"id": "routers-zid", "zids": list(router_zids)})
+        rsubj.append("routers-zid")
+    policies.append({"id": "routers", "rules": ["routers"], "subjects": rsubj})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+# -- TLS ----------------------------------------------------------------------------------------
+
+
+@dataclass
+class Pki:
+    """A CA and the certificates it signed: PEM bytes by name (`<user>`, `<user>-key`)."""
+
+    ca: bytes
+    certs: dict[str, tuple[bytes, bytes]]
+
+
+def make_pki(users: Iterable[str], hosts: Sequence[str], days: int = 365) -> Pki:
+    """A fresh CA (its key is not kept) and a certificate per user, CN = the user name; each
+    valid for `hosts` (DNS names or IP addresses) so that it can also serve as a router's."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    def name(cn: str) -> x509.Name:
+        return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+
+    now = dt.datetime.now(dt.UTC)
+    start, end = now - dt.timedelta(minutes=5), now + dt.timedelta(days=days)
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca = (
+        x509.CertificateBuilder()
+        .subject_name(name("isapf-ca"))
+        .issuer_name(name("isapf-ca"))
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(start)
+        .not_valid_after(end)
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                key_cert_sign=True,
+                crl_sign=True,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .sign(ca_key, hashes.SHA256())
+    )
+    sans: list[x509.GeneralName] = []
+    for h in hosts:
+        try:
+            sans.append(x509.IPAddress(ipaddress.ip_address(h)))
+        except ValueError:
+            sans.append(x509.DNSName(h))
+    pem = serialization.Encoding.PEM
+    certs = {}
+    for u in users:
+        key = ec.generate_private_key(ec.SECP256R1())
+        cert = (
+            x509.CertificateBuilder()
+            .subject_name(name(u))
+            .issuer_name(ca.subject)
+            .public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(start)
+            .not_valid_after(end)
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.SubjectAlternativeName(sans), critical=False)
+            .add_extension(
+                x509.ExtendedKeyUsage(
+                    [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
+                ),
+                critical=False,
+            )
+            .sign(ca_key, hashes.SHA256())
+        )
+        certs[u] = (
+            cert.public_bytes(pem),
+            key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()),
+        )
+    return Pki(ca.public_bytes(pem), certs)
+
+
+def _b64(b: bytes) -> str:
+    return base64.b64encode(b).decode()
+
+
+def _tls_section(pki: Pki, user: str, *, listen: bool) -> dict[str, Any]:
+    cert, key = pki.certs[user]
+    d: dict[str, Any] = {
+        "root_ca_certificate_base64": _b64(pki.ca),
+        "enable_mtls": True,
+        "verify_name_on_connect": True,
+        "connect_certificate_base64": _b64(cert),
+        "connect_private_key_base64": _b64(key),
+    }
+    if listen:
+        d["listen_certificate_base64"] = _b64(cert)
+        d["listen_private_key_base64"] = _b64(key)
+    return d
+
+
+# -- files --------------------------------------------------------------------------------------
+
+
+def _write(path: Path, text: str) -> None:
+    """Write a file readable by its owner only (created 0600, never world-readable)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.chmod(path, 0o600)
+
+
+@dataclass
+class Secrets:
+    """What `generate` wrote: the directory, the nodes, the routers, TLS or not."""
+
+    dir: Path
+    swarm: str
+    nodes: list[Node]
+    routers: list[str]
+    tls: bool
+
+    def client(self, role: str, node_id: str | None = None) -> Path:
+        """The client config file of a node."""
+        return self.dir / f"{node_user(role, node_id or role)}.json5"
+
+    def router(self, name: str = "router") -> Path:
+        return self.dir / f"{router_user(name)}.json5"
+
+    def login(self, role: str, node_id: str | None = None) -> tuple[str, str]:
+        u = node_user(role, node_id or role)
+        n = next(n for n in self.nodes if n.user == u)
+        return n.user, n.password
+
+
+def generate(
+    out: Path,
+    scen: Scenario,
+    swarm: str = "default",
+    *,
+    tls: bool = False,
+    routers: Sequence[str] = ("router",),
+    hosts: Sequence[str] = ("localhost", "127.0.0.1"),
+    control: bool = True,
+    base: str | None = None,
+) -> Secrets:
+    """Write every file of the swarm's credentials into `out` (see the module docstring).
+
+    `base` is the directory the router will read `passwords.txt` from (default: `out`);
+    `routers` names the routers of a multi-host deployment (one per host)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    os.chmod(out, 0o700)
+    nodes = nodes_of(scen)
+    rpass = {r: _rand.token_urlsafe(24) for r in routers}
+    logins = [(n.user, n.password) for n in nodes] + [(router_user(r), rpass[r]) for r in routers]
+    _write(out / PASSWORDS, "".join(f"{u}:{pw}\n" for u, pw in logins))
+    pki = make_pki([u for u, _ in logins], hosts) if tls else None
+    # a router that accepted our connection is named by its Zenoh id without TLS
+    zids = {r: _rand.token_hex(16) for r in routers}
+    policy = acl(
+        nodes,
+        swarm,
+        routers=routers,
+        tls=tls,
+        control=control,
+        router_zids=list(zids.values()) if len(routers) > 1 and not tls else (),
+    )
+    dict_path = str(Path(base) / PASSWORDS) if base else str((out / PASSWORDS).resolve())
+    for r in routers:
+        u = router_user(r)
+        cfg: dict[str, Any] = {
+            "mode": "router",
+            "transport": {
+                "auth": {"usrpwd": {"user": u, "password": rpass[r], "dictionary_file": dict_path}}
+            },
+            "access_control": policy,
+        }
+        if len(routers) > 1:
+            cfg["id"] = zids[r]
+        if pki is not None:
+            cfg["transport"]["link"] = {"tls": _tls_section(pki, u, listen=True)}
+        _write(out / f"{u}.json5", json.dumps(cfg, indent=2) + "\n")
+    for n in nodes:
+        ccfg: dict[str, Any] = {
+            "mode": "client",
+            "transport": {"auth": {"usrpwd": {"user": n.user, "password": n.password}}},
+        }
+        if pki is not None:
+            ccfg["transport"]["link"] = {"tls": _tls_section(pki, n.user, listen=False)}
+        _write(out / n.file, json.dumps(ccfg, indent=2) + "\n")
+    manifest = {
+        "scenario": scen.name,
+        "swarm": swarm,
+        "tls": tls,
+        "control": control,
+        "routers": {router_user(r): f"{router_user(r)}.json5" for r in routers},
+        "nodes": [{"role": n.role, "id": n.id, "user": n.user, "file": n.file} for n in nodes],
+    }
+    _write(out / MANIFEST, json.dumps(manifest, indent=2) + "\n")
+    return Secrets(out, swarm, nodes, list(routers), tls)
+
+
+# -- CLI ----------------------------------------------------------------------------------------
+
+
+def cmd_secrets(args: argparse.Namespace) -> int:
+    from isapf.cli import UsageError, load_scenario
+    from isapf.protocol import Keys
+
+    try:
+        Keys(args.swarm)
+    except ValueError as e:
+        raise UsageError(f"--swarm: {e}") from None
+    routers = args.router or ["router"]
+    for r in routers:
+        if not r or not all(c.isalnum() or c in "-_" for c in r):
+            raise UsageError(f"--router {r!r}: letters, digits, '-' and '_' only")
+    if len(set(routers)) != len(routers):
+        raise UsageError(f"--router: names repeat ({', '.join(routers)})")
+    out = Path(args.dir)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"DIR {args.dir}: exists and is not a directory")
+    scen = load_scenario(args.scenario)
+    hosts = ["localhost", "127.0.0.1", *(args.host or [])]
+    s = generate(
+        out,
+        scen,
+        args.swarm,
+        tls=args.tls,
+        routers=routers,
+        hosts=hosts,
+        control=not args.no_control,
+        base=args.base,
+    )
+    print(
+        f"isapf secrets: {len(s.nodes)} clients and {len(routers)} router config(s) for "
+        f"{scen.name!r}, swarm {args.swarm!r}{', mutual TLS' if args.tls else ''} in {out}/",
+        file=sys.stderr,
+    )
+    for r in routers:
+        print(f"  router: isapf router --zenoh-config {s.router(r)}", file=sys.stderr)
+    print(f"  nodes:  --zenoh-config {out}/<user>.json5 (see {out}/{MANIFEST})", file=sys.stderr)
+    return 0
+
+
+def add_parser(sub: Any) -> None:
+    from isapf.cli import HelpFormatter
+
+    p = sub.add_parser(
+        "secrets",
+        help="write credentials and a default-deny ACL for a scenario's swarm",
+        description="Write, owner-only, the router's Zenoh config (user/password dictionary "
+        "and a default-deny ACL generated from the scenario and the key space) and one "
+        "client config per node (world, recorder, observer, each anchor, each agent), each "
+        "usable as --zenoh-config FILE. See SECURITY.md.",
+        formatter_class=HelpFormatter,
+    )
+    p.add_argument("dir", metavar="DIR", help="directory to write (created 0700)")
+    p.add_argument("--scenario", required=True, help="scenario name or TOML file")
+    p.add_argument(
+        "--swarm",
+        default=os.environ.get("ISAPF_SWARM", "default"),
+        help="swarm name the ACL is for: keys isapf/<swarm>/... (env ISAPF_SWARM)",
+    )
+    p.add_argument(
+        "--tls",
+        action="store_true",
+        help="also mutual TLS: a CA and a certificate per node and router (the ACL then "
+        "checks the certificate's name too); endpoints become tls/HOST:PORT",
+    )
+    p.add_argument(
+        "--router",
+        action="append",
+        metavar="NAME",
+        help="one router per host, linked with `isapf router --connect` (repeatable; "
+        "writes router-NAME.json5 each)",
+    )
+    p.add_argument(
+        "--host",
+        action="append",
+        metavar="HOST",
+        help="with --tls: a DNS name or IP address the routers are reached at (repeatable; "
+        "localhost and 127.0.0.1 always)",
+    )
+    p.add_argument(
+        "--no-control",
+        action="store_true",
+        help="the observer may only ask ctl/status (no pause, stop, waypoints, fault)",
+    )
+    p.add_argument(
+        "--base",
+        help="directory the router reads passwords.txt from (default DIR; e.g. a "
+        "container's mount point)",
+    )
+    p.set_defaults(func=cmd_secrets)
