@@ -17,7 +17,7 @@ from typing import Any
 
 import zenoh
 
-from isapf.zsession import die_with_parent, router_config
+from isapf.zsession import DEFAULT_LEASE_MS, die_with_parent, router_config
 
 log = logging.getLogger("isapf.router")
 
@@ -51,7 +51,7 @@ def count_denials(log_path: str | Path) -> int | None:
 def run_router(
     listen: list[str],
     *,
-    lease_ms: int = 2500,
+    lease_ms: int = DEFAULT_LEASE_MS,
     config_file: str | None = None,
     connect: list[str] | None = None,
     acl_log: str = "count",
@@ -87,6 +87,6 @@ def run_router(
 
 
 if __name__ == "__main__":
-    from isapf.cli import main
+    from isapf.nodes_cli import role_main
 
-    sys.exit(main(["router", *sys.argv[1:]]))
+    sys.exit(role_main("router"))
