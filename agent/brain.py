@@ -30,6 +30,16 @@ class AgentConfig:
     obstacles: np.ndarray  # (Nob, 2)
     radii: np.ndarray  # (Nob,)
     z_is: np.ndarray  # (...) float
+    #: K: at most this many neighbour agents in the estimate and the IS objective, the
+    #: nearest by measured range (ties: the lower slot); 0, or K >= n_agents - 1: all heard
+    neighbours: int = 0
+    #: with K bounding: the anchors' compact width (at least what an agent can hear), 0 = all
+    anchor_slots: int = 0
+
+    @property
+    def bounded(self) -> bool:
+        """Whether K bounds the local network (else the paper's full network)."""
+        return 0 < self.neighbours < self.n_agents - 1
 
 
 @dataclass(frozen=True)
@@ -58,6 +68,10 @@ class Obs:
     n_heard: np.ndarray  # (..., Na) bool
     true_pos: np.ndarray | None = None  # (..., 2), only in "true positions" runs
     est_override: tuple[np.ndarray, np.ndarray] | None = None  # (est, var) of the joint WLS
+    #: link lists instead of every slot (bounded runs only): the neighbour columns' agent
+    #: slots (..., M) and the anchor columns' anchor slots (..., Ma), ascending, -1 = padding
+    n_slot: np.ndarray | None = None
+    a_slot: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -160,11 +174,98 @@ def is_gradient(cfg: AgentConfig, est: np.ndarray, obs: Obs, onehot: np.ndarray)
     return np.add.reduce(g * onehot[..., None], axis=-2)
 
 
+def local_network(cfg: AgentConfig, obs: Obs) -> tuple[AgentConfig, Obs, np.ndarray]:
+    """The agent's bounded local network: itself (slot 0) and its K nearest heard neighbours
+    by measured range (ties: the lower slot; then padding), with its heard anchors in slot
+    order padded to `anchor_slots` (if set). `obs` must be canonical (own slot unheard).
+
+    Returns the local config (own = 0, n_agents = K + 1), observation and own one-hot. What
+    unheard columns the observation holds does not change the result (dense or link lists).
+    """
+    K = cfg.neighbours
+    m = obs.n_rss.shape[-1]
+    if m < K:  # fewer columns than K (link lists): pad with unheard ones
+        obs = _pad_columns(obs, K - m)
+    d = channel.distance(obs.n_rss, cfg.params)
+    usable = obs.n_heard & np.isfinite(d)
+    order = np.argsort(np.where(usable, d, np.inf), axis=-1, kind="stable")[..., :K]
+    h = np.take_along_axis(usable, order, axis=-1)
+    lead = h.shape[:-1]
+
+    def pick(a: np.ndarray) -> np.ndarray:
+        """Own slot (zeros) first, then the chosen columns (zero where padding)."""
+        if a.ndim == h.ndim:
+            v = np.where(h, np.take_along_axis(a, order, axis=-1), 0.0)
+            return np.concatenate([np.zeros((*lead, 1)), v], axis=-1)
+        v = np.where(h[..., None], np.take_along_axis(a, order[..., None], axis=-2), 0.0)
+        return np.concatenate([np.zeros((*lead, 1, a.shape[-1])), v], axis=-2)
+
+    n_heard = np.concatenate([np.zeros((*lead, 1), dtype=bool), h], axis=-1)
+    a_pos, a_rss, a_heard = obs.a_pos, obs.a_rss, obs.a_heard
+    A = cfg.anchor_slots
+    if A > 0:
+        if a_rss.shape[-1] < A:  # fewer anchor columns than slots: pad with unheard ones
+            n = A - a_rss.shape[-1]
+            a_pos = np.concatenate([a_pos, np.zeros((*a_pos.shape[:-2], n, 2))], axis=-2)
+            a_rss = np.concatenate([a_rss, np.zeros((*a_rss.shape[:-1], n))], axis=-1)
+            a_heard = np.concatenate([a_heard, np.zeros((*a_heard.shape[:-1], n), bool)], -1)
+        ao = np.argsort(~a_heard, axis=-1, kind="stable")[..., :A]  # heard first, slot order
+        ah = np.take_along_axis(a_heard, ao, axis=-1)
+        a_pos = np.where(ah[..., None], np.take_along_axis(a_pos, ao[..., None], axis=-2), 0.0)
+        a_rss = np.where(ah, np.take_along_axis(a_rss, ao, axis=-1), 0.0)
+        a_heard = ah
+    lobs = replace(
+        obs,
+        a_pos=a_pos,
+        a_rss=a_rss,
+        a_heard=a_heard,
+        n_pos=pick(obs.n_pos),
+        n_var=pick(obs.n_var),
+        n_info=pick(obs.n_info),
+        n_rss=pick(obs.n_rss),
+        n_heard=n_heard,
+        n_slot=None,
+        a_slot=None,
+    )
+    lcfg = replace(cfg, own=np.zeros_like(cfg.own), n_agents=K + 1, neighbours=0)
+    return lcfg, lobs, np.arange(K + 1) == 0
+
+
+def _pad_columns(obs: Obs, n: int) -> Obs:
+    """n more neighbour columns, unheard and zero."""
+    lead = obs.n_rss.shape[:-1]
+
+    def cat(a: np.ndarray, *tail: int) -> np.ndarray:
+        return np.concatenate([a, np.zeros((*lead, n, *tail), a.dtype)], axis=len(lead))
+
+    return replace(
+        obs,
+        n_pos=cat(obs.n_pos, 2),
+        n_var=cat(obs.n_var),
+        n_info=cat(obs.n_info, 3),
+        n_rss=cat(obs.n_rss),
+        n_heard=cat(obs.n_heard),
+    )
+
+
 def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Report]:
-    """One lockstep step: localize at step t, update the waypoint, command u(t)."""
+    """One lockstep step: localize at step t, update the waypoint, command u(t).
+
+    With K bounding (`AgentConfig.bounded`) the estimate, the IS gradient and the reported
+    anchor information use the local network (`local_network`); repulsion keeps every heard
+    neighbour and anchor (collision avoidance is not the estimate's business).
+    """
     p, o = cfg.params, cfg.options
-    onehot = np.arange(cfg.n_agents) == cfg.own[..., None]
+    if obs.n_slot is None:
+        onehot = np.arange(cfg.n_agents) == cfg.own[..., None]
+    else:
+        if not cfg.bounded:
+            raise ValueError("link-list observations need a bounded local network (K)")
+        onehot = obs.n_slot == cfg.own[..., None]
     obs = _canonical(obs, onehot)
+    full = obs
+    if cfg.bounded:
+        cfg, obs, onehot = local_network(cfg, obs)
 
     # 1. Localize (Eq. 3, per agent), dead-reckon without references.
     n_refs = np.add.reduce(obs.a_heard, axis=-1) + np.add.reduce(obs.n_heard, axis=-1)
@@ -209,8 +310,8 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
     f_a = controller.attractive(
         est, goal, p.z_a, combined=o.attraction == "combined", d_star=o.d_star
     )
-    f_r = controller.repulsive(est, obs.n_pos, obs.n_heard, p.z_r, p.eta_thres)
-    f_r = f_r + controller.repulsive(est, obs.a_pos, obs.a_heard, p.z_r, p.eta_thres)
+    f_r = controller.repulsive(est, full.n_pos, full.n_heard, p.z_r, p.eta_thres)
+    f_r = f_r + controller.repulsive(est, full.a_pos, full.a_heard, p.z_r, p.eta_thres)
     if cfg.obstacles.shape[0]:
         f_r = f_r + controller.repulsive(
             est,

@@ -16,6 +16,8 @@ joint estimator, the paper's gradient construction, many references) go to `brai
 from __future__ import annotations
 
 import math
+from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
@@ -86,8 +88,56 @@ def supports(cfg: brain.AgentConfig, obs: brain.Obs) -> bool:
         and o.gradient == "exact"
         and o.objective in ("network", "own")
         and o.weights in ("inverse-variance", "paper")
-        and obs.a_rss.shape[-1] + cfg.n_agents <= MAX_REFS
+        and obs.n_slot is None
+        and _widths(cfg, obs) <= MAX_REFS
     )
+
+
+def _widths(cfg: brain.AgentConfig, obs: brain.Obs) -> int:
+    """References the estimate runs over: anchors and agents, or the local network's."""
+    if not cfg.bounded:
+        return obs.a_rss.shape[-1] + cfg.n_agents
+    return (cfg.anchor_slots or obs.a_rss.shape[-1]) + cfg.neighbours + 1
+
+
+def _local(
+    cfg: brain.AgentConfig,
+    a_pos: list[list[float]],
+    a_rss: list[float],
+    a_heard: list[bool],
+    n_pos: list[list[float]],
+    n_var: list[float],
+    n_info: list[list[float]],
+    n_rss: list[float],
+    n_heard: list[bool],
+) -> tuple[Any, ...]:
+    """brain.local_network for one agent: itself first, then its K nearest heard neighbours
+    by measured range (ties: the lower slot), padding; heard anchors first (slot order)."""
+    K = cfg.neighbours
+    d = channel.distance(np.array(n_rss), cfg.params).tolist()
+    inf = math.inf
+    key = [di if (h and _isfinite(di)) else inf for di, h in zip(d, n_heard, strict=True)]
+    order = sorted(range(len(key)), key=lambda j: (key[j], j))[:K]
+    h = [key[j] != inf for j in order]
+    pad = K - len(order)
+    ln_pos = [[0.0, 0.0]] + [n_pos[j] if hj else [0.0, 0.0] for j, hj in zip(order, h)]
+    ln_var = [0.0] + [n_var[j] if hj else 0.0 for j, hj in zip(order, h)]
+    ln_info = [[0.0, 0.0, 0.0]] + [n_info[j] if hj else [0.0, 0.0, 0.0] for j, hj in zip(order, h)]
+    ln_rss = [0.0] + [n_rss[j] if hj else 0.0 for j, hj in zip(order, h)]
+    ln_heard = [False, *h]
+    ln_pos += [[0.0, 0.0]] * pad
+    ln_var += [0.0] * pad
+    ln_info += [[0.0, 0.0, 0.0]] * pad
+    ln_rss += [0.0] * pad
+    ln_heard += [False] * pad
+    A = cfg.anchor_slots
+    if A > 0:
+        idx = [b for b, hb in enumerate(a_heard) if hb][:A]
+        n = A - len(idx)
+        a_pos = [a_pos[b] for b in idx] + [[0.0, 0.0]] * n
+        a_rss = [a_rss[b] for b in idx] + [0.0] * n
+        a_heard = [True] * len(idx) + [False] * n
+    return a_pos, a_rss, a_heard, ln_pos, ln_var, ln_info, ln_rss, ln_heard
 
 
 def _weights(d: list[float], v: list[float], m: list[bool], S: float, paper: bool) -> list[float]:
@@ -554,6 +604,19 @@ def step(
         v if h else [0.0, 0.0, 0.0] for v, h in zip(obs.n_info[0].tolist(), n_heard, strict=True)
     ]
 
+    r_pos, r_heard = n_pos, n_heard  # repulsion: every heard neighbour and anchor
+    a_all, a_all_heard = a_pos, a_heard
+    a_rss = obs.a_rss[0].tolist()
+    n_var = obs.n_var[0].tolist()
+    n_rss = obs.n_rss[0].tolist()
+    lcfg, lk = cfg, k
+    if cfg.bounded:
+        a_pos, a_rss, a_heard, n_pos, n_var, n_info, n_rss, n_heard = _local(
+            cfg, a_pos, a_rss, a_heard, n_pos, n_var, n_info, n_rss, n_heard
+        )
+        lcfg = replace(cfg, own=np.zeros_like(cfg.own), n_agents=cfg.neighbours + 1, neighbours=0)
+        lk = 0
+
     n_refs = sum(a_heard) + sum(n_heard)
     if o.positions == "true":
         if obs.true_pos is None:
@@ -565,8 +628,8 @@ def step(
         ex, ey, var, determined = _wls(
             [r[0] for r in refs],
             [r[1] for r in refs],
-            [0.0] * len(a_pos) + obs.n_var[0].tolist(),
-            obs.a_rss[0].tolist() + obs.n_rss[0].tolist(),
+            [0.0] * len(a_pos) + n_var,
+            a_rss + n_rss,
             a_heard + n_heard,
             tuple(state.beacon_pos[0].tolist()),  # type: ignore[arg-type]
             float(state.beacon_var[0]),
@@ -595,8 +658,8 @@ def step(
     if o.attraction == "combined" and dist < o.d_star:
         fax, fay = p.z_a * dx / o.d_star, p.z_a * dy / o.d_star
     z_r, eta = p.z_r, p.eta_thres
-    r1 = _repulsive(ex, ey, [q[0] for q in n_pos], [q[1] for q in n_pos], n_heard, z_r, eta)
-    r2 = _repulsive(ex, ey, [q[0] for q in a_pos], [q[1] for q in a_pos], a_heard, z_r, eta)
+    r1 = _repulsive(ex, ey, [q[0] for q in r_pos], [q[1] for q in r_pos], r_heard, z_r, eta)
+    r2 = _repulsive(ex, ey, [q[0] for q in a_all], [q[1] for q in a_all], a_all_heard, z_r, eta)
     frx, fry = r1[0] + r2[0], r1[1] + r2[1]
     if cfg.obstacles.shape[0]:
         ob = cfg.obstacles.tolist()
@@ -616,7 +679,7 @@ def step(
         z_is = z_is * min(1.0, dist / o.d_star)
     fix = fiy = 0.0
     if z_is > 0:
-        vx, vy = _unit(*_is_gradient(cfg, k, ex, ey, a_pos, a_heard, n_pos, n_heard, n_info))
+        vx, vy = _unit(*_is_gradient(lcfg, lk, ex, ey, a_pos, a_heard, n_pos, n_heard, n_info))
         fix, fiy = -z_is * vx, -z_is * vy
     if done:
         fax = fay = frx = fry = fix = fiy = 0.0

@@ -109,6 +109,15 @@ def add_option_args(p: argparse.ArgumentParser, *, positions_multi: bool = False
         help="at most this many Gauss-Newton iterations per estimate (each one "
         "stops when its step is below 1e-9 m)",
     )
+    g.add_argument(
+        "--neighbours",
+        type=int,
+        default=None,
+        metavar="K",
+        help="bounded local networks: each agent uses at most K neighbour agents (the "
+        "nearest by measured range) in its estimate and IS objective, and every anchor it "
+        "hears; 0 = all (the paper). Default: the scenario's `neighbours` parameter",
+    )
 
 
 def options_from(args: argparse.Namespace) -> Options:
@@ -125,6 +134,7 @@ def options_from(args: argparse.Namespace) -> Options:
             fade_is=args.fade_is,
             u_max=args.u_max,
             gn_iters=args.gn_iters,
+            neighbours=args.neighbours,
         )
     except ValueError as e:
         raise UsageError(str(e)) from None

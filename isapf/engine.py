@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from agent import brain as agent_brain
-from isapf import channel
+from isapf import channel, neighbourhood
 from isapf.estimators import wls_joint
 from isapf.faults import RADIO, FaultPlan
 from isapf.params import Options
@@ -110,6 +110,13 @@ def agent_config(
     """Agent configs for slots `own` (broadcast to `lead`), as the processes build them."""
     wps, n_wp = scen.waypoints_padded()
     obst, radii = scen.obstacle_arrays()
+    k = opts.neighbours_for(scen.params)
+    na = len(scen.agents)
+    slots = 0
+    if 0 < k < na - 1:
+        nb = len(scen.anchors)
+        slots = neighbourhood.anchor_slots(scen.anchor_positions(), scen.params)
+        slots = slots if slots < nb else 0
     return agent_brain.AgentConfig(
         params=scen.params,
         options=opts,
@@ -120,6 +127,8 @@ def agent_config(
         obstacles=obst,
         radii=radii,
         z_is=np.broadcast_to(z_is, lead).astype(np.float64).copy(),
+        neighbours=k,
+        anchor_slots=slots,
     )
 
 

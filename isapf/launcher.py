@@ -612,4 +612,6 @@ def options_argv(o: Options) -> list[str]:
     ]
     if o.fade_is:
         argv.append("--fade-is")
+    if o.neighbours is not None:
+        argv += ["--neighbours", str(o.neighbours)]
     return argv

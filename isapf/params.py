@@ -32,6 +32,9 @@ class Params:
     sigma_tr: float = 1e-3  # m, transition noise std per axis
     mu: float = 0.2  # step size
     max_steps: int = 1500
+    #: The scenario's bound on an agent's local network: at most this many neighbour agents
+    #: (the nearest by measured range) in its estimate and IS objective; 0 = all it hears.
+    neighbours: int = 0
 
     @property
     def gamma(self) -> float:
@@ -80,6 +83,9 @@ class Options:
     u_max: float = 0.0  # m per step; 0 = no saturation
     gn_iters: int = 20  # at most this many WLS iterations per estimate
     prior_info: float = PRIOR_INFO
+    #: at most K neighbour agents per local network; None = the scenario's `neighbours`
+    #: parameter, 0 = all heard (the paper)
+    neighbours: int | None = None
 
     def __post_init__(self) -> None:
         for name, allowed in (
@@ -99,6 +105,16 @@ class Options:
             raise ValueError(f"option u_max={self.u_max}: must be >= 0")
         if self.gn_iters < 1:
             raise ValueError(f"option gn_iters={self.gn_iters}: must be >= 1")
+        if self.neighbours is not None and (
+            isinstance(self.neighbours, bool)
+            or not isinstance(self.neighbours, int)
+            or self.neighbours < 0
+        ):
+            raise ValueError(f"option neighbours={self.neighbours!r}: must be a whole number >= 0")
+
+    def neighbours_for(self, params: Params) -> int:
+        """The K a run uses: this option if set, else the scenario's (0 = unbounded)."""
+        return params.neighbours if self.neighbours is None else self.neighbours
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -25,6 +25,7 @@ TRANSITION = 2
 MONTE_CARLO = 3
 BEACON_LOSS = 4
 HOSTILE = 5
+SCENARIO = 6  # generated scenarios' layouts (seed 0)
 
 
 def entity_key(name: str) -> int:

@@ -158,7 +158,8 @@ def _ident(v: Any, where: str, fname: str) -> str:
 
 
 _POSITIVE = {"d0", "n_p", "sigma_db", "sens_range", "eta_thres", "goal_thres", "mu", "max_steps"}
-_NONNEG = {"z_a", "z_r", "z_is", "sigma_tr"}
+_NONNEG = {"z_a", "z_r", "z_is", "sigma_tr", "neighbours"}
+_WHOLE = {"max_steps", "neighbours"}
 
 
 def parse_params(raw: Any, where: str) -> Params:
@@ -173,7 +174,7 @@ def parse_params(raw: Any, where: str) -> Params:
             raise _err(where, fname, f"unknown parameter (known: {', '.join(PARAM_NAMES)})")
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
             raise _err(where, fname, f"expected a finite number, got {v!r}")
-        if k == "max_steps":
+        if k in _WHOLE:
             if int(v) != v:
                 raise _err(where, fname, f"expected a whole number, got {v!r}")
             v = int(v)
@@ -181,7 +182,7 @@ def parse_params(raw: Any, where: str) -> Params:
             raise _err(where, fname, f"must be > 0, got {v!r}")
         if k in _NONNEG and v < 0:
             raise _err(where, fname, f"must be >= 0, got {v!r}")
-        kw[k] = float(v) if k != "max_steps" else v
+        kw[k] = float(v) if k not in _WHOLE else v
     return Params(**kw)
 
 
@@ -324,22 +325,89 @@ def swarm(n: int) -> Scenario:
         name=f"swarm-{n}",
         anchors=tuple(anchors),
         agents=tuple(agents),
-        params=Params(max_steps=600),
-        description=f"Generated: {n} agents crossing a 40 m circle, 9 anchors (scaling studies)",
+        params=Params(max_steps=600, neighbours=SWARM_NEIGHBOURS),
+        description=f"Generated: {n} agents crossing a 40 m circle, 9 anchors, local networks"
+        f" of at most {SWARM_NEIGHBOURS} neighbours (the dense stress test)",
         reconstruction=False,
         source=f"generated:swarm-{n}",
+    )
+
+
+#: K of swarm-N: every agent hears every other, each uses its 8 nearest.
+SWARM_NEIGHBOURS = 8
+#: field-N: each agent owns a square cell of this side (m), anchors sit on every other cell
+#: corner (a lattice of twice this spacing), K = FIELD_NEIGHBOURS.
+FIELD_CELL = 15.0
+FIELD_NEIGHBOURS = 4
+FIELD_MAX = 10_000
+
+
+def field_n(n: int) -> Scenario:
+    """A generated swarm of constant density: n agents, one per 15 m cell of a near-square
+    grid (the area grows with n), anchors on a 30 m lattice covering it, each agent a short
+    tour (three corners of a 6-8 m square around its cell's centre, from the fourth).
+
+    Tours stay inside their cells: no point that every agent must cross, no two agents
+    within eta_thres of each other, every waypoint more than eta_thres from every anchor.
+    The corner to start from, the direction and the square's size are keyed by the agent id.
+    """
+    if n < 1 or n > FIELD_MAX:
+        raise ScenarioError(f"field-{n}: agents: expected 1..{FIELD_MAX} agents")
+    g = FIELD_CELL
+    cols = math.ceil(math.sqrt(n))
+    rows = math.ceil(n / cols)
+    spacing = 2.0 * g
+    ax = math.ceil(cols * g / spacing)
+    ay = math.ceil(rows * g / spacing)
+    anchors = [
+        AnchorSpec(f"anchor{i * (ay + 1) + j:05d}", (i * spacing, j * spacing))
+        for i in range(ax + 1)
+        for j in range(ay + 1)
+    ]
+    from isapf import rng
+
+    ids = [f"agent{i:05d}" for i in range(n)]
+    keys = np.array([entity_key(a) for a in ids], dtype=np.uint64)
+    u = rng.uniform(0, rng.SCENARIO, keys[:, None], np.arange(3)[None, :])
+    corners = ((-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0))
+    agents = []
+    for i, aid in enumerate(ids):
+        c, r = i % cols, i // cols
+        cx, cy = (c + 0.5) * g, (r + 0.5) * g
+        h = 3.0 + float(u[i, 0])  # half side in [3, 4] m
+        first = int(u[i, 1] * 4)
+        turn = 1 if u[i, 2] < 0.5 else -1
+        pts = [
+            (
+                round(cx + h * corners[(first + turn * k) % 4][0], 6),
+                round(cy + h * corners[(first + turn * k) % 4][1], 6),
+            )
+            for k in range(4)
+        ]
+        agents.append(AgentSpec(aid, pts[0], tuple(pts[1:])))
+    return Scenario(
+        name=f"field-{n}",
+        anchors=tuple(anchors),
+        agents=tuple(agents),
+        params=Params(max_steps=600, neighbours=FIELD_NEIGHBOURS),
+        description=f"Generated: {n} agents at constant density (one per {g:g} m cell,"
+        f" {cols}x{rows} cells), {len(anchors)} anchors on a {spacing:g} m lattice,"
+        f" local networks of at most {FIELD_NEIGHBOURS} neighbours",
+        reconstruction=False,
+        source=f"generated:field-{n}",
     )
 
 
 #: Named scenario factories besides the TOML files: prefix -> factory(suffix).
 GENERATORS: dict[str, Callable[[str], Scenario]] = {
     "swarm-": lambda suffix: swarm(int(suffix)),
+    "field-": lambda suffix: field_n(int(suffix)),
 }
 
 
 def names() -> list[str]:
-    """Names `isapf scenarios` lists (the generated family is listed by one example)."""
-    return [*sorted(_builtin_files()), "swarm-8"]
+    """Names `isapf scenarios` lists (each generated family is listed by one example)."""
+    return [*sorted(_builtin_files()), "field-16", "swarm-8"]
 
 
 def load(name_or_path: str) -> Scenario:

@@ -178,7 +178,7 @@ def test_unsupported_configurations_use_the_brain() -> None:
         assert not scalar.supports(cfg, o)
         assert_same(cfg, s, o)
     big = scenario.load(f"swarm-{scalar.MAX_REFS}")
-    cfg = engine.agent_config(big, Options(), np.array([0.4]), (1,), np.array([0]))
+    cfg = engine.agent_config(big, Options(neighbours=0), np.array([0.4]), (1,), np.array([0]))
     nb = len(big.anchors)
     o = brain.Obs(
         step=0,

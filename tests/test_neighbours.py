@@ -1,0 +1,201 @@
+"""Bounded local networks (`neighbours = K`) and the `field-N` scenarios.
+
+K >= N - 1 is the paper's full network: the digests of main before K existed. A bounded K
+keeps the engines' contracts: the scalar brain's bits, batch independence, determinism.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from agent import brain, scalar
+from isapf import engine, neighbourhood, scenario
+from isapf.params import Options, Params
+
+#: Truth digests of these missions (seed 3) on main before the option existed.
+TODAY = {
+    ("collaborative", 0.4): "1975b46ce448b9f3e1ea6ec57211a920b2fc3815473e12f612565bea5fdebef7",
+    ("noncollaborative", 0.9): "52d991ca13384d5db7f5f72468b07420126f23e8ab098e27412560b8a57b8bf4",
+    ("swarm-8", 0.3): "24960ccab270f9416191e1234ff718c131aaec849e00d7f7d6fbd8af8a6413f2",
+}
+
+
+@pytest.mark.parametrize(("name", "z"), list(TODAY))
+def test_k_at_least_n_minus_1_is_todays_method(name: str, z: float) -> None:
+    scen = scenario.load(name)
+    na = len(scen.agents)
+    for k in (na - 1, 10**6):
+        r = engine.simulate(scen, Options(neighbours=k), [3], [z])[0]
+        assert r.truth_digest == TODAY[(name, z)], k
+
+
+def test_a_bounded_k_changes_the_mission_and_is_deterministic() -> None:
+    scen = scenario.load("swarm-8")
+    a = engine.simulate(scen, Options(neighbours=2), [3, 4], [0.3, 0.3])
+    b = engine.simulate(scen, Options(neighbours=2), [3], [0.3])[0]
+    assert a[0].truth_digest == b.truth_digest  # a mission in a batch = the mission alone
+    assert b.truth_digest != TODAY[("swarm-8", 0.3)]
+    assert b.completed
+
+
+def test_local_network_picks_the_nearest_by_measured_range_ties_by_slot() -> None:
+    p = Params()
+    na, K = 6, 2
+    cfg = brain.AgentConfig(
+        params=p,
+        options=Options(),
+        own=np.array([0]),
+        n_agents=na,
+        waypoints=np.zeros((1, 1, 2)),
+        n_wp=np.array([1]),
+        obstacles=np.zeros((0, 2)),
+        radii=np.zeros(0),
+        z_is=np.array([0.0]),
+        neighbours=K,
+    )
+    rss = np.array([[-40.0, -60.0, -50.0, -50.0, -45.0, -41.0]])
+    heard = np.array([[False, True, True, True, True, False]])  # slot 5 is the nearest, unheard
+    obs = brain.Obs(
+        step=0,
+        a_pos=np.zeros((1, 0, 2)),
+        a_rss=np.zeros((1, 0)),
+        a_heard=np.zeros((1, 0), bool),
+        n_pos=np.arange(na * 2, dtype=float).reshape(1, na, 2),
+        n_var=np.ones((1, na)),
+        n_info=np.zeros((1, na, 3)),
+        n_rss=rss,
+        n_heard=heard,
+    )
+    _, lobs, onehot = brain.local_network(cfg, obs)
+    # slot 4 (-45 dB) then the tie at -50 dB goes to slot 2, the lower one
+    assert lobs.n_pos[0].tolist() == [[0.0, 0.0], [8.0, 9.0], [4.0, 5.0]]
+    assert lobs.n_heard[0].tolist() == [False, True, True]
+    assert onehot.tolist() == [True, False, False]
+
+
+@pytest.mark.parametrize(("name", "k"), [("swarm-8", 2), ("field-16", None), ("field-36", 3)])
+def test_scalar_equals_brain_with_k(name: str, k: int | None) -> None:
+    from test_scalar import FIELDS, _slice, assert_same
+
+    scen = scenario.load(name)
+    opts = Options(neighbours=k)
+    log: list[tuple[brain.Obs, brain.AgentState]] = []
+
+    def keep(obs: brain.Obs, state: brain.AgentState) -> None:
+        if obs.step % 11 == 0:
+            log.append((obs, state))
+
+    engine.simulate(scen, opts, [5], [0.4], on_observe=keep)
+    assert len(log) > 10
+    for a in range(0, len(scen.agents), 3):
+        cfg = engine.agent_config(scen, opts, np.array([0.4]), (1,), np.array([a]))
+        assert cfg.bounded
+        for obs, state in log:
+            o = brain.Obs(step=obs.step, **{f: _slice(getattr(obs, f), a) for f in FIELDS})
+            assert scalar.supports(cfg, o)
+            s = brain.AgentState(**{f: _slice(v, a) for f, v in vars(state).items()})
+            assert_same(cfg, s, o)
+
+
+def test_neighbours_flag_and_param_validation() -> None:
+    with pytest.raises(ValueError, match="neighbours"):
+        Options(neighbours=-1)
+    with pytest.raises(scenario.ScenarioError, match=r"params\.neighbours"):
+        scenario.from_dict(
+            {
+                "name": "x",
+                "anchors": [{"id": "a", "pos": [0, 0]}],
+                "agents": [{"id": "g", "start": [1, 1], "waypoints": [[2, 2]]}],
+                "params": {"neighbours": 2.5},
+            }
+        )
+    assert Options().neighbours_for(Params(neighbours=3)) == 3
+    assert Options(neighbours=0).neighbours_for(Params(neighbours=3)) == 0
+
+
+# -- field-N ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n", [1, 7, 16, 100, 1000])
+def test_field_layout(n: int) -> None:
+    s = scenario.load(f"field-{n}")
+    assert s.name == f"field-{n}" and len(s.agents) == n
+    assert s.params.neighbours == scenario.FIELD_NEIGHBOURS
+    assert s == scenario.load(f"field-{n}")  # deterministic
+    a = s.anchor_positions()
+    pts = [np.array([g.start, *g.waypoints]) for g in s.agents]
+    allp = np.concatenate(pts)
+    # every waypoint and start is more than eta_thres from every anchor
+    d = np.sqrt(((allp[:, None] - a[None]) ** 2).sum(-1))
+    assert d.min() > s.params.eta_thres
+    # anchors cover the area: every point has >= 3 anchors within sens_range
+    assert ((d <= s.params.sens_range).sum(axis=1) >= 3).all()
+    # tours stay in their own cells: two agents' tours never come within eta_thres
+    cells = np.floor(np.array([p.mean(axis=0) for p in pts]) / scenario.FIELD_CELL)
+    assert len({tuple(c) for c in cells}) == n
+    for p, c in zip(pts, cells, strict=True):
+        lo = c * scenario.FIELD_CELL + (scenario.FIELD_CELL / 2 - 4.0) - 1e-9
+        assert (p >= lo).all() and (p <= lo + 8.0 + 2e-9).all()
+    # constant density: area per agent about one cell, whatever n
+    if n >= 16:
+        span = allp.max(axis=0) - allp.min(axis=0) + scenario.FIELD_CELL
+        assert 0.8 < span.prod() / (n * scenario.FIELD_CELL**2) < 1.5
+
+
+def test_field_hears_a_bounded_number_of_others() -> None:
+    """Agents within the hearing range stay the same few whatever N (cells are fixed)."""
+    r = neighbourhood.hearing_range(Params())
+    counts = []
+    for n in (100, 1000):
+        s = scenario.load(f"field-{n}")
+        x = s.starts()
+        i, j = neighbourhood.pairs_within(x, r + 2 * 4.0 * math.sqrt(2))
+        deg = np.bincount(np.concatenate([i, j]), minlength=n)
+        counts.append(deg.max())
+    assert counts[0] == counts[1] <= 50
+
+
+def test_field_mission_completes_in_process() -> None:
+    scen = scenario.load("field-16")
+    r = engine.simulate(scen, Options(), [1], [0.3])[0]
+    assert r.completed and r.steps < scen.params.max_steps
+
+
+def test_hearing_range_bounds_every_draw() -> None:
+    from isapf import channel
+
+    p = Params()
+    d = neighbourhood.hearing_range(p)
+    assert channel.sample(np.array(d), np.array(neighbourhood.Z_MAX), p) < channel.sensitivity(p)
+    assert math.sqrt(-2.0 * math.log(0.5 / 2**52)) < neighbourhood.Z_MAX
+
+
+def test_anchor_slots_bounds_what_one_agent_hears() -> None:
+    s = scenario.load("field-400")
+    p = s.params
+    a = s.anchor_positions()
+    k = neighbourhood.anchor_slots(a, p)
+    r = neighbourhood.hearing_range(p)
+    q = np.random.default_rng(0).uniform(a.min() - r, a.max() + r, (4000, 2))
+    worst = ((np.sqrt(((q[:, None] - a[None]) ** 2).sum(-1)) <= r).sum(axis=1)).max()
+    assert worst <= k < len(a)
+
+
+@pytest.mark.slow
+def test_processes_equal_inprocess_on_field_16_with_k_4(tmp_path) -> None:
+    """A real swarm: 16 agent and 9 anchor processes, K = 4 from the scenario's params."""
+    from swarm_util import run_cli, summary, swarm_name
+
+    common = ["field-16", "--zis", "0.3", "--seed", "2", "--max-steps", "120"]
+    common += ["--no-plots", "--rmse-samples", "0", "--quiet", "--neighbours", "4"]
+    run_cli(["run", *common, "--engine", "inprocess", "--out", str(tmp_path / "in")])
+    run_cli(["run", *common, "--swarm", swarm_name("k4"), "--out", str(tmp_path / "proc")])
+    a, b = summary(tmp_path / "in"), summary(tmp_path / "proc")
+    assert b["engine"] == "processes" and a["engine"] == "inprocess"
+    assert a["options"]["neighbours"] == b["options"]["neighbours"] == 4
+    assert b["steps"] == a["steps"]
+    assert b["truth_digest"] == a["truth_digest"]
+    assert b["events"].get("missed_step", 0) == 0
