@@ -110,7 +110,7 @@ def agent_config(
     """Agent configs for slots `own` (broadcast to `lead`), as the processes build them."""
     wps, n_wp = scen.waypoints_padded()
     obst, radii = scen.obstacle_arrays()
-    k = opts.neighbours_for(scen.params)
+    k = opts.neighbours
     na = len(scen.agents)
     slots = 0
     if 0 < k < na - 1:
@@ -172,7 +172,7 @@ def simulate(
     starts = np.broadcast_to(scen.starts(), (B, na, 2)).copy()
     lead = (B, na)
     cfg = agent_config(scen, opts, zis_a[:, None], lead, np.arange(na))
-    wcfg = world_brain.WorldConfig.for_scenario(scen, seeds_a)
+    wcfg = world_brain.WorldConfig.for_scenario(scen, seeds_a, opts)
     state = agent_brain.initial_state(cfg, starts)
     beacons = world_brain.Beacons(
         anchor_pos=np.broadcast_to(scen.anchor_positions(), (B, len(scen.anchors), 2)).copy(),

@@ -81,7 +81,7 @@ def test_scalar_equals_brain_with_k(name: str, k: int | None) -> None:
     from test_scalar import FIELDS, _slice, assert_same
 
     scen = scenario.load(name)
-    opts = Options(neighbours=k)
+    opts = Options(**dict(scen.options)) if k is None else Options(neighbours=k)
     log: list[tuple[brain.Obs, brain.AgentState]] = []
 
     def keep(obs: brain.Obs, state: brain.AgentState) -> None:
@@ -103,6 +103,8 @@ def test_scalar_equals_brain_with_k(name: str, k: int | None) -> None:
 def test_neighbours_flag_and_param_validation() -> None:
     with pytest.raises(ValueError, match="neighbours"):
         Options(neighbours=-1)
+    with pytest.raises(ValueError, match="neighbours"):
+        Options(neighbours=2.5)  # type: ignore[arg-type]
     with pytest.raises(scenario.ScenarioError, match=r"params\.neighbours"):
         scenario.from_dict(
             {
@@ -112,8 +114,8 @@ def test_neighbours_flag_and_param_validation() -> None:
                 "params": {"neighbours": 2.5},
             }
         )
-    assert Options().neighbours_for(Params(neighbours=3)) == 3
-    assert Options(neighbours=0).neighbours_for(Params(neighbours=3)) == 0
+    assert dict(scenario.load("swarm-64").options) == {"neighbours": scenario.SWARM_NEIGHBOURS}
+    assert Options().neighbours == 0  # the paper's full network by default
 
 
 # -- field-N ----------------------------------------------------------------------------------
@@ -123,7 +125,7 @@ def test_neighbours_flag_and_param_validation() -> None:
 def test_field_layout(n: int) -> None:
     s = scenario.load(f"field-{n}")
     assert s.name == f"field-{n}" and len(s.agents) == n
-    assert s.params.neighbours == scenario.FIELD_NEIGHBOURS
+    assert dict(s.options)["neighbours"] == scenario.FIELD_NEIGHBOURS
     assert s == scenario.load(f"field-{n}")  # deterministic
     a = s.anchor_positions()
     pts = [np.array([g.start, *g.waypoints]) for g in s.agents]
@@ -160,7 +162,7 @@ def test_field_hears_a_bounded_number_of_others() -> None:
 
 def test_field_mission_completes_in_process() -> None:
     scen = scenario.load("field-16")
-    r = engine.simulate(scen, Options(), [1], [0.3])[0]
+    r = engine.simulate(scen, Options(**dict(scen.options)), [1], [0.3])[0]
     assert r.completed and r.steps < scen.params.max_steps
 
 
@@ -186,11 +188,11 @@ def test_anchor_slots_bounds_what_one_agent_hears() -> None:
 
 @pytest.mark.slow
 def test_processes_equal_inprocess_on_field_16_with_k_4(tmp_path) -> None:
-    """A real swarm: 16 agent and 9 anchor processes, K = 4 from the scenario's params."""
+    """A real swarm: 16 agent and 9 anchor processes, K = 4 from the scenario's [params]."""
     from swarm_util import run_cli, summary, swarm_name
 
     common = ["field-16", "--zis", "0.3", "--seed", "2", "--max-steps", "120"]
-    common += ["--no-plots", "--rmse-samples", "0", "--quiet", "--neighbours", "4"]
+    common += ["--no-plots", "--rmse-samples", "0", "--quiet"]
     run_cli(["run", *common, "--engine", "inprocess", "--out", str(tmp_path / "in")])
     run_cli(["run", *common, "--swarm", swarm_name("k4"), "--out", str(tmp_path / "proc")])
     a, b = summary(tmp_path / "in"), summary(tmp_path / "proc")
