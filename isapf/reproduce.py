@@ -31,13 +31,12 @@ import os
 import shutil
 import sys
 import time
-from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from isapf import engine, fisher, plots, scenario
+from isapf import engine, fisher, plots, pool, scenario
 from isapf.params import PRIOR_INFO, Options
 from isapf.scenario import Scenario
 
@@ -93,7 +92,7 @@ def _run(
 ) -> tuple[Path, dict[str, Any]]:
     """One in-process run directory (recording + summary), reused if it holds this run."""
     from isapf.rundir import run_inprocess
-    from isapf.sweep import scenario_digest
+    from isapf.sweep_run import scenario_digest
 
     d = work / "runs" / f"{scen.name}-{opts.positions}-{opts.gradient}-{_ztag(z)}-s{seed}"
     ident = {
@@ -152,7 +151,7 @@ def _sweep(
     work: Path, name: str, runs: int, jobs: int, seed: int, progress: bool
 ) -> tuple[Path, dict[str, Any]]:
     """The Fig. 4 study of a scenario in WORK/sweep-NAME-rRUNS (resumed if already there)."""
-    from isapf.sweep import SweepError, run_sweep
+    from isapf.sweep_run import SweepError, run_sweep
 
     out = work / f"sweep-{name}-r{runs}"
     grid = (list(FIG4_ZIS), runs, ["true", "estimated"])
@@ -196,18 +195,6 @@ def _e6_task(name: str, variant: str, positions: str, zis: list[float], seeds: l
     return variant, positions, [(r.z_is, _e6_metrics(scen, r)) for r in res]
 
 
-def _pool_map(fn: Callable[..., Any], tasks: Sequence[tuple], jobs: int) -> list[Any]:
-    """fn(*task) for every task, over `jobs` spawned processes (never fork: Zenoh may be loaded)."""
-    if jobs <= 1 or len(tasks) <= 1:
-        return [fn(*t) for t in tasks]
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
-        futs = [ex.submit(fn, *t) for t in tasks]
-        return [f.result() for f in futs]
-
-
 def errata6_study(runs: int, jobs: int, seed: int = 0) -> list[dict[str, Any]]:
     """Every E6_VARIANTS x {estimated, true} x NC_ZIS cell of the non-collaborative scenario,
     `runs` missions each (seeds seed..seed+runs-1): completion, steps, steps and path walked
@@ -220,7 +207,7 @@ def errata6_study(runs: int, jobs: int, seed: int = 0) -> list[dict[str, Any]]:
             zs = [z for z in NC_ZIS for _ in range(n)]
             tasks.append((NC, v, p, zs, [s for _ in NC_ZIS for s in seeds[:n]]))
     rows = []
-    for variant, positions, ms in _pool_map(_e6_task, tasks, jobs):
+    for variant, positions, ms in pool.map(_e6_task, tasks, jobs=jobs):
         for z in NC_ZIS:
             m = [x for zz, x in ms if zz == z]
 

@@ -22,6 +22,7 @@ if str(ROOT) not in sys.path:  # the checkout may not be installed into the venv
 from isapf import engine, scenario  # noqa: E402
 from isapf.params import Options  # noqa: E402
 from isapf.sweep import (  # noqa: E402
+    COMPLETION_FILE,
     CRB_FILE,
     FIG4_FILE,
     META_FILE,
@@ -342,7 +343,7 @@ def test_plot_sweep_redraws_from_sweep_json(tmp_path):
     run_sweep(SCEN, [0.0, 0.2], 1, ["true"], out_dir=out, progress=False, plots=False)
     assert not (out / FIG4_FILE).exists()
     made = plot_sweep(out)
-    assert [p.name for p in made] == [FIG4_FILE, CRB_FILE]
+    assert [p.name for p in made] == [FIG4_FILE, CRB_FILE, COMPLETION_FILE]
     assert all(p.stat().st_size > 1000 for p in made)
     with pytest.raises(SweepError, match="sweep summary"):
         plot_sweep(tmp_path / "nothing")

@@ -1,0 +1,258 @@
+"""A sweep's grid: axes over any method option, any scenario parameter, z_is and fault plans.
+
+``--grid NAME=VALUES`` names one axis; the grid is the cartesian product of its axes. NAME is
+``zis`` (alias ``z_is``), a field of `Options` (``gradient``, ``fade_is``, ``d_star`` ...), a
+scenario `[params]` key (``sens_range``, ``max_steps`` ...) or ``faults`` (fault plan TOML
+files, ``none`` for no file). VALUES: comma-separated values; numbers may also be given as
+``START:STOP:STEP`` ranges (STOP included); booleans as true/false. A bad spec raises
+GridError naming the axis and the value.
+
+A `Cell` is one point of the product; its `key` is its full option set (z_is, every option,
+the parameters changed from the scenario's, the fault plan's file and digest), so that rows
+of any two grids that share a cell are the same missions (`--resume` across grids).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from isapf.params import PARAM_NAMES, Options, Params
+
+_MAX_VALUES = 10_000
+_TRUE = ("true", "yes", "on", "1")
+_FALSE = ("false", "no", "off", "0")
+#: Option fields and their types (str, bool, int, float), from the Options defaults.
+OPTION_TYPES: dict[str, type] = {f.name: type(getattr(Options(), f.name)) for f in fields(Options)}
+PARAM_TYPES: dict[str, type] = {
+    n: type(getattr(Params(), n))
+    for n in PARAM_NAMES
+    if n != "z_is"  # z_is: the zis axis
+}
+ALIASES = {"z_is": "zis"}
+
+
+class SweepError(ValueError):
+    """A sweep that cannot run as asked: a bad grid spec or flag (the message names the flag,
+    the axis and the value), or a directory holding another sweep."""
+
+
+GridError = SweepError
+
+
+def axis_names() -> list[str]:
+    """Every name `--grid` accepts."""
+    return ["zis", *OPTION_TYPES, *PARAM_TYPES, "faults"]
+
+
+# -- values -----------------------------------------------------------------------------------
+
+
+def clean(v: float) -> float:
+    """Round away float noise (0.30000000000000004 -> 0.3) and negative zero."""
+    return float(round(v, 9)) + 0.0
+
+
+def _number(text: str, flag: str, what: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise GridError(f"{flag}: {what} {text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise GridError(f"{flag}: {what} {text!r} must be finite")
+    return v
+
+
+def parse_numbers(text: str, flag: str) -> list[float]:
+    """Numbers from ``START:STOP:STEP`` (STOP included) and/or comma-separated values,
+    rounded to 9 decimals so that ranges give clean keys; distinct. Errors name `flag`."""
+    if not isinstance(text, str) or not text.strip():
+        raise GridError(f"{flag}: expected START:STOP:STEP or comma-separated values, got {text!r}")
+    out: list[float] = []
+    for item in text.split(","):
+        item = item.strip()
+        if not item:
+            raise GridError(f"{flag}: empty value in {text!r}")
+        if ":" in item:
+            parts = item.split(":")
+            if len(parts) != 3:
+                raise GridError(f"{flag}: range {item!r} must be START:STOP:STEP")
+            a, b, step = (
+                _number(s.strip(), flag, w) for s, w in zip(parts, ("start", "stop", "step"))
+            )
+            if step <= 0:
+                raise GridError(f"{flag}: range {item!r}: step must be > 0")
+            if b < a:
+                raise GridError(f"{flag}: range {item!r}: stop must be >= start")
+            n = math.floor((b - a) / step + 1e-9) + 1
+            if n > _MAX_VALUES:
+                raise GridError(f"{flag}: range {item!r} gives {n} values (at most {_MAX_VALUES})")
+            out.extend(clean(a + k * step) for k in range(n))
+        else:
+            out.append(clean(_number(item, flag, "value")))
+    _distinct(out, flag, text)
+    return out
+
+
+def _distinct(values: list[Any], flag: str, text: str) -> None:
+    seen: list[Any] = []
+    for v in values:
+        if v in seen:
+            raise GridError(f"{flag}: duplicate value {v!r} in {text!r}")
+        seen.append(v)
+
+
+def parse_zis(text: str, flag: str = "--zis") -> list[float]:
+    """z_is values (see `parse_numbers`); they must be >= 0."""
+    out = parse_numbers(text, flag)
+    for v in out:
+        if v < 0:
+            raise GridError(f"{flag}: z_is must be >= 0, got {v:g}")
+    return out
+
+
+def _items(text: str, flag: str) -> list[str]:
+    items = [s.strip() for s in text.split(",")]
+    if not text.strip() or any(not s for s in items):
+        raise GridError(f"{flag}: expected comma-separated values, got {text!r}")
+    _distinct(items, flag, text)
+    return items
+
+
+def parse_values(name: str, text: str, flag: str) -> list[Any]:
+    """The values of axis `name` (already resolved from ALIASES), each validated."""
+    if name == "zis":
+        return parse_zis(text, flag)
+    if name == "faults":
+        return [None if s == "none" else s for s in _items(text, flag)]
+    kind = OPTION_TYPES.get(name) or PARAM_TYPES.get(name)
+    if kind is None:
+        raise GridError(f"{flag}: unknown axis {name!r} (known: {', '.join(axis_names())})")
+    if kind is bool:
+        vals: list[Any] = []
+        for s in _items(text, flag):
+            if s.lower() not in _TRUE + _FALSE:
+                raise GridError(f"{flag}: {name} value {s!r} is not true or false")
+            vals.append(s.lower() in _TRUE)
+        _distinct(vals, flag, text)
+    elif kind is str:
+        vals = _items(text, flag)
+    else:
+        vals = parse_numbers(text, flag)
+        if kind is int:
+            if any(int(v) != v for v in vals):
+                raise GridError(f"{flag}: {name} takes whole numbers, got {text!r}")
+            vals = [int(v) for v in vals]
+    for v in vals:
+        check_value(name, v, flag)
+    return vals
+
+
+def check_value(name: str, v: Any, flag: str) -> None:
+    """Validate one option or parameter value the way a run would (GridError naming it)."""
+    try:
+        if name in OPTION_TYPES:
+            Options(**{name: v})
+        elif name in PARAM_TYPES:
+            from isapf.scenario import parse_params
+
+            parse_params({name: v}, where=flag)
+    except ValueError as e:
+        msg = str(e)
+        raise GridError(msg if msg.startswith(flag) else f"{flag}: {msg}") from None
+
+
+def parse_axis(spec: str) -> tuple[str, list[Any]]:
+    """``NAME=VALUES`` -> (name, values); errors name the spec."""
+    flag = f"--grid {spec}"
+    name, sep, text = spec.partition("=")
+    name = ALIASES.get(name.strip(), name.strip())
+    if not sep or not name:
+        raise GridError(f"--grid {spec!r}: expected NAME=VALUES (e.g. gradient=exact,paper)")
+    if name not in axis_names():
+        raise GridError(f"{flag}: unknown axis {name!r} (known: {', '.join(axis_names())})")
+    return name, parse_values(name, text, flag)
+
+
+# -- cells --------------------------------------------------------------------------------------
+
+
+def file_digest(path: str) -> str:
+    """sha256 of a file's bytes (a fault plan's identity in a cell key)."""
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError as e:
+        raise GridError(f"--grid faults={path}: cannot read: {e.strerror or e}") from None
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One point of the grid: z_is, the full Options, parameters changed from the scenario's,
+    and a fault plan file (or None); `axes` holds this cell's value of every grid axis."""
+
+    zis: float
+    options: Options
+    params: dict[str, Any] = field(default_factory=dict)
+    faults: str | None = None
+    faults_sha256: str | None = None
+    axes: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def key(self) -> dict[str, Any]:
+        """The cell's full option set, as stored in every runs.jsonl row."""
+        fl = None if self.faults is None else {"file": self.faults, "sha256": self.faults_sha256}
+        return {
+            "zis": clean(self.zis),
+            "options": self.options.to_dict(),
+            "params": dict(sorted(self.params.items())),
+            "faults": fl,
+        }
+
+    @property
+    def key_text(self) -> str:
+        return canonical(self.key)
+
+
+def canonical(key: dict[str, Any]) -> str:
+    """The canonical JSON text of a cell key (what rows are matched by)."""
+    return json.dumps(key, sort_keys=True, separators=(",", ":"))
+
+
+def cells(
+    axes: dict[str, list[Any]], base: Options, base_params: Params, faults: str | None = None
+) -> list[Cell]:
+    """The cartesian product of `axes` (positions outermost, zis innermost, the others in
+    the order given) over the fixed `base` options; parameters equal to the scenario's
+    (`base_params`) are left out of the key, so that a spelled-out default is the same cell."""
+    order = [a for a in ("positions",) if a in axes]
+    order += [a for a in axes if a not in ("positions", "zis")]
+    order += ["zis"]
+    digests = {f: file_digest(f) for f in axes.get("faults", [faults]) if f is not None}
+    out = []
+    for combo in itertools.product(*(axes[a] for a in order)):
+        values = dict(zip(order, combo))
+        opts = {k: v for k, v in values.items() if k in OPTION_TYPES}
+        params = {
+            k: v for k, v in values.items() if k in PARAM_TYPES and getattr(base_params, k) != v
+        }
+        fl = values.get("faults", faults)
+        try:
+            o = Options(**{**base.to_dict(), **opts})
+        except ValueError as e:
+            raise GridError(f"--grid: {e}") from None
+        out.append(
+            Cell(
+                zis=values["zis"],
+                options=o,
+                params=params,
+                faults=fl,
+                faults_sha256=digests.get(fl) if fl else None,
+                axes={k: values[k] for k in axes},
+            )
+        )
+    return out
