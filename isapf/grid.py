@@ -18,17 +18,18 @@ import hashlib
 import itertools
 import json
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from isapf import options as table
 from isapf.params import PARAM_NAMES, Options, Params
 
 _MAX_VALUES = 10_000
 _TRUE = ("true", "yes", "on", "1")
 _FALSE = ("false", "no", "off", "0")
-#: Option fields and their types (str, bool, int, float), from the Options defaults.
-OPTION_TYPES: dict[str, type] = {f.name: type(getattr(Options(), f.name)) for f in fields(Options)}
+#: The method's options (isapf/options.py) and their types (str, bool, int, float).
+OPTION_TYPES: dict[str, type] = {o.name: o.kind for o in table.METHOD}
 PARAM_TYPES: dict[str, type] = {
     n: type(getattr(Params(), n))
     for n in PARAM_NAMES
@@ -108,11 +109,15 @@ def _distinct(values: list[Any], flag: str, text: str) -> None:
 
 
 def parse_zis(text: str, flag: str = "--zis") -> list[float]:
-    """z_is values (see `parse_numbers`); they must be >= 0."""
+    """z_is values (see `parse_numbers`), in the options table's range of z_is."""
     out = parse_numbers(text, flag)
     for v in out:
         if v < 0:
             raise GridError(f"{flag}: z_is must be >= 0, got {v:g}")
+        try:
+            table.check(table.BY_NAME["z_is"], v, flag)
+        except table.UsageError as e:
+            raise GridError(str(e)) from None
     return out
 
 
@@ -157,7 +162,7 @@ def check_value(name: str, v: Any, flag: str) -> None:
     """Validate one option or parameter value the way a run would (GridError naming it)."""
     try:
         if name in OPTION_TYPES:
-            Options(**{name: v})
+            table.check(table.BY_NAME[name], v, f"{flag}: {name}")
         elif name in PARAM_TYPES:
             from isapf.scenario import parse_params
 

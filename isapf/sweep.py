@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from isapf import options as options_table
 from isapf import scenario as scenario_mod
 from isapf.grid import SweepError, axis_names, parse_axis, parse_zis
 from isapf.params import Options
@@ -56,7 +57,7 @@ __all__ = [
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``isapf sweep`` on an argparse subparsers object (sets ``func=cmd_sweep``)."""
-    from isapf.cli import HelpFormatter
+    from isapf.cmdline import HelpFormatter
 
     ap = subparsers.add_parser(
         "sweep",
@@ -115,26 +116,21 @@ def _add_arguments(ap: argparse.ArgumentParser) -> None:
         help="run the batches on this Dask scheduler's workers (implies --executor dask); "
         "results still stream into --out on this machine",
     )
-    ap.add_argument("--seed", type=int, default=0, help="run i uses seed SEED+i")
     ap.add_argument("--resume", action="store_true", help="continue the sweep in --out")
     ap.add_argument("--out", required=True, help="output directory")
-    # the project's shared method flags, so that `run` and `sweep` spell them alike
-    from isapf.cli import add_option_args
-
-    add_option_args(ap, positions_multi=True)
+    # the table's flags (isapf/options.py): `run` and `sweep` spell them alike; run i of
+    # every cell uses seed SEED+i
+    options_table.add_args(ap, "sweep")
     ap.add_argument("--batch", type=int, default=None, help="missions per engine call")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--no-plots", action="store_true", help="skip the PNGs")
 
 
-def options_from_args(args: argparse.Namespace) -> Options:
-    """Options from the method flags present on `args` (defaults for absent ones)."""
-    d = Options().to_dict()
-    d.pop("positions")
-    try:
-        return Options(**{k: getattr(args, k, v) for k, v in d.items()})
-    except ValueError as e:
-        raise SweepError(str(e)) from None
+def options_from_args(args: argparse.Namespace, scen: Any = None) -> Options:
+    """The sweep's fixed Options: each flag, else its ISAPF_* variable, else the scenario
+    file's [params] key, else the default (positions is the sweep's own axis)."""
+    options_table.resolve(args, "sweep", scen)
+    return options_table.options_from(args, positions="estimated")
 
 
 def grid_from_args(args: argparse.Namespace) -> tuple[list[float], list[str], dict[str, Any]]:
@@ -169,7 +165,7 @@ def main(args: argparse.Namespace) -> int:
             jobs=jobs,
             out_dir=args.out,
             resume=args.resume,
-            options=options_from_args(args),
+            options=options_from_args(args, scenario_mod.load(args.scenario)),
             progress=not args.no_progress,
             batch=args.batch,
             plots=not args.no_plots,

@@ -27,7 +27,6 @@ import math
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
@@ -158,25 +157,26 @@ def _payloads(
 # -- commands that reproduce a row ---------------------------------------------------------------
 
 
-def _flag(name: str, v: Any) -> list[str]:
-    f = "--" + name.replace("_", "-")
-    if isinstance(v, bool):
-        return [f] if v else []
-    return [f, f"{v:g}" if isinstance(v, float) else str(v)]
+def command(
+    cell: Cell, seed: int, scen_arg: str, scen: Scenario | None = None, scen_file: str | None = None
+) -> str:
+    """The `isapf run` command that reproduces one mission of `cell` alone: every option
+    that differs from its default or that the scenario file sets is spelled out; a cell
+    that changes parameters other than max_steps runs its own scenario file."""
+    from isapf import options as table
 
-
-def command(cell: Cell, seed: int, scen_arg: str) -> str:
-    """The `isapf run` command that reproduces one mission of `cell` alone."""
-    argv = ["isapf", "run", scen_arg, "--engine", "inprocess"]
-    argv += ["--zis", f"{cell.zis:g}", "--seed", str(seed)]
-    defaults = Options()
-    for f in fields(Options):
-        v = getattr(cell.options, f.name)
-        if f.name == "positions" or v != getattr(defaults, f.name):
-            argv += _flag(f.name, v)
+    given = dict(scen.options) if scen is not None else {}
+    values: dict[str, Any] = {"seed": seed, "z_is": cell.zis}
+    for o in table.METHOD:
+        v = getattr(cell.options, o.name)
+        if o.name == "positions" or v != o.default or o.name in given:
+            values[o.name] = v
+    arg = scen_file or scen_arg
+    if set(cell.params) == {"max_steps"}:
+        values["max_steps"] = cell.params["max_steps"]
     if cell.faults is not None:
-        argv += ["--faults", cell.faults]
-    return " ".join(argv)
+        values["faults"] = cell.faults
+    return " ".join(["isapf", "run", arg, "--engine", "inprocess", *table.argv_for("run", values)])
 
 
 # -- the sweep ------------------------------------------------------------------------------------
@@ -213,20 +213,24 @@ def _check_identity(meta: dict[str, Any], ident: dict[str, Any], path: Path) -> 
         )
 
 
-def _cell_scenario(scen: Scenario, cell: Cell, out: Path, scen_arg: str) -> tuple[Scenario, str]:
-    """The scenario of a cell, and what `isapf run` is given to load it (a TOML in
-    DIR/scenarios when the cell changes parameters other than max_steps)."""
-    if not cell.params:
-        return scen, scen_arg
-    s = scen.with_params(**cell.params)
-    if set(cell.params) <= {"max_steps"}:
-        return s, f"{scen_arg} --max-steps {cell.params['max_steps']}"
-    from isapf import tomlw
-
-    d = s.to_dict()
+def _scenario_text(scen: Scenario) -> str:
+    d = scen.to_dict()
     if scen.faults:
         d["faults"] = [dict(f) for f in scen.faults]
-    text = tomlw.dumps(d)
+    from isapf import tomlw
+
+    return tomlw.dumps(d)
+
+
+def _cell_scenario(scen: Scenario, cell: Cell, out: Path) -> tuple[Scenario, str | None]:
+    """The scenario of a cell; one that changes parameters other than max_steps is also
+    written to DIR/scenarios/NAME-HASH.toml, for the `isapf run` command of its rows."""
+    if not cell.params:
+        return scen, None
+    s = scen.with_params(**cell.params)
+    if set(cell.params) == {"max_steps"}:
+        return s, None
+    text = _scenario_text(s)
     path = out / SCEN_DIR / f"{scen.name}-{hashlib.sha256(text.encode()).hexdigest()[:10]}.toml"
     if not path.exists():
         path.parent.mkdir(exist_ok=True)
@@ -342,9 +346,9 @@ def run_sweep(
             raise SweepError(f"{runs_path}: row {row_key(r)} has seed {r.get('seed')}")
         done.setdefault(row_key(r), r)
     keys = [c.key_text for c in the_cells]
-    scens, args = {}, {}
+    scens, files = {}, {}
     for i, c in enumerate(the_cells):
-        scens[i], args[i] = _cell_scenario(scen, c, out, scen_arg)
+        scens[i], files[i] = _cell_scenario(scen, c, out)
     todo: list[Task] = [
         (i, c.zis, r, seed + r)
         for i, c in enumerate(the_cells)
@@ -370,7 +374,7 @@ def run_sweep(
         c = the_cells[i]
         row = {"zis": clean(c.zis), "positions": c.options.positions, "run": run, **res}
         row["cell"] = c.key
-        row["command"] = command(c, res["seed"], args[i])
+        row["command"] = command(c, res["seed"], scen_arg, scen, files[i])
         if (keys[i], run) in done:
             return  # a rerun of a lost worker's batch that had reached us already
         writer.write(row)
@@ -404,7 +408,12 @@ def run_sweep(
         "missions_run": len(todo),
         "wall_s": round(wall, 3),
         "rows": [
-            aggregate_cell(c, [done[(keys[i], r)] for r in range(runs)], args[i], seed)
+            aggregate_cell(
+                c,
+                [done[(keys[i], r)] for r in range(runs)],
+                command(c, seed, scen_arg, scen, files[i]),
+                seed,
+            )
             for i, c in enumerate(the_cells)
         ],
     }
@@ -417,7 +426,7 @@ def run_sweep(
 
 
 def aggregate_cell(
-    cell: Cell, rows: Sequence[dict[str, Any]], scen_arg: str, seed: int
+    cell: Cell, rows: Sequence[dict[str, Any]], cmd: str, seed: int
 ) -> dict[str, Any]:
     """One sweep.json row. `steps_mean`, `steps_std` (ddof=1), `crb_min_mean` are means over
     ALL runs, capped missions included (kept as before); `stats.cell_stats` adds the honest
@@ -443,5 +452,5 @@ def aggregate_cell(
         **stats.cell_stats(rs),
         "cell": cell.key,
         "seeds": [seed, seed + n - 1],
-        "command": command(cell, seed, scen_arg),
+        "command": cmd,
     }
