@@ -18,12 +18,18 @@ import hashlib
 import itertools
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from isapf import options as table
 from isapf.params import PARAM_NAMES, Options, Params
+
+if TYPE_CHECKING:
+    from isapf.scenario import Scenario
+
+SCEN_DIR = "scenarios"
 
 _MAX_VALUES = 10_000
 _TRUE = ("true", "yes", "on", "1")
@@ -261,3 +267,77 @@ def cells(
             )
         )
     return out
+
+
+# -- commands that reproduce a row ---------------------------------------------------------------
+
+
+def command(
+    cell: Cell, seed: int, scen_arg: str, scen: Scenario | None = None, scen_file: str | None = None
+) -> str:
+    """The `isapf run` command that reproduces one mission of `cell` alone: every option
+    that differs from its default or that the scenario file sets is spelled out; a cell
+    that changes parameters other than max_steps runs its own scenario file."""
+    from isapf import options as table
+
+    given = dict(scen.options) if scen is not None else {}
+    values: dict[str, Any] = {"seed": seed, "z_is": cell.zis}
+    for o in table.METHOD:
+        v = getattr(cell.options, o.name)
+        if o.name == "positions" or v != o.default or o.name in given:
+            values[o.name] = v
+    arg = scen_file or scen_arg
+    if set(cell.params) == {"max_steps"}:
+        values["max_steps"] = cell.params["max_steps"]
+    if cell.faults is not None:
+        values["faults"] = cell.faults
+    return " ".join(["isapf", "run", arg, "--engine", "inprocess", *table.argv_for("run", values)])
+
+
+# -- a cell's scenario and fault plan ---------------------------------------------------------
+
+
+def _scenario_text(scen: Scenario) -> str:
+    d = scen.to_dict()
+    if scen.faults:
+        d["faults"] = [dict(f) for f in scen.faults]
+    from isapf import tomlw
+
+    return tomlw.dumps(d)
+
+
+def cell_scenario(scen: Scenario, cell: Cell, out: Path) -> tuple[Scenario, str | None]:
+    """The scenario of a cell; one that changes parameters other than max_steps is also
+    written to DIR/scenarios/NAME-HASH.toml, for the `isapf run` command of its rows."""
+    if not cell.params:
+        return scen, None
+    s = scen.with_params(**cell.params)
+    if set(cell.params) == {"max_steps"}:
+        return s, None
+    text = _scenario_text(s)
+    path = out / SCEN_DIR / f"{scen.name}-{hashlib.sha256(text.encode()).hexdigest()[:10]}.toml"
+    if not path.exists():
+        path.parent.mkdir(exist_ok=True)
+        path.write_text(text)
+    return s, str(path)
+
+
+def fault_plans(scen: Scenario, grid: Sequence[Cell]) -> dict[str | None, Any]:
+    """The parsed fault plan (scenario's [[faults]] plus the file) of every cell's file;
+    None when there are no faults. Only radio faults exist in process."""
+    from isapf.faults import RADIO, run_plan
+
+    plans: dict[str | None, Any] = {}
+    for f in dict.fromkeys(c.faults for c in grid):
+        try:
+            plan = run_plan(scen, f)
+        except ValueError as e:
+            raise SweepError(f"--grid faults={f}: {e}") from None
+        other = sorted({x.kind for x in plan if x.kind not in RADIO})
+        if other:
+            raise SweepError(
+                f"--grid faults={f}: the in-process engine applies radio faults only, not "
+                f"{', '.join(other)}"
+            )
+        plans[f] = plan or None
+    return plans

@@ -156,6 +156,7 @@ def main(args: argparse.Namespace) -> int:
         if args.jobs < 0:
             raise SweepError(f"--jobs: expected a whole number >= 0, got {args.jobs}")
         jobs = args.jobs if args.jobs > 0 else (os.cpu_count() or 1)
+        opts = options_from_args(args, scenario_mod.load(args.scenario))  # sets args.seed
         summary = run_sweep(
             args.scenario,
             zis,
@@ -165,7 +166,7 @@ def main(args: argparse.Namespace) -> int:
             jobs=jobs,
             out_dir=args.out,
             resume=args.resume,
-            options=options_from_args(args, scenario_mod.load(args.scenario)),
+            options=opts,
             progress=not args.no_progress,
             batch=args.batch,
             plots=not args.no_plots,

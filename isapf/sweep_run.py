@@ -34,7 +34,16 @@ import numpy as np
 
 from isapf import engine, pool, stats
 from isapf import scenario as scenario_mod
-from isapf.grid import Cell, SweepError, canonical, cells, clean
+from isapf.grid import (
+    Cell,
+    SweepError,
+    canonical,
+    cell_scenario,
+    cells,
+    clean,
+    command,
+    fault_plans,
+)
 from isapf.params import POSITIONS, Options
 from isapf.runsfile import RunsWriter, read_runs, row_key, write_json
 from isapf.scenario import Scenario
@@ -42,7 +51,6 @@ from isapf.scenario import Scenario
 RUNS_FILE = "runs.jsonl"
 META_FILE = "sweep_meta.json"
 SWEEP_FILE = "sweep.json"
-SCEN_DIR = "scenarios"
 META_VERSION = 2
 
 #: Memory the engine's per-batch buffers may take (truth and CRB of every step), bytes.
@@ -154,31 +162,6 @@ def _payloads(
     return out
 
 
-# -- commands that reproduce a row ---------------------------------------------------------------
-
-
-def command(
-    cell: Cell, seed: int, scen_arg: str, scen: Scenario | None = None, scen_file: str | None = None
-) -> str:
-    """The `isapf run` command that reproduces one mission of `cell` alone: every option
-    that differs from its default or that the scenario file sets is spelled out; a cell
-    that changes parameters other than max_steps runs its own scenario file."""
-    from isapf import options as table
-
-    given = dict(scen.options) if scen is not None else {}
-    values: dict[str, Any] = {"seed": seed, "z_is": cell.zis}
-    for o in table.METHOD:
-        v = getattr(cell.options, o.name)
-        if o.name == "positions" or v != o.default or o.name in given:
-            values[o.name] = v
-    arg = scen_file or scen_arg
-    if set(cell.params) == {"max_steps"}:
-        values["max_steps"] = cell.params["max_steps"]
-    if cell.faults is not None:
-        values["faults"] = cell.faults
-    return " ".join(["isapf", "run", arg, "--engine", "inprocess", *table.argv_for("run", values)])
-
-
 # -- the sweep ------------------------------------------------------------------------------------
 
 
@@ -211,52 +194,6 @@ def _check_identity(meta: dict[str, Any], ident: dict[str, Any], path: Path) -> 
             + "; ".join(diffs)
             + "); use another --out, or put the option on the grid"
         )
-
-
-def _scenario_text(scen: Scenario) -> str:
-    d = scen.to_dict()
-    if scen.faults:
-        d["faults"] = [dict(f) for f in scen.faults]
-    from isapf import tomlw
-
-    return tomlw.dumps(d)
-
-
-def _cell_scenario(scen: Scenario, cell: Cell, out: Path) -> tuple[Scenario, str | None]:
-    """The scenario of a cell; one that changes parameters other than max_steps is also
-    written to DIR/scenarios/NAME-HASH.toml, for the `isapf run` command of its rows."""
-    if not cell.params:
-        return scen, None
-    s = scen.with_params(**cell.params)
-    if set(cell.params) == {"max_steps"}:
-        return s, None
-    text = _scenario_text(s)
-    path = out / SCEN_DIR / f"{scen.name}-{hashlib.sha256(text.encode()).hexdigest()[:10]}.toml"
-    if not path.exists():
-        path.parent.mkdir(exist_ok=True)
-        path.write_text(text)
-    return s, str(path)
-
-
-def _fault_plans(scen: Scenario, grid: Sequence[Cell]) -> dict[str | None, Any]:
-    """The parsed fault plan (scenario's [[faults]] plus the file) of every cell's file;
-    None when there are no faults. Only radio faults exist in process."""
-    from isapf.faults import RADIO, run_plan
-
-    plans: dict[str | None, Any] = {}
-    for f in dict.fromkeys(c.faults for c in grid):
-        try:
-            plan = run_plan(scen, f)
-        except ValueError as e:
-            raise SweepError(f"--grid faults={f}: {e}") from None
-        other = sorted({x.kind for x in plan if x.kind not in RADIO})
-        if other:
-            raise SweepError(
-                f"--grid faults={f}: the in-process engine applies radio faults only, not "
-                f"{', '.join(other)}"
-            )
-        plans[f] = plan or None
-    return plans
 
 
 def run_sweep(
@@ -314,7 +251,7 @@ def run_sweep(
     if executor not in pool.EXECUTORS:
         raise SweepError(f"--executor {executor!r}: expected one of {', '.join(pool.EXECUTORS)}")
     the_cells = cells(axes, options, scen.params, faults)
-    plans = _fault_plans(scen, the_cells)
+    plans = fault_plans(scen, the_cells)
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -348,7 +285,7 @@ def run_sweep(
     keys = [c.key_text for c in the_cells]
     scens, files = {}, {}
     for i, c in enumerate(the_cells):
-        scens[i], files[i] = _cell_scenario(scen, c, out)
+        scens[i], files[i] = cell_scenario(scen, c, out)
     todo: list[Task] = [
         (i, c.zis, r, seed + r)
         for i, c in enumerate(the_cells)

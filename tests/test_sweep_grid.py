@@ -63,11 +63,11 @@ def test_parse_axis_names_types_and_errors():
     assert parse_axis("max_steps=100,200") == ("max_steps", [100, 200])
     assert parse_axis("faults=none,a.toml") == ("faults", [None, "a.toml"])
     for bad, frag in (
-        ("gradient=bogus", "gradient='bogus'"),
+        ("gradient=bogus", "gradient 'bogus': expected one of"),
         ("fade_is=maybe", "'maybe' is not true or false"),
         ("max_steps=10.5", "whole numbers"),
         ("sens_range=-1", "params.sens_range: must be > 0"),
-        ("u_max=-1", "u_max=-1.0: must be >= 0"),
+        ("u_max=-1", "u_max -1.0: must be >= 0"),
         ("bogus=1", "unknown axis 'bogus'"),
         ("gradient", "expected NAME=VALUES"),
         ("zis=0,0", "duplicate"),
@@ -82,7 +82,7 @@ def test_cli_bad_grid_exits_2_naming_the_value(tmp_path, capsys):
     kill = tmp_path / "kill.toml"
     kill.write_text('[[faults]]\nid = "k"\nkind = "kill"\nnode = "agent1"\nstep = 10\n')
     for argv, frag in (
-        (["--grid", "gradient=bogus"], "gradient='bogus'"),
+        (["--grid", "gradient=bogus"], "gradient 'bogus'"),
         (["--grid", "zis=0,1", "--zis", "0"], "give the axis once"),
         (["--grid", "fade_is=true", "--grid", "fade_is=false"], "given twice"),
         (["--grid", f"faults=none,{kill}"], "radio faults only, not kill"),
