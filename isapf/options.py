@@ -226,6 +226,14 @@ class Options:
         lo_open=True,
         hi=1e6,
     )
+    neighbours: int = _method(
+        0,
+        "bounded local networks: each agent uses at most K neighbour agents (the nearest "
+        "by measured range, ties by id) in its estimate and IS objective, and every anchor "
+        "it hears; 0 = all (the paper's method); field-N and swarm-N set K in [params]",
+        lo=0,
+        hi=1_000_000,
+    )
 
     def __post_init__(self) -> None:
         for o in METHOD:
