@@ -14,6 +14,7 @@ import numpy as np
 
 from isapf import channel, controller, fisher
 from isapf.estimators import wls_single
+from isapf.observation import Obs
 from isapf.params import Options, Params
 
 
@@ -51,27 +52,6 @@ class AgentState:
     beacon_pos: np.ndarray  # (..., 2) predicted position for the next step (est + u)
     beacon_var: np.ndarray  # (...) its variance
     done_step: np.ndarray  # (...) int, step at which the mission was completed, -1 if not
-
-
-@dataclass(frozen=True)
-class Obs:
-    """One step's measurements for each agent: every slot with a heard flag."""
-
-    step: int
-    a_pos: np.ndarray  # (..., Nb, 2) anchors' beaconed positions
-    a_rss: np.ndarray  # (..., Nb) dB
-    a_heard: np.ndarray  # (..., Nb) bool
-    n_pos: np.ndarray  # (..., Na, 2) neighbours' beaconed (predicted) positions
-    n_var: np.ndarray  # (..., Na)
-    n_info: np.ndarray  # (..., Na, 3) neighbours' anchor information [xx, xy, yy]
-    n_rss: np.ndarray  # (..., Na)
-    n_heard: np.ndarray  # (..., Na) bool
-    true_pos: np.ndarray | None = None  # (..., 2), only in "true positions" runs
-    est_override: tuple[np.ndarray, np.ndarray] | None = None  # (est, var) of the joint WLS
-    #: link lists instead of every slot (bounded runs only): the neighbour columns' agent
-    #: slots (..., M) and the anchor columns' anchor slots (..., Ma), ascending, -1 = padding
-    n_slot: np.ndarray | None = None
-    a_slot: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from agent import brain, scalar
-from isapf.engine import agent_config
+from agent.config import agent_config
 from isapf.options import in_effect
 from isapf.params import Options
 from isapf.protocol import BadMessage, Rejects, decode, encode

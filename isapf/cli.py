@@ -46,7 +46,6 @@ def cmd_run(args: argparse.Namespace) -> int:
             seed=args.seed,
             z_is=args.z_is,
             out=out,
-            plots=not args.no_plots,
             rmse_samples=args.rmse_samples,
             faults=_inprocess_faults(scen, faults),
         )
@@ -76,7 +75,6 @@ def cmd_run(args: argparse.Namespace) -> int:
             step_timeout=args.step_timeout,
             lease_ms=args.lease_ms,
             faults_file=args.faults,
-            plots=not args.no_plots,
             progress=not args.quiet,
             rmse_samples=args.rmse_samples,
             log_level=args.log_level,
@@ -91,9 +89,20 @@ def cmd_run(args: argparse.Namespace) -> int:
         except LaunchError as e:
             print(f"isapf run: {e}", file=sys.stderr)
             print(f"isapf run: what was recorded is in {out}", file=sys.stderr)
+            _plots(args, out)
             return EXIT_RUNTIME
+    _plots(args, out)
     _print_run(s, out)
     return 0
+
+
+def _plots(args: argparse.Namespace, out: Path) -> None:
+    """The run's figures, once its recording and summary are on disk (a run of the engines
+    writes no figure: the plots sit on the floor above them)."""
+    if not args.no_plots and (out / "summary.json").exists():
+        from isapf.plots import make_plots
+
+        make_plots(out)
 
 
 def _inprocess_faults(scen: Scenario, plan: list[Fault]) -> FaultPlan | None:

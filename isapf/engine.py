@@ -7,7 +7,6 @@ bit for bit, as that mission run alone, or run over processes (the brains are th
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
@@ -15,7 +14,9 @@ from typing import Any
 import numpy as np
 
 from agent import brain as agent_brain
-from isapf import channel, neighbourhood
+from agent.config import agent_config
+from isapf import channel
+from isapf.digest import truth_digest
 from isapf.estimators import wls_joint
 from isapf.faults import RADIO, FaultPlan
 from isapf.params import Options
@@ -45,11 +46,6 @@ class MissionResult:
     @property
     def truth_digest(self) -> str:
         return truth_digest(self.truth)
-
-
-def truth_digest(truth: np.ndarray) -> str:
-    """sha256 of the float64 ground truth (steps+1, agents, 2), C order, agents sorted by id."""
-    return hashlib.sha256(np.ascontiguousarray(truth, dtype=np.float64).tobytes()).hexdigest()
 
 
 #: Per-step fields kept for a full record (single runs): report attributes ...
@@ -102,34 +98,6 @@ class _Batch:
             wcfg=replace(self.wcfg, seed=self.wcfg.seed[keep]),
             path=self.path[keep],
         )
-
-
-def agent_config(
-    scen: Scenario, opts: Options, z_is: np.ndarray, lead: tuple[int, ...], own: np.ndarray
-) -> agent_brain.AgentConfig:
-    """Agent configs for slots `own` (broadcast to `lead`), as the processes build them."""
-    wps, n_wp = scen.waypoints_padded()
-    obst, radii = scen.obstacle_arrays()
-    k = opts.neighbours
-    na = len(scen.agents)
-    slots = 0
-    if 0 < k < na - 1:
-        nb = len(scen.anchors)
-        slots = neighbourhood.anchor_slots(scen.anchor_positions(), scen.params)
-        slots = slots if slots < nb else 0
-    return agent_brain.AgentConfig(
-        params=scen.params,
-        options=opts,
-        own=np.broadcast_to(own, lead).copy(),
-        n_agents=len(scen.agents),
-        waypoints=np.broadcast_to(wps[own], (*lead, *wps.shape[1:])).copy(),
-        n_wp=np.broadcast_to(n_wp[own], lead).copy(),
-        obstacles=obst,
-        radii=radii,
-        z_is=np.broadcast_to(z_is, lead).astype(np.float64).copy(),
-        neighbours=k,
-        anchor_slots=slots,
-    )
 
 
 def simulate(

@@ -19,15 +19,32 @@ import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from isapf import rng
+from isapf.errors import ScenarioError
+from isapf.observation import LinkFaults
 
-if TYPE_CHECKING:
-    from isapf.scenario import Scenario
-    from world.brain import LinkFaults
+
+class Scenario(Protocol):
+    """What a fault plan needs of a scenario (an `isapf.scenario.Scenario`); the plan sits
+    below the scenario module, which checks a file's [[faults]] with it."""
+
+    @property
+    def name(self) -> str: ...
+    @property
+    def source(self) -> str: ...
+    @property
+    def faults(self) -> tuple[dict[str, Any], ...]: ...
+    @property
+    def agent_ids(self) -> list[str]: ...
+    @property
+    def anchor_ids(self) -> list[str]: ...
+    def agent_keys(self) -> np.ndarray: ...
+    def anchor_keys(self) -> np.ndarray: ...
+
 
 RADIO = ("link_cut", "beacon_loss", "anchor_silence", "anchor_offset")
 NETWORK = ("delay", "drop", "partition", "router_restart")
@@ -216,7 +233,6 @@ def parse_plan(
 ) -> list[Fault]:
     """A list of fault tables -> list[Fault]; a bad one raises ScenarioError naming `where`
     (the file) and the field (e.g. faults[2].node)."""
-    from isapf.scenario import ScenarioError
 
     def error(msg: str) -> ScenarioError:
         return ScenarioError(f"{where}: {msg}" if where else msg)
@@ -238,8 +254,6 @@ def parse_plan(
 def run_plan(scen: Scenario, faults_file: str | Path | None = None) -> list[Fault]:
     """The faults of a run: the scenario's [[faults]], then those of a `--faults` file; a
     fault id may not be in both (the second would never start)."""
-    from isapf.scenario import ScenarioError
-
     plan = parse_plan(list(scen.faults), scen, where=scen.source)
     if faults_file:
         ids = {f.id for f in plan}
@@ -255,8 +269,6 @@ def run_plan(scen: Scenario, faults_file: str | Path | None = None) -> list[Faul
 
 def load_plan_file(path: str | Path, scen: Scenario) -> list[Fault]:
     """The faults of a fault plan TOML (`--faults FILE`: an array of [[faults]] tables)."""
-    from isapf.scenario import ScenarioError
-
     p = Path(path)
     try:
         raw = tomllib.loads(p.read_text())
@@ -346,8 +358,6 @@ class FaultPlan:
     ) -> LinkFaults | None:
         """Cut masks for this step: dead or silent transmitters, and radio faults (None:
         nothing is cut)."""
-        from world.brain import LinkFaults
-
         ag_alive, an_alive = alive
         radio = self.active(step, RADIO)
         if not radio and ag_alive.all() and an_alive.all() and fresh.all():

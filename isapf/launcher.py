@@ -293,7 +293,6 @@ class LaunchSpec:
     step_timeout: float = BY_NAME["step_timeout"].default
     lease_ms: int = BY_NAME["lease_ms"].default
     faults_file: str | None = None
-    plots: bool = True
     progress: bool = True
     rmse_samples: int = 100
     log_level: str = BY_NAME["log_level"].default_for("run")
@@ -524,7 +523,6 @@ class Launcher:
                     mode=s.mode,
                     wall_s=wall,
                     rmse_samples=s.rmse_samples,
-                    plots=s.plots,
                     extra_nodes=[
                         {"role": c.role, "id": c.id, "pid": c.pid}
                         for c in self.procs.children.values()

@@ -174,10 +174,13 @@ def _world_with_recorder(node: Any, args: argparse.Namespace) -> int:
             z_is=node.z_is,
             mode=node.wopts.mode,
             wall_s=time.monotonic() - t0,
-            plots=not args.no_plots,
             extra={"swarm": node.keys.swarm},
         )
         session.close()
+    if not args.no_plots:
+        from isapf.plots import make_plots
+
+        make_plots(out)
     print(f"summary: {out / 'summary.json'} (truth_digest {s['truth_digest']})")
     return code
 

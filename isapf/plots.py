@@ -626,6 +626,7 @@ __all__ = [
     "fault_intervals",
     "force_fields",
     "force_grid",
+    "make_plots",
     "plot_compare",
     "plot_crb",
     "plot_forces",
@@ -706,3 +707,12 @@ def plot_paths_grid(
     head = f"{_common(infos, 'scenario')}: paths (gradient: {_common(infos, 'gradient')})"
     fig.suptitle(suptitle or head, fontsize=11)
     return _save(fig, Path(out_path))
+
+
+def make_plots(out: Path) -> list[Path]:
+    """Plots of a run directory; a plotting failure is logged, never loses the run."""
+    try:
+        return plot_run(out)
+    except Exception as e:  # the record and summary are already safe on disk
+        log.warning("plots failed for %s: %s", out, e)
+        return []

@@ -151,11 +151,9 @@ def finish_run(
     wall_s: float,
     extra_nodes: list[dict[str, Any]] | None = None,
     rmse_samples: int = 100,
-    plots: bool = True,
     extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Summary (and plots) from the world's result; a partial one if the world died."""
-    from isapf.rundir import make_plots
+    """The summary from the world's result; a partial one if the world died."""
 
     res = rec.result
     na = len(scen.agents)
@@ -220,6 +218,4 @@ def finish_run(
     )
     rec.close()
     summary.write(Path(out) / "summary.json", s)
-    if plots:
-        make_plots(Path(out))
     return s

@@ -108,9 +108,7 @@ def _run(
                 return d, json.loads((d / "summary.json").read_text())
         except ValueError:
             pass
-    s = run_inprocess(
-        scen, opts, seed=seed, z_is=z, out=d, plots=False, rmse_samples=100 if rmse else 0
-    )
+    s = run_inprocess(scen, opts, seed=seed, z_is=z, out=d, rmse_samples=100 if rmse else 0)
     marker.write_text(json.dumps(ident) + "\n")
     return d, s
 

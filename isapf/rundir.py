@@ -154,12 +154,12 @@ def run_inprocess(
     seed: int,
     z_is: float,
     out: Path,
-    plots: bool = True,
     rmse_samples: int = 100,
     swarm: str = "inprocess",
     faults: Any = None,
 ) -> dict[str, Any]:
-    """`isapf run --engine inprocess`: one mission, its recording, summary and plots.
+    """`isapf run --engine inprocess`: one mission, its recording and summary (the CLI adds
+    the plots: `isapf.plots.make_plots`).
 
     `faults` (a FaultPlan of radio faults) is applied as the world process would apply it.
     """
@@ -210,8 +210,6 @@ def run_inprocess(
         extra={"swarm": swarm},
     )
     summary.write(out / "summary.json", s)
-    if plots:
-        make_plots(out)
     return s
 
 
@@ -220,14 +218,3 @@ def _count_events(events: list[dict[str, Any]] | None) -> dict[str, int]:
     for e in events or []:
         out[e["kind"]] = out.get(e["kind"], 0) + 1
     return out
-
-
-def make_plots(out: Path) -> list[Path]:
-    """Plots of a run directory; a plotting failure is logged, never loses the run."""
-    try:
-        from isapf.plots import plot_run
-
-        return plot_run(out)
-    except Exception as e:  # the record and summary are already safe on disk
-        log.warning("plots failed for %s: %s", out, e)
-        return []

@@ -16,16 +16,14 @@ from typing import Any
 
 import numpy as np
 
+from isapf.errors import ScenarioError
+from isapf.faults import parse_plan
 from isapf.options import BY_NAME, TOML_KEYS, UsageError, check
 from isapf.params import PARAM_NAMES, Params
 from isapf.rng import entity_key
 
 #: [params] keys that are run options, not Table I parameters (z_is is both: a Params field)
 OPTION_KEYS = tuple(k for k in TOML_KEYS if k not in PARAM_NAMES)
-
-
-class ScenarioError(ValueError):
-    """A scenario that cannot be used; the message names the file and the field."""
 
 
 @dataclass(frozen=True)
@@ -308,8 +306,6 @@ def from_dict(raw: dict[str, Any], where: str = "<scenario>") -> Scenario:
         options=opts,
     )
     if scen.faults:
-        from isapf.faults import parse_plan
-
         parse_plan(list(scen.faults), scen, where=where, prefix="faults")
     return scen
 

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from isapf import __version__
-from isapf.engine import truth_digest
+from isapf.digest import truth_digest
 from isapf.params import Options
 from isapf.scenario import Scenario
 

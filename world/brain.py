@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.brain import Obs
 from isapf import channel, controller, fisher, rng
+from isapf.observation import LinkFaults, Obs
 from isapf.params import Options, Params
 from isapf.scenario import Scenario
 
@@ -38,14 +38,6 @@ class WorldConfig:
             anchors=scen.anchor_positions(),
             prior_info=(opts or Options()).prior_info,
         )
-
-
-@dataclass
-class LinkFaults:
-    """Radio faults for one step, as masks that remove links (True = link cut)."""
-
-    aa_cut: np.ndarray | None = None  # (..., Na, Nb)
-    gg_cut: np.ndarray | None = None  # (..., Na, Na), symmetric
 
 
 @dataclass

@@ -4,7 +4,7 @@ deadline) or realtime (a step a tick, at `rate`); pauses, stops, faults between 
 from __future__ import annotations
 
 import time
-from typing import TYPE_CHECKING
+from typing import Any
 
 import numpy as np
 
@@ -12,12 +12,9 @@ from isapf.protocol import encode
 from world import brain
 from world.messages import ObsLists, beacons_of, obs_message, truth_message
 
-if TYPE_CHECKING:  # the node drives this loop; typing only
-    from world.node import WorldNode
 
-
-def run_mission(w: WorldNode) -> None:
-    """Steps until every agent is done, max_steps, or a stop."""
+def run_mission(w: Any) -> None:
+    """Steps until every agent is done, max_steps, or a stop (`w`: the world node)."""
     na = len(w.agents)
     truth = w.scen.starts()[None].copy()
     w.loop_t0 = time.monotonic()

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from isapf.engine import truth_digest
+from isapf.digest import truth_digest
 from isapf.protocol import sum_counts
 from world.presence import Presence
 from world.state import Record
