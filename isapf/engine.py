@@ -21,6 +21,7 @@ from isapf.faults import RADIO, FaultPlan
 from isapf.params import Options
 from isapf.scenario import Scenario
 from world import brain as world_brain
+from world import links as world_links
 
 
 @dataclass
@@ -142,6 +143,8 @@ def simulate(
     on_done: Callable[[MissionResult], None] | None = None,
     faults: FaultPlan | None = None,
     on_observe: Callable[[agent_brain.Obs, agent_brain.AgentState], None] | None = None,
+    links: bool | None = None,
+    crb_every: int = 1,
 ) -> list[MissionResult]:
     """Run len(seeds) missions in one batch; `on_done` is called as each one finishes.
 
@@ -151,6 +154,11 @@ def simulate(
     `faults`: a plan of radio faults (the only kind a channel without processes has), applied
     exactly as the world process applies them; one mission at a time (its keyed draws use the
     mission's seed).
+
+    `links`: observe on link lists (`world.links`, work growing with the links, same bits);
+    default: when K bounds the local networks and neither faults nor a record need the
+    dense arrays. `crb_every`: the network CRB at every k-th step only (the others hold
+    the last value; the result's `crb_every` says which).
     """
     p = scen.params
     B = len(seeds)
@@ -173,6 +181,12 @@ def simulate(
     lead = (B, na)
     cfg = agent_config(scen, opts, zis_a[:, None], lead, np.arange(na))
     wcfg = world_brain.WorldConfig.for_scenario(scen, seeds_a, opts)
+    if links is None:
+        links = cfg.bounded and faults is None and not record and opts.estimator != "joint"
+    elif links and not cfg.bounded:
+        raise ValueError("links=True needs a bounded local network (neighbours = K < N-1)")
+    if crb_every < 1:
+        raise ValueError(f"crb_every={crb_every}: must be >= 1")
     state = agent_brain.initial_state(cfg, starts)
     beacons = world_brain.Beacons(
         anchor_pos=np.broadcast_to(scen.anchor_positions(), (B, len(scen.anchors), 2)).copy(),
@@ -194,13 +208,26 @@ def simulate(
     while True:
         rows = batch.rows
         truth_buf[t, rows] = batch.truth
-        crb_buf[t, rows] = world_brain.true_crb(batch.wcfg, batch.truth)
+        if t % crb_every == 0:
+            crb_buf[t, rows] = world_brain.true_crb(batch.wcfg, batch.truth)
+        else:
+            crb_buf[t, rows] = crb_buf[t - 1, rows]
         lf = None
         if faults is not None:
             lf = _apply_faults(faults, t, batch, scen, events)
-        obs = world_brain.observe(
-            batch.wcfg, t, batch.truth, batch.beacons, with_truth=with_truth, faults=lf
-        )
+        if links:
+            obs = world_links.observe_links(
+                batch.wcfg,
+                t,
+                batch.truth,
+                batch.beacons,
+                with_truth=with_truth,
+                dense_anchors=cfg.anchor_slots == 0,
+            )
+        else:
+            obs = world_brain.observe(
+                batch.wcfg, t, batch.truth, batch.beacons, with_truth=with_truth, faults=lf
+            )
         if opts.estimator == "joint" and not with_truth:
             obs = _joint_override(scen, obs, batch)
         if on_observe is not None:

@@ -416,3 +416,93 @@ def crb_gradient(
     aa, gg = link_masks(A, B, rng)
     Finv = inv_spd(regularised(assemble(fim_blocks(A, B, aa, gg, g)), prior_info))
     return gradient(A, B, aa, gg, Finv, g, method, objective)
+
+
+#: Above this many agents the network CRB is computed by strips (`crb_strips`), below it
+#: by the dense inverse (the paper's scenarios' bits, as before).
+DENSE_CRB_MAX = 64
+
+
+def crb_strips(
+    agents: np.ndarray,
+    anchors: np.ndarray,
+    gamma: float,
+    sens_range: float,
+    prior_info: float = PRIOR_INFO,
+) -> float:
+    """tr((F + prior I)^-1) (Eq. 11) from the links only, without the dense 2N x 2N inverse.
+
+    Agents are cut into vertical strips wider than the link range, so F is block
+    tridiagonal over the strips; the diagonal blocks of its inverse come from one forward
+    (Schur complements) and one backward sweep. Work: links plus strips x (agents per
+    strip)^3, instead of (2N)^3. Equal to the dense trace to round-off (tests).
+    """
+    from isapf.neighbourhood import cross_within
+
+    P = np.asarray(agents, dtype=np.float64).reshape(-1, 2)
+    B = np.asarray(anchors, dtype=np.float64).reshape(-1, 2)
+    na = P.shape[0]
+    # the same link rule as link_masks: d <= sens_range
+    ia, ja = cross_within(P, B, sens_range * (1 + 1e-9))
+    ra = P[ia] - B[ja]
+    keep = np.sqrt(ra[:, 0] ** 2 + ra[:, 1] ** 2) <= sens_range
+    ia, ra = ia[keep], ra[keep]
+    ig, jg = cross_within(P, P, sens_range * (1 + 1e-9))
+    rg = P[ig] - P[jg]
+    keep = (np.sqrt(rg[:, 0] ** 2 + rg[:, 1] ** 2) <= sens_range) & (ig != jg)
+    ig, jg, rg = ig[keep], jg[keep], rg[keep]
+
+    def outer(r: np.ndarray) -> np.ndarray:
+        d2 = np.maximum(r[:, 0] ** 2 + r[:, 1] ** 2, MIN_D2)
+        c = gamma / (d2 * d2)
+        return (c[:, None, None] * r[:, :, None]) * r[:, None, :]
+
+    own = np.zeros((na, 2, 2))
+    np.add.at(own, ia, outer(ra))
+    Mg = outer(rg)
+    np.add.at(own, ig, Mg)
+    own += prior_info * np.eye(2)
+
+    width = sens_range * (1 + 1e-6)
+    strip = np.floor((P[:, 0] - P[:, 0].min()) / width).astype(np.int64)
+    _, strip = np.unique(strip, return_inverse=True)  # empty strips dropped
+    order = np.lexsort((np.arange(na), strip))
+    ns = np.bincount(strip)
+    start = np.concatenate([[0], np.cumsum(ns)])
+    local = np.empty(na, dtype=np.int64)
+    local[order] = np.arange(na) - start[strip[order]]
+    S = len(ns)
+    D = [np.zeros((2 * n, 2 * n)) for n in ns]
+    C = [np.zeros((2 * ns[s], 2 * ns[s + 1])) for s in range(S - 1)]
+    for a in range(na):  # own blocks
+        s, k = strip[a], 2 * local[a]
+        D[s][k : k + 2, k : k + 2] = own[a]
+    sa, sb = strip[ig], strip[jg]
+    for s in range(S):
+        m = (sa == s) & (sb == s)
+        if m.any():
+            ka, kb = 2 * local[ig[m]], 2 * local[jg[m]]
+            for u in range(2):
+                for v in range(2):
+                    np.add.at(D[s], (ka + u, kb + v), -Mg[m][:, u, v])
+        if s + 1 < S:
+            m = (sa == s) & (sb == s + 1)
+            if m.any():
+                ka, kb = 2 * local[ig[m]], 2 * local[jg[m]]
+                for u in range(2):
+                    for v in range(2):
+                        np.add.at(C[s], (ka + u, kb + v), -Mg[m][:, u, v])
+    # forward: Schur complements; backward: the inverse's diagonal blocks
+    Sinv: list[np.ndarray] = []
+    Sc = D[0]
+    for s in range(S):
+        if s > 0:
+            Sc = D[s] - C[s - 1].T @ Sinv[s - 1] @ C[s - 1]
+        Sinv.append(np.linalg.inv(Sc))
+    G = Sinv[-1]
+    total = float(np.trace(G))
+    for s in range(S - 2, -1, -1):
+        X = Sinv[s] @ C[s]
+        G = Sinv[s] + X @ G @ X.T
+        total += float(np.trace(G))
+    return total

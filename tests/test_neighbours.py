@@ -201,3 +201,46 @@ def test_processes_equal_inprocess_on_field_16_with_k_4(tmp_path) -> None:
     assert b["steps"] == a["steps"]
     assert b["truth_digest"] == a["truth_digest"]
     assert b["events"].get("missed_step", 0) == 0
+
+
+# -- the world's work on links -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("name", "k"), [("swarm-16", 4), ("field-36", 3)])
+def test_link_lists_give_the_dense_paths_bits(name: str, k: int) -> None:
+    """Observations on link lists (work growing with the links) = the all-pairs arrays."""
+    from dataclasses import replace
+
+    scen = scenario.load(name)
+    scen = replace(scen, params=scen.params.with_(max_steps=150))
+    o = Options(neighbours=k)
+    a = engine.simulate(scen, o, [2, 5], [0.3, 0.0], links=False)
+    b = engine.simulate(scen, o, [2, 5], [0.3, 0.0], links=True)
+    for x, y in zip(a, b, strict=True):
+        assert x.truth_digest == y.truth_digest
+        assert np.array_equal(x.crb, y.crb)
+
+
+@pytest.mark.parametrize("n", [70, 150])
+def test_strips_crb_equals_the_dense_crb(n: int) -> None:
+    from isapf import fisher
+
+    s = scenario.load(f"field-{n}")
+    p = s.params
+    x = s.starts() + np.random.default_rng(n).normal(0.0, 3.0, (n, 2))
+    x[: n // 5, 0] = x[0, 0]  # agents on one vertical line: a strip boundary case
+    dense = fisher.crb(x, s.anchor_positions(), gamma=p.gamma, sens_range=p.sens_range)
+    strips = fisher.crb_strips(x, s.anchor_positions(), p.gamma, p.sens_range)
+    assert strips == pytest.approx(dense, rel=1e-9)
+
+
+def test_crb_every_k_holds_the_last_value() -> None:
+    from dataclasses import replace
+
+    scen = scenario.load("swarm-8")
+    scen = replace(scen, params=scen.params.with_(max_steps=40))
+    a = engine.simulate(scen, Options(), [1], [0.3])[0]
+    b = engine.simulate(scen, Options(), [1], [0.3], crb_every=10)[0]
+    assert a.truth_digest == b.truth_digest
+    assert np.array_equal(a.crb[::10], b.crb[::10])
+    assert np.array_equal(b.crb[10:20], np.full(10, b.crb[10]))

@@ -162,7 +162,19 @@ def transition(
 
 
 def true_crb(cfg: WorldConfig, truth: np.ndarray) -> np.ndarray:
-    """The paper's RMS lower bound sqrt(tr(CRB) / Na) at the true positions (m)."""
+    """The paper's RMS lower bound sqrt(tr(CRB) / Na) at the true positions (m).
+
+    Up to `fisher.DENSE_CRB_MAX` agents the dense inverse (as it always was); above, per
+    mission by strips (`fisher.crb_strips`: the same trace from the links, to round-off).
+    """
+    na = truth.shape[-2]
+    if na > fisher.DENSE_CRB_MAX:
+        p = cfg.params
+        flat = truth.reshape(-1, na, 2)
+        tr = [
+            fisher.crb_strips(x, cfg.anchors, p.gamma, p.sens_range, cfg.prior_info) for x in flat
+        ]
+        return np.sqrt(np.array(tr).reshape(truth.shape[:-2]) / na)
     aa, gg = fisher.link_masks(truth, cfg.anchors, cfg.params.sens_range)
     F = fisher.regularised(
         fisher.assemble(fisher.fim_blocks(truth, cfg.anchors, aa, gg, cfg.params.gamma)),

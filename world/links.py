@@ -1,0 +1,124 @@
+"""The world's radio on link lists: what `brain.observe` computes, for the links that can
+be heard only (`isapf.neighbourhood.hearing_range`), so that its work grows with the links.
+
+The keyed draws are the dense ones (keyed by the link, not by its index), the arithmetic is
+the same element by element, and a bounded brain does not depend on which unheard columns
+an observation holds: a bounded mission gives the dense path's bits (tests).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agent.brain import Obs
+from isapf import channel, rng
+from isapf.neighbourhood import cross_within, hearing_range, pairs_within
+from world.brain import Beacons, WorldConfig
+
+
+def _rows(
+    rows: np.ndarray, cols: np.ndarray, n: int, *vals: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """(row, col) entries sorted by (row, col) -> column position within each row, widths."""
+    o = np.lexsort((cols, rows))
+    rows, cols = rows[o], cols[o]
+    counts = np.bincount(rows, minlength=n)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    pos = np.arange(rows.size) - start[rows]
+    return pos, counts, [rows, cols, *(v[o] for v in vals)]
+
+
+def observe_links(
+    cfg: WorldConfig,
+    t: int,
+    truth: np.ndarray,
+    beacons: Beacons,
+    *,
+    with_truth: bool,
+    dense_anchors: bool,
+) -> Obs:
+    """Every agent's observation at step t as link lists (`Obs.n_slot`, `Obs.a_slot`)."""
+    p = cfg.params
+    r = hearing_range(p)
+    sens = channel.sensitivity(p)
+    B, na = truth.shape[:2]
+    seeds = np.asarray(cfg.seed, dtype=np.uint64).reshape(-1)
+    per_b = []
+    for b in range(B):
+        x = truth[b]
+        i, j = pairs_within(x, r)
+        ka, kb = rng.pair_keys(cfg.agent_keys[i], cfg.agent_keys[j])
+        z = rng.normal(seeds[b], rng.RSS, t, ka, kb)
+        rg = x[i] - x[j]
+        dg = np.sqrt(rg[:, 0] ** 2 + rg[:, 1] ** 2)
+        g_rss = channel.sample(np.maximum(dg, 1e-3), z, p)
+        rows, cols = np.concatenate([i, j]), np.concatenate([j, i])
+        pos, counts, (rows, cols, rss) = _rows(rows, cols, na, np.concatenate([g_rss, g_rss]))
+        a = None
+        if not dense_anchors:
+            ia, ja = cross_within(x, cfg.anchors, r)
+            k1, k2 = rng.pair_keys(cfg.agent_keys[ia], cfg.anchor_keys[ja])
+            za = rng.normal(seeds[b], rng.RSS, t, k1, k2)
+            ra = x[ia] - cfg.anchors[ja]
+            da = np.sqrt(ra[:, 0] ** 2 + ra[:, 1] ** 2)
+            a_rss = channel.sample(np.maximum(da, 1e-3), za, p)
+            a = _rows(ia, ja, na, a_rss)
+        per_b.append(((pos, counts, rows, cols, rss), a))
+    M = max(1, max(int(e[0][1].max(initial=0)) for e in per_b))
+    n_slot = np.full((B, na, M), -1, dtype=np.int64)
+    n_rss = np.zeros((B, na, M))
+    for b, ((pos, _, rows, cols, rss), _) in enumerate(per_b):
+        n_slot[b, rows, pos] = cols
+        n_rss[b, rows, pos] = rss
+    n_heard = (n_slot >= 0) & (n_rss >= sens)
+    safe = np.maximum(n_slot, 0)
+    bi = np.arange(B)[:, None, None]
+    live = (n_slot >= 0)[..., None]
+    n_pos = np.where(live, beacons.agent_pos[bi, safe], 0.0)
+    n_var = np.where(n_slot >= 0, beacons.agent_var[bi, safe], 0.0)
+    n_info = np.where(live, beacons.agent_info[bi, safe], 0.0)
+    if dense_anchors:
+        s = cfg.seed[..., None, None]
+        k1, k2 = rng.pair_keys(cfg.agent_keys[:, None], cfg.anchor_keys[None, :])
+        ra = truth[..., :, None, :] - cfg.anchors
+        da = np.sqrt(ra[..., 0] ** 2 + ra[..., 1] ** 2)
+        a_rss_d = channel.sample(np.maximum(da, 1e-3), rng.normal(s, rng.RSS, t, k1, k2), p)
+        nb = cfg.anchors.shape[0]
+        a_pos = np.broadcast_to(beacons.anchor_pos[..., None, :, :], (B, na, nb, 2))
+        return Obs(
+            step=t,
+            a_pos=a_pos,
+            a_rss=a_rss_d,
+            a_heard=a_rss_d >= sens,
+            n_pos=n_pos,
+            n_var=n_var,
+            n_info=n_info,
+            n_rss=n_rss,
+            n_heard=n_heard,
+            true_pos=truth if with_truth else None,
+            n_slot=n_slot,
+        )
+    Ma = max(1, max(int(e[1][1].max(initial=0)) for e in per_b if e[1] is not None))
+    a_slot = np.full((B, na, Ma), -1, dtype=np.int64)
+    a_rss = np.zeros((B, na, Ma))
+    for b, (_, a) in enumerate(per_b):
+        assert a is not None
+        pos, _, (rows, cols, rss) = a
+        a_slot[b, rows, pos] = cols
+        a_rss[b, rows, pos] = rss
+    a_heard = (a_slot >= 0) & (a_rss >= sens)
+    a_pos = np.where((a_slot >= 0)[..., None], beacons.anchor_pos[bi, np.maximum(a_slot, 0)], 0.0)
+    return Obs(
+        step=t,
+        a_pos=a_pos,
+        a_rss=a_rss,
+        a_heard=a_heard,
+        n_pos=n_pos,
+        n_var=n_var,
+        n_info=n_info,
+        n_rss=n_rss,
+        n_heard=n_heard,
+        true_pos=truth if with_truth else None,
+        n_slot=n_slot,
+        a_slot=a_slot,
+    )
