@@ -88,7 +88,7 @@ def test_scalar_equals_brain_with_k(name: str, k: int | None) -> None:
         if obs.step % 11 == 0:
             log.append((obs, state))
 
-    engine.simulate(scen, opts, [5], [0.4], on_observe=keep)
+    engine.simulate(scen, opts, [5], [0.4], on_observe=keep, links=False)  # as agents get it
     assert len(log) > 10
     for a in range(0, len(scen.agents), 3):
         cfg = engine.agent_config(scen, opts, np.array([0.4]), (1,), np.array([a]))
