@@ -266,10 +266,11 @@ def build_parser() -> argparse.ArgumentParser:
         "anchor processes over Eclipse Zenoh, an in-process engine, sweeps and plots.",
     )
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    from isapf import compose, nodes_cli, reproduce, sweep
+    from isapf import compare, compose, nodes_cli, reproduce, sweep
 
     add_run(sub)
     sweep.add_parser(sub)
+    compare.add_parser(sub)
     add_scenarios(sub)
     add_plot(sub)
     reproduce.add_parser(sub)

@@ -189,6 +189,9 @@ def _dask(
     import logging
 
     cluster = None
+    quiet = logging.getLogger("distributed")
+    level = quiet.level
+    quiet.setLevel(logging.WARNING)  # the in-process scheduler's INFO lines: not ours to print
     try:
         if scheduler is not None:
             try:
@@ -217,3 +220,4 @@ def _dask(
     finally:
         if cluster is not None:
             cluster.close()
+        quiet.setLevel(level)

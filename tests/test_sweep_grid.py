@@ -225,3 +225,15 @@ def test_killed_grid_sweep_resumes_without_loss_or_duplicates(tmp_path):
     a = json.loads((out / SWEEP_FILE).read_text())
     b = json.loads((tmp_path / "ref" / SWEEP_FILE).read_text())
     assert a["rows"] == b["rows"] and a["missions_run"] == 8 - n
+
+
+def test_compare_table_and_figure(tmp_path, capsys):
+    grid = {"fade_is": [False, True], "max_steps": [120]}
+    run_sweep(SCEN, [0.3], 1, ["true"], grid=grid, out_dir=tmp_path / "a", **KW)
+    argv = ["compare", str(tmp_path / "a"), "--where", "fade_is=true", "--out"]
+    assert cli.main([*argv, str(tmp_path / "c.png")]) == 0
+    out = capsys.readouterr().out
+    assert "| cell | runs | completed [95 % CI]" in out and out.count("\n") == 3
+    assert (tmp_path / "c.png").stat().st_size > 1000
+    assert cli.main(["compare", str(tmp_path / "nothing")]) == 2
+    assert cli.main(["compare", str(tmp_path / "a"), "--where", "bogus"]) == 2
