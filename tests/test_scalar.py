@@ -16,6 +16,14 @@ from hypothesis import strategies as st
 
 from agent import brain, scalar
 from isapf import engine, scenario
+from isapf.options import (
+    ATTRACTIONS,
+    METHOD,
+    OBJECTIVES,
+    POSITIONS,
+    PRIOR_INFO,
+    WEIGHTS,
+)
 from isapf.params import Options, Params
 
 FIELDS = ("a_pos", "a_rss", "a_heard", "n_pos", "n_var", "n_info", "n_rss", "n_heard", "true_pos")
@@ -82,7 +90,15 @@ def test_scalar_equals_brain_on_missions(name: str, kw: dict[str, Any], z: float
             assert_same(cfg, s, o)
 
 
-def _cfg(na: int, k: int, wps: np.ndarray, opts: Options, z: float) -> brain.AgentConfig:
+def _cfg(
+    na: int,
+    k: int,
+    wps: np.ndarray,
+    opts: Options,
+    z: float,
+    obstacles: np.ndarray | None = None,
+    radii: np.ndarray | None = None,
+) -> brain.AgentConfig:
     return brain.AgentConfig(
         params=Params(),
         options=opts,
@@ -90,10 +106,35 @@ def _cfg(na: int, k: int, wps: np.ndarray, opts: Options, z: float) -> brain.Age
         n_agents=na,
         waypoints=wps[None],
         n_wp=np.array([len(wps)]),
-        obstacles=np.array([[5.0, 5.0]]),
-        radii=np.array([1.0]),
+        obstacles=np.array([[5.0, 5.0]]) if obstacles is None else obstacles,
+        radii=np.array([1.0]) if radii is None else radii,
         z_is=np.array([z]),
+        neighbours=opts.neighbours,
     )
+
+
+#: A strategy for every method option (isapf/options.py): the copy of the maths in
+#: agent/scalar.py must agree with agent/brain.py on each (a new option without a strategy
+#: here fails test_every_method_option_is_drawn). The paper's gradient constructions and
+#: the joint estimator are not the scalar step's (supports() sends them to brain.step).
+OPTION_STRATEGIES: dict[str, Any] = {
+    "positions": st.sampled_from(POSITIONS),
+    "gradient": st.sampled_from(("exact", "exact", "exact", "paper", "paper-printed")),
+    "objective": st.sampled_from(OBJECTIVES),
+    "estimator": st.just("distributed"),  # "joint" is centralised: no agent process runs it
+    "weights": st.sampled_from(WEIGHTS),
+    "attraction": st.sampled_from(ATTRACTIONS),
+    "d_star": st.sampled_from([1.0, 0.05, 0.4, 3.0]) | st.floats(0.01, 10.0),
+    "fade_is": st.booleans(),
+    "u_max": st.sampled_from([0.0, 0.05]) | st.floats(0.0, 1.0),
+    "gn_iters": st.sampled_from([1, 3, 20]) | st.integers(1, 50),
+    "prior_info": st.sampled_from([PRIOR_INFO, 1e-8, 1e-2]) | st.floats(1e-9, 1.0),
+    "neighbours": st.integers(0, 4),
+}
+
+
+def test_every_method_option_is_drawn() -> None:
+    assert set(OPTION_STRATEGIES) == {o.name for o in METHOD}
 
 
 coord = st.floats(-40.0, 40.0, allow_nan=False)
@@ -120,17 +161,13 @@ def situations(draw: Any) -> tuple[brain.AgentConfig, brain.AgentState, brain.Ob
     n_var = rnd.uniform(0.0, 4.0, na)
     info = rnd.uniform(0.0, 3.0, (na, 3))
     info[:, 1] = rnd.uniform(-0.5, 0.5, na)
-    opts = Options(
-        positions=draw(st.sampled_from(["estimated", "true"])),
-        weights=draw(st.sampled_from(["inverse-variance", "paper"])),
-        objective=draw(st.sampled_from(["network", "own"])),
-        attraction=draw(st.sampled_from(["conic", "combined"])),
-        fade_is=draw(st.booleans()),
-        u_max=draw(st.sampled_from([0.0, 0.05])),
-        gn_iters=draw(st.sampled_from([1, 3, 20])),
-    )
+    opts = Options(**{name: draw(strategy) for name, strategy in OPTION_STRATEGIES.items()})
     wps = here + rnd.normal(0.0, draw(st.sampled_from([0.05, 10.0])), (3, 2))
-    cfg = _cfg(na, k, wps, opts, draw(st.sampled_from([0.0, 0.4, 0.9])))
+    n_obs = draw(st.integers(0, 4))  # 0..n obstacles, near the agent (inside eta_thres) or not
+    obstacles = here + rnd.normal(0.0, draw(st.sampled_from([2.0, 20.0])), (n_obs, 2))
+    radii = rnd.uniform(0.0, 1.5, n_obs) * draw(st.sampled_from([0.0, 1.0]))
+    z = draw(st.sampled_from([0.0, 0.4, 0.9]) | st.floats(0.0, 2.0))
+    cfg = _cfg(na, k, wps, opts, z, obstacles.reshape(-1, 2), radii)
     prior = here + rnd.normal(0.0, 0.5, 2)
     pvar = draw(st.sampled_from([0.0, 2e-6, 0.3]))
     state = brain.AgentState(
