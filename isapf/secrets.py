@@ -408,7 +408,7 @@ def generate(
 
 
 def cmd_secrets(args: argparse.Namespace) -> int:
-    from isapf.cli import UsageError, load_scenario
+    from isapf.cmdline import UsageError, load_scenario
     from isapf.protocol import Keys
 
     try:
@@ -448,7 +448,7 @@ def cmd_secrets(args: argparse.Namespace) -> int:
 
 
 def add_parser(sub: Any) -> None:
-    from isapf.cli import HelpFormatter
+    from isapf.cmdline import HelpFormatter
 
     p = sub.add_parser(
         "secrets",
