@@ -12,8 +12,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from isapf import channel, controller, fisher
-from isapf.estimators import wls_single
+from isapf import channel, controller, fisher, tracking
+from isapf.estimators import Estimate, wls_single
 from isapf.params import Options, Params
 
 
@@ -41,6 +41,8 @@ class AgentState:
     beacon_pos: np.ndarray  # (..., 2) predicted position for the next step (est + u)
     beacon_var: np.ndarray  # (...) its variance
     done_step: np.ndarray  # (...) int, step at which the mission was completed, -1 if not
+    cov: np.ndarray | None = None  # (..., 2, 2) the estimate's covariance (--filter ekf only)
+    cusum: np.ndarray | None = None  # (...) the filter's divergence statistic (--filter ekf)
 
 
 @dataclass(frozen=True)
@@ -76,12 +78,18 @@ class Report:
     info: np.ndarray  # (..., 3) own anchor information at the estimate
     determined: np.ndarray  # (...) bool: ranges alone fixed the estimate
     n_refs: np.ndarray  # (...) int: references used
+    cov: np.ndarray | None = None  # (..., 2, 2) the estimate's covariance (--filter ekf only)
+    reset: np.ndarray | None = None  # (...) bool: the filter fell back on the fix (gate)
 
 
 def initial_state(cfg: AgentConfig, start: np.ndarray) -> AgentState:
     """At step 0 an agent knows where it was put: its start, with the motion-noise variance."""
     shape = start.shape[:-1]
     v0 = np.full(shape, 2.0 * cfg.params.sigma_tr**2)
+    cov = cus = None
+    if cfg.options.filter == "ekf":
+        cov = np.broadcast_to(0.5 * v0[..., None, None] * np.eye(2), (*shape, 2, 2)).copy()
+        cus = np.zeros(shape)
     return AgentState(
         est=start.copy(),
         var=v0,
@@ -90,6 +98,8 @@ def initial_state(cfg: AgentConfig, start: np.ndarray) -> AgentState:
         beacon_pos=start.copy(),
         beacon_var=v0.copy(),
         done_step=np.full(shape, -1, dtype=np.int64),
+        cov=cov,
+        cusum=cus,
     )
 
 
@@ -168,11 +178,14 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
 
     # 1. Localize (Eq. 3, per agent), dead-reckon without references.
     n_refs = np.add.reduce(obs.a_heard, axis=-1) + np.add.reduce(obs.n_heard, axis=-1)
+    cov = reset = cus = None
     if o.positions == "true":
         if obs.true_pos is None:
             raise ValueError("positions=true needs the true position in the observation")
         est, var = obs.true_pos, np.zeros(est_shape(obs))
         determined = np.ones(est_shape(obs), dtype=bool)
+        if o.filter == "ekf":
+            cov = np.zeros((*est_shape(obs), 2, 2))
     elif obs.est_override is not None:
         est, var = obs.est_override
         determined = n_refs >= 3
@@ -193,11 +206,19 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
             iters=o.gn_iters,
         )
         est, var, determined = e.pos, e.var, e.determined
+        if o.filter == "ekf":
+            est, cov, cus, reset = _track(cfg, state, e, ref_pos, ref_var, d_hat, mask)
+            var = cov[..., 0, 0] + cov[..., 1, 1]
 
     # 2. Waypoints: reached when within goal_thres of the position the controller uses.
     goal = _waypoint(cfg.waypoints, state.wp)
     dist = _dist(goal, est)
-    reached = ~state.done & (dist <= p.goal_thres)
+    margin = 0.0
+    if o.goal_confidence > 0.0:
+        margin = tracking.confidence_radius(
+            cov if cov is not None else _iso(var), o.goal_confidence
+        )
+    reached = ~state.done & (dist + margin <= p.goal_thres)
     wp = state.wp + reached
     done = state.done | (wp >= cfg.n_wp)
     done_step = np.where(done & ~state.done, obs.step, state.done_step)
@@ -224,7 +245,10 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
     if o.fade_is:
         z_is = controller.faded_zis(z_is, dist, o.d_star)
     if np.any(z_is > 0):
-        f_is = controller.info_seeking(is_gradient(cfg, est, obs, onehot), z_is)
+        grad = is_gradient(cfg, est, obs, onehot)
+        if o.adapt_is:
+            z_is = controller.adaptive_zis(z_is, f_a, -controller.unit(grad), dist, o.adapt_radius)
+        f_is = controller.info_seeking(grad, z_is)
     else:
         f_is = np.zeros_like(f_a)
     moving = ~done
@@ -241,6 +265,8 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
         beacon_pos=est + u,
         beacon_var=beacon_var,
         done_step=done_step,
+        cov=cov,
+        cusum=cus,
     )
     rep = Report(
         step=obs.step,
@@ -257,8 +283,42 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
         info=info,
         determined=determined,
         n_refs=n_refs,
+        cov=cov,
+        reset=reset,
     )
     return new, rep
+
+
+def _iso(var: np.ndarray) -> np.ndarray:
+    """The isotropic covariance (var / 2) I of a variance trace."""
+    return 0.5 * np.asarray(var)[..., None, None] * np.eye(2)
+
+
+def _track(
+    cfg: AgentConfig,
+    state: AgentState,
+    e: Estimate,
+    ref_pos: np.ndarray,
+    ref_var: np.ndarray,
+    d_hat: np.ndarray,
+    mask: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`--filter ekf`: the prediction (the last beacon: estimate + command, Eq. 4) updated
+    with this step's ranges (isapf.tracking.map_update). Where the ranges keep disagreeing
+    with the track (its CUSUM passes the limit) and alone fix the position, the filter
+    restarts from that fix: a kidnap or a wrong prior is recovered."""
+    P0 = state.cov if state.cov is not None else _iso(state.var)
+    P_pred = tracking.predict_cov(P0, ~state.done, cfg.params.sigma_tr)
+    x, P, cost, n = tracking.map_update(
+        ref_pos, ref_var, d_hat, mask, state.beacon_pos, P_pred, cfg.params.range_sd_factor
+    )
+    prev = state.cusum if state.cusum is not None else np.zeros(cost.shape)
+    cus = tracking.cusum(prev, cost, n)
+    reset = e.determined & ~(cus <= tracking.CUSUM_LIMIT)
+    x = np.where(reset[..., None], e.pos, x)
+    P = np.where(reset[..., None, None], e.cov, P)
+    cus = np.where(reset, 0.0, cus)
+    return x, P, cus, reset
 
 
 def _waypoint(waypoints: np.ndarray, wp: np.ndarray) -> np.ndarray:

@@ -86,6 +86,9 @@ def supports(cfg: brain.AgentConfig, obs: brain.Obs) -> bool:
         and o.gradient == "exact"
         and o.objective in ("network", "own")
         and o.weights in ("inverse-variance", "paper")
+        and o.filter == "none"
+        and not o.adapt_is
+        and o.goal_confidence == 0.0
         and obs.a_rss.shape[-1] + cfg.n_agents <= MAX_REFS
     )
 

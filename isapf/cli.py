@@ -14,7 +14,16 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from isapf.params import ATTRACTIONS, ESTIMATORS, GRADIENTS, OBJECTIVES, POSITIONS, WEIGHTS, Options
+from isapf.params import (
+    ATTRACTIONS,
+    ESTIMATORS,
+    FILTERS,
+    GRADIENTS,
+    OBJECTIVES,
+    POSITIONS,
+    WEIGHTS,
+    Options,
+)
 
 if TYPE_CHECKING:
     from isapf.faults import Fault, FaultPlan
@@ -109,6 +118,33 @@ def add_option_args(p: argparse.ArgumentParser, *, positions_multi: bool = False
         help="at most this many Gauss-Newton iterations per estimate (each one "
         "stops when its step is below 1e-9 m)",
     )
+    b = p.add_argument_group("beyond the paper (its future work; REPRODUCTION.md section 7)")
+    b.add_argument(
+        "--filter",
+        choices=FILTERS,
+        default="none",
+        help="none (paper: every step's WLS fix alone) or ekf: a Kalman filter fusing each "
+        "fix with the known command and the Eq. 4 motion noise",
+    )
+    b.add_argument(
+        "--adapt-is",
+        action="store_true",
+        help="lower z_is by how much f_is opposes f_a, within --adapt-radius of the goal",
+    )
+    b.add_argument(
+        "--adapt-radius",
+        type=float,
+        default=3.0,
+        help="radius (m) around the goal within which --adapt-is acts",
+    )
+    b.add_argument(
+        "--goal-confidence",
+        type=float,
+        default=0.0,
+        help="reached only when the true position is within goal_thres with this "
+        "probability under the estimate's covariance (0 = off: the paper's test; use with "
+        "--filter ekf)",
+    )
 
 
 def options_from(args: argparse.Namespace) -> Options:
@@ -125,6 +161,10 @@ def options_from(args: argparse.Namespace) -> Options:
             fade_is=args.fade_is,
             u_max=args.u_max,
             gn_iters=args.gn_iters,
+            filter=args.filter,
+            adapt_is=args.adapt_is,
+            adapt_radius=args.adapt_radius,
+            goal_confidence=args.goal_confidence,
         )
     except ValueError as e:
         raise UsageError(str(e)) from None

@@ -69,6 +69,25 @@ def faded_zis(z_is: np.ndarray | float, dist_to_goal: np.ndarray, d_star: float)
     return np.asarray(z_is) * np.minimum(1.0, dist_to_goal / d_star)
 
 
+def adaptive_zis(
+    z_is: np.ndarray | float,
+    f_a: np.ndarray,
+    is_dir: np.ndarray,
+    dist_to_goal: np.ndarray,
+    radius: float,
+) -> np.ndarray:
+    """The paper's first future-work item, adaptive weights (Section V; REPRODUCTION.md
+    section 7): z_is (1 - a b), with a = max(0, -cos theta) how much the information-seeking
+    direction `is_dir` opposes the attraction f_a, and b = max(0, 1 - dist / radius) how near
+    the goal the agent is. Far from the goal, or where the two forces agree, z_is is
+    unchanged; at the goal, against the attraction, it vanishes, so the pair cannot hold the
+    agent off its waypoint (errata 6)."""
+    cos = np.add.reduce(unit(f_a) * is_dir, axis=-1)
+    a = np.maximum(0.0, -cos)
+    b = np.maximum(0.0, 1.0 - dist_to_goal / radius)
+    return np.asarray(z_is) * (1.0 - a * b)
+
+
 def command(f: np.ndarray, mu: float, u_max: float = 0.0) -> np.ndarray:
     """u = mu * (f_a + f_r + f_is) (Eq. 5), optionally saturated to |u| <= u_max."""
     u = mu * f

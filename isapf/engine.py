@@ -90,7 +90,9 @@ class _Batch:
         return _Batch(
             rows=self.rows[keep],
             truth=self.truth[keep],
-            state=agent_brain.AgentState(**{k: v[keep] for k, v in vars(st).items()}),
+            state=agent_brain.AgentState(
+                **{k: None if v is None else v[keep] for k, v in vars(st).items()}
+            ),
             beacons=world_brain.Beacons(**{k: v[keep] for k, v in vars(self.beacons).items()}),
             cfg=replace(
                 self.cfg,
@@ -295,6 +297,8 @@ def _record(
 ) -> None:
     """Store step t of the report's RECORD_FIELDS and the observation's OBS_RECORD_FIELDS."""
     fields = [(name, np.asarray(getattr(rep, name))) for name in RECORD_FIELDS]
+    if rep.cov is not None:  # --filter ekf: the estimate's covariance
+        fields.append(("cov", rep.cov))
     fields += [(name, getattr(obs, name)) for name in OBS_RECORD_FIELDS]
     for name, v in fields:
         if name not in rec:

@@ -56,6 +56,7 @@ POSITIONS = ("estimated", "true")
 ESTIMATORS = ("distributed", "joint")
 WEIGHTS = ("inverse-variance", "paper")
 ATTRACTIONS = ("conic", "combined")
+FILTERS = ("none", "ekf")
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,11 @@ class Options:
     u_max: float = 0.0  # m per step; 0 = no saturation
     gn_iters: int = 20  # at most this many WLS iterations per estimate
     prior_info: float = PRIOR_INFO
+    # Beyond the paper (its Section V future work; REPRODUCTION.md section 7), off by default:
+    filter: str = "none"  # "ekf": fuse each WLS fix with the known motion (Eq. 4)
+    adapt_is: bool = False  # lower z_is where f_is antagonizes f_a near the goal
+    adapt_radius: float = 3.0  # m: the "near the goal" of adapt_is
+    goal_confidence: float = 0.0  # > 0: reached only if within goal_thres with this probability
 
     def __post_init__(self) -> None:
         for name, allowed in (
@@ -89,6 +95,7 @@ class Options:
             ("estimator", ESTIMATORS),
             ("weights", WEIGHTS),
             ("attraction", ATTRACTIONS),
+            ("filter", FILTERS),
         ):
             value = getattr(self, name)
             if value not in allowed:
@@ -97,6 +104,12 @@ class Options:
             raise ValueError(f"option d_star={self.d_star}: must be > 0")
         if self.u_max < 0:
             raise ValueError(f"option u_max={self.u_max}: must be >= 0")
+        if self.adapt_radius <= 0:
+            raise ValueError(f"option adapt_radius={self.adapt_radius}: must be > 0")
+        if not 0.0 <= self.goal_confidence < 1.0:
+            raise ValueError(
+                f"option goal_confidence={self.goal_confidence}: must be in [0, 1) (0 = off)"
+            )
         if self.gn_iters < 1:
             raise ValueError(f"option gn_iters={self.gn_iters}: must be >= 1")
 

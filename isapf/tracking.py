@@ -1,0 +1,139 @@
+"""Temporal filtering of an agent's position (beyond the paper: REPRODUCTION.md section 7).
+
+The paper localizes every step from that step's ranges alone (Eq. 3). Its framework (network
+localization and navigation, the paper's ref. [7]) also filters over time with the state's
+evolution model, and here that model is known to 1 mm: p(t+1) = p(t) + u(t) + nu, nu ~
+N(0, sigma_tr^2 I) (Eq. 4). `--filter ekf` is an iterated extended Kalman filter: predict
+with the agent's own command, then the maximum a posteriori position given the prediction
+and the step's ranges, by Gauss-Newton. The ranges enter as log-ranges, whose noise is
+exactly Gaussian with standard deviation S = sigma_dB ln 10 / (10 n_p) (Eq. 1, errata 1, 2,
+9): no range bias, and the information is the paper's (gamma = 1 / S^2, errata 3). Where the
+ranges disagree with the prediction beyond a chi-square gate (a kidnap, a mis-surveyed
+anchor, a command that was not applied) the filter starts again from the step's WLS fix.
+Pure and batched over any leading dimensions, like the brain.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+def _inv2(A: np.ndarray) -> np.ndarray:
+    """Inverses of batched symmetric 2x2 matrices, in closed form."""
+    a, b, d = A[..., 0, 0], A[..., 0, 1], A[..., 1, 1]
+    det = a * d - b * b
+    out = np.empty_like(A)
+    out[..., 0, 0] = d / det
+    out[..., 0, 1] = -b / det
+    out[..., 1, 0] = -b / det
+    out[..., 1, 1] = a / det
+    return out
+
+
+def predict_cov(cov: np.ndarray, moving: np.ndarray, sigma_tr: float) -> np.ndarray:
+    """P(t|t-1) = P(t-1) + sigma_tr^2 I for an agent that moved (Eq. 4); a finished agent
+    stands still and its covariance stays."""
+    q = np.where(moving, sigma_tr * sigma_tr, 0.0)
+    out = cov.copy()
+    out[..., 0, 0] += q
+    out[..., 1, 1] += q
+    return out
+
+
+#: CUSUM of the standardized update cost, (cost - n) / sqrt(2 n) per step (a chi-square with
+#: n degrees of freedom for n ranges when the filter is right): drift and threshold. A
+#: consistent filter's statistic drifts down to 0, so false restarts are far rarer than one
+#: in 10^5 steps; a bias of one range standard deviation on three ranges (z ~ 2.4 a step) is
+#: caught in about 6 steps, a gross kidnap in one.
+CUSUM_DRIFT = 0.5
+CUSUM_LIMIT = 12.0
+
+
+def cusum(prev: np.ndarray, cost: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """One CUSUM step over the standardized cost; unchanged where there were no ranges."""
+    k = np.maximum(n, 1.0)
+    z = (cost - n) / np.sqrt(2.0 * k)
+    return np.where(n > 0, np.maximum(0.0, prev + z - CUSUM_DRIFT), prev)
+
+
+def map_update(
+    ref_pos: np.ndarray,
+    ref_var: np.ndarray,
+    d_hat: np.ndarray,
+    mask: np.ndarray,
+    x_pred: np.ndarray,
+    P_pred: np.ndarray,
+    S: float,
+    *,
+    iters: int = 10,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The iterated EKF update: argmin_p sum_i w_i (ln d_i - ln |p - r_i|)^2 + |p - x_pred|^2
+    in the metric P_pred^-1, by damped Gauss-Newton from the prediction.
+
+    ref_pos (..., L, 2), ref_var/d_hat/mask (..., L) as for `estimators.wls_single`; a
+    reference's position variance (var/2 per axis) adds (var/2)/d^2 to its log-range
+    variance S^2. Returns (x, P, cost, n): P the inverse Gauss-Newton information at x, the
+    cost there (chi-square with n degrees of freedom when the prediction is right) and n
+    the number of ranges used.
+    """
+    mask = mask & np.isfinite(d_hat) & (d_hat > 0) & np.all(np.isfinite(ref_pos), axis=-1)
+    mask = mask & np.isfinite(ref_var) & (ref_var >= 0)
+    d_hat = np.where(mask, d_hat, 1.0)
+    ref_pos = np.where(mask[..., None], ref_pos, 0.0)
+    w = mask / (S * S + 0.5 * np.where(mask, ref_var, 0.0) / (d_hat * d_hat))
+    ln_d = np.log(d_hat)
+    Lam = _inv2(P_pred)
+
+    def system(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        diff = p[..., None, :] - ref_pos
+        rho = np.maximum(np.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2), 1e-9)
+        r = ln_d - np.log(rho)
+        j = diff / (rho * rho)[..., None]  # d ln rho / dp
+        e = p - x_pred
+        cost = np.add.reduce(w * r * r, axis=-1) + np.einsum("...i,...ij,...j->...", e, Lam, e)
+        wj = w[..., None] * j
+        H = np.add.reduce(wj[..., :, :, None] * j[..., :, None, :], axis=-3) + Lam
+        g = np.add.reduce(wj * r[..., None], axis=-2) - np.einsum("...ij,...j->...i", Lam, e)
+        return cost, H, g
+
+    p = x_pred.copy()
+    cost, H, g = system(p)
+    for _ in range(iters):
+        step = np.einsum("...ij,...j->...i", _inv2(H), g)
+        step = np.where(np.isfinite(step), step, 0.0)
+        take = np.zeros(cost.shape, dtype=bool)
+        new_p = p
+        a = 1.0
+        while a > 1e-4 and not take.all():
+            trial = p + a * step
+            c_t = system(trial)[0]
+            ok = ~take & (c_t <= cost)
+            new_p = np.where(ok[..., None], trial, new_p)
+            take = take | ok
+            a *= 0.5
+        p = new_p
+        cost, H, g = system(p)
+        if float(np.max(np.abs(a * step), initial=0.0)) < 1e-10:
+            break
+    P = _inv2(H)
+    P = 0.5 * (P + np.swapaxes(P, -1, -2))
+    n = np.add.reduce(mask, axis=-1).astype(np.float64)
+    bad = ~(np.all(np.isfinite(p), axis=-1) & np.all(np.isfinite(P), axis=(-1, -2)))
+    cost = np.where(bad, np.inf, cost)
+    return p, P, cost, n
+
+
+def confidence_radius(cov: np.ndarray, confidence: float) -> np.ndarray:
+    """A radius r with P(|e| <= r) >= confidence for e ~ N(0, cov): the isotropic bound with
+    the largest eigenvalue, r = sqrt(-2 lambda_max ln(1 - confidence))."""
+    a, b, d = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
+    half = 0.5 * (a + d)
+    lam = half + np.sqrt(np.maximum(0.25 * (a - d) ** 2 + b * b, 0.0))
+    return np.sqrt(np.maximum(lam, 0.0) * (-2.0 * math.log1p(-confidence)))
+
+
+def nees(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Normalized estimation error squared e^T P^-1 e: chi-square with 2 degrees of freedom
+    (mean 2) for a consistent estimator."""
+    return np.einsum("...i,...ij,...j->...", err, _inv2(cov), err)
