@@ -213,7 +213,7 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
     # 2. Waypoints: reached when within goal_thres of the position the controller uses.
     goal = _waypoint(cfg.waypoints, state.wp)
     dist = _dist(goal, est)
-    margin = 0.0
+    margin: np.ndarray | float = 0.0
     if o.goal_confidence > 0.0:
         margin = tracking.confidence_radius(
             cov if cov is not None else _iso(var), o.goal_confidence

@@ -98,14 +98,30 @@ def report_message(
             "info": _v(rep.info[0]),
         },
         "forces": {"a": _v(rep.f_a[0]), "r": _v(rep.f_r[0]), "is": _v(rep.f_is[0])},
+        **_track_field(state),
         "refs": int(rep.n_refs[0]),
         "determined": bool(rep.determined[0]),
         "run": run,
     }
 
 
+def _track_field(state: brain.AgentState) -> dict[str, Any]:
+    """`--filter ekf`: the filter's covariance [xx, xy, yy] and CUSUM, so that a restarted
+    agent goes on with its track (absent otherwise: a plain run's messages are unchanged)."""
+    if state.cov is None or state.cusum is None:
+        return {}
+    c = state.cov[0]
+    cov = [float(c[0, 0]), float(c[0, 1]), float(c[1, 1])]
+    return {"track": {"cov": cov, "cusum": float(state.cusum[0])}}
+
+
 def state_from_report(r: dict[str, Any]) -> brain.AgentState:
     """Recover an agent's estimate and mission progress from its last report (a restart)."""
+    cov = cusum = None
+    if "track" in r:
+        xx, xy, yy = r["track"]["cov"]
+        cov = np.array([[[xx, xy], [xy, yy]]], dtype=np.float64)
+        cusum = np.array([r["track"]["cusum"]], dtype=np.float64)
     return brain.AgentState(
         est=np.array([r["est"]], dtype=np.float64),
         var=np.array([r["var"]], dtype=np.float64),
@@ -114,6 +130,8 @@ def state_from_report(r: dict[str, Any]) -> brain.AgentState:
         beacon_pos=np.array([r["beacon"]["pos"]], dtype=np.float64),
         beacon_var=np.array([r["beacon"]["var"]], dtype=np.float64),
         done_step=np.array([r.get("done_step", -1)], dtype=np.int64),
+        cov=cov,
+        cusum=cusum,
     )
 
 

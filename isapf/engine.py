@@ -41,6 +41,9 @@ class MissionResult:
     final_error: np.ndarray  # (Na,)
     record: dict[str, np.ndarray] | None = None
     events: list[dict[str, Any]] | None = None
+    #: (Na, W) the true distance to each waypoint at the step it was declared reached (NaN
+    #: where it was not): what "reached" meant under the estimate's uncertainty
+    reach_error: np.ndarray | None = None
 
     @property
     def truth_digest(self) -> str:
@@ -83,6 +86,7 @@ class _Batch:
     cfg: agent_brain.AgentConfig
     wcfg: world_brain.WorldConfig
     path: np.ndarray  # (b, Na)
+    reach: np.ndarray  # (b, Na, W) true distance to waypoint w when reached, NaN before
 
     def take(self, keep: np.ndarray) -> _Batch:
         """The rows in `keep` (per-mission arrays only; shared arrays stay as they are)."""
@@ -91,7 +95,7 @@ class _Batch:
             rows=self.rows[keep],
             truth=self.truth[keep],
             state=agent_brain.AgentState(
-                **{k: None if v is None else v[keep] for k, v in vars(st).items()}
+                **{k: None if v is None else v[keep] for k, v in vars(st).items()}  # type: ignore[arg-type]
             ),
             beacons=world_brain.Beacons(**{k: v[keep] for k, v in vars(self.beacons).items()}),
             cfg=replace(
@@ -103,6 +107,7 @@ class _Batch:
             ),
             wcfg=replace(self.wcfg, seed=self.wcfg.seed[keep]),
             path=self.path[keep],
+            reach=self.reach[keep],
         )
 
 
@@ -173,7 +178,9 @@ def simulate(
         agent_var=state.beacon_var.copy(),
         agent_info=np.zeros((B, na, 3)),
     )
-    batch = _Batch(np.arange(B), starts, state, beacons, cfg, wcfg, np.zeros((B, na)))
+    n_w = cfg.waypoints.shape[-2]
+    reach0 = np.full((B, na, n_w), np.nan)
+    batch = _Batch(np.arange(B), starts, state, beacons, cfg, wcfg, np.zeros((B, na)), reach0)
 
     T = p.max_steps + 1
     truth_buf = np.zeros((T, B, na, 2))
@@ -198,7 +205,9 @@ def simulate(
             obs = _joint_override(scen, obs, batch)
         if on_observe is not None:
             on_observe(obs, batch.state)
+        prev_wp = batch.state.wp
         batch.state, rep = agent_brain.step(batch.cfg, batch.state, obs)
+        _note_reached(batch, prev_wp, rep.wp)
         if record:
             _record(rec, T, B, t, rows, rep, obs)
         all_done = rep.done.all(axis=-1)
@@ -242,6 +251,17 @@ def simulate(
             batch = batch.take(np.asarray(~finished))
         t += 1
     return [r for r in results if r is not None]
+
+
+def _note_reached(batch: _Batch, prev_wp: np.ndarray, wp: np.ndarray) -> None:
+    """Where an agent declared waypoint prev_wp reached this step, its true distance to it."""
+    hit = wp > prev_wp
+    if not hit.any():
+        return
+    wps = batch.cfg.waypoints  # (b, Na, W, 2)
+    onehot = np.arange(wps.shape[-2]) == prev_wp[..., None]  # (b, Na, W)
+    d = np.sqrt(((batch.truth[..., None, :] - wps) ** 2).sum(axis=-1))  # (b, Na, W)
+    batch.reach = np.where(hit[..., None] & onehot, d, batch.reach)
 
 
 def _apply_faults(
@@ -339,4 +359,5 @@ def _result(
         path_length=batch.path[i].copy(),
         final_error=final_err,
         record=record,
+        reach_error=batch.reach[i].copy(),
     )

@@ -233,13 +233,14 @@ SPECS: dict[str, tuple[dict[str, Callable[[Any, str], Any]], tuple[str, ...]]] =
             "done": _bool,
             "beacon": _map({"pos": _vec2, "var": _nonneg, "info": _vec3}),
             "forces": _map({"a": _vec2, "r": _vec2, "is": _vec2}),
+            "track": _map({"cov": _vec3, "cusum": _nonneg}),
             "refs": _int,
             "determined": _bool,
             "done_step": lambda x, n: _int(x, n, -1),
             "run": _str,
             "malformed": _malformed,
         },
-        ("forces", "refs", "determined", "done_step", "run", "malformed"),
+        ("forces", "track", "refs", "determined", "done_step", "run", "malformed"),
     ),
     "truth": (
         {"step": _int, "ids": _ids, "pos": _points, "crb": _num, "links": _int},
@@ -389,6 +390,16 @@ def _fast_report(m: dict[str, Any]) -> dict[str, Any] | None:
         ):
             return None
         out["forces"] = {"a": f["a"], "r": f["r"], "is": f["is"]}
+    if "track" in m:
+        tr = m["track"]
+        if not (
+            type(tr) is dict
+            and _ok_vec(tr.get("cov"), 3)
+            and _ok_num(tr.get("cusum"))
+            and tr["cusum"] >= 0
+        ):
+            return None
+        out["track"] = {"cov": tr["cov"], "cusum": tr["cusum"]}
     if "refs" in m:
         if not _ok_step(m["refs"]):
             return None

@@ -223,6 +223,14 @@ _MESSAGES: dict[str, tuple[str, str, dict[str, Any], list[str]]] = {
                 ["a", "r", "is"],
                 "the three IS-APF forces at step t",
             ),
+            "track": _obj(
+                {
+                    "cov": _vec(3, "the estimate's covariance [xx, xy, yy], m^2"),
+                    "cusum": _num("the filter's divergence statistic") | {"minimum": 0},
+                },
+                ["cov", "cusum"],
+                "the tracking filter's state (--filter ekf only)",
+            ),
             "refs": _int("references (anchors and neighbours) used by the estimator"),
             "determined": _bool("ranges alone fixed the estimate (>= 3 references)"),
             "done_step": _int("step at which the mission was completed, -1 if not", -1),

@@ -129,9 +129,19 @@ def agents_summary(scen: Scenario, res: engine.MissionResult) -> dict[str, dict[
             "path_length": float(res.path_length[i]),
             "waypoints_reached": int(res.waypoints_reached[i]),
             "final_error": float(res.final_error[i]),
+            **_reach(res, i),
         }
         for i, aid in enumerate(scen.agent_ids)
     }
+
+
+def _reach(res: engine.MissionResult, i: int) -> dict[str, Any]:
+    """`reach_error`: the true distance (m) to each waypoint at the step it was declared
+    reached, in order (what "reached" meant under the estimate's uncertainty)."""
+    if res.reach_error is None:
+        return {}
+    r = res.reach_error[i]
+    return {"reach_error": [float(x) for x in r[np.isfinite(r)]]}
 
 
 def beacons_used(scen: Scenario, res: engine.MissionResult) -> tuple[np.ndarray, np.ndarray]:

@@ -19,6 +19,7 @@ import math
 
 import numpy as np
 
+
 def _inv2(A: np.ndarray) -> np.ndarray:
     """Inverses of batched symmetric 2x2 matrices, in closed form."""
     a, b, d = A[..., 0, 0], A[..., 0, 1], A[..., 1, 1]
@@ -67,7 +68,7 @@ def map_update(
     S: float,
     *,
     iters: int = 10,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The iterated EKF update: argmin_p sum_i w_i (ln d_i - ln |p - r_i|)^2 + |p - x_pred|^2
     in the metric P_pred^-1, by damped Gauss-Newton from the prediction.
 

@@ -1,0 +1,228 @@
+"""Beyond the paper (REPRODUCTION.md section 7): the tracking filter, adaptive weights and the
+confidence goal test, checked against finite differences, Monte Carlo and fault runs."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from isapf import controller, engine, tracking
+from isapf.faults import FaultPlan, parse_plan
+from isapf.options import Options
+from isapf.scenario import load
+
+EKF = Options(filter="ekf")
+
+
+def _geometry(rng: np.random.Generator, n: int):
+    ref = rng.uniform(-15, 15, (n, 2))
+    p = rng.uniform(-5, 5, 2)
+    d = np.linalg.norm(p - ref, axis=-1) * np.exp(0.05 * rng.standard_normal(n))
+    return ref, d, p
+
+
+def _cost(p, ref, var, d, x_pred, P_pred, S):
+    rho = np.linalg.norm(p - ref, axis=-1)
+    w = 1.0 / (S * S + 0.5 * var / (d * d))
+    e = p - x_pred
+    return float(np.sum(w * (np.log(d) - np.log(rho)) ** 2) + e @ np.linalg.inv(P_pred) @ e)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_map_update_is_the_minimum_and_its_information(seed: int):
+    """x is a stationary point of the MAP cost (central differences), and P the inverse of the
+    Gauss-Newton information there: sum w j j^T + P_pred^-1, j = d ln rho / dp."""
+    rng = np.random.default_rng(seed)
+    n = 3 + seed % 3
+    ref, d, p = _geometry(rng, n)
+    var = rng.uniform(0, 0.2, n) * (rng.random(n) < 0.5)
+    A = rng.standard_normal((2, 2))
+    P_pred = 0.05 * (A @ A.T + 0.2 * np.eye(2))
+    x_pred = p + rng.multivariate_normal(np.zeros(2), P_pred)
+    S = 0.05
+    x, P, cost, nn = tracking.map_update(
+        ref[None], var[None], d[None], np.ones((1, n), bool), x_pred[None], P_pred[None], S
+    )
+    x, P = x[0], P[0]
+    assert nn[0] == n and math.isclose(cost[0], _cost(x, ref, var, d, x_pred, P_pred, S))
+    h = 1e-6
+    for i in range(2):
+        e = np.eye(2)[i] * h
+        g = (
+            _cost(x + e, ref, var, d, x_pred, P_pred, S)
+            - _cost(x - e, ref, var, d, x_pred, P_pred, S)
+        ) / (2 * h)
+        assert abs(g) < 1e-5 * (1 + cost[0])
+    diff = x - ref
+    rho2 = (diff**2).sum(-1)
+    j = diff / rho2[:, None]
+    w = 1.0 / (S * S + 0.5 * var / (d * d))
+    H = (w[:, None, None] * j[:, :, None] * j[:, None, :]).sum(0) + np.linalg.inv(P_pred)
+    np.testing.assert_allclose(P, np.linalg.inv(H), rtol=1e-9)
+
+
+def test_map_update_without_ranges_is_the_prediction():
+    x_pred = np.array([[1.0, 2.0]])
+    P_pred = np.array([[[0.3, 0.1], [0.1, 0.2]]])
+    x, P, cost, n = tracking.map_update(
+        np.zeros((1, 2, 2)),
+        np.zeros((1, 2)),
+        np.ones((1, 2)),
+        np.zeros((1, 2), bool),
+        x_pred,
+        P_pred,
+        0.05,
+    )
+    np.testing.assert_array_equal(x, x_pred)
+    np.testing.assert_allclose(P, P_pred, rtol=1e-12)
+    assert n[0] == 0 and cost[0] == 0.0
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    a=st.floats(1e-4, 2.0),
+    b=st.floats(1e-4, 2.0),
+    rho=st.floats(-0.95, 0.95),
+    c=st.sampled_from([0.5, 0.9, 0.95, 0.99]),
+)
+def test_confidence_radius_holds_its_probability(a: float, b: float, rho: float, c: float):
+    """P(|e| <= r) >= c for e ~ N(0, cov) (Monte Carlo, 20,000 draws, 3-sigma slack)."""
+    cov = np.array([[a, rho * math.sqrt(a * b)], [rho * math.sqrt(a * b), b]])
+    r = float(tracking.confidence_radius(cov, c))
+    e = np.random.default_rng(1).multivariate_normal(np.zeros(2), cov, 20_000)
+    frac = float((np.linalg.norm(e, axis=-1) <= r).mean())
+    assert frac >= c - 3 * math.sqrt(c * (1 - c) / 20_000)
+    # and not absurdly loose: the isotropic bound is exact for an isotropic covariance
+    if abs(rho) < 1e-9 and a == b:
+        assert frac <= c + 3 * math.sqrt(c * (1 - c) / 20_000)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    z=st.floats(0.0, 0.9),
+    ang_a=st.floats(0, 2 * math.pi),
+    ang_i=st.floats(0, 2 * math.pi),
+    dist=st.floats(0.0, 10.0),
+    radius=st.floats(0.1, 5.0),
+)
+def test_adaptive_zis(z, ang_a, ang_i, dist, radius):
+    """0 <= z' <= z; unchanged beyond the radius or where f_is does not oppose f_a."""
+    fa = np.array([math.cos(ang_a), math.sin(ang_a)])
+    di = np.array([math.cos(ang_i), math.sin(ang_i)])
+    out = float(controller.adaptive_zis(z, fa, di, np.array(dist), radius))
+    assert 0.0 <= out <= z + 1e-15
+    if dist >= radius or fa @ di >= 0:
+        assert out == pytest.approx(z, abs=1e-15)
+    if dist == 0.0 and fa @ di == pytest.approx(-1.0):
+        assert out == pytest.approx(0.0, abs=1e-9)
+
+
+def _nees(scen_name: str, n: int, steps: int, opts: Options = EKF, zis: float = 0.0):
+    scen = load(scen_name).with_params(max_steps=steps)
+    res = engine.simulate(scen, opts, list(range(n)), [zis] * n, record=True)
+    T = min(r.steps for r in res)
+    ne = np.stack(
+        [
+            tracking.nees(r.record["est"][: T + 1] - r.truth[: T + 1], r.record["cov"][: T + 1])
+            for r in res
+        ]
+    )
+    return ne[:, 1:]  # (runs, steps, agents)
+
+
+@pytest.mark.slow
+def test_tracking_filter_is_consistent():
+    """NEES over 100 runs: the average over runs and steps inside the 95 % band of a
+    chi-square(2) average over 100 runs (neither over- nor under-confident)."""
+    ne = _nees("noncollaborative", 100, 200)
+    n = ne.shape[0]
+    lo = (2 * n - 1.96 * math.sqrt(4 * n)) / n
+    hi = (2 * n + 1.96 * math.sqrt(4 * n)) / n
+    anees = float(ne.mean())
+    assert lo <= anees <= hi, (anees, lo, hi)
+    per_step = ne.mean(axis=0)
+    assert np.isfinite(per_step).all() and float(per_step.max()) < 2 * hi
+
+
+def test_filter_is_tighter_than_wls_and_finite():
+    """The filter's estimate beats the per-step fix by far, at the same true trajectory
+    statistics (z_is 0, where the path does not depend much on the estimate)."""
+    scen = load("noncollaborative").with_params(max_steps=150)
+    seeds = list(range(8))
+    a = engine.simulate(scen, Options(), seeds, [0.0] * 8, record=True)
+    b = engine.simulate(scen, EKF, seeds, [0.0] * 8, record=True)
+
+    def err(rs: list) -> float:
+        e = [np.linalg.norm(r.record["est"][1:] - r.truth[1:], axis=-1).mean() for r in rs]
+        return float(np.mean(e))
+
+    assert err(b) < 0.2 * err(a)
+    for r in b:
+        assert np.isfinite(r.record["cov"]).all() and np.isfinite(r.record["est"]).all()
+
+
+def _faulted(kind_rows: list[dict], steps: int, opts: Options = EKF, seed: int = 1):
+    scen = load("noncollaborative").with_params(max_steps=steps)
+    plan = FaultPlan(scen, parse_plan(kind_rows, scen))
+    (r,) = engine.simulate(scen, opts, [seed], [0.0], record=True, faults=plan)
+    err = np.linalg.norm(r.record["est"] - r.truth[: len(r.record["est"])], axis=-1)[:, 0]
+    var = r.record["var"][:, 0]
+    return err, var
+
+
+def test_filter_survives_dropouts():
+    """Every anchor cut for 60 steps: the filter dead-reckons (its variance grows with the
+    motion noise, above the clean run's; its error stays small) and goes on after."""
+    cuts = [
+        {"kind": "anchor_silence", "node": a, "step": 50, "duration": 60, "id": f"s-{a}"}
+        for a in ("A1", "A2", "A3")
+    ]
+    err, var = _faulted(cuts, 200)
+    assert np.isfinite(err).all() and np.isfinite(var).all()
+    _, clean_var = _faulted([], 200)
+    assert var[109] > var[49] and var[109] > clean_var[109]  # grew while nothing was heard
+    assert err[50:111].max() < 0.2  # dead reckoning at 1 mm per step
+    assert err[111:].max() < 0.1
+
+
+def test_filter_recovers_after_a_kidnap():
+    """A mis-surveyed anchor (4 m) for 100 steps drags the estimate; the filter restarts from
+    the ranges (CUSUM) and is back within 0.1 m soon after the fault ends."""
+    fault = [
+        {
+            "kind": "anchor_offset",
+            "node": "A3",
+            "offset": [4.0, 0.0],
+            "step": 40,
+            "duration": 100,
+            "id": "k",
+        }
+    ]
+    err, _ = _faulted(fault, 260)
+    assert err[120:140].max() > 0.3  # the fault did move the estimate
+    assert err[200:].max() < 0.1, err[140:200].round(2)
+
+
+def test_new_options_are_off_by_default_and_change_the_run():
+    scen = load("noncollaborative").with_params(max_steps=300)
+    base = engine.simulate(scen, Options(), [2], [0.6])[0]
+    again = engine.simulate(scen, Options(filter="none", adapt_is=False), [2], [0.6])[0]
+    assert base.truth_digest == again.truth_digest
+    for o in (EKF, Options(adapt_is=True), Options(filter="ekf", goal_confidence=0.9)):
+        assert engine.simulate(scen, o, [2], [0.6])[0].truth_digest != base.truth_digest
+
+
+def test_reach_error_is_the_true_distance_at_reached():
+    scen = load("noncollaborative")
+    (r,) = engine.simulate(scen, Options(positions="true"), [1], [0.0], record=True)
+    wp = r.record["wp"][:, 0]
+    hits = np.flatnonzero(np.diff(wp) > 0) + 1
+    wps = np.array(scen.agents[0].waypoints)
+    expect = [np.linalg.norm(r.truth[t, 0] - wps[wp[t - 1]]) for t in hits]
+    got = r.reach_error[0][np.isfinite(r.reach_error[0])]
+    np.testing.assert_allclose(got, expect)
+    assert (got <= scen.params.goal_thres).all()  # true positions: reached means reached
