@@ -85,40 +85,66 @@ def map_update(
     w = mask / (S * S + 0.5 * np.where(mask, ref_var, 0.0) / (d_hat * d_hat))
     ln_d = np.log(d_hat)
     Lam = _inv2(P_pred)
+    lxx, lxy, lyy = Lam[..., 0, 0], Lam[..., 0, 1], Lam[..., 1, 1]
+    rx, ry = ref_pos[..., 0], ref_pos[..., 1]
+    qx, qy = x_pred[..., 0], x_pred[..., 1]
 
-    def system(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        diff = p[..., None, :] - ref_pos
-        rho = np.maximum(np.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2), 1e-9)
-        r = ln_d - np.log(rho)
-        j = diff / (rho * rho)[..., None]  # d ln rho / dp
-        e = p - x_pred
-        cost = np.add.reduce(w * r * r, axis=-1) + np.einsum("...i,...ij,...j->...", e, Lam, e)
-        wj = w[..., None] * j
-        H = np.add.reduce(wj[..., :, :, None] * j[..., :, None, :], axis=-3) + Lam
-        g = np.add.reduce(wj * r[..., None], axis=-2) - np.einsum("...ij,...j->...i", Lam, e)
-        return cost, H, g
+    def system(px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, ...]:
+        # component-wise, element by element: no result depends on the batch it is in
+        dx = px[..., None] - rx
+        dy = py[..., None] - ry
+        rho2 = np.maximum(dx * dx + dy * dy, 1e-18)
+        r = ln_d - 0.5 * np.log(rho2)
+        jx = dx / rho2  # d ln rho / dp
+        jy = dy / rho2
+        ex = px - qx
+        ey = py - qy
+        wr = w * r
+        cost = np.add.reduce(wr * r, axis=-1) + (
+            lxx * ex * ex + 2.0 * lxy * ex * ey + lyy * ey * ey
+        )
+        hxx = np.add.reduce(w * jx * jx, axis=-1) + lxx
+        hxy = np.add.reduce(w * jx * jy, axis=-1) + lxy
+        hyy = np.add.reduce(w * jy * jy, axis=-1) + lyy
+        gx = np.add.reduce(wr * jx, axis=-1) - (lxx * ex + lxy * ey)
+        gy = np.add.reduce(wr * jy, axis=-1) - (lxy * ex + lyy * ey)
+        return cost, hxx, hxy, hyy, gx, gy
 
-    p = x_pred.copy()
-    cost, H, g = system(p)
+    px, py = qx.copy(), qy.copy()
+    cur = system(px, py)
+    active = np.ones(px.shape, dtype=bool)
     for _ in range(iters):
-        step = np.einsum("...ij,...j->...i", _inv2(H), g)
-        step = np.where(np.isfinite(step), step, 0.0)
-        take = np.zeros(cost.shape, dtype=bool)
-        new_p = p
+        cost, hxx, hxy, hyy, gx, gy = cur
+        det = hxx * hyy - hxy * hxy
+        ok = active & (det > 0)
+        sdet = np.where(ok, det, 1.0)
+        sx = np.where(ok, (hyy * gx - hxy * gy) / sdet, 0.0)
+        sy = np.where(ok, (hxx * gy - hxy * gx) / sdet, 0.0)
+        good = np.isfinite(sx) & np.isfinite(sy)
+        sx, sy = np.where(good, sx, 0.0), np.where(good, sy, 0.0)
+        small = sx * sx + sy * sy < 1e-20
+        todo = ok & good & ~small
         a = 1.0
-        while a > 1e-4 and not take.all():
-            trial = p + a * step
-            c_t = system(trial)[0]
-            ok = ~take & (c_t <= cost)
-            new_p = np.where(ok[..., None], trial, new_p)
-            take = take | ok
+        while todo.any() and a > 1e-4:
+            # per element, the first of p + s, p + s/2, ... that does not raise the cost
+            tx, ty = px + a * sx, py + a * sy
+            trial = system(tx, ty)
+            take = todo & (trial[0] <= cost)
+            px, py = np.where(take, tx, px), np.where(take, ty, py)
+            cur = tuple(np.where(take, t, c) for t, c in zip(trial, cur))
+            todo = todo & ~take
             a *= 0.5
-        p = new_p
-        cost, H, g = system(p)
-        if float(np.max(np.abs(a * step), initial=0.0)) < 1e-10:
+        active = ok & good & ~small & ~todo  # converged or stuck elements stop here
+        if not active.any():
             break
-    P = _inv2(H)
-    P = 0.5 * (P + np.swapaxes(P, -1, -2))
+    cost, hxx, hxy, hyy, _, _ = cur
+    det = hxx * hyy - hxy * hxy
+    P = np.empty((*px.shape, 2, 2))
+    P[..., 0, 0] = hyy / det
+    P[..., 0, 1] = -hxy / det
+    P[..., 1, 0] = -hxy / det
+    P[..., 1, 1] = hxx / det
+    p = np.stack([px, py], axis=-1)
     n = np.add.reduce(mask, axis=-1).astype(np.float64)
     bad = ~(np.all(np.isfinite(p), axis=-1) & np.all(np.isfinite(P), axis=(-1, -2)))
     cost = np.where(bad, np.inf, cost)

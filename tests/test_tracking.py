@@ -226,3 +226,22 @@ def test_reach_error_is_the_true_distance_at_reached():
     got = r.reach_error[0][np.isfinite(r.reach_error[0])]
     np.testing.assert_allclose(got, expect)
     assert (got <= scen.params.goal_thres).all()  # true positions: reached means reached
+
+
+@pytest.mark.slow
+def test_new_options_processes_equal_inprocess(tmp_path):
+    """Every new option on, over real processes: the in-process engine's truth, bit for bit
+    (the agent processes run the numpy brain for these options: agent/scalar.supports)."""
+    from swarm_util import run_cli, summary, swarm_name
+
+    common = [
+        "collaborative", "--zis", "0.4", "--seed", "3", "--filter", "ekf", "--adapt-is",
+        "--attraction", "combined", "--goal-confidence", "0.9", "--max-steps", "400",
+        "--no-plots", "--rmse-samples", "0", "--quiet",
+    ]  # fmt: skip
+    run_cli(["run", *common, "--engine", "inprocess", "--out", str(tmp_path / "in")])
+    run_cli(["run", *common, "--swarm", swarm_name("trk"), "--out", str(tmp_path / "proc")])
+    a, b = summary(tmp_path / "in"), summary(tmp_path / "proc")
+    assert b["engine"] == "processes" and a["steps"] == b["steps"]
+    assert a["truth_digest"] == b["truth_digest"]
+    assert a["options"]["filter"] == b["options"]["filter"] == "ekf"
