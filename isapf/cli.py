@@ -195,6 +195,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             max_steps=args.max_steps,
             timeout=args.timeout,
             restart=args.restart,
+            view=args.view,
         )
         try:
             s = Launcher(spec).run()
@@ -306,6 +307,9 @@ def add_run(sub: Any) -> None:
     p.add_argument("--no-plots", action="store_true", help="skip the plots")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--log-level", default="WARNING", help="log level of the node processes")
+    from isapf import view_cli
+
+    view_cli.add_view_flag(p, "the run (an `isapf view` process beside it, with --control)")
     add_option_args(p)
     p.set_defaults(func=cmd_run)
 
@@ -410,9 +414,10 @@ def build_parser() -> argparse.ArgumentParser:
     from isapf import reproduce
 
     reproduce.add_parser(sub)
-    from isapf import compose, nodes_cli
+    from isapf import compose, nodes_cli, view_cli
 
     nodes_cli.add_parsers(sub)
+    view_cli.add_parser(sub)
     compose.compose_parser(
         sub.add_parser(
             "compose",

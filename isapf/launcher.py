@@ -310,6 +310,7 @@ class LaunchSpec:
     max_steps: int | None = None
     timeout: float | None = None
     restart: str = "never"
+    view: int | None = None  # serve the run live on this port (`isapf view` beside it)
 
 
 class Launcher:
@@ -408,11 +409,27 @@ class Launcher:
         if s.faults_file:
             world_args += ["--faults", s.faults_file]
         world_args += ["--fault-executor", "launcher"]
+        if s.view is not None:
+            self.start_view(common, s.view)
         self.procs.start("world", "world", node_argv("world", *world_args))
         for a in s.scen.anchors:
             self.procs.start("anchor", a.id, node_argv("anchor", "--id", a.id, *common))
         for g in s.scen.agents:
             self.procs.start("agent", g.id, node_argv("agent", "--id", g.id, *common))
+
+    def start_view(self, common: list[str], port: int) -> None:
+        """`isapf run --view PORT`: an observer process beside the run (it may die: the run
+        goes on without it)."""
+        from isapf.view_cli import page_port_for, view_argv
+
+        argv = [sys.executable, "-m", "isapf.cli", "view", *common, *view_argv(port)]
+        self.procs.start("view", "view", argv)
+        page = page_port_for(port, None)
+        print(
+            f"isapf: view: Foxglove ws://127.0.0.1:{port}, page http://127.0.0.1:{page}/",
+            file=sys.stderr,
+            flush=True,
+        )
 
     # -- progress ----------------------------------------------------------------------------
     def _on_message(self, key: str, m: dict[str, Any]) -> None:

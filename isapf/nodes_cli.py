@@ -379,6 +379,11 @@ def ctl_parser(p: argparse.ArgumentParser) -> None:
 def cmd_replay(args: argparse.Namespace) -> int:
     from isapf.replay import replay
 
+    if args.view is not None:
+        from isapf.view_cli import replay_view
+
+        return replay_view(args)
+
     setup_logging(args.log_level, "replay", "replay")
     try:
         n = replay(
@@ -404,6 +409,10 @@ def replay_parser(p: argparse.ArgumentParser) -> None:
         help="1 = recorded pace, 10 = ten times faster, 0 = as fast as possible",
     )
     p.add_argument("--topic", action="append", help="only these topics (glob, repeatable)")
+    from isapf.view_cli import add_serving_args, add_view_flag
+
+    add_view_flag(p, "the recording instead of publishing it on Zenoh")
+    add_serving_args(p)
     add_connection_args(p)
     p.set_defaults(func=cmd_replay, swarm=None)
 

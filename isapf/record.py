@@ -708,6 +708,11 @@ class _Scene:
         }
         return _entity(f"agent/{aid}/path", ns, lines=[line])
 
+    def update(self, kind: str, msg: dict[str, Any], ns: int) -> dict[str, Any] | None:
+        """The SceneUpdate a truth, report or obs message makes (None: nothing to draw)."""
+        fn = {"truth": self.from_truth, "report": self.from_report, "obs": self.from_obs}.get(kind)
+        return None if fn is None else fn(msg, ns)
+
     def from_truth(self, msg: dict[str, Any], ns: int) -> dict[str, Any] | None:
         try:
             step = int(msg["step"])
@@ -738,6 +743,46 @@ class _Scene:
         if refresh:
             self.last_refresh = step
         return {"deletions": [], "entities": ents}
+
+    def from_obs(self, msg: dict[str, Any], ns: int) -> dict[str, Any] | None:
+        """Radio links the channel let through to one agent this step (Eq. 1's links): a line
+        from the agent's last true position to each transmitter's beaconed one."""
+        try:
+            aid = str(msg["id"])
+            tx = [
+                (str(lk["kind"]), float(lk["pos"][0]), float(lk["pos"][1])) for lk in msg["links"]
+            ]
+        except (KeyError, TypeError, ValueError, IndexError):
+            return None
+        path = self.paths.get(aid)
+        tp = msg.get("true_pos")
+        if path:
+            x, y = path[-1][1], path[-1][2]
+        elif isinstance(tp, list) and len(tp) == 2:
+            x, y = float(tp[0]), float(tp[1])
+        else:
+            return None
+        rgb = self._agent_color(aid)
+        lines = []
+        for kind, rgba in (("anchor", _color((0.5, 0.5, 0.5), 0.5)), ("agent", _color(rgb, 0.8))):
+            pts = []
+            for k, tx_x, tx_y in tx:
+                if k == kind and math.isfinite(tx_x) and math.isfinite(tx_y):
+                    pts += [{"x": _r(x), "y": _r(y), "z": 0.05}]
+                    pts += [{"x": _r(tx_x), "y": _r(tx_y), "z": 0.05}]
+            lines.append(
+                {
+                    "type": 2,  # LINE_LIST: one segment per link
+                    "pose": _pose(0.0, 0.0),
+                    "thickness": 1.0,
+                    "scale_invariant": True,
+                    "points": pts,
+                    "color": rgba,
+                    "colors": [],
+                    "indices": [],
+                }
+            )
+        return {"deletions": [], "entities": [_entity(f"agent/{aid}/links", ns, lines=lines)]}
 
     def from_report(self, msg: dict[str, Any], ns: int) -> dict[str, Any] | None:
         try:
@@ -932,9 +977,8 @@ class RecordWriter:
             self._last_ns = max(self._last_ns, ns)
             if kind == "truth" and isinstance(msg.get("step"), int):
                 self._truth_ns[msg["step"]] = ns
-            if self._scene is not None and kind in ("truth", "report"):
-                fn = self._scene.from_truth if kind == "truth" else self._scene.from_report
-                upd = fn(msg, ns)
+            if self._scene is not None and kind in ("truth", "report", "obs"):
+                upd = self._scene.update(kind, msg, ns)
                 if upd is not None and upd["entities"]:
                     self._add(SCENE_TOPIC, "scene", dumps(upd), ns)
 
