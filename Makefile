@@ -6,7 +6,7 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
-SYSDEPS := iptables iproute2 podman podman-compose debootstrap docker-compose
+SYSDEPS := iptables iproute2 podman podman-compose debootstrap docker-compose chromium
 
 .PHONY: demo test lint typecheck unit slow netns containers sysdeps bench clean venv
 
@@ -21,7 +21,8 @@ $(STAMP): pyproject.toml
 demo: venv
 	$(VENV)/bin/isapf run collaborative --zis 0.4 --seed 1 --out runs/demo
 
-# Debian packages for the netns (iptables, ip) and containers (podman...) tiers; without root
+# Debian packages for the netns (iptables, ip) and containers (podman...) tiers and the view
+# page test (chromium); without root
 # or apt the tiers skip and say why.
 sysdeps:
 	@missing=""; for p in $(SYSDEPS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \

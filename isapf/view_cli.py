@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import signal
 import sys
 import threading
@@ -52,6 +53,7 @@ def serve(
     stop: threading.Event | None = None,
 ) -> int:
     """Serve a swarm (`connect`) or a recording (`recording`) until `stop` (or a signal)."""
+    from isapf.cli import UsageError
     from isapf.viewer import SUBPROTOCOL, FoxgloveServer, LiveState, Mailbox, Pump, SwarmFeed
 
     stop = stop or threading.Event()
@@ -71,16 +73,21 @@ def serve(
         raw = read_attachment(recording)
         if raw:
             with contextlib.suppress(ValueError):
-                scen = __import__("json").loads(raw)
+                scen = json.loads(raw)
                 if isinstance(scen, dict) and "agents" in scen:
                     state.set_scenario(scen)
-    fx = FoxgloveServer(
-        host=host,
-        port=port,
-        name=f"isapf {swarm}",
-        ctl=feed.ctl if feed is not None else None,
-        control=control and feed is not None,
-    )
+    try:
+        fx = FoxgloveServer(
+            host=host,
+            port=port,
+            name=f"isapf {swarm}",
+            ctl=feed.ctl if feed is not None else None,
+            control=control and feed is not None,
+        )
+    except RuntimeError as e:  # the SDK's error for a port in use
+        if session is not None:
+            session.close()
+        raise UsageError(f"--port {port}: {e}") from None
     pump = Pump(box, state, fx, max_rate=max_rate)
     if feed is not None:
         pump.config_source = feed.scenario
@@ -96,7 +103,13 @@ def serve(
             "control": bool(control and feed is not None),
             "source": "recording" if recording is not None else "swarm",
         }
-        pages = PageServer(host, page_port_for(port, page_port), cfg).start()
+        try:
+            pages = PageServer(host, page_port_for(port, page_port), cfg).start()
+        except OSError as e:
+            if page_port is not None:
+                fx.stop()
+                raise UsageError(f"--page-port {page_port}: {e}") from None
+            pages = PageServer(host, 0, cfg).start()  # PORT + 1 is taken: any free one
     where = f"page http://{host}:{pages.port}/" if pages is not None else "no page"
     print(
         f"isapf view: swarm {swarm}: Foxglove ws://{host}:{fx.port} ({SUBPROTOCOL}), {where}",
