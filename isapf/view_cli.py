@@ -53,9 +53,11 @@ def serve(
     stop: threading.Event | None = None,
 ) -> int:
     """Serve a swarm (`connect`) or a recording (`recording`) until `stop` (or a signal)."""
-    from isapf.cli import UsageError
+    from isapf.cmdline import UsageError
     from isapf.viewer import SUBPROTOCOL, FoxgloveServer, LiveState, Mailbox, Pump, SwarmFeed
 
+    if not 0.1 <= max_rate <= 1000:
+        raise UsageError(f"--max-rate {max_rate:g}: expected 0.1 .. 1000 rounds per second")
     stop = stop or threading.Event()
     box = Mailbox()
     state = LiveState(swarm)
@@ -157,8 +159,10 @@ def _stop_on_signals() -> threading.Event:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
+    from isapf import options
     from isapf.zsession import die_with_parent
 
+    options.resolve(args, "view")
     die_with_parent()
     setup_logging(args.log_level, "view", "view")
     return serve(
@@ -206,7 +210,8 @@ def add_serving_args(p: argparse.ArgumentParser) -> None:
 
 
 def add_parser(sub: Any) -> None:
-    from isapf.cli import HelpFormatter
+    from isapf import options
+    from isapf.cmdline import HelpFormatter
 
     p = sub.add_parser(
         "view",
@@ -243,6 +248,7 @@ def add_parser(sub: Any) -> None:
     )
     add_serving_args(p)
     add_connection_args(p)
+    options.add_args(p, "view")
     p.set_defaults(func=cmd_view)
 
 
@@ -268,7 +274,7 @@ def replay_view(args: argparse.Namespace) -> int:
     try:
         mcap = find_mcap(args.dir)
     except FileNotFoundError as e:
-        from isapf.cli import UsageError
+        from isapf.cmdline import UsageError
 
         raise UsageError(str(e)) from None
     setup_logging(args.log_level, "view", "replay")

@@ -118,6 +118,8 @@ def test_foxglove_is_not_on_the_agents_import_path():
 def test_view_bad_flags_exit_2():
     p = run_cli(["view", "--port", "70000"], check=False, timeout=60)
     assert p.returncode == 2 and "--port" in p.stderr
+    p = run_cli(["view", "--max-rate", "0", "--connect", "tcp/127.0.0.1:1"], check=False)
+    assert p.returncode == 2 and "--max-rate 0" in p.stderr
     p = run_cli(["replay", "/nonexistent/run", "--view", "0"], check=False, timeout=60)
     assert p.returncode == 2 and "/nonexistent/run" in p.stderr
 
