@@ -301,6 +301,8 @@ class LaunchSpec:
     timeout: float | None = None
     restart: str = "never"
     view: int | None = None  # serve the run live on this port (`isapf view` beside it)
+    secure: bool = False
+    tls: bool = False
 
     def values(self) -> dict[str, Any]:
         """The table's option values of this run (isapf/options.py): what the nodes get."""
@@ -332,6 +334,7 @@ class Launcher:
         self._stop = threading.Event()
         self.faults = FaultExecutor(self)
         self.endpoint = ""
+        self.secrets: Any = None  # isapf.secrets.Secrets of a --secure run
         self._last_bar = 0.0
         # redraw a few times a second on a terminal, every 10 s in a log file
         self._bar_interval = 0.2 if sys.stderr.isatty() else 10.0
@@ -343,12 +346,23 @@ class Launcher:
         if self.spec.connect:
             self.endpoint = self.spec.connect
             return
-        listen = self.spec.listen or f"tcp/127.0.0.1:{free_port()}"
+        proto = "tls" if self.spec.tls else "tcp"
+        listen = self.spec.listen or f"{proto}/127.0.0.1:{free_port()}"
         self.endpoint = listen
+        secured: list[str] = []
+        if self.spec.secure:
+            from isapf.secrets import generate
+
+            self.secrets = generate(
+                Path(self.spec.out) / "secrets", self.spec.scen, self.swarm, tls=self.spec.tls
+            )
+            secured = ["--zenoh-config", str(self.secrets.router())]
         self.procs.start(
             "router",
             "router",
-            node_argv("router", "--listen", listen, *argv_for("router", self.spec.values())),
+            node_argv(
+                "router", "--listen", listen, *argv_for("router", self.spec.values()), *secured
+            ),
         )
         hp = endpoint_hostport(listen)
         if hp is not None and not wait_port(hp[0], hp[1], timeout=15.0):
@@ -363,7 +377,9 @@ class Launcher:
         from isapf.rundir import meta
         from isapf.zsession import client_config, connect_session
 
-        cfg = client_config([self.endpoint], lease_ms=self.spec.lease_ms)
+        cfg = client_config(
+            [self.endpoint], lease_ms=self.spec.lease_ms, config_file=self._creds("recorder")
+        )
         self.session = connect_session(cfg, [self.endpoint], timeout_s=self.spec.join_timeout)
         s = self.spec
         self.recorder = Recorder(
@@ -389,12 +405,39 @@ class Launcher:
         world_args = [s.scenario_arg, *conn, *argv_for("world", values)]
         world_args += ["--fault-executor", "launcher"]
         if s.view is not None:
-            self.start_view([*conn, *argv_for("view", values)], s.view)
+            self.start_view([*conn, *argv_for("view", values), *self._login("observer")], s.view)
         self.procs.start("world", "world", node_argv("world", *world_args))
+        self.procs.start("world", "world", node_argv("world", *world_args, *self._login("world")))
         for role, nodes in (("anchor", s.scen.anchors), ("agent", s.scen.agents)):
             role_args = argv_for(role, values)
             for n in nodes:
-                self.procs.start(role, n.id, node_argv(role, "--id", n.id, *conn, *role_args))
+                self.procs.start(
+                    role,
+                    n.id,
+                    node_argv(role, "--id", n.id, *conn, *role_args, *self._login(role, n.id)),
+                )
+
+    def _creds(self, role: str, node_id: str | None = None) -> str | None:
+        """A node's client config file in a secured run (None otherwise)."""
+        return None if self.secrets is None else str(self.secrets.client(role, node_id))
+
+    def _login(self, role: str, node_id: str | None = None) -> list[str]:
+        f = self._creds(role, node_id)
+        return [] if f is None else ["--zenoh-config", f]
+
+    def secured(self) -> dict[str, Any] | None:
+        """What summary.json records of a secured run: TLS or not, the ACL's denials."""
+        if self.secrets is None:
+            return None
+        from isapf.router import count_denials
+
+        return {
+            "acl": "default-deny",
+            "auth": "user/password",
+            "tls": self.spec.tls,
+            "secrets": "secrets/",
+            "acl_denied": count_denials(self.procs.log_dir / "router-router.log"),
+        }
 
     def start_view(self, common: list[str], port: int) -> None:
         """`isapf run --view PORT`: an observer process beside the run (it may die: the run
@@ -512,6 +555,7 @@ class Launcher:
                         "interrupted": interrupted,
                         "processes": self.procs.history,
                         "executed_faults": self.faults.applied,
+                        "secured": self.secured(),
                     },
                 )
             if self.session is not None:
