@@ -406,7 +406,6 @@ class Launcher:
         world_args += ["--fault-executor", "launcher"]
         if s.view is not None:
             self.start_view([*conn, *argv_for("view", values), *self._login("observer")], s.view)
-        self.procs.start("world", "world", node_argv("world", *world_args))
         self.procs.start("world", "world", node_argv("world", *world_args, *self._login("world")))
         for role, nodes in (("anchor", s.scen.anchors), ("agent", s.scen.agents)):
             role_args = argv_for(role, values)
