@@ -4,11 +4,18 @@ It subscribes to its own observations, gets the mission configuration from the w
 after a restart, its last reported state: estimate, variance, waypoint), runs one brain step
 per observation (`agent.scalar`: the brain's bits in Python floats, 4x faster for one
 agent) and publishes its report, which is also its beacon for the next step.
+
+It never works through a queue of stale observations: it answers the newest step it holds.
+While it holds an observation it has not answered yet for longer than `busy_s`, a thread
+says so (a `busy` message every `busy_s`): a lockstep world waits for a slow agent as long as
+it hears that, and takes a silent one for failed at the step deadline.
 """
 
 from __future__ import annotations
 
 import json
+import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -128,10 +135,19 @@ class AgentNode(NodeShell):
         self.join_timeout = join_timeout
         self.steps = 0
         self._last_report: bytes | None = None
+        #: since when (monotonic) it holds an observation it has not answered; None: idle
+        self._holding: float | None = None
+        self._working = -1  # the step being computed
+        self.busy_s = 0.25  # heartbeat period while busy (the world's config may set it)
+        self.rate: float | None = None  # realtime tick rate, Hz (a bound on step jumps)
+        self._accepted: tuple[int, float] | None = None  # last step taken, and when
+        self._verified_step = -1  # the world was seen (asked) at this step
 
     def configure(self, cfg: dict[str, Any]) -> None:
         self.run_id = cfg["run"]
         self.mode = cfg.get("mode", "lockstep")
+        self.busy_s = float(cfg.get("busy_s", self.busy_s)) or self.busy_s
+        self.rate = float(cfg["rate"]) if self.mode == "realtime" and cfg.get("rate") else None
         scen = from_dict(cfg["scenario"], where="world/config")
         if "waypoints" in cfg:
             scen = _with_waypoints(scen, self.node_id, cfg["waypoints"])
@@ -163,7 +179,7 @@ class AgentNode(NodeShell):
 
     def run(self) -> int:
         assert self.session is not None
-        self.subscribe(self.keys.obs(self.node_id), self.inbox.callback)
+        self.subscribe(self.keys.obs(self.node_id), self._on_obs)
         self.subscribe(f"{self.keys.prefix}/agent/{self.node_id}/mission", self.inbox.callback)
         cfg = self.fetch_config(self.join_timeout)
         if cfg is None:
@@ -173,6 +189,8 @@ class AgentNode(NodeShell):
             return 3
         self.configure(cfg)
         self.report_pub = self.publisher(self.keys.report(self.node_id))
+        self.busy_pub = self.publisher(self.keys.busy(self.node_id))
+        threading.Thread(target=self._busy_loop, daemon=True, name="busy").start()
         self.listen_for_faults()
         self.announce()
         self.log.info("agent %s (slot %d) ready", self.node_id, self.k)
@@ -213,12 +231,46 @@ class AgentNode(NodeShell):
             self.rejects.add(BadMessage("stale_step", f"step {m['step']} <= {self.last_step}"), key)
             return newest
         if newest is None or m["step"] > newest["step"]:
-            if m["step"] > self.last_step + 1 and not self._world_is_at(m["step"]):
+            if m["step"] > self.last_step + 1 and not self._jump_ok(m["step"]):
                 # a jump (we missed steps) is only taken if the world really is there
                 self.rejects.add(BadMessage("unverified_step", f"step {m['step']}"), key)
                 return newest
             return m
         return newest
+
+    def _on_obs(self, sample: Any) -> None:
+        if self._holding is None:
+            self._holding = time.monotonic()
+        self.inbox.callback(sample)
+
+    def _busy_loop(self) -> None:
+        """Say `busy` every `busy_s` while an observation waits for its answer (a slow step:
+        CPU contention, the `slow` fault); a stopped or dead process says nothing."""
+        while not self.stop.wait(self.busy_s):
+            since = self._holding
+            if since is None or time.monotonic() - since < self.busy_s:
+                continue
+            step = max(self._working, self.last_step + 1)
+            msg = {"type": "busy", "id": self.node_id, "step": step, "run": self.run_id}
+            try:
+                self.busy_pub.put(encode(msg))
+            except Exception as e:  # the session may be closing
+                self.log.debug("busy: %s", e)
+
+    def _jump_ok(self, step: int) -> bool:
+        """Whether a step ahead of the next one is the world's: within what its tick rate
+        allows since the last step taken (realtime), else asked of the world (a forged obs
+        far ahead would make the agent drop the real ones as stale)."""
+        if step <= self._verified_step:
+            return True
+        if self.rate is not None and self._accepted is not None:
+            s0, t0 = self._accepted
+            if step <= s0 + (time.monotonic() - t0) * self.rate + 2:
+                return True
+        if self._world_is_at(step):
+            self._verified_step = step
+            return True
+        return False
 
     def _world_is_at(self, step: int) -> bool:
         """Whether the world's status (asked, not read off the wire) is at `step` or on."""
@@ -235,6 +287,12 @@ class AgentNode(NodeShell):
         return False
 
     def _step(self, m: dict[str, Any]) -> None:
+        self._working = m["step"]
+        self._accepted = (m["step"], time.monotonic())
+        if self._holding is None:  # (the callback may have seen it set by the last step)
+            self._holding = self._accepted[1]
+        if self.net.slow_s > 0.0:  # the `slow` fault: this step's computing takes longer
+            self.stop.wait(self.net.slow_s)
         obs = obs_from_message(m, self.scen, self.anchor_slot, self.agent_slot, self.rejects)
         self.state, rep = scalar.step(self.cfg, self.state, obs)
         self.last_step = m["step"]
@@ -245,6 +303,8 @@ class AgentNode(NodeShell):
         self._last_report = encode(msg)
         self.report_pub.put(self._last_report)
         self.steps += 1
+        # answered: idle, unless a newer observation came meanwhile (taken next turn)
+        self._holding = None if self.inbox.q.empty() else time.monotonic()
 
     def _new_waypoints(self, wps: list[list[float]]) -> None:
         from dataclasses import replace

@@ -172,6 +172,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         if opts.estimator == "joint":
             raise UsageError("--estimator joint is centralised: it needs --engine inprocess")
+        from isapf.capacity import TooLarge, check_fits
+
+        try:  # before anything starts
+            check_fits(scen)
+        except TooLarge as e:
+            raise UsageError(str(e)) from None
         spec = LaunchSpec(
             scen=scen,
             scenario_arg=args.scenario,

@@ -9,7 +9,8 @@ Who applies what:
   applies to the channel, with keyed random draws, so a lockstep run stays reproducible;
 - network faults (delay, drop, partition) are applied by the target node's shell to its own
   traffic; router_restart by the launcher;
-- process faults (kill, stop, restart) by the launcher, which owns the processes.
+- process faults (kill, stop, restart) by the launcher, which owns the processes;
+- compute faults (slow: each brain step takes `delay_ms` longer) by the target agent.
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ if TYPE_CHECKING:
 RADIO = ("link_cut", "beacon_loss", "anchor_silence", "anchor_offset")
 NETWORK = ("delay", "drop", "partition", "router_restart")
 PROCESS = ("kill", "stop", "restart")
-KINDS = RADIO + NETWORK + PROCESS
+COMPUTE = ("slow",)
+KINDS = RADIO + NETWORK + PROCESS + COMPUTE
 
 #: Fields each kind accepts besides kind/step/time/duration/id.
 _FIELDS: dict[str, tuple[str, ...]] = {
@@ -47,6 +49,7 @@ _FIELDS: dict[str, tuple[str, ...]] = {
     "kill": ("node", "restart_after"),
     "stop": ("node",),
     "restart": ("node",),
+    "slow": ("node", "delay_ms"),
 }
 
 
@@ -122,7 +125,7 @@ class Fault:
             d["probability"] = self.probability
         if self.kind == "anchor_offset":
             d["offset"] = list(self.offset)
-        if self.kind == "delay":
+        if self.kind in ("delay", "slow"):
             d["delay_ms"] = self.delay_ms
         if self.kind == "router_restart":
             d["down_s"] = self.down_s
@@ -180,8 +183,13 @@ def parse_fault(raw: Any, scen: Scenario, where: str, index: int = 0) -> Fault:
                 f"({', '.join(sorted(ok))})"
             )
         f.node = n
-    elif kind in ("anchor_silence", "anchor_offset", "delay", "partition", *PROCESS):
+    elif kind in ("anchor_silence", "anchor_offset", "delay", "partition", *PROCESS, *COMPUTE):
         raise FaultError(f"{where}.node: a {kind} fault needs a target node")
+    if kind == "slow" and f.node not in scen.agent_ids:
+        raise FaultError(
+            f"{where}.node: a slow fault slows an agent's brain step; {f.node!r} is not an "
+            f"agent of scenario {scen.name} ({', '.join(scen.agent_ids)})"
+        )
     if "between" in raw:
         b = raw["between"]
         if not isinstance(b, list) or len(b) != 2 or not all(x in nodes for x in b) or b[0] == b[1]:
@@ -202,8 +210,8 @@ def parse_fault(raw: Any, scen: Scenario, where: str, index: int = 0) -> Fault:
         raise FaultError(f"{where}.offset: an anchor_offset fault needs offset = [dx, dy]")
     if "delay_ms" in raw:
         f.delay_ms = _num(raw["delay_ms"], f"{where}.delay_ms", 0.0, 60000.0)
-    elif kind == "delay":
-        raise FaultError(f"{where}.delay_ms: a delay fault needs delay_ms")
+    elif kind in ("delay", "slow"):
+        raise FaultError(f"{where}.delay_ms: a {kind} fault needs delay_ms")
     if "down_s" in raw:
         f.down_s = _num(raw["down_s"], f"{where}.down_s", 0.0, 600.0)
     if "restart_after" in raw:

@@ -26,6 +26,8 @@ import zenoh
 from isapf.params import Options
 from isapf.protocol import Keys
 from isapf.scenario import Scenario
+from isapf.spawner import ROLES as FORKED_ROLES
+from isapf.spawner import Forked, Spawner
 
 log = logging.getLogger("isapf.launcher")
 
@@ -41,7 +43,7 @@ class Child:
     argv: list[str]
     env: dict[str, str]
     log_path: Path
-    popen: subprocess.Popen[bytes] | None = None
+    popen: subprocess.Popen[bytes] | Forked | None = None
     restarts: int = 0
     expected_exit: bool = False
     stopped: bool = False  # SIGSTOPped by a fault
@@ -61,6 +63,17 @@ class ProcessGroup:
     log_dir: Path
     children: dict[tuple[str, str], Child] = field(default_factory=dict)
     history: list[dict[str, Any]] = field(default_factory=list)
+    #: forks agents and anchors from one template process (isapf/spawner.py); None: exec
+    spawner: Spawner | None = None
+    spawner_pid: int | None = None
+
+    def start_spawner(self) -> None:
+        """Start the template process (it imports the node code while the router starts)."""
+        e = dict(os.environ)
+        e["ISAPF_PARENT_PID"] = str(os.getpid())
+        e.setdefault("PYTHONUNBUFFERED", "1")
+        self.spawner = Spawner(self.log_dir / "spawner.log", e)
+        self.spawner_pid = self.spawner.proc.pid
 
     def start(
         self, role: str, node_id: str, argv: list[str], env: dict[str, str] | None = None
@@ -76,16 +89,20 @@ class ProcessGroup:
             role, node_id, argv, e, self.log_dir / f"{role}-{node_id}.log"
         )
         child.argv, child.env = argv, e
-        logf = open(child.log_path, "ab")  # noqa: SIM115 - handed to the child
-        child.popen = subprocess.Popen(
-            argv,
-            env=e,
-            stdout=logf,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            start_new_session=True,
-        )
-        logf.close()
+        sp = self.spawner
+        if sp is not None and role in FORKED_ROLES and argv[1:3] == ["-m", role] and sp.alive():
+            child.popen = sp.spawn(role, argv[3:], e, child.log_path, name=node_id)
+        else:
+            logf = open(child.log_path, "ab")  # noqa: SIM115 - handed to the child
+            child.popen = subprocess.Popen(
+                argv,
+                env=e,
+                stdout=logf,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                start_new_session=True,
+            )
+            logf.close()
         child.expected_exit = False
         child.stopped = False
         self.children[key] = child
@@ -157,6 +174,11 @@ class ProcessGroup:
                     self.kill(c)
                     with contextlib.suppress(subprocess.TimeoutExpired):
                         c.popen.wait(2.0)
+        if self.spawner is not None and all(
+            not c.alive() for c in self.children.values() if isinstance(c.popen, Forked)
+        ):
+            self.spawner.close()
+            self.spawner = None
 
 
 class FaultExecutor:
@@ -326,6 +348,10 @@ class Launcher:
         self.faults = FaultExecutor(self)
         self.endpoint = ""
         self._last_bar = 0.0
+        self._joined: set[tuple[str, str]] = set()  # (role, id) that said hello
+        self._started_at: float | None = None  # the world's `started` event (monotonic)
+        self._join_shown = (0.0, -1)  # when, and at how many, join progress was last shown
+        self.startup_s: float | None = None
         # redraw a few times a second on a terminal, every 10 s in a log file
         self._bar_interval = 0.2 if sys.stderr.isatty() else 10.0
 
@@ -417,7 +443,11 @@ class Launcher:
     # -- progress ----------------------------------------------------------------------------
     def _on_message(self, key: str, m: dict[str, Any]) -> None:
         t = m["type"]
+        if t == "hello" and m["role"] in ("agent", "anchor"):
+            self._joined.add((m["role"], m["id"]))
         if t == "event":
+            if m["kind"] == "started" and self._started_at is None:
+                self._started_at = time.monotonic()
             self.faults.on_event(m)
         if t == "report":
             n_wp = len(next(a for a in self.spec.scen.agents if a.id == m["id"]).waypoints)
@@ -446,6 +476,43 @@ class Launcher:
             else:
                 print(msg, file=sys.stderr)
 
+    def _say(self, msg: str) -> None:
+        if self._progress is not None:
+            self._progress.write(msg, file=sys.stderr)
+        else:
+            print(msg, file=sys.stderr, flush=True)
+
+    def _join_progress(self, t0: float) -> None:
+        """`joined 87/109 (missing: ...)` while the swarm starts (every second on a terminal,
+        every 5 s in a log), then the start-up time once the world has started the mission."""
+        if self.startup_s is not None or not self.spec.progress:
+            return
+        scen = self.spec.scen
+        total = len(scen.agents) + len(scen.anchors)
+        now = time.monotonic()
+        if self._started_at is not None:
+            self.startup_s = self._started_at - t0
+            if self._progress is not None:  # its rate: steps of the mission, not of start-up
+                self._progress.reset(total=self._progress.total)
+            self._say(f"isapf: joined {total}/{total}: mission started at {self.startup_s:.1f} s")
+            return
+        n = len(self._joined & self._node_keys)
+        last_t, last_n = self._join_shown
+        if now - last_t < (1.0 if sys.stderr.isatty() else 5.0) or n == last_n:
+            return
+        self._join_shown = (now, n)
+        missing = [i for r, i in sorted(self._node_keys - self._joined)]
+        more = f" +{len(missing) - 6} more" if len(missing) > 6 else ""
+        self._say(
+            f"isapf: joined {n}/{total} after {now - t0:.1f} s"
+            + (f" (missing: {', '.join(missing[:6])}{more})" if missing else "")
+        )
+
+    @property
+    def _node_keys(self) -> set[tuple[str, str]]:
+        scen = self.spec.scen
+        return {("agent", a) for a in scen.agent_ids} | {("anchor", a) for a in scen.anchor_ids}
+
     # -- running ---------------------------------------------------------------------------
     def run(self) -> dict[str, Any]:
         from isapf.recorder import finish_run
@@ -462,6 +529,7 @@ class Launcher:
 
         signal.signal(signal.SIGTERM, on_term)
         try:
+            self.procs.start_spawner()  # it imports the node code while the router starts
             self.start_router()
             self.open_session()
             self.start_nodes()
@@ -516,8 +584,12 @@ class Launcher:
                         "interrupted": interrupted,
                         "processes": self.procs.history,
                         "executed_faults": self.faults.applied,
+                        "startup_s": self.startup_s,
+                        "spawner_pid": self.procs.spawner_pid,
                     },
                 )
+                if s.progress:
+                    self._say(step_rate_line(summary))
             if self.session is not None:
                 with contextlib.suppress(Exception):
                     self.session.close()
@@ -536,6 +608,7 @@ class Launcher:
         s = self.spec
         rec = self.recorder
         while not rec.result_event.wait(0.1):
+            self._join_progress(t0)
             if rec.result_hint.is_set():  # a result was published: ask the world for it
                 rec.result_hint.clear()
                 if rec.fetch_result(timeout=1.0) is not None:
@@ -586,6 +659,21 @@ class Launcher:
                 pass
         if self.recorder is not None:
             self.recorder.result_event.wait(3.0)
+
+
+def step_rate_line(s: dict[str, Any]) -> str:
+    """`isapf: 200 steps at 23.1 steps/s (lockstep), 0 missed steps; start-up 9.8 s`."""
+    rate = s.get("steps_per_s")
+    ev = s.get("events") or {}
+    miss = ev.get("missed_step", 0)
+    what = "missed ticks" if s.get("mode") == "realtime" else "missed steps"
+    up = s.get("startup_s")
+    return (
+        f"isapf: {s.get('steps')} steps"
+        + (f" at {rate:.1f} steps/s" if rate else "")
+        + f" ({s.get('mode')}), {miss} {what}"
+        + (f"; start-up {up:.1f} s" if up is not None else "")
+    )
 
 
 def options_argv(o: Options) -> list[str]:

@@ -238,10 +238,15 @@ SPECS: dict[str, tuple[dict[str, Callable[[Any, str], Any]], tuple[str, ...]]] =
             "step": _int,
             "waypoints": _any,
             "resume": _any,
+            "rate": _nonneg,
+            "busy_s": _nonneg,
         },
-        ("waypoints", "resume"),
+        ("waypoints", "resume", "rate", "busy_s"),
     ),
     "mission": ({"id": _str, "waypoints": _points, "step": _int}, ()),
+    # agent -> world: "I hold step `step`'s observation and am still computing" (a slow agent
+    # is waited for in lockstep; a silent one is a missed step)
+    "busy": ({"id": _str, "step": _int, "run": _str}, ()),
     "fault": (
         {
             "fault_id": _str,
@@ -528,6 +533,9 @@ class Keys:
 
     def report(self, agent: str) -> str:
         return f"{self.prefix}/agent/{agent}/report"
+
+    def busy(self, agent: str) -> str:
+        return f"{self.prefix}/agent/{agent}/busy"
 
     def hello(self, role: str, node: str) -> str:
         return f"{self.prefix}/hello/{role}/{node}"

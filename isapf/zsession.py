@@ -237,6 +237,9 @@ class NetFaults:
 
     drop_p: float = 0.0
     delay_s: float = 0.0
+    #: compute fault `slow`: extra seconds an agent's brain step takes (not a network fault,
+    #: but applied by the same shell code)
+    slow_s: float = 0.0
     dropped: int = 0
     delayed: int = 0
 
@@ -495,6 +498,8 @@ class NodeShell:
         )
         if kind == "delay":
             self.net.delay_s = float(m.get("delay_ms", 0.0)) / 1000.0
+        elif kind == "slow" and self.role == "agent":
+            self.net.slow_s = float(m.get("delay_ms", 0.0)) / 1000.0
         elif kind == "drop":
             self.net.drop_p = float(m.get("probability", 1.0))
         elif kind == "partition":
@@ -507,6 +512,8 @@ class NodeShell:
             self.stop.wait(dur)
             if kind == "delay":
                 self.net.delay_s = 0.0
+            elif kind == "slow":
+                self.net.slow_s = 0.0
             else:
                 self.net.drop_p = 0.0
             self.log.warning("fault %s: %s ended", m.get("fault_id"), kind)
