@@ -4,9 +4,13 @@
 - lockstep steps/s of the collaborative scenario over processes (the world's loop rate),
   against that floor and against the in-process engine on the same mission;
 - scaling with N agent processes (generated `swarm-N`): steps/s, resident memory per agent
-  process (sampled during the run), and the swarm's start-up time (launch to mission start).
+  process (sampled during the run), and the swarm's start-up time (launch to mission start);
+- `--scale 2,8,32,64,100,256`: only the process-scaling table (issue 8): N agent processes of
+  `field-N` (or `swarm-N` where there is no field-N), lockstep and realtime, steps/s, missed
+  steps or ticks, agent RSS and USS, start-up; writes benchmarks/results/scale.json.
 
     .venv/bin/python benchmarks/bench_swarm.py [--quick] [--out benchmarks/results/swarm.json]
+    .venv/bin/python benchmarks/bench_swarm.py --scale 2,8,32 --scale-steps 200
 """
 
 from __future__ import annotations
@@ -102,27 +106,35 @@ def zenoh_floor(n: int = 3000) -> dict[str, Any]:
 
 
 class Sampler(threading.Thread):
-    """Samples the resident memory of a launcher's agent processes while it runs."""
+    """Samples the resident memory of every process a launcher started while it runs (its
+    children and theirs: nodes are forked by the spawner), and now and then the memory each
+    keeps to itself (USS, from smaps: slower, so a few processes a round)."""
 
-    def __init__(self, parent_pid: int) -> None:
+    def __init__(self, parent_pid: int, period: float = 1.0) -> None:
         super().__init__(daemon=True)
         self.parent = parent_pid
+        self.period = period
         self.rss: dict[int, int] = {}
+        self.uss: dict[int, int] = {}
         self.stop = threading.Event()
 
     def run(self) -> None:
-        while not self.stop.wait(0.25):
-            for p in psutil.process_iter(["pid", "environ", "cmdline", "memory_info"]):
+        turn = 0
+        while not self.stop.wait(self.period):
+            try:
+                kids = psutil.Process(self.parent).children(recursive=True)
+            except psutil.Error:
+                return
+            for i, p in enumerate(kids):
                 try:
-                    env = p.info.get("environ") or {}
-                    cmd = p.info.get("cmdline") or []
-                    if env.get("ISAPF_PARENT_PID") != str(self.parent):
-                        continue
-                    if "-m" in cmd and "agent" in cmd:
-                        rss = p.info["memory_info"].rss
-                        self.rss[p.info["pid"]] = max(self.rss.get(p.info["pid"], 0), rss)
-                except (psutil.Error, TypeError, KeyError):
+                    rss = p.memory_info().rss
+                    self.rss[p.pid] = max(self.rss.get(p.pid, 0), rss)
+                    if i % 8 == turn % 8:
+                        uss = p.memory_full_info().uss
+                        self.uss[p.pid] = max(self.uss.get(p.pid, 0), uss)
+                except psutil.Error:
                     continue
+            turn += 1
 
 
 def run_swarm(
@@ -162,24 +174,31 @@ def run_swarm(
         p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         sampler = Sampler(p.pid)
         sampler.start()
-        _, err = p.communicate(timeout=1800)
+        _, err = p.communicate(timeout=3600)
         sampler.stop.set()
         wall = time.monotonic() - t0
         if p.returncode != 0:
             raise RuntimeError(f"isapf run {scenario} failed: {err[-2000:]}")
         s = json.loads((out / "summary.json").read_text())
-        from isapf.record import read_run
+        t_launch = s.get("startup_s")
+        if t_launch is None:  # launchers before the join progress: the `started` event
+            from isapf.record import read_run
 
-        rec = read_run(out)
-        started = next((e for e in rec.events if e["kind"] == "started"), None)
-        t_launch = None
-        procs = s.get("processes") or []
-        if procs and started is not None:
-            t_launch = started["t"] - min(x["t"] for x in procs)
-    rss = sorted(sampler.rss.values())
+            rec = read_run(out)
+            started = next((e for e in rec.events if e["kind"] == "started"), None)
+            procs = s.get("processes") or []
+            if procs and started is not None:
+                t_launch = started["t"] - min(x["t"] for x in procs)
+    agent_pids = {n["pid"] for n in s["nodes"] if n["role"] == "agent" and n.get("pid")}
+    rss = sorted(v for k, v in sampler.rss.items() if k in agent_pids)
+    uss = sorted(v for k, v in sampler.uss.items() if k in agent_pids)
+    na = len(s["agents"])
+    missed = s["events"].get("missed_step", 0)
     return {
         "scenario": scenario,
-        "agents": len(s["agents"]),
+        "mode": s.get("mode"),
+        "agents": na,
+        "anchors": sum(1 for n in s["nodes"] if n["role"] == "anchor"),
         "steps": s["steps"],
         "steps_per_s": s["steps_per_s"],
         "loop_s": s["loop_s"],
@@ -187,8 +206,13 @@ def run_swarm(
         "startup_s": t_launch,
         "agent_rss_mb_median": (statistics.median(rss) / 2**20) if rss else None,
         "agent_rss_mb_max": (rss[-1] / 2**20) if rss else None,
+        "agent_uss_mb_median": (statistics.median(uss) / 2**20) if uss else None,
         "truth_digest": s["truth_digest"],
-        "missed_steps": s["events"].get("missed_step", 0),
+        "missed_steps": missed,
+        # realtime: a missed step is a missed tick of one agent
+        "missed_pct": 100.0 * missed / max(na * (s["steps"] + 1), 1),
+        "missed_by_agent_max": max((s.get("missed_by_agent") or {"": 0}).values()),
+        "events": s["events"],
     }
 
 
@@ -253,6 +277,69 @@ def brain_step(scenario: str = "collaborative", zis: float = 0.4, seed: int = 1)
     return out
 
 
+def scale_scenario(n: int) -> str:
+    """`field-N` (constant density, bounded neighbourhoods) where it exists, else `swarm-N`."""
+    from isapf import scenario as sc
+
+    try:
+        sc.load(f"field-{n}")
+        return f"field-{n}"
+    except Exception:
+        return f"swarm-{n}"
+
+
+def scaling(sizes: list[int], steps: int, rate: float) -> list[dict[str, Any]]:
+    """N agent processes, lockstep and realtime (`rate` Hz), one run each, in this order."""
+    rows = []
+    for n in sizes:
+        scen = scale_scenario(n)
+        row: dict[str, Any] = {"n": n, "scenario": scen}
+        for mode in ("lockstep", "realtime"):
+            print(f"{scen} {mode} ...", flush=True)
+            extra = ["--mode", mode, "--rate", repr(rate)] if mode == "realtime" else []
+            try:
+                r = run_swarm(scen, max_steps=steps, extra=extra)
+            except Exception as e:  # a size that fails is reported, not fatal
+                r = {"error": str(e)[-600:]}
+            row[mode] = r
+            if "error" in r:
+                print(f"  failed: {r['error'][-300:]}", flush=True)
+            else:
+                print(
+                    f"  {r['steps_per_s']:.1f} steps/s, missed {r['missed_steps']} "
+                    f"({r['missed_pct']:.2f} %), agent RSS {r['agent_rss_mb_median']:.1f} MB "
+                    f"(USS {r['agent_uss_mb_median'] or 0:.1f}), start-up {r['startup_s']:.1f} s",
+                    flush=True,
+                )
+        rows.append(row)
+    return rows
+
+
+def scaling_markdown(rows: list[dict[str, Any]], rate: float) -> str:
+    lines = [
+        f"| agent processes | scenario | lockstep steps/s | missed steps | realtime {rate:g} Hz: "
+        "steps/s | missed ticks | agent RSS median / max (MB) | agent USS (MB) | start-up (s) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        lk, rt = row["lockstep"], row["realtime"]
+        if "error" in lk:
+            lines.append(f"| {row['n']} | {row['scenario']} | failed | | | | | | |")
+            continue
+        rts = (
+            ("failed", "")
+            if "error" in rt
+            else (f"{rt['steps_per_s']:.1f}", f"{rt['missed_pct']:.2f} %")
+        )
+        lines.append(
+            f"| {row['n']} | {row['scenario']} | {lk['steps_per_s']:.1f} | {lk['missed_steps']} "
+            f"| {rts[0]} | {rts[1]} | {lk['agent_rss_mb_median']:.1f} / "
+            f"{lk['agent_rss_mb_max']:.1f} | {lk['agent_uss_mb_median'] or 0:.1f} "
+            f"| {lk['startup_s']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
 def machine() -> dict[str, Any]:
     cpu = ""
     try:
@@ -280,8 +367,25 @@ def main() -> int:
         "--repeats", type=int, default=3, help="collaborative runs (the median is reported)"
     )
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "swarm.json"))
+    ap.add_argument(
+        "--scale",
+        default="",
+        help="only the process-scaling table for these N (e.g. 2,8,32,64,100,256): "
+        "lockstep and realtime runs of field-N (swarm-N where field-N does not exist)",
+    )
+    ap.add_argument("--scale-steps", type=int, default=200, help="steps of each scaling run")
+    ap.add_argument("--rate", type=float, default=10.0, help="realtime rate of the scaling runs")
     a = ap.parse_args()
     res: dict[str, Any] = {"machine": machine()}
+    if a.scale:
+        sizes = [int(x) for x in a.scale.split(",")]
+        res["process_scaling"] = scaling(sizes, a.scale_steps, a.rate)
+        res["machine"]["loadavg_end"] = os.getloadavg()
+        out = Path(a.out).with_name("scale.json") if a.out.endswith("swarm.json") else Path(a.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(res, indent=2))
+        print(scaling_markdown(res["process_scaling"], a.rate))
+        return 0
     print("zenoh round-trip floor ...", flush=True)
     res["floor"] = zenoh_floor(1000 if a.quick else 3000)
     print(

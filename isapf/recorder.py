@@ -6,7 +6,9 @@ Subscribes to `isapf/<swarm>/**`; a callback only queues samples, a writer threa
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import queue
 import threading
 import time
@@ -57,17 +59,54 @@ class Recorder:
         self.crb: dict[int, float] = {}
         self._sub: Any = None
         self._thread = threading.Thread(target=self._loop, name="recorder", daemon=True)
+        #: events (faults the launcher executes) and hellos (join progress) are handed to
+        #: on_message by a thread of their own, not after the writer's backlog
+        self._urgent: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+        self._hello = f"{keys.prefix}/hello/"
         self._closed = False
 
     def start(self) -> Recorder:
         self._sub = self.session.declare_subscriber(self.keys.all, self._cb)
         self._thread.start()
+        threading.Thread(target=self._urgent_loop, name="recorder-events", daemon=True).start()
         return self
 
+    def _is_urgent(self, key: str) -> bool:
+        return key == self.keys.event or key.startswith(self._hello)
+
+    def _urgent_loop(self) -> None:
+        while True:
+            key, payload = self._urgent.get()
+            if self.on_message is None:
+                continue
+            try:  # (the writer counts what does not decode)
+                m = decode(payload)
+            except BadMessage:
+                continue
+            try:
+                self.on_message(key, m)
+            except Exception as e:
+                log.debug("on_message: %s", e)
+
     def _cb(self, sample: zenoh.Sample) -> None:
-        self.q.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        key = str(sample.key_expr)
+        if key == self.keys.result:
+            # at once, not after the writer's backlog: the world lingers only a moment for
+            # the launcher to ask for its result (what the hint leads to, fetch_result)
+            self.result_hint.set()
+        payload = sample.payload.to_bytes()
+        if self._is_urgent(key):
+            self._urgent.put((key, payload))
+        self.q.put((key, payload, time.time_ns()))
+
+    #: The writer thread's nice value: under CPU contention the swarm's step (world, router,
+    #: agents) goes first and the recording catches up when there is time (its queue keeps
+    #: what arrived meanwhile, with its arrival time).
+    NICE = 10
 
     def _loop(self) -> None:
+        with contextlib.suppress(OSError, AttributeError):  # Linux: a thread's own priority
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.NICE)
         while True:
             item = self.q.get()
             if item is None:
@@ -91,7 +130,7 @@ class Recorder:
                 # a put can be forged: the result is taken from the world's queryable
                 # (fetch_result), which the world declares before it publishes
                 self.result_hint.set()
-            if self.on_message is not None:
+            if self.on_message is not None and not self._is_urgent(key):
                 try:
                     self.on_message(key, m)
                 except Exception as e:
@@ -122,7 +161,14 @@ class Recorder:
                 log.debug("undeclare: %s", e)
             self._sub = None
         self.q.put(None)
-        self._thread.join(timeout=30)
+        # a backlog drains at the writer's pace: wait while it makes progress
+        left = self.q.qsize()
+        while self._thread.is_alive():
+            self._thread.join(timeout=10)
+            now = self.q.qsize()
+            if now >= left:
+                break
+            left = now
 
     def write_metrics(self, crb: np.ndarray, rmse: np.ndarray | None) -> None:
         """Record step t's CRB and RMSE at the log time of step t's truth message, so that
