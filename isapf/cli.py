@@ -58,6 +58,13 @@ def cmd_run(args: argparse.Namespace) -> int:
             check_fits(scen)
         except TooLarge as e:
             raise UsageError(str(e)) from None
+        if args.tls and not args.secure:
+            raise UsageError("--tls: needs --secure")
+        if args.secure and args.connect:
+            raise UsageError(
+                "--secure: secures the embedded router; to join a router of your own, "
+                "give it `isapf secrets` files (--connect with --zenoh-config per node)"
+            )
         spec = LaunchSpec(
             scen=scen,
             scenario_arg=args.scenario,
@@ -81,6 +88,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             max_steps=args.max_steps,
             timeout=args.timeout,
             restart=args.restart,
+            secure=args.secure,
+            tls=args.tls,
         )
         try:
             s = Launcher(spec).run()
@@ -153,6 +162,13 @@ def add_run(sub: Any) -> None:
     p.add_argument("--out", help="run directory (default runs/<scenario>-z<zis>-s<seed>-<engine>)")
     p.add_argument("--listen", help="embedded router endpoint (default tcp/127.0.0.1:<free port>)")
     p.add_argument("--connect", help="join an existing router instead of starting one")
+    p.add_argument(
+        "--secure",
+        action="store_true",
+        help="fresh credentials in the run directory (secrets/), a default-deny ACL on the "
+        "embedded router, every node logs in as itself (SECURITY.md)",
+    )
+    p.add_argument("--tls", action="store_true", help="with --secure: mutual TLS as well")
     p.add_argument("--swarm", help="swarm name (key prefix isapf/<swarm>/); default: random")
     p.add_argument("--timeout", type=float, help="give up after this many seconds")
     p.add_argument(
@@ -263,6 +279,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_plot(sub)
     reproduce.add_parser(sub)
     nodes_cli.add_parsers(sub)
+    from isapf import secrets
+
+    secrets.add_parser(sub)
     compose.add_parser(sub)
     return p
 

@@ -322,6 +322,8 @@ class LaunchSpec:
     max_steps: int | None = None
     timeout: float | None = None
     restart: str = "never"
+    secure: bool = False
+    tls: bool = False
 
     def values(self) -> dict[str, Any]:
         """The table's option values of this run (isapf/options.py): what the nodes get."""
@@ -353,6 +355,7 @@ class Launcher:
         self._stop = threading.Event()
         self.faults = FaultExecutor(self)
         self.endpoint = ""
+        self.secrets: Any = None  # isapf.secrets.Secrets of a --secure run
         self._last_bar = 0.0
         self._joined: set[tuple[str, str]] = set()  # (role, id) that said hello
         self._started_at: float | None = None  # the world's `started` event (monotonic)
@@ -368,12 +371,23 @@ class Launcher:
         if self.spec.connect:
             self.endpoint = self.spec.connect
             return
-        listen = self.spec.listen or f"tcp/127.0.0.1:{free_port()}"
+        proto = "tls" if self.spec.tls else "tcp"
+        listen = self.spec.listen or f"{proto}/127.0.0.1:{free_port()}"
         self.endpoint = listen
+        secured: list[str] = []
+        if self.spec.secure:
+            from isapf.secrets import generate
+
+            self.secrets = generate(
+                Path(self.spec.out) / "secrets", self.spec.scen, self.swarm, tls=self.spec.tls
+            )
+            secured = ["--zenoh-config", str(self.secrets.router())]
         self.procs.start(
             "router",
             "router",
-            node_argv("router", "--listen", listen, *argv_for("router", self.spec.values())),
+            node_argv(
+                "router", "--listen", listen, *argv_for("router", self.spec.values()), *secured
+            ),
         )
         hp = endpoint_hostport(listen)
         if hp is not None and not wait_port(hp[0], hp[1], timeout=15.0):
@@ -388,7 +402,9 @@ class Launcher:
         from isapf.rundir import meta
         from isapf.zsession import client_config, connect_session
 
-        cfg = client_config([self.endpoint], lease_ms=self.spec.lease_ms)
+        cfg = client_config(
+            [self.endpoint], lease_ms=self.spec.lease_ms, config_file=self._creds("recorder")
+        )
         self.session = connect_session(cfg, [self.endpoint], timeout_s=self.spec.join_timeout)
         s = self.spec
         self.recorder = Recorder(
@@ -413,11 +429,37 @@ class Launcher:
         conn = ["--swarm", self.swarm, "--connect", self.endpoint]
         world_args = [s.scenario_arg, *conn, *argv_for("world", values)]
         world_args += ["--fault-executor", "launcher"]
-        self.procs.start("world", "world", node_argv("world", *world_args))
+        self.procs.start("world", "world", node_argv("world", *world_args, *self._login("world")))
         for role, nodes in (("anchor", s.scen.anchors), ("agent", s.scen.agents)):
             role_args = argv_for(role, values)
             for n in nodes:
-                self.procs.start(role, n.id, node_argv(role, "--id", n.id, *conn, *role_args))
+                self.procs.start(
+                    role,
+                    n.id,
+                    node_argv(role, "--id", n.id, *conn, *role_args, *self._login(role, n.id)),
+                )
+
+    def _creds(self, role: str, node_id: str | None = None) -> str | None:
+        """A node's client config file in a secured run (None otherwise)."""
+        return None if self.secrets is None else str(self.secrets.client(role, node_id))
+
+    def _login(self, role: str, node_id: str | None = None) -> list[str]:
+        f = self._creds(role, node_id)
+        return [] if f is None else ["--zenoh-config", f]
+
+    def secured(self) -> dict[str, Any] | None:
+        """What summary.json records of a secured run: TLS or not, the ACL's denials."""
+        if self.secrets is None:
+            return None
+        from isapf.router import count_denials
+
+        return {
+            "acl": "default-deny",
+            "auth": "user/password",
+            "tls": self.spec.tls,
+            "secrets": "secrets/",
+            "acl_denied": count_denials(self.procs.log_dir / "router-router.log"),
+        }
 
     # -- progress ----------------------------------------------------------------------------
     def _on_message(self, key: str, m: dict[str, Any]) -> None:
@@ -565,6 +607,7 @@ class Launcher:
                         "executed_faults": self.faults.applied,
                         "startup_s": self.startup_s,
                         "spawner_pid": self.procs.spawner_pid,
+                        "secured": self.secured(),
                     },
                 )
                 if s.progress:
