@@ -383,7 +383,9 @@ RUN: tuple[Opt, ...] = (
         int,
         2500,
         "Zenoh transport lease (ms): a silent peer is declared gone after this",
-        frozenset({"run", "world", "agent", "anchor", "router", "ctl", "replay", "compose"}),
+        frozenset(
+            {"run", "world", "agent", "anchor", "router", "ctl", "replay", "view", "compose"}
+        ),
         lo=100,
         hi=3_600_000,
         compose="every",
@@ -411,7 +413,9 @@ RUN: tuple[Opt, ...] = (
         str,
         "INFO",
         "log level of the node processes",
-        frozenset({"run", "world", "agent", "anchor", "router", "ctl", "replay", "compose"}),
+        frozenset(
+            {"run", "world", "agent", "anchor", "router", "ctl", "replay", "view", "compose"}
+        ),
         choices=LOG_LEVELS,
         defaults=(("run", "WARNING"),),
         compose="every",
