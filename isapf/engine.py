@@ -41,6 +41,9 @@ class MissionResult:
     final_error: np.ndarray  # (Na,)
     record: dict[str, np.ndarray] | None = None
     events: list[dict[str, Any]] | None = None
+    #: (Na, W) the true distance to each waypoint at the step it was declared reached (NaN
+    #: where it was not): what "reached" meant under the estimate's uncertainty
+    reach_error: np.ndarray | None = None
 
     @property
     def truth_digest(self) -> str:
@@ -83,6 +86,7 @@ class _Batch:
     cfg: agent_brain.AgentConfig
     wcfg: world_brain.WorldConfig
     path: np.ndarray  # (b, Na)
+    reach: np.ndarray  # (b, Na, W) true distance to waypoint w when reached, NaN before
 
     def take(self, keep: np.ndarray) -> _Batch:
         """The rows in `keep` (per-mission arrays only; shared arrays stay as they are)."""
@@ -90,7 +94,9 @@ class _Batch:
         return _Batch(
             rows=self.rows[keep],
             truth=self.truth[keep],
-            state=agent_brain.AgentState(**{k: v[keep] for k, v in vars(st).items()}),
+            state=agent_brain.AgentState(
+                **{k: None if v is None else v[keep] for k, v in vars(st).items()}  # type: ignore[arg-type]
+            ),
             beacons=world_brain.Beacons(**{k: v[keep] for k, v in vars(self.beacons).items()}),
             cfg=replace(
                 self.cfg,
@@ -101,6 +107,7 @@ class _Batch:
             ),
             wcfg=replace(self.wcfg, seed=self.wcfg.seed[keep]),
             path=self.path[keep],
+            reach=self.reach[keep],
         )
 
 
@@ -180,7 +187,9 @@ def simulate(
         agent_var=state.beacon_var.copy(),
         agent_info=np.zeros((B, na, 3)),
     )
-    batch = _Batch(np.arange(B), starts, state, beacons, cfg, wcfg, np.zeros((B, na)))
+    n_w = cfg.waypoints.shape[-2]
+    reach0 = np.full((B, na, n_w), np.nan)
+    batch = _Batch(np.arange(B), starts, state, beacons, cfg, wcfg, np.zeros((B, na)), reach0)
 
     T = p.max_steps + 1
     truth_buf = np.zeros((T, B, na, 2))
@@ -205,7 +214,9 @@ def simulate(
             obs = _joint_override(scen, obs, batch)
         if on_observe is not None:
             on_observe(obs, batch.state)
+        prev_wp = batch.state.wp
         batch.state, rep = agent_brain.step(batch.cfg, batch.state, obs)
+        _note_reached(batch, prev_wp, rep.wp)
         if record:
             _record(rec, T, B, t, rows, rep, obs)
         all_done = rep.done.all(axis=-1)
@@ -249,6 +260,17 @@ def simulate(
             batch = batch.take(np.asarray(~finished))
         t += 1
     return [r for r in results if r is not None]
+
+
+def _note_reached(batch: _Batch, prev_wp: np.ndarray, wp: np.ndarray) -> None:
+    """Where an agent declared waypoint prev_wp reached this step, its true distance to it."""
+    hit = wp > prev_wp
+    if not hit.any():
+        return
+    wps = batch.cfg.waypoints  # (b, Na, W, 2)
+    onehot = np.arange(wps.shape[-2]) == prev_wp[..., None]  # (b, Na, W)
+    d = np.sqrt(((batch.truth[..., None, :] - wps) ** 2).sum(axis=-1))  # (b, Na, W)
+    batch.reach = np.where(hit[..., None] & onehot, d, batch.reach)
 
 
 def _apply_faults(
@@ -304,6 +326,8 @@ def _record(
 ) -> None:
     """Store step t of the report's RECORD_FIELDS and the observation's OBS_RECORD_FIELDS."""
     fields = [(name, np.asarray(getattr(rep, name))) for name in RECORD_FIELDS]
+    if rep.cov is not None:  # --filter ekf: the estimate's covariance
+        fields.append(("cov", rep.cov))
     fields += [(name, getattr(obs, name)) for name in OBS_RECORD_FIELDS]
     for name, v in fields:
         if name not in rec:
@@ -344,4 +368,5 @@ def _result(
         path_length=batch.path[i].copy(),
         final_error=final_err,
         record=record,
+        reach_error=batch.reach[i].copy(),
     )

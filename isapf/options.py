@@ -32,6 +32,7 @@ POSITIONS = ("estimated", "true")
 ESTIMATORS = ("distributed", "joint")
 WEIGHTS = ("inverse-variance", "paper")
 ATTRACTIONS = ("conic", "combined")
+FILTERS = ("none", "ekf")
 MODES = ("lockstep", "realtime")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 
@@ -235,6 +236,28 @@ class Options:
         lo=0,
         hi=1_000_000,
     )
+    # Beyond the paper (its Section V future work; REPRODUCTION.md section 7), off by default.
+    filter: str = _method(
+        "none",
+        "none (the paper: each step's WLS fix alone) or ekf: an iterated Kalman filter "
+        "fusing each step's ranges with the known command and the Eq. 4 motion noise",
+        choices=FILTERS,
+    )
+    adapt_is: bool = _method(
+        False,
+        "adaptive weights: lower z_is by how much f_is opposes f_a, within --adapt-radius "
+        "of the goal (the paper's future work)",
+    )
+    adapt_radius: float = _method(
+        3.0, "radius (m) around the goal within which --adapt-is acts", lo=0.0, lo_open=True
+    )
+    goal_confidence: float = _method(
+        0.0,
+        "reached only when the true position is within goal_thres with this probability "
+        "under the estimate's covariance (0 = off: the paper's test; use with --filter ekf)",
+        lo=0.0,
+        hi=0.999999,
+    )
 
     def __post_init__(self) -> None:
         for o in METHOD:
@@ -360,7 +383,9 @@ RUN: tuple[Opt, ...] = (
         int,
         2500,
         "Zenoh transport lease (ms): a silent peer is declared gone after this",
-        frozenset({"run", "world", "agent", "anchor", "router", "ctl", "replay", "compose"}),
+        frozenset(
+            {"run", "world", "agent", "anchor", "router", "ctl", "replay", "view", "compose"}
+        ),
         lo=100,
         hi=3_600_000,
         compose="every",
@@ -388,7 +413,9 @@ RUN: tuple[Opt, ...] = (
         str,
         "INFO",
         "log level of the node processes",
-        frozenset({"run", "world", "agent", "anchor", "router", "ctl", "replay", "compose"}),
+        frozenset(
+            {"run", "world", "agent", "anchor", "router", "ctl", "replay", "view", "compose"}
+        ),
         choices=LOG_LEVELS,
         defaults=(("run", "WARNING"),),
         compose="every",
