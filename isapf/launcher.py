@@ -27,6 +27,8 @@ from isapf.options import BY_NAME, argv_for
 from isapf.params import Options
 from isapf.protocol import Keys
 from isapf.scenario import Scenario
+from isapf.spawner import ROLES as FORKED_ROLES
+from isapf.spawner import Forked, Spawner
 
 log = logging.getLogger("isapf.launcher")
 
@@ -42,7 +44,7 @@ class Child:
     argv: list[str]
     env: dict[str, str]
     log_path: Path
-    popen: subprocess.Popen[bytes] | None = None
+    popen: subprocess.Popen[bytes] | Forked | None = None
     restarts: int = 0
     expected_exit: bool = False
     stopped: bool = False  # SIGSTOPped by a fault
@@ -62,6 +64,17 @@ class ProcessGroup:
     log_dir: Path
     children: dict[tuple[str, str], Child] = field(default_factory=dict)
     history: list[dict[str, Any]] = field(default_factory=list)
+    #: forks agents and anchors from one template process (isapf/spawner.py); None: exec
+    spawner: Spawner | None = None
+    spawner_pid: int | None = None
+
+    def start_spawner(self) -> None:
+        """Start the template process (it imports the node code while the router starts)."""
+        e = dict(os.environ)
+        e["ISAPF_PARENT_PID"] = str(os.getpid())
+        e.setdefault("PYTHONUNBUFFERED", "1")
+        self.spawner = Spawner(self.log_dir / "spawner.log", e)
+        self.spawner_pid = self.spawner.proc.pid
 
     def start(
         self, role: str, node_id: str, argv: list[str], env: dict[str, str] | None = None
@@ -77,16 +90,20 @@ class ProcessGroup:
             role, node_id, argv, e, self.log_dir / f"{role}-{node_id}.log"
         )
         child.argv, child.env = argv, e
-        logf = open(child.log_path, "ab")  # noqa: SIM115 - handed to the child
-        child.popen = subprocess.Popen(
-            argv,
-            env=e,
-            stdout=logf,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            start_new_session=True,
-        )
-        logf.close()
+        sp = self.spawner
+        if sp is not None and role in FORKED_ROLES and argv[1:3] == ["-m", role] and sp.alive():
+            child.popen = sp.spawn(role, argv[3:], e, child.log_path, name=node_id)
+        else:
+            logf = open(child.log_path, "ab")  # noqa: SIM115 - handed to the child
+            child.popen = subprocess.Popen(
+                argv,
+                env=e,
+                stdout=logf,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                start_new_session=True,
+            )
+            logf.close()
         child.expected_exit = False
         child.stopped = False
         self.children[key] = child
@@ -158,6 +175,11 @@ class ProcessGroup:
                     self.kill(c)
                     with contextlib.suppress(subprocess.TimeoutExpired):
                         c.popen.wait(2.0)
+        if self.spawner is not None and all(
+            not c.alive() for c in self.children.values() if isinstance(c.popen, Forked)
+        ):
+            self.spawner.close()
+            self.spawner = None
 
 
 class FaultExecutor:
@@ -300,6 +322,7 @@ class LaunchSpec:
     max_steps: int | None = None
     timeout: float | None = None
     restart: str = "never"
+    view: int | None = None  # serve the run live on this port (`isapf view` beside it)
     secure: bool = False
     tls: bool = False
 
@@ -335,6 +358,10 @@ class Launcher:
         self.endpoint = ""
         self.secrets: Any = None  # isapf.secrets.Secrets of a --secure run
         self._last_bar = 0.0
+        self._joined: set[tuple[str, str]] = set()  # (role, id) that said hello
+        self._started_at: float | None = None  # the world's `started` event (monotonic)
+        self._join_shown = (0.0, -1)  # when, and at how many, join progress was last shown
+        self.startup_s: float | None = None
         # redraw a few times a second on a terminal, every 10 s in a log file
         self._bar_interval = 0.2 if sys.stderr.isatty() else 10.0
 
@@ -403,6 +430,8 @@ class Launcher:
         conn = ["--swarm", self.swarm, "--connect", self.endpoint]
         world_args = [s.scenario_arg, *conn, *argv_for("world", values)]
         world_args += ["--fault-executor", "launcher"]
+        if s.view is not None:
+            self.start_view([*conn, *argv_for("view", values), *self._login("observer")], s.view)
         self.procs.start("world", "world", node_argv("world", *world_args, *self._login("world")))
         for role, nodes in (("anchor", s.scen.anchors), ("agent", s.scen.agents)):
             role_args = argv_for(role, values)
@@ -435,10 +464,28 @@ class Launcher:
             "acl_denied": count_denials(self.procs.log_dir / "router-router.log"),
         }
 
+    def start_view(self, common: list[str], port: int) -> None:
+        """`isapf run --view PORT`: an observer process beside the run (it may die: the run
+        goes on without it)."""
+        from isapf.view_cli import page_port_for, view_argv
+
+        argv = [sys.executable, "-m", "isapf.cli", "view", *common, *view_argv(port)]
+        self.procs.start("view", "view", argv)
+        page = page_port_for(port, None)
+        print(
+            f"isapf: view: Foxglove ws://127.0.0.1:{port}, page http://127.0.0.1:{page}/",
+            file=sys.stderr,
+            flush=True,
+        )
+
     # -- progress ----------------------------------------------------------------------------
     def _on_message(self, key: str, m: dict[str, Any]) -> None:
         t = m["type"]
+        if t == "hello" and m["role"] in ("agent", "anchor"):
+            self._joined.add((m["role"], m["id"]))
         if t == "event":
+            if m["kind"] == "started" and self._started_at is None:
+                self._started_at = time.monotonic()
             self.faults.on_event(m)
         if t == "report":
             n_wp = len(next(a for a in self.spec.scen.agents if a.id == m["id"]).waypoints)
@@ -467,6 +514,43 @@ class Launcher:
             else:
                 print(msg, file=sys.stderr)
 
+    def _say(self, msg: str) -> None:
+        if self._progress is not None:
+            self._progress.write(msg, file=sys.stderr)
+        else:
+            print(msg, file=sys.stderr, flush=True)
+
+    def _join_progress(self, t0: float) -> None:
+        """`joined 87/109 (missing: ...)` while the swarm starts (every second on a terminal,
+        every 5 s in a log), then the start-up time once the world has started the mission."""
+        if self.startup_s is not None or not self.spec.progress:
+            return
+        scen = self.spec.scen
+        total = len(scen.agents) + len(scen.anchors)
+        now = time.monotonic()
+        if self._started_at is not None:
+            self.startup_s = self._started_at - t0
+            if self._progress is not None:  # its rate: steps of the mission, not of start-up
+                self._progress.reset(total=self._progress.total)
+            self._say(f"isapf: joined {total}/{total}: mission started at {self.startup_s:.1f} s")
+            return
+        n = len(self._joined & self._node_keys)
+        last_t, last_n = self._join_shown
+        if now - last_t < (1.0 if sys.stderr.isatty() else 5.0) or n == last_n:
+            return
+        self._join_shown = (now, n)
+        missing = [i for r, i in sorted(self._node_keys - self._joined)]
+        more = f" +{len(missing) - 6} more" if len(missing) > 6 else ""
+        self._say(
+            f"isapf: joined {n}/{total} after {now - t0:.1f} s"
+            + (f" (missing: {', '.join(missing[:6])}{more})" if missing else "")
+        )
+
+    @property
+    def _node_keys(self) -> set[tuple[str, str]]:
+        scen = self.spec.scen
+        return {("agent", a) for a in scen.agent_ids} | {("anchor", a) for a in scen.anchor_ids}
+
     # -- running ---------------------------------------------------------------------------
     def run(self) -> dict[str, Any]:
         from isapf.recorder import finish_run
@@ -483,6 +567,7 @@ class Launcher:
 
         signal.signal(signal.SIGTERM, on_term)
         try:
+            self.procs.start_spawner()  # it imports the node code while the router starts
             self.start_router()
             self.open_session()
             self.start_nodes()
@@ -537,9 +622,13 @@ class Launcher:
                         "interrupted": interrupted,
                         "processes": self.procs.history,
                         "executed_faults": self.faults.applied,
+                        "startup_s": self.startup_s,
+                        "spawner_pid": self.procs.spawner_pid,
                         "secured": self.secured(),
                     },
                 )
+                if s.progress:
+                    self._say(step_rate_line(summary))
             if self.session is not None:
                 with contextlib.suppress(Exception):
                     self.session.close()
@@ -558,6 +647,7 @@ class Launcher:
         s = self.spec
         rec = self.recorder
         while not rec.result_event.wait(0.1):
+            self._join_progress(t0)
             if rec.result_hint.is_set():  # a result was published: ask the world for it
                 rec.result_hint.clear()
                 if rec.fetch_result(timeout=1.0) is not None:
@@ -608,3 +698,18 @@ class Launcher:
                 pass
         if self.recorder is not None:
             self.recorder.result_event.wait(3.0)
+
+
+def step_rate_line(s: dict[str, Any]) -> str:
+    """`isapf: 200 steps at 23.1 steps/s (lockstep), 0 missed steps; start-up 9.8 s`."""
+    rate = s.get("steps_per_s")
+    ev = s.get("events") or {}
+    miss = ev.get("missed_step", 0)
+    what = "missed ticks" if s.get("mode") == "realtime" else "missed steps"
+    up = s.get("startup_s")
+    return (
+        f"isapf: {s.get('steps')} steps"
+        + (f" at {rate:.1f} steps/s" if rate else "")
+        + f" ({s.get('mode')}), {miss} {what}"
+        + (f"; start-up {up:.1f} s" if up is not None else "")
+    )
