@@ -1,5 +1,6 @@
 """The radio channel: log-distance RSS (Eq. 1 with the errata-1 sign), its inversion (Eq. 2)
-and the connectivity rule H (the paper's "d_hat < sens_range")."""
+and the connectivity rule H (the paper's "d_hat < sens_range"). "errata N" is section N of
+docs/ERRATA.md."""
 
 from __future__ import annotations
 

@@ -1,7 +1,8 @@
 """The IS-APF controller: attractive, repulsive and information-seeking forces (Eq. 5-10, 20).
 
 Pure, batched functions over any leading dimensions. The errata-6 remedies (combined
-conic/quadratic attraction, fading z_is near the goal, step saturation) are options.
+conic/quadratic attraction, fading z_is near the goal, step saturation; docs/ERRATA.md
+section 6) are options.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Position estimators: batched weighted least squares (Eq. 3, errata 9).
+"""Position estimators: batched weighted least squares (Eq. 3, errata 9 of docs/ERRATA.md).
 
 `wls_single` is the per-agent (distributed) form each agent process runs: its own position
 from ranges to references (anchors, and neighbours whose reported variance enters the

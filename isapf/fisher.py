@@ -3,6 +3,7 @@
 Parameters are ordered [x_1..x_Na, y_1..y_Na] as in the paper. Everything is batched over
 leading dimensions and built from link masks, so that a per-agent process and the batched
 in-process engine run the same arithmetic. Public entry points: `fim`, `crb`, `crb_gradient`.
+"errata N" is section N of docs/ERRATA.md.
 """
 
 from __future__ import annotations

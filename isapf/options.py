@@ -6,7 +6,7 @@ Ground floor (standard library only). The method's options are the fields of `Op
 From `TABLE` come every command's flags (`add_args`), the environment defaults and the
 scenario-file values (`resolve`), the argv the launcher passes to nodes (`argv_for`), the
 world's configuration check (`check_config`) and the compose variables. A new option is
-one row (docs/ARCHITECTURE.md, "Options").
+one row here: its flag, variable, file key, message field and check follow.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from typing import Any
 ENV_PREFIX = "ISAPF_"
 
 #: Information (m^-2) added to every Fisher matrix's diagonal so that a geometry with fewer
-#: than three non-collinear references stays finite (docs/ERRATA.md, E3): a prior of std
+#: than three non-collinear references stays finite (docs/ERRATA.md, errata 3): a prior of std
 #: 100 m, which changes a well-posed CRB by ~1e-5 relative.
 PRIOR_INFO = 1e-4
 
@@ -167,10 +167,10 @@ class Options:
     """How a run computes: which gradient, estimator and controller variants.
 
     The defaults are the paper's method with its errata fixed (docs/ERRATA.md): the exact
-    gradient (E5) and inverse-variance weights (E9); `gradient="paper"` (Steps 1-3, Eq. 16
-    corrected) or `"paper-printed"`, and `weights="paper"`, select the paper's own
-    constructions. The E6 remedies (`attraction="combined"`, `fade_is`, `u_max`) are off by
-    default so that the paper's plain controller is what a run reproduces.
+    gradient (errata 5) and inverse-variance weights (errata 9); `gradient="paper"` (Steps
+    1-3, Eq. 16 corrected) or `"paper-printed"`, and `weights="paper"`, select the paper's
+    own constructions. The errata-6 remedies (`attraction="combined"`, `fade_is`, `u_max`)
+    are off by default so that the paper's plain controller is what a run reproduces.
     """
 
     positions: str = _method(
@@ -181,7 +181,7 @@ class Options:
     )
     gradient: str = _method(
         "exact",
-        "CRB gradient: exact closed form (ERRATA E5), the paper's construction (paper), or "
+        "CRB gradient: exact closed form (errata 5), the paper's construction (paper), or "
         "as printed with the Eq. 16 typo (paper-printed)",
         choices=GRADIENTS,
     )
@@ -198,18 +198,18 @@ class Options:
     )
     weights: str = _method(
         "inverse-variance",
-        "WLS weights: inverse variance (ERRATA E9) or the paper's 1/w",
+        "WLS weights: inverse variance (errata 9) or the paper's 1/w",
         choices=WEIGHTS,
     )
     attraction: str = _method(
         "conic",
-        "conic (paper) or combined conic/quadratic within --d-star (ERRATA E6)",
+        "conic (paper) or combined conic/quadratic within --d-star (errata 6)",
         choices=ATTRACTIONS,
     )
     d_star: float = _method(
         1.0, "radius (m) of the quadratic attraction and of --fade-is", lo=0.0, lo_open=True
     )
-    fade_is: bool = _method(False, "fade z_is by min(1, distance to goal / d*) (ERRATA E6)")
+    fade_is: bool = _method(False, "fade z_is by min(1, distance to goal / d*) (errata 6)")
     u_max: float = _method(
         0.0, "saturate the step to this length in m (0 = off, the paper)", lo=0.0
     )
@@ -223,7 +223,7 @@ class Options:
     prior_info: float = _method(
         PRIOR_INFO,
         "information (m^-2) added to every Fisher matrix's diagonal, so that a geometry "
-        "with fewer than three references stays finite (ERRATA E3)",
+        "with fewer than three references stays finite (errata 3)",
         lo=0.0,
         lo_open=True,
         hi=1e6,

@@ -2,6 +2,7 @@
 
 Plain frozen dataclasses: a scenario carries its `Params`; a run carries its `Options`
 (re-exported here, with the choices and PRIOR_INFO, for the modules that import them here).
+"errata N" is section N of docs/ERRATA.md.
 """
 
 from __future__ import annotations

@@ -1,4 +1,6 @@
-"""Keyed random draws: every number is a pure function of (seed, stream, keys) (DESIGN.md).
+"""Keyed random draws: every number is a pure function of (seed, stream, keys).
+
+The determinism contract: README.md, "The swarm of processes".
 
 A counter-based generator (SplitMix64 finaliser over the key words), vectorised in numpy:
 no draw depends on call order, batch size or message arrival, so the in-process engine and

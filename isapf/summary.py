@@ -1,4 +1,4 @@
-"""summary.json: the run's outcome, in the same form for both engines (DESIGN.md, Outputs)."""
+"""summary.json: the run's outcome, in the same form for both engines (README.md, "Outputs")."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Zenoh session helpers and the shell every node shares (DESIGN.md, "Zenoh facts").
+"""Zenoh session helpers and the shell every node shares (README.md, "The swarm of processes").
 
 Nodes are clients of a router, multicast scouting off, explicit endpoints, a short transport
 lease (so a hung or partitioned node is noticed in ~2-3 s), and they wait for the router at

@@ -1,5 +1,6 @@
-"""Determinism (DESIGN.md contract): every draw is keyed, so a mission's ground truth depends
-only on (scenario, options, seed, z_is) -- not on the batch it runs in, nor on call order."""
+"""Determinism (README.md, "The swarm of processes"): every draw is keyed, so a mission's
+ground truth depends only on (scenario, options, seed, z_is) -- not on the batch it runs in,
+nor on call order."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Keyed random draws (DESIGN.md "Determinism"): pure functions of (seed, stream, keys)."""
+"""Keyed random draws: pure functions of (seed, stream, keys) (README.md, "The swarm of
+processes", determinism)."""
 
 from __future__ import annotations
 

@@ -24,7 +24,7 @@ class WorldConfig:
     agent_keys: np.ndarray  # (Na,) uint64
     anchor_keys: np.ndarray  # (Nb,) uint64
     anchors: np.ndarray  # (Nb, 2) true (surveyed) anchor positions
-    prior_info: float = Options.prior_info  # the run's Options.prior_info (ERRATA E3)
+    prior_info: float = Options.prior_info  # the run's Options.prior_info (errata 3)
 
     @classmethod
     def for_scenario(
