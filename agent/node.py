@@ -22,11 +22,14 @@ import numpy as np
 
 from agent import brain, scalar
 from isapf.engine import agent_config
-from isapf.options import in_effect
+from isapf.options import BY_NAME, in_effect
 from isapf.params import Options
 from isapf.protocol import BadMessage, Rejects, decode, encode
 from isapf.scenario import Scenario, from_dict
 from isapf.zsession import Inbox, NodeShell
+
+#: how long an agent waits for the world's configuration (the table's join timeout)
+JOIN_TIMEOUT: float = BY_NAME["join_timeout"].default
 
 
 def obs_from_message(
@@ -147,7 +150,13 @@ class AgentNode(NodeShell):
     role = "agent"
 
     def __init__(
-        self, node_id: str, swarm: str, connect: list[str], *, join_timeout: float = 60.0, **kw: Any
+        self,
+        node_id: str,
+        swarm: str,
+        connect: list[str],
+        *,
+        join_timeout: float = JOIN_TIMEOUT,
+        **kw: Any,
     ) -> None:
         super().__init__(node_id, swarm, connect, **kw)
         self.inbox = Inbox()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from isapf.options import BY_NAME
 from isapf.protocol import encode
 from isapf.zsession import NodeShell
 
@@ -19,7 +20,7 @@ class AnchorNode(NodeShell):
         *,
         pos: tuple[float, float] | None = None,
         rate: float = 5.0,
-        join_timeout: float = 60.0,
+        join_timeout: float = BY_NAME["join_timeout"].default,
         **kw: Any,
     ) -> None:
         super().__init__(node_id, swarm, connect, **kw)

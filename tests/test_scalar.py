@@ -130,6 +130,11 @@ OPTION_STRATEGIES: dict[str, Any] = {
     "gn_iters": st.sampled_from([1, 3, 20]) | st.integers(1, 50),
     "prior_info": st.sampled_from([PRIOR_INFO, 1e-8, 1e-2]) | st.floats(1e-9, 1.0),
     "neighbours": st.integers(0, 4),
+    # beyond the paper: the scalar step does not implement these (supports() -> brain.step)
+    "filter": st.sampled_from(("none", "none", "none", "ekf")),
+    "adapt_is": st.sampled_from((False, False, False, True)),
+    "adapt_radius": st.sampled_from([3.0, 0.5]),
+    "goal_confidence": st.sampled_from([0.0, 0.0, 0.0, 0.9]),
 }
 
 

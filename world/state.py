@@ -7,6 +7,8 @@ from typing import Any
 
 import numpy as np
 
+from isapf.options import BY_NAME
+
 
 @dataclass
 class AgentSlot:
@@ -38,10 +40,12 @@ class AnchorSlot:
 
 @dataclass
 class WorldOptions:
-    mode: str = "lockstep"
-    rate: float = 10.0
-    step_timeout: float = 2.0
-    join_timeout: float = 30.0
+    """The world's run settings; the defaults are the table's (isapf/options.py)."""
+
+    mode: str = BY_NAME["mode"].default
+    rate: float = BY_NAME["rate"].default
+    step_timeout: float = BY_NAME["step_timeout"].default
+    join_timeout: float = BY_NAME["join_timeout"].default
     start_paused: bool = False
     max_steps: int | None = None
     #: who executes process/router faults: "launcher" (isapf run) or "" (nobody: they are
