@@ -147,14 +147,14 @@ def _run_row(s: dict[str, Any]) -> dict[str, Any]:
 
 
 def _sweep(
-    work: Path, name: str, runs: int, jobs: int, seed: int, progress: bool
+    work: Path, name: str, runs: int, jobs: int, seed: int, progress: bool, **where: Any
 ) -> tuple[Path, dict[str, Any]]:
     """The Fig. 4 study of a scenario in WORK/sweep-NAME-rRUNS (resumed if already there)."""
     from isapf.sweep_run import SweepError, run_sweep
 
     out = work / f"sweep-{name}-r{runs}"
     grid = (list(FIG4_ZIS), runs, ["true", "estimated"])
-    kw: dict[str, Any] = dict(seed=seed, jobs=jobs, out_dir=out, progress=progress)
+    kw: dict[str, Any] = dict(seed=seed, jobs=jobs, out_dir=out, progress=progress, **where)
     try:
         return out, run_sweep(name, *grid, resume=True, **kw)
     except SweepError:
@@ -194,7 +194,7 @@ def _e6_task(name: str, variant: str, positions: str, zis: list[float], seeds: l
     return variant, positions, [(r.z_is, _e6_metrics(scen, r)) for r in res]
 
 
-def errata6_study(runs: int, jobs: int, seed: int = 0) -> list[dict[str, Any]]:
+def errata6_study(runs: int, jobs: int, seed: int = 0, **where: Any) -> list[dict[str, Any]]:
     """Every E6_VARIANTS x {estimated, true} x NC_ZIS cell of the non-collaborative scenario,
     `runs` missions each (seeds seed..seed+runs-1): completion, steps, steps and path walked
     within NEAR_WP of the current waypoint."""
@@ -206,7 +206,7 @@ def errata6_study(runs: int, jobs: int, seed: int = 0) -> list[dict[str, Any]]:
             zs = [z for z in NC_ZIS for _ in range(n)]
             tasks.append((NC, v, p, zs, [s for _ in NC_ZIS for s in seeds[:n]]))
     rows = []
-    for variant, positions, ms in pool.map(_e6_task, tasks, jobs=jobs):
+    for variant, positions, ms in pool.map(_e6_task, tasks, jobs=jobs, **where):
         for z in NC_ZIS:
             m = [x for zz, x in ms if zz == z]
 
@@ -406,6 +406,8 @@ def reproduce(
     out_dir: str | Path,
     runs: int = 100,
     jobs: int | None = None,
+    executor: str = "local",
+    scheduler: str | None = None,
     *,
     seed: int = 0,
     work_dir: str | Path | None = None,
@@ -421,6 +423,8 @@ def reproduce(
     jobs = int(jobs) if jobs else (os.cpu_count() or 1)
     if jobs < 1:
         raise ValueError(f"jobs: expected >= 1, got {jobs!r}")
+    # the studies' one pool (isapf/pool.py): local processes or a Dask cluster
+    where: dict[str, Any] = {"executor": "dask" if scheduler else executor, "scheduler": scheduler}
     out = Path(out_dir)
     work = Path(work_dir) if work_dir is not None else out / "work"
     out.mkdir(parents=True, exist_ok=True)
@@ -455,7 +459,7 @@ def reproduce(
     made.append(plots.plot_compare(fig3["estimated"], out / "fig3d_rmse_estimated.png", "rmse"))
 
     clock.say(f"Fig. 4: sweep, {len(FIG4_ZIS)} z_is x 2 modes x {runs} runs, {jobs} jobs")
-    sweep_dir, sw = _sweep(work, NC, runs, jobs, seed, progress)
+    sweep_dir, sw = _sweep(work, NC, runs, jobs, seed, progress, **where)
     for src, dst in (("fig4_steps.png", "fig4_steps.png"), ("crb_min.png", "fig4_crb_min.png")):
         shutil.copyfile(sweep_dir / src, out / dst)
         made.append(out / dst)
@@ -463,7 +467,7 @@ def reproduce(
 
     co_runs = max(5, runs // 5)
     clock.say(f"collaborative sweep, {len(FIG4_ZIS)} z_is x 2 modes x {co_runs} runs")
-    sweep_dir, sw = _sweep(work, CO, co_runs, jobs, seed, progress)
+    sweep_dir, sw = _sweep(work, CO, co_runs, jobs, seed, progress, **where)
     for src, dst in (("fig4_steps.png", "collab_steps.png"), ("crb_min.png", "collab_crb_min.png")):
         shutil.copyfile(sweep_dir / src, out / dst)
         made.append(out / dst)
@@ -512,7 +516,7 @@ def reproduce(
 
     e6_runs = max(5, runs // 5)
     clock.say(f"ERRATA 6: attraction and fade_is variants, {e6_runs} runs per point")
-    rows6 = errata6_study(e6_runs, jobs, seed)
+    rows6 = errata6_study(e6_runs, jobs, seed, **where)
     numbers["errata6"] = {"runs": e6_runs, "near_waypoint_m": NEAR_WP, "rows": rows6}
     made.append(_plot_e6(rows6, out / "errata6_remedies.png"))
 
@@ -554,6 +558,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     ap.add_argument("--out", required=True, help="output directory for the figures")
     ap.add_argument("--runs", type=int, default=100, help="missions per z_is for Fig. 4 (100)")
     ap.add_argument("--jobs", type=int, default=0, help="worker processes (0 = all cores)")
+    ap.add_argument(
+        "--executor",
+        choices=pool.EXECUTORS,
+        default="local",
+        help="the studies' pool: local worker processes or a Dask LocalCluster of --jobs",
+    )
+    ap.add_argument("--scheduler", metavar="tcp://HOST:8786", help="a Dask cluster's scheduler")
     ap.add_argument("--seed", type=int, default=0, help="seed of the first run (default 0)")
     ap.add_argument("--work", help="run and sweep directories (default OUT/work)")
     ap.add_argument("--quiet", action="store_true", help="no progress output")
@@ -567,6 +578,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             args.out,
             runs=args.runs,
             jobs=args.jobs or None,
+            executor=args.executor,
+            scheduler=args.scheduler,
             seed=args.seed,
             work_dir=args.work,
             progress=not args.quiet,
@@ -574,6 +587,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"isapf reproduce: error: {e}", file=sys.stderr)
         return 2
+    except pool.PoolError as e:
+        print(f"isapf reproduce: {e}", file=sys.stderr)
+        return 3
     return 0
 
 

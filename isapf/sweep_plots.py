@@ -24,12 +24,12 @@ COLOURS = {"true": "tab:blue", "estimated": "tab:orange"}
 
 
 def series(rows: list[dict[str, Any]], grid: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
-    """Rows grouped by the values of every axis but zis (label -> rows sorted by zis)."""
-    names = ["positions", *grid]
+    """Rows grouped by the values of the axes but zis that vary (label -> rows by zis)."""
+    names = [n for n in ("positions", *grid) if len({repr(r.get(n)) for r in rows}) > 1]
     out: dict[str, list[dict[str, Any]]] = {}
     for r in rows:
         label = ", ".join(f"{n}={r.get(n)}" for n in names if n in r)
-        if names == ["positions"]:
+        if names in (["positions"], []):
             label = f"{r['positions']} positions"
         out.setdefault(label, []).append(r)
     return {k: sorted(v, key=lambda r: r["zis"]) for k, v in out.items()}
