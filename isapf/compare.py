@@ -134,13 +134,16 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``isapf compare`` (sets ``func=cmd_compare``)."""
     from isapf.cmdline import HelpFormatter
 
+    class _Formatter(HelpFormatter, argparse.RawDescriptionHelpFormatter):
+        """Defaults shown, examples kept as written."""
+
     ap = subparsers.add_parser(
         "compare",
         help="a table and a figure of sweep cells side by side, with intervals",
         description="Compare the cells of one or more sweep directories (isapf sweep): a "
         "markdown table on stdout and, with --out, a forest plot.",
         epilog="example:\n  isapf compare runs/remedies --where zis=0.6 --out remedies.png",
-        formatter_class=HelpFormatter,
+        formatter_class=_Formatter,
     )
     ap.add_argument("dirs", nargs="+", metavar="SWEEP_DIR", help="sweep directories")
     ap.add_argument(

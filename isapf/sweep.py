@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import textwrap
 from pathlib import Path
 from typing import Any
 
@@ -59,26 +60,32 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``isapf sweep`` on an argparse subparsers object (sets ``func=cmd_sweep``)."""
     from isapf.cmdline import HelpFormatter
 
+    class _Formatter(HelpFormatter, argparse.RawDescriptionHelpFormatter):
+        """Defaults shown, description and examples kept as written."""
+
     ap = subparsers.add_parser(
         "sweep",
         help="run a grid of in-process missions (the Fig. 4 study and any other)",
-        description="Run RUNS missions for every cell of a grid (z_is x positions, and any "
-        "--grid axis: a method option, a scenario [params] key, fault plans) with the batched "
-        "in-process engine; run i of every cell uses seed SEED+i and its row in runs.jsonl "
-        "holds the `isapf run` command that reproduces it alone. Writes runs.jsonl (appended "
-        "as missions finish), sweep.json (per cell: completion with a Wilson 95 %% interval, "
-        "durations of the completed missions with a t interval, the Kaplan-Meier median of "
-        "steps with capped missions censored), fig4_steps.png, crb_min.png, completion.png.",
+        description=(
+            "Run RUNS missions for every cell of a grid (z_is x positions, and any --grid\n"
+            "axis: a method option, a scenario [params] key, fault plans) with the batched\n"
+            "in-process engine. Run i of every cell uses seed SEED+i; its row in runs.jsonl\n"
+            "holds the `isapf run` command that reproduces it alone. Writes runs.jsonl\n"
+            "(appended as missions finish), sweep.json (per cell: completion with a Wilson\n"
+            "95 % interval, durations of the completed missions with a t interval, the\n"
+            "Kaplan-Meier median of steps with capped missions censored), fig4_steps.png,\n"
+            "crb_min.png and completion.png."
+        ),
         epilog="examples:\n"
         "  isapf sweep noncollaborative --runs 100 --jobs 2 --out runs/fig4\n"
-        "  isapf sweep noncollaborative --positions estimated --grid zis=0,0.3,0.6,0.9 "
-        "--grid attraction=conic,combined --grid fade_is=false,true --grid d_star=1,3 "
-        "--runs 20 --out runs/remedies\n"
-        "  isapf sweep collaborative --grid faults=none,examples/faults/beacon_loss.toml "
-        "--runs 10 --out runs/faults\n"
-        "  isapf sweep noncollaborative --scheduler tcp://HOST:8786 --out runs/fig4\n"
-        f"grid axes: {', '.join(axis_names())}",
-        formatter_class=HelpFormatter,
+        "  isapf sweep noncollaborative --positions estimated --runs 20 --out runs/remedies \\\n"
+        "    --grid zis=0,0.3,0.6,0.9 --grid attraction=conic,combined \\\n"
+        "    --grid fade_is=false,true --grid d_star=1,3\n"
+        "  isapf sweep collaborative --grid faults=none,examples/faults/beacon_loss.toml \\\n"
+        "    --runs 10 --out runs/faults\n"
+        "  isapf sweep noncollaborative --scheduler tcp://HOST:8786 --out runs/fig4\n\n"
+        + textwrap.fill("grid axes: " + ", ".join(axis_names()), 78),
+        formatter_class=_Formatter,
     )
     _add_arguments(ap)
     ap.set_defaults(func=cmd_sweep)
