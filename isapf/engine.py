@@ -44,6 +44,9 @@ class MissionResult:
     #: (Na, W) the true distance to each waypoint at the step it was declared reached (NaN
     #: where it was not): what "reached" meant under the estimate's uncertainty
     reach_error: np.ndarray | None = None
+    #: (Na,) RMS of the estimate's true error over the mission's steps (what the agent
+    #: actually knew, not the Monte-Carlo RMSE of fresh estimates)
+    est_rms: np.ndarray | None = None
 
     @property
     def truth_digest(self) -> str:
@@ -87,6 +90,7 @@ class _Batch:
     wcfg: world_brain.WorldConfig
     path: np.ndarray  # (b, Na)
     reach: np.ndarray  # (b, Na, W) true distance to waypoint w when reached, NaN before
+    err2: np.ndarray  # (b, Na) sum over steps of |est - truth|^2
 
     def take(self, keep: np.ndarray) -> _Batch:
         """The rows in `keep` (per-mission arrays only; shared arrays stay as they are)."""
@@ -108,6 +112,7 @@ class _Batch:
             wcfg=replace(self.wcfg, seed=self.wcfg.seed[keep]),
             path=self.path[keep],
             reach=self.reach[keep],
+            err2=self.err2[keep],
         )
 
 
@@ -189,7 +194,17 @@ def simulate(
     )
     n_w = cfg.waypoints.shape[-2]
     reach0 = np.full((B, na, n_w), np.nan)
-    batch = _Batch(np.arange(B), starts, state, beacons, cfg, wcfg, np.zeros((B, na)), reach0)
+    batch = _Batch(
+        np.arange(B),
+        starts,
+        state,
+        beacons,
+        cfg,
+        wcfg,
+        np.zeros((B, na)),
+        reach0,
+        np.zeros((B, na)),
+    )
 
     T = p.max_steps + 1
     truth_buf = np.zeros((T, B, na, 2))
@@ -217,6 +232,7 @@ def simulate(
         prev_wp = batch.state.wp
         batch.state, rep = agent_brain.step(batch.cfg, batch.state, obs)
         _note_reached(batch, prev_wp, rep.wp)
+        batch.err2 = batch.err2 + ((rep.est - batch.truth) ** 2).sum(axis=-1)
         if record:
             _record(rec, T, B, t, rows, rep, obs)
         all_done = rep.done.all(axis=-1)
@@ -369,4 +385,5 @@ def _result(
         final_error=final_err,
         record=record,
         reach_error=batch.reach[i].copy(),
+        est_rms=np.sqrt(batch.err2[i] / (t + 1)),
     )

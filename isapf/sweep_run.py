@@ -103,9 +103,22 @@ def result_row(res: engine.MissionResult, max_steps: int, wall_s: float) -> dict
         "crb_mean": float(np.mean(res.crb)),
         "crb_min": float(np.min(res.crb)),
         "final_error": float(np.sqrt(np.mean(np.square(res.final_error)))),
+        **_beyond(res),
         "truth_digest": res.truth_digest,
         "wall_s": round(float(wall_s), 6),
     }
+
+
+def _beyond(res: engine.MissionResult) -> dict[str, Any]:
+    """est_rms: the estimate's RMS true error over the mission; reach_error: the median true
+    distance to a waypoint at the step it was declared reached (None if none was)."""
+    out: dict[str, Any] = {}
+    if res.est_rms is not None:
+        out["est_rms"] = float(np.sqrt(np.mean(np.square(res.est_rms))))
+    if res.reach_error is not None:
+        r = res.reach_error[np.isfinite(res.reach_error)]
+        out["reach_error"] = float(np.median(r)) if r.size else None
+    return out
 
 
 def run_batch(payload: tuple[Any, ...], emit: Callable[[Any], None]) -> None:
@@ -362,6 +375,15 @@ def run_sweep(
     return summary
 
 
+def _beyond_cell(rs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Medians over the runs of `_beyond`'s per-mission figures (runs without them skipped)."""
+    out: dict[str, Any] = {}
+    for key in ("est_rms", "reach_error"):
+        v = [r[key] for r in rs if r.get(key) is not None]
+        out[f"{key}_median"] = float(np.median(v)) if v else None
+    return out
+
+
 def aggregate_cell(
     cell: Cell, rows: Sequence[dict[str, Any]], cmd: str, seed: int
 ) -> dict[str, Any]:
@@ -386,6 +408,7 @@ def aggregate_cell(
         "path_length_mean": mean("path_length"),
         "crb_mean": mean("crb_mean"),
         "crb_min_mean": mean("crb_min"),
+        **_beyond_cell(rs),
         **stats.cell_stats(rs),
         "cell": cell.key,
         "seeds": [seed, seed + n - 1],
