@@ -285,8 +285,18 @@ def wls_joint(
     anc = np.broadcast_to(anchors[..., None, :, :], (*m_aa.shape, 2))
     p0, ok = linear_start(anc, d_aa, m_aa)
     P = np.where(ok[..., None], p0, prior_pos)
-    nlinks = np.add.reduce(m_aa, axis=-1) + np.add.reduce(m_gg, axis=-1)
-    prior_w = np.where(nlinks >= 3, 0.0, 1.0 / (0.5 * np.maximum(prior_var, 1e-12)))
+    # The prior regularises an agent exactly where `wls_single` would use it: where the
+    # linear start over all its references (anchors, and the other agents at their priors)
+    # fails; weighted as there, 1/variance, or its square root with the paper's weights
+    # (before, "fewer than 3 links" and 1/variance in both modes: issue 12's audit).
+    others = np.broadcast_to(prior_pos[..., None, :, :], (*m_gg.shape, 2))
+    _, ok_all = linear_start(
+        np.concatenate([anc, others], axis=-2),
+        np.concatenate([d_aa, d_gg], axis=-1),
+        np.concatenate([m_aa, m_gg], axis=-1),
+    )
+    prior_full = 1.0 / (0.5 * np.maximum(prior_var, 1e-12))
+    prior_w = np.where(ok_all, 0.0, np.sqrt(prior_full) if weights == "paper" else prior_full)
     idx = np.arange(na)
 
     def system(P: np.ndarray):

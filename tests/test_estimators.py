@@ -473,3 +473,26 @@ def test_wls_joint_never_increases_the_cost():
     C = np.array(C)
     rising = np.diff(C, axis=0) > 1e-12 * (1.0 + C[:-1])
     assert not rising.any(), f"cost rises for samples {np.flatnonzero(rising.any(0))}"
+
+
+@pytest.mark.parametrize("weights", ["inverse-variance", "paper"])
+def test_wls_joint_prior_rule_and_weight_match_wls_single(weights):
+    """Issue 12's audit: one agent with two anchor links (under-determined) gets the same
+    estimate from the joint and the per-agent WLS, in both weight modes (the same prior rule:
+    "the linear start failed", and the same prior weight)."""
+    truth = np.array([10.0, 10.0])
+    n = 40
+    d_hat = ranges(truth, TRI, n, seed=7)
+    m = np.ones((n, 3), bool)
+    m[:, 2] = False
+    prior = np.broadcast_to(truth + 0.4, (n, 2))
+    e = wls_single(
+        np.broadcast_to(TRI, (n, 3, 2)), np.zeros((n, 3)), d_hat, m, prior, np.full(n, 0.5), S,
+        weights=weights, iters=60,
+    )  # fmt: skip
+    Pj, _ = wls_joint(
+        TRI, d_hat[:, None, :], m[:, None, :], np.zeros((n, 1, 1)), np.zeros((n, 1, 1), bool),
+        prior[:, None, :], np.full((n, 1), 0.5), S, weights=weights, iters=60,
+    )  # fmt: skip
+    assert not e.determined.any()
+    np.testing.assert_allclose(Pj[:, 0], e.pos, atol=1e-6)
