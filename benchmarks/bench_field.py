@@ -3,7 +3,8 @@
 Each size runs `--steps` lockstep steps of one mission (K = 4 from the scenario, link
 lists, strips CRB) and, as the baseline measured in the same run, the dense path (K = 0:
 the paper's full network, all-pairs arrays, dense CRB) at the sizes it can do. Prints a
-Markdown table and the fitted exponent b of time per step ~ N^b. Usage:
+Markdown table (CPU time per step: the machine is shared, and CPU time is what load inflates
+least) and the fitted exponent b of time per step ~ N^b. Usage:
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/bench_field.py [--steps 30] [--sizes ...]
 """
@@ -22,11 +23,16 @@ from isapf.options import Options
 
 
 def per_step(name: str, opts: Options, steps: int, **kw: object) -> float:
+    """CPU seconds per step of one mission (CPU, not wall: the machine is shared)."""
     scen = scenario.load(name)
     scen = replace(scen, params=scen.params.with_(max_steps=steps))
-    t = time.perf_counter()
+    t, w = time.process_time(), time.perf_counter()
     engine.simulate(scen, opts, [1], [0.3], **kw)  # type: ignore[arg-type]
-    return (time.perf_counter() - t) / (steps + 1)
+    cpu, wall = time.process_time() - t, time.perf_counter() - w
+    print(
+        f"    {name} {kw or ''} K={opts.neighbours}: cpu {cpu:.1f} s, wall {wall:.1f} s", flush=True
+    )
+    return cpu / (steps + 1)
 
 
 def main() -> None:
@@ -43,7 +49,6 @@ def main() -> None:
         t10 = per_step(name, k, a.steps, crb_every=10)
         td = per_step(name, Options(), a.steps) if n <= a.dense_max else math.nan
         rows.append((n, t1, t10, td))
-        print(f"  {name}: {t1 * 1e3:.1f} ms/step", flush=True)
     print("\n| N | K=4, CRB every step | K=4, CRB every 10 | dense K=0 (baseline) | ratio |")
     print("|---|---|---|---|---|")
     for n, t1, t10, td in rows:

@@ -206,7 +206,11 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
         )
         if s.description:
             print(f"    {s.description}")
-    print("\nswarm-N (any N) is generated: N agents crossing a circle, 9 anchors.")
+    print(
+        "\nswarm-N (N = 1..512) is generated: N agents crossing a circle, 9 anchors, K = 8."
+        "\nfield-N (N = 1..10000) is generated at constant density: one agent per 15 m cell,"
+        " anchors on a 30 m lattice, K = 4."
+    )
     return 0
 
 

@@ -24,26 +24,29 @@ def hearing_range(p: Params) -> float:
 
 
 def anchor_slots(anchors: np.ndarray, p: Params) -> int:
-    """An upper bound on how many anchors one agent can hear, wherever it is.
+    """How many anchors one agent can hear at most, wherever it is: the largest number of
+    anchors in a disc of radius r = `hearing_range`.
 
-    Anchors are counted on a grid of cells of side r/4 (r = `hearing_range`): a disc of
-    radius r lies in a window of 9 x 9 cells, so the largest window sum bounds the largest
-    disc count. At most the number of anchors.
+    A disc holding a set of two or more points can be moved until two of them lie on its
+    circle, so the largest count is found among the discs through two anchors at most 2r
+    apart (two centres each), counted with a relative margin of 1e-9.
     """
     a = np.asarray(anchors, dtype=np.float64).reshape(-1, 2)
     nb = a.shape[0]
     if nb <= 1:
         return nb
-    c = hearing_range(p) / 4.0
-    w = 9
-    cell = np.floor((a - a.min(axis=0)) / c).astype(np.int64)
-    gx, gy = (max(int(v) + 1, w) for v in cell.max(axis=0))
-    h = np.zeros((gx, gy), dtype=np.int64)
-    np.add.at(h, (cell[:, 0], cell[:, 1]), 1)
-    S = np.zeros((gx + 1, gy + 1), dtype=np.int64)
-    S[1:, 1:] = h.cumsum(axis=0).cumsum(axis=1)
-    win = S[w:, w:] - S[:-w, w:] - S[w:, :-w] + S[:-w, :-w]
-    return min(nb, int(win.max()))
+    r = hearing_range(p)
+    i, j = pairs_within(a, 2.0 * r)
+    if i.size == 0:
+        return 1
+    mid = 0.5 * (a[i] + a[j])
+    half = 0.5 * (a[j] - a[i])
+    h2 = half[:, 0] ** 2 + half[:, 1] ** 2
+    off = np.sqrt(np.maximum(r * r - h2, 0.0) / np.maximum(h2, 1e-300))[:, None]
+    normal = np.stack([-half[:, 1], half[:, 0]], axis=-1) * off
+    centres = np.concatenate([mid + normal, mid - normal])
+    ci, _ = cross_within(centres, a, r * (1.0 + 1e-9))
+    return min(nb, max(1, int(np.bincount(ci, minlength=centres.shape[0]).max())))
 
 
 def _grid(points: np.ndarray, c: float) -> np.ndarray:

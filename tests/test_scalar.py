@@ -7,6 +7,7 @@ state and report, on real missions' observations and on random (also degenerate)
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -156,6 +157,8 @@ def situations(draw: Any) -> tuple[brain.AgentConfig, brain.AgentState, brain.Ob
         n_pos[(k + 1) % na] = here
     a_rss = rnd.uniform(-110.0, -20.0, nb)
     n_rss = rnd.uniform(-110.0, -20.0, na)
+    if draw(st.booleans()):  # equal measured ranges: K's choice falls to the lower slot
+        n_rss[: na // 2 + 1] = n_rss[0]
     a_heard = rnd.random(nb) < draw(st.sampled_from([0.0, 0.5, 1.0]))
     n_heard = rnd.random(na) < draw(st.sampled_from([0.0, 0.5, 1.0]))
     n_var = rnd.uniform(0.0, 4.0, na)
@@ -168,6 +171,8 @@ def situations(draw: Any) -> tuple[brain.AgentConfig, brain.AgentState, brain.Ob
     radii = rnd.uniform(0.0, 1.5, n_obs) * draw(st.sampled_from([0.0, 1.0]))
     z = draw(st.sampled_from([0.0, 0.4, 0.9]) | st.floats(0.0, 2.0))
     cfg = _cfg(na, k, wps, opts, z, obstacles.reshape(-1, 2), radii)
+    # a compact anchor width (bounded runs): as wide as the anchors, wider, or too narrow
+    cfg = replace(cfg, anchor_slots=draw(st.sampled_from([0, nb, nb + 2, max(nb - 1, 1)])))
     prior = here + rnd.normal(0.0, 0.5, 2)
     pvar = draw(st.sampled_from([0.0, 2e-6, 0.3]))
     state = brain.AgentState(
