@@ -130,3 +130,24 @@ def leftovers(tag: str = "isapf") -> list[str]:
     """Namespaces with this tag that are still there (for tests that check their cleanup)."""
     p = _run(["ip", "netns", "list"], check=False)
     return [ln.split()[0] for ln in p.stdout.splitlines() if ln.startswith(f"{tag}-")]
+
+
+def link(a: NetNS, b: NetNS) -> tuple[str, str]:
+    """A veth pair between two namespaces (two hosts on one wire): returns (a's IP, b's IP).
+    The pair goes when either namespace is deleted."""
+    u = uuid.uuid4().hex[:6]
+    ia, ib = f"va{u}", f"vb{u}"
+    x, y = random.randint(16, 250), random.randint(0, 63) * 4
+    ipa, ipb = f"10.{x}.{y}.1", f"10.{x}.{y}.2"
+    _run(["ip", "link", "add", ia, "type", "veth", "peer", "name", ib])
+    try:
+        _run(["ip", "link", "set", ia, "netns", a.name])
+        _run(["ip", "link", "set", ib, "netns", b.name])
+    except BaseException:
+        _run(["ip", "link", "del", ia], check=False)
+        raise
+    a.run(["ip", "addr", "add", f"{ipa}/30", "dev", ia])
+    a.run(["ip", "link", "set", ia, "up"])
+    b.run(["ip", "addr", "add", f"{ipb}/30", "dev", ib])
+    b.run(["ip", "link", "set", ib, "up"])
+    return ipa, ipb

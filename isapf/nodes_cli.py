@@ -131,7 +131,7 @@ def _world_with_recorder(node: Any, args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     session = connect_session(
-        client_config(connect_list(args), lease_ms=args.lease_ms),
+        client_config(connect_list(args), **_node_kw(args)),
         connect_list(args),
         timeout_s=args.join_timeout,
     )

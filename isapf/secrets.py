@@ -360,7 +360,7 @@ def generate(
     _write(out / PASSWORDS, "".join(f"{u}:{pw}\n" for u, pw in logins))
     pki = make_pki([u for u, _ in logins], hosts) if tls else None
     # a router that accepted our connection is named by its Zenoh id without TLS
-    zids = {r: _rand.token_hex(16) for r in routers}
+    zids = {r: "1" + _rand.token_hex(16)[1:] for r in routers}  # Zenoh: no leading 0
     policy = acl(
         nodes,
         swarm,
