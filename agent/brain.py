@@ -12,8 +12,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from isapf import channel, controller, fisher
-from isapf.estimators import wls_single
+from isapf import channel, controller, fisher, tracking
+from isapf.estimators import Estimate, wls_single
 from isapf.params import Options, Params
 
 
@@ -30,6 +30,16 @@ class AgentConfig:
     obstacles: np.ndarray  # (Nob, 2)
     radii: np.ndarray  # (Nob,)
     z_is: np.ndarray  # (...) float
+    #: K: at most this many neighbour agents in the estimate and the IS objective, the
+    #: nearest by measured range (ties: the lower slot); 0, or K >= n_agents - 1: all heard
+    neighbours: int = 0
+    #: with K bounding: the anchors' compact width (at least what an agent can hear), 0 = all
+    anchor_slots: int = 0
+
+    @property
+    def bounded(self) -> bool:
+        """Whether K bounds the local network (else the paper's full network)."""
+        return 0 < self.neighbours < self.n_agents - 1
 
 
 @dataclass(frozen=True)
@@ -41,6 +51,8 @@ class AgentState:
     beacon_pos: np.ndarray  # (..., 2) predicted position for the next step (est + u)
     beacon_var: np.ndarray  # (...) its variance
     done_step: np.ndarray  # (...) int, step at which the mission was completed, -1 if not
+    cov: np.ndarray | None = None  # (..., 2, 2) the estimate's covariance (--filter ekf only)
+    cusum: np.ndarray | None = None  # (...) the filter's divergence statistic (--filter ekf)
 
 
 @dataclass(frozen=True)
@@ -58,6 +70,10 @@ class Obs:
     n_heard: np.ndarray  # (..., Na) bool
     true_pos: np.ndarray | None = None  # (..., 2), only in "true positions" runs
     est_override: tuple[np.ndarray, np.ndarray] | None = None  # (est, var) of the joint WLS
+    #: link lists instead of every slot (bounded runs only): the neighbour columns' agent
+    #: slots (..., M) and the anchor columns' anchor slots (..., Ma), ascending, -1 = padding
+    n_slot: np.ndarray | None = None
+    a_slot: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -76,12 +92,18 @@ class Report:
     info: np.ndarray  # (..., 3) own anchor information at the estimate
     determined: np.ndarray  # (...) bool: ranges alone fixed the estimate
     n_refs: np.ndarray  # (...) int: references used
+    cov: np.ndarray | None = None  # (..., 2, 2) the estimate's covariance (--filter ekf only)
+    reset: np.ndarray | None = None  # (...) bool: the filter fell back on the fix (gate)
 
 
 def initial_state(cfg: AgentConfig, start: np.ndarray) -> AgentState:
     """At step 0 an agent knows where it was put: its start, with the motion-noise variance."""
     shape = start.shape[:-1]
     v0 = np.full(shape, 2.0 * cfg.params.sigma_tr**2)
+    cov = cus = None
+    if cfg.options.filter == "ekf":
+        cov = np.broadcast_to(0.5 * v0[..., None, None] * np.eye(2), (*shape, 2, 2)).copy()
+        cus = np.zeros(shape)
     return AgentState(
         est=start.copy(),
         var=v0,
@@ -90,6 +112,8 @@ def initial_state(cfg: AgentConfig, start: np.ndarray) -> AgentState:
         beacon_pos=start.copy(),
         beacon_var=v0.copy(),
         done_step=np.full(shape, -1, dtype=np.int64),
+        cov=cov,
+        cusum=cus,
     )
 
 
@@ -160,19 +184,109 @@ def is_gradient(cfg: AgentConfig, est: np.ndarray, obs: Obs, onehot: np.ndarray)
     return np.add.reduce(g * onehot[..., None], axis=-2)
 
 
+def local_network(cfg: AgentConfig, obs: Obs) -> tuple[AgentConfig, Obs, np.ndarray]:
+    """The agent's bounded local network: itself (slot 0) and its K nearest heard neighbours
+    by measured range (ties: the lower slot; then padding), with its heard anchors in slot
+    order padded to `anchor_slots` (if set). `obs` must be canonical (own slot unheard).
+
+    Returns the local config (own = 0, n_agents = K + 1), observation and own one-hot. What
+    unheard columns the observation holds does not change the result (dense or link lists).
+    """
+    K = cfg.neighbours
+    m = obs.n_rss.shape[-1]
+    if m < K:  # fewer columns than K (link lists): pad with unheard ones
+        obs = _pad_columns(obs, K - m)
+    d = channel.distance(obs.n_rss, cfg.params)
+    usable = obs.n_heard & np.isfinite(d)
+    order = np.argsort(np.where(usable, d, np.inf), axis=-1, kind="stable")[..., :K]
+    h = np.take_along_axis(usable, order, axis=-1)
+    lead = h.shape[:-1]
+
+    def pick(a: np.ndarray) -> np.ndarray:
+        """Own slot (zeros) first, then the chosen columns (zero where padding)."""
+        if a.ndim == h.ndim:
+            v = np.where(h, np.take_along_axis(a, order, axis=-1), 0.0)
+            return np.concatenate([np.zeros((*lead, 1)), v], axis=-1)
+        v = np.where(h[..., None], np.take_along_axis(a, order[..., None], axis=-2), 0.0)
+        return np.concatenate([np.zeros((*lead, 1, a.shape[-1])), v], axis=-2)
+
+    n_heard = np.concatenate([np.zeros((*lead, 1), dtype=bool), h], axis=-1)
+    a_pos, a_rss, a_heard = obs.a_pos, obs.a_rss, obs.a_heard
+    A = cfg.anchor_slots
+    if A > 0:
+        if a_rss.shape[-1] < A:  # fewer anchor columns than slots: pad with unheard ones
+            n = A - a_rss.shape[-1]
+            a_pos = np.concatenate([a_pos, np.zeros((*a_pos.shape[:-2], n, 2))], axis=-2)
+            a_rss = np.concatenate([a_rss, np.zeros((*a_rss.shape[:-1], n))], axis=-1)
+            a_heard = np.concatenate([a_heard, np.zeros((*a_heard.shape[:-1], n), bool)], -1)
+        ao = np.argsort(~a_heard, axis=-1, kind="stable")[..., :A]  # heard first, slot order
+        ah = np.take_along_axis(a_heard, ao, axis=-1)
+        a_pos = np.where(ah[..., None], np.take_along_axis(a_pos, ao[..., None], axis=-2), 0.0)
+        a_rss = np.where(ah, np.take_along_axis(a_rss, ao, axis=-1), 0.0)
+        a_heard = ah
+    lobs = replace(
+        obs,
+        a_pos=a_pos,
+        a_rss=a_rss,
+        a_heard=a_heard,
+        n_pos=pick(obs.n_pos),
+        n_var=pick(obs.n_var),
+        n_info=pick(obs.n_info),
+        n_rss=pick(obs.n_rss),
+        n_heard=n_heard,
+        n_slot=None,
+        a_slot=None,
+    )
+    lcfg = replace(cfg, own=np.zeros_like(cfg.own), n_agents=K + 1, neighbours=0)
+    return lcfg, lobs, np.arange(K + 1) == 0
+
+
+def _pad_columns(obs: Obs, n: int) -> Obs:
+    """n more neighbour columns, unheard and zero."""
+    lead = obs.n_rss.shape[:-1]
+
+    def cat(a: np.ndarray, *tail: int) -> np.ndarray:
+        return np.concatenate([a, np.zeros((*lead, n, *tail), a.dtype)], axis=len(lead))
+
+    return replace(
+        obs,
+        n_pos=cat(obs.n_pos, 2),
+        n_var=cat(obs.n_var),
+        n_info=cat(obs.n_info, 3),
+        n_rss=cat(obs.n_rss),
+        n_heard=cat(obs.n_heard),
+    )
+
+
 def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Report]:
-    """One lockstep step: localize at step t, update the waypoint, command u(t)."""
+    """One lockstep step: localize at step t, update the waypoint, command u(t).
+
+    With K bounding (`AgentConfig.bounded`) the estimate, the IS gradient and the reported
+    anchor information use the local network (`local_network`); repulsion keeps every heard
+    neighbour and anchor (collision avoidance is not the estimate's business).
+    """
     p, o = cfg.params, cfg.options
-    onehot = np.arange(cfg.n_agents) == cfg.own[..., None]
+    if obs.n_slot is None:
+        onehot = np.arange(cfg.n_agents) == cfg.own[..., None]
+    else:
+        if not cfg.bounded:
+            raise ValueError("link-list observations need a bounded local network (K)")
+        onehot = obs.n_slot == cfg.own[..., None]
     obs = _canonical(obs, onehot)
+    full = obs
+    if cfg.bounded:
+        cfg, obs, onehot = local_network(cfg, obs)
 
     # 1. Localize (Eq. 3, per agent), dead-reckon without references.
     n_refs = np.add.reduce(obs.a_heard, axis=-1) + np.add.reduce(obs.n_heard, axis=-1)
+    cov = reset = cus = None
     if o.positions == "true":
         if obs.true_pos is None:
             raise ValueError("positions=true needs the true position in the observation")
         est, var = obs.true_pos, np.zeros(est_shape(obs))
         determined = np.ones(est_shape(obs), dtype=bool)
+        if o.filter == "ekf":
+            cov = np.zeros((*est_shape(obs), 2, 2))
     elif obs.est_override is not None:
         est, var = obs.est_override
         determined = n_refs >= 3
@@ -193,11 +307,19 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
             iters=o.gn_iters,
         )
         est, var, determined = e.pos, e.var, e.determined
+        if o.filter == "ekf":
+            est, cov, cus, reset = _track(cfg, state, e, ref_pos, ref_var, d_hat, mask)
+            var = cov[..., 0, 0] + cov[..., 1, 1]
 
     # 2. Waypoints: reached when within goal_thres of the position the controller uses.
     goal = _waypoint(cfg.waypoints, state.wp)
     dist = _dist(goal, est)
-    reached = ~state.done & (dist <= p.goal_thres)
+    margin: np.ndarray | float = 0.0
+    if o.goal_confidence > 0.0:
+        margin = tracking.confidence_radius(
+            cov if cov is not None else _iso(var), o.goal_confidence
+        )
+    reached = ~state.done & (dist + margin <= p.goal_thres)
     wp = state.wp + reached
     done = state.done | (wp >= cfg.n_wp)
     done_step = np.where(done & ~state.done, obs.step, state.done_step)
@@ -209,8 +331,8 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
     f_a = controller.attractive(
         est, goal, p.z_a, combined=o.attraction == "combined", d_star=o.d_star
     )
-    f_r = controller.repulsive(est, obs.n_pos, obs.n_heard, p.z_r, p.eta_thres)
-    f_r = f_r + controller.repulsive(est, obs.a_pos, obs.a_heard, p.z_r, p.eta_thres)
+    f_r = controller.repulsive(est, full.n_pos, full.n_heard, p.z_r, p.eta_thres)
+    f_r = f_r + controller.repulsive(est, full.a_pos, full.a_heard, p.z_r, p.eta_thres)
     if cfg.obstacles.shape[0]:
         f_r = f_r + controller.repulsive(
             est,
@@ -224,7 +346,10 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
     if o.fade_is:
         z_is = controller.faded_zis(z_is, dist, o.d_star)
     if np.any(z_is > 0):
-        f_is = controller.info_seeking(is_gradient(cfg, est, obs, onehot), z_is)
+        grad = is_gradient(cfg, est, obs, onehot)
+        if o.adapt_is:
+            z_is = controller.adaptive_zis(z_is, f_a, -controller.unit(grad), dist, o.adapt_radius)
+        f_is = controller.info_seeking(grad, z_is)
     else:
         f_is = np.zeros_like(f_a)
     moving = ~done
@@ -241,6 +366,8 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
         beacon_pos=est + u,
         beacon_var=beacon_var,
         done_step=done_step,
+        cov=cov,
+        cusum=cus,
     )
     rep = Report(
         step=obs.step,
@@ -257,8 +384,42 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
         info=info,
         determined=determined,
         n_refs=n_refs,
+        cov=cov,
+        reset=reset,
     )
     return new, rep
+
+
+def _iso(var: np.ndarray) -> np.ndarray:
+    """The isotropic covariance (var / 2) I of a variance trace."""
+    return 0.5 * np.asarray(var)[..., None, None] * np.eye(2)
+
+
+def _track(
+    cfg: AgentConfig,
+    state: AgentState,
+    e: Estimate,
+    ref_pos: np.ndarray,
+    ref_var: np.ndarray,
+    d_hat: np.ndarray,
+    mask: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`--filter ekf`: the prediction (the last beacon: estimate + command, Eq. 4) updated
+    with this step's ranges (isapf.tracking.map_update). Where the ranges keep disagreeing
+    with the track (its CUSUM passes the limit) and alone fix the position, the filter
+    restarts from that fix: a kidnap or a wrong prior is recovered."""
+    P0 = state.cov if state.cov is not None else _iso(state.var)
+    P_pred = tracking.predict_cov(P0, ~state.done, cfg.params.sigma_tr)
+    x, P, cost, n = tracking.map_update(
+        ref_pos, ref_var, d_hat, mask, state.beacon_pos, P_pred, cfg.params.range_sd_factor
+    )
+    prev = state.cusum if state.cusum is not None else np.zeros(cost.shape)
+    cus = tracking.cusum(prev, cost, n)
+    reset = e.determined & ~(cus <= tracking.CUSUM_LIMIT)
+    x = np.where(reset[..., None], e.pos, x)
+    P = np.where(reset[..., None, None], e.cov, P)
+    cus = np.where(reset, 0.0, cus)
+    return x, P, cus, reset
 
 
 def _waypoint(waypoints: np.ndarray, wp: np.ndarray) -> np.ndarray:

@@ -4,17 +4,25 @@ It subscribes to its own observations, gets the mission configuration from the w
 after a restart, its last reported state: estimate, variance, waypoint), runs one brain step
 per observation (`agent.scalar`: the brain's bits in Python floats, 4x faster for one
 agent) and publishes its report, which is also its beacon for the next step.
+
+It never works through a queue of stale observations: it answers the newest step it holds.
+While it holds an observation it has not answered yet for longer than `busy_s`, a thread
+says so (a `busy` message every `busy_s`): a lockstep world waits for a slow agent as long as
+it hears that, and takes a silent one for failed at the step deadline.
 """
 
 from __future__ import annotations
 
 import json
+import threading
+import time
 from typing import Any
 
 import numpy as np
 
 from agent import brain, scalar
 from isapf.engine import agent_config
+from isapf.options import in_effect
 from isapf.params import Options
 from isapf.protocol import BadMessage, Rejects, decode, encode
 from isapf.scenario import Scenario, from_dict
@@ -98,14 +106,30 @@ def report_message(
             "info": _v(rep.info[0]),
         },
         "forces": {"a": _v(rep.f_a[0]), "r": _v(rep.f_r[0]), "is": _v(rep.f_is[0])},
+        **_track_field(state),
         "refs": int(rep.n_refs[0]),
         "determined": bool(rep.determined[0]),
         "run": run,
     }
 
 
+def _track_field(state: brain.AgentState) -> dict[str, Any]:
+    """`--filter ekf`: the filter's covariance [xx, xy, yy] and CUSUM, so that a restarted
+    agent goes on with its track (absent otherwise: a plain run's messages are unchanged)."""
+    if state.cov is None or state.cusum is None:
+        return {}
+    c = state.cov[0]
+    cov = [float(c[0, 0]), float(c[0, 1]), float(c[1, 1])]
+    return {"track": {"cov": cov, "cusum": float(state.cusum[0])}}
+
+
 def state_from_report(r: dict[str, Any]) -> brain.AgentState:
     """Recover an agent's estimate and mission progress from its last report (a restart)."""
+    cov = cusum = None
+    if "track" in r:
+        xx, xy, yy = r["track"]["cov"]
+        cov = np.array([[[xx, xy], [xy, yy]]], dtype=np.float64)
+        cusum = np.array([r["track"]["cusum"]], dtype=np.float64)
     return brain.AgentState(
         est=np.array([r["est"]], dtype=np.float64),
         var=np.array([r["var"]], dtype=np.float64),
@@ -114,6 +138,8 @@ def state_from_report(r: dict[str, Any]) -> brain.AgentState:
         beacon_pos=np.array([r["beacon"]["pos"]], dtype=np.float64),
         beacon_var=np.array([r["beacon"]["var"]], dtype=np.float64),
         done_step=np.array([r.get("done_step", -1)], dtype=np.int64),
+        cov=cov,
+        cusum=cusum,
     )
 
 
@@ -128,10 +154,19 @@ class AgentNode(NodeShell):
         self.join_timeout = join_timeout
         self.steps = 0
         self._last_report: bytes | None = None
+        #: since when (monotonic) it holds an observation it has not answered; None: idle
+        self._holding: float | None = None
+        self._working = -1  # the step being computed
+        self.busy_s = 0.25  # heartbeat period while busy (the world's config may set it)
+        self.rate: float | None = None  # realtime tick rate, Hz (a bound on step jumps)
+        self._accepted: tuple[int, float] | None = None  # last step taken, and when
+        self._verified_step = -1  # the world was seen (asked) at this step
 
     def configure(self, cfg: dict[str, Any]) -> None:
         self.run_id = cfg["run"]
         self.mode = cfg.get("mode", "lockstep")
+        self.busy_s = float(cfg.get("busy_s", self.busy_s)) or self.busy_s
+        self.rate = float(cfg["rate"]) if self.mode == "realtime" and cfg.get("rate") else None
         scen = from_dict(cfg["scenario"], where="world/config")
         if "waypoints" in cfg:
             scen = _with_waypoints(scen, self.node_id, cfg["waypoints"])
@@ -143,6 +178,8 @@ class AgentNode(NodeShell):
             )
         self.k = scen.agent_ids.index(self.node_id)
         opts = Options.from_dict(cfg["options"])
+        configured = {**opts.to_dict(), "seed": cfg["seed"], "z_is": cfg["z_is"], "mode": self.mode}
+        self.log.info("configured by the world %s", in_effect(configured))
         self.cfg = agent_config(scen, opts, np.array([cfg["z_is"]]), (1,), np.array([self.k]))
         self.anchor_slot = {a: i for i, a in enumerate(scen.anchor_ids)}
         self.agent_slot = {a: i for i, a in enumerate(scen.agent_ids)}
@@ -163,7 +200,7 @@ class AgentNode(NodeShell):
 
     def run(self) -> int:
         assert self.session is not None
-        self.subscribe(self.keys.obs(self.node_id), self.inbox.callback)
+        self.subscribe(self.keys.obs(self.node_id), self._on_obs)
         self.subscribe(f"{self.keys.prefix}/agent/{self.node_id}/mission", self.inbox.callback)
         cfg = self.fetch_config(self.join_timeout)
         if cfg is None:
@@ -173,6 +210,8 @@ class AgentNode(NodeShell):
             return 3
         self.configure(cfg)
         self.report_pub = self.publisher(self.keys.report(self.node_id))
+        self.busy_pub = self.publisher(self.keys.busy(self.node_id))
+        threading.Thread(target=self._busy_loop, daemon=True, name="busy").start()
         self.listen_for_faults()
         self.announce()
         self.log.info("agent %s (slot %d) ready", self.node_id, self.k)
@@ -213,12 +252,46 @@ class AgentNode(NodeShell):
             self.rejects.add(BadMessage("stale_step", f"step {m['step']} <= {self.last_step}"), key)
             return newest
         if newest is None or m["step"] > newest["step"]:
-            if m["step"] > self.last_step + 1 and not self._world_is_at(m["step"]):
+            if m["step"] > self.last_step + 1 and not self._jump_ok(m["step"]):
                 # a jump (we missed steps) is only taken if the world really is there
                 self.rejects.add(BadMessage("unverified_step", f"step {m['step']}"), key)
                 return newest
             return m
         return newest
+
+    def _on_obs(self, sample: Any) -> None:
+        if self._holding is None:
+            self._holding = time.monotonic()
+        self.inbox.callback(sample)
+
+    def _busy_loop(self) -> None:
+        """Say `busy` every `busy_s` while an observation waits for its answer (a slow step:
+        CPU contention, the `slow` fault); a stopped or dead process says nothing."""
+        while not self.stop.wait(self.busy_s):
+            since = self._holding
+            if since is None or time.monotonic() - since < self.busy_s:
+                continue
+            step = max(self._working, self.last_step + 1)
+            msg = {"type": "busy", "id": self.node_id, "step": step, "run": self.run_id}
+            try:
+                self.busy_pub.put(encode(msg))
+            except Exception as e:  # the session may be closing
+                self.log.debug("busy: %s", e)
+
+    def _jump_ok(self, step: int) -> bool:
+        """Whether a step ahead of the next one is the world's: within what its tick rate
+        allows since the last step taken (realtime), else asked of the world (a forged obs
+        far ahead would make the agent drop the real ones as stale)."""
+        if step <= self._verified_step:
+            return True
+        if self.rate is not None and self._accepted is not None:
+            s0, t0 = self._accepted
+            if step <= s0 + (time.monotonic() - t0) * self.rate + 2:
+                return True
+        if self._world_is_at(step):
+            self._verified_step = step
+            return True
+        return False
 
     def _world_is_at(self, step: int) -> bool:
         """Whether the world's status (asked, not read off the wire) is at `step` or on."""
@@ -235,6 +308,12 @@ class AgentNode(NodeShell):
         return False
 
     def _step(self, m: dict[str, Any]) -> None:
+        self._working = m["step"]
+        self._accepted = (m["step"], time.monotonic())
+        if self._holding is None:  # (the callback may have seen it set by the last step)
+            self._holding = self._accepted[1]
+        if self.net.slow_s > 0.0:  # the `slow` fault: this step's computing takes longer
+            self.stop.wait(self.net.slow_s)
         obs = obs_from_message(m, self.scen, self.anchor_slot, self.agent_slot, self.rejects)
         self.state, rep = scalar.step(self.cfg, self.state, obs)
         self.last_step = m["step"]
@@ -245,6 +324,8 @@ class AgentNode(NodeShell):
         self._last_report = encode(msg)
         self.report_pub.put(self._last_report)
         self.steps += 1
+        # answered: idle, unless a newer observation came meanwhile (taken next turn)
+        self._holding = None if self.inbox.q.empty() else time.monotonic()
 
     def _new_waypoints(self, wps: list[list[float]]) -> None:
         from dataclasses import replace

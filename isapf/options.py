@@ -12,6 +12,7 @@ one row (docs/ARCHITECTURE.md, "Options").
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 from collections.abc import Iterable, Mapping
@@ -31,6 +32,7 @@ POSITIONS = ("estimated", "true")
 ESTIMATORS = ("distributed", "joint")
 WEIGHTS = ("inverse-variance", "paper")
 ATTRACTIONS = ("conic", "combined")
+FILTERS = ("none", "ekf")
 MODES = ("lockstep", "realtime")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 
@@ -136,13 +138,13 @@ def parse_text(o: Opt, text: str, where: str) -> Any:
             return False
         raise UsageError(f"{where}={text!r}: expected 1/0, true/false, yes/no or on/off")
     if o.kind is str:
-        return check(o, t, f"{where}=")
+        return check(o, t, where)
     try:
         v: Any = int(t) if o.kind is int else float(t)
     except ValueError:
         kind = "a whole number" if o.kind is int else "a number"
         raise UsageError(f"{where}={text!r}: expected {kind}") from None
-    return check(o, v, f"{where}=")
+    return check(o, v, where)
 
 
 def format_value(o: Opt, v: Any) -> str:
@@ -225,6 +227,36 @@ class Options:
         lo=0.0,
         lo_open=True,
         hi=1e6,
+    )
+    neighbours: int = _method(
+        0,
+        "bounded local networks: each agent uses at most K neighbour agents (the nearest "
+        "by measured range, ties by id) in its estimate and IS objective, and every anchor "
+        "it hears; 0 = all (the paper's method); field-N and swarm-N set K in [params]",
+        lo=0,
+        hi=1_000_000,
+    )
+    # Beyond the paper (its Section V future work; REPRODUCTION.md section 7), off by default.
+    filter: str = _method(
+        "none",
+        "none (the paper: each step's WLS fix alone) or ekf: an iterated Kalman filter "
+        "fusing each step's ranges with the known command and the Eq. 4 motion noise",
+        choices=FILTERS,
+    )
+    adapt_is: bool = _method(
+        False,
+        "adaptive weights: lower z_is by how much f_is opposes f_a, within --adapt-radius "
+        "of the goal (the paper's future work)",
+    )
+    adapt_radius: float = _method(
+        3.0, "radius (m) around the goal within which --adapt-is acts", lo=0.0, lo_open=True
+    )
+    goal_confidence: float = _method(
+        0.0,
+        "reached only when the true position is within goal_thres with this probability "
+        "under the estimate's covariance (0 = off: the paper's test; use with --filter ekf)",
+        lo=0.0,
+        hi=0.999999,
     )
 
     def __post_init__(self) -> None:
@@ -351,7 +383,9 @@ RUN: tuple[Opt, ...] = (
         int,
         2500,
         "Zenoh transport lease (ms): a silent peer is declared gone after this",
-        frozenset({"run", "world", "agent", "anchor", "router", "ctl", "replay", "compose"}),
+        frozenset(
+            {"run", "world", "agent", "anchor", "router", "ctl", "replay", "view", "compose"}
+        ),
         lo=100,
         hi=3_600_000,
         compose="every",
@@ -379,7 +413,9 @@ RUN: tuple[Opt, ...] = (
         str,
         "INFO",
         "log level of the node processes",
-        frozenset({"run", "world", "agent", "anchor", "router", "ctl", "replay", "compose"}),
+        frozenset(
+            {"run", "world", "agent", "anchor", "router", "ctl", "replay", "view", "compose"}
+        ),
         choices=LOG_LEVELS,
         defaults=(("run", "WARNING"),),
         compose="every",
@@ -476,6 +512,19 @@ def resolve(
         setattr(args, o.name, val)
         out[o.name] = val
     return out
+
+
+def check_flags(args: argparse.Namespace, command: str) -> None:
+    """The flags given on the command line, before anything else is read (a scenario)."""
+    for o in rows(command):
+        v = getattr(args, o.name, None)
+        if v is not None:
+            check(o, v, o.flag_name)
+
+
+def in_effect(values: Mapping[str, Any]) -> str:
+    """The option values a process runs with, as one JSON line (its log says it)."""
+    return json.dumps(dict(values), sort_keys=True)
 
 
 def options_from(args: argparse.Namespace, **fixed: Any) -> Options:
