@@ -12,6 +12,7 @@ import logging
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -69,7 +70,19 @@ def run_router(
     secured = acl_enabled(cfg)
     if secured:
         zenoh.init_log_from_env_or(ACL_LOG[acl_log])
-    session = zenoh.open(cfg)
+    session = None
+    waited = 0.0
+    while session is None:
+        try:
+            session = zenoh.open(cfg)
+        except zenoh.ZError as e:
+            if not connect:
+                raise
+            if time.monotonic() - waited > 10:
+                print(f"isapf router: waiting for {', '.join(connect)} ({e})", file=sys.stderr)
+                waited = time.monotonic()
+            if stop.wait(0.5):
+                return 0
     try:
         log.info("router %s listening on %s", session.zid(), ", ".join(listen))
         links = f", linked to {', '.join(connect)}" if connect else ""

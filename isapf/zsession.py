@@ -127,8 +127,11 @@ def router_config(
     c.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
         c.insert_json5("connect/endpoints", json.dumps(connect))
-        c.insert_json5("connect/timeout_ms", "0")  # do not wait: retry in the background
-        c.insert_json5("connect/exit_on_failure", "false")
+        # zenoh.open fails after a second without the other router (run_router opens again:
+        # a first connection that failed is not retried in the background); once linked, a
+        # lost link is reconnected by Zenoh, following connect/retry
+        c.insert_json5("connect/timeout_ms", "1000")
+        c.insert_json5("connect/exit_on_failure", "true")
         c.insert_json5(
             "connect/retry",
             json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}),
