@@ -21,6 +21,7 @@ from isapf.faults import RADIO, FaultPlan
 from isapf.params import Options
 from isapf.scenario import Scenario
 from world import brain as world_brain
+from world import links as world_links
 
 
 @dataclass
@@ -44,6 +45,9 @@ class MissionResult:
     #: (Na, W) the true distance to each waypoint at the step it was declared reached (NaN
     #: where it was not): what "reached" meant under the estimate's uncertainty
     reach_error: np.ndarray | None = None
+    #: (Na,) RMS of the estimate's true error over the mission's steps (what the agent
+    #: actually knew, not the Monte-Carlo RMSE of fresh estimates)
+    est_rms: np.ndarray | None = None
 
     @property
     def truth_digest(self) -> str:
@@ -87,6 +91,7 @@ class _Batch:
     wcfg: world_brain.WorldConfig
     path: np.ndarray  # (b, Na)
     reach: np.ndarray  # (b, Na, W) true distance to waypoint w when reached, NaN before
+    err2: np.ndarray  # (b, Na) sum over steps of |est - truth|^2
 
     def take(self, keep: np.ndarray) -> _Batch:
         """The rows in `keep` (per-mission arrays only; shared arrays stay as they are)."""
@@ -108,6 +113,7 @@ class _Batch:
             wcfg=replace(self.wcfg, seed=self.wcfg.seed[keep]),
             path=self.path[keep],
             reach=self.reach[keep],
+            err2=self.err2[keep],
         )
 
 
@@ -149,6 +155,8 @@ def simulate(
     on_done: Callable[[MissionResult], None] | None = None,
     faults: FaultPlan | None = None,
     on_observe: Callable[[agent_brain.Obs, agent_brain.AgentState], None] | None = None,
+    links: bool | None = None,
+    crb_every: int = 1,
 ) -> list[MissionResult]:
     """Run len(seeds) missions in one batch; `on_done` is called as each one finishes.
 
@@ -158,6 +166,11 @@ def simulate(
     `faults`: a plan of radio faults (the only kind a channel without processes has), applied
     exactly as the world process applies them; one mission at a time (its keyed draws use the
     mission's seed).
+
+    `links`: observe on link lists (`world.links`, work growing with the links, same bits);
+    default: when K bounds the local networks and neither faults nor a record need the
+    dense arrays. `crb_every`: the network CRB at every k-th step only (the others hold
+    the last value; the result's `crb_every` says which).
     """
     p = scen.params
     B = len(seeds)
@@ -180,6 +193,12 @@ def simulate(
     lead = (B, na)
     cfg = agent_config(scen, opts, zis_a[:, None], lead, np.arange(na))
     wcfg = world_brain.WorldConfig.for_scenario(scen, seeds_a, opts)
+    if links is None:
+        links = cfg.bounded and faults is None and not record and opts.estimator != "joint"
+    elif links and not cfg.bounded:
+        raise ValueError("links=True needs a bounded local network (neighbours = K < N-1)")
+    if crb_every < 1:
+        raise ValueError(f"crb_every={crb_every}: must be >= 1")
     state = agent_brain.initial_state(cfg, starts)
     beacons = world_brain.Beacons(
         anchor_pos=np.broadcast_to(scen.anchor_positions(), (B, len(scen.anchors), 2)).copy(),
@@ -189,7 +208,17 @@ def simulate(
     )
     n_w = cfg.waypoints.shape[-2]
     reach0 = np.full((B, na, n_w), np.nan)
-    batch = _Batch(np.arange(B), starts, state, beacons, cfg, wcfg, np.zeros((B, na)), reach0)
+    batch = _Batch(
+        np.arange(B),
+        starts,
+        state,
+        beacons,
+        cfg,
+        wcfg,
+        np.zeros((B, na)),
+        reach0,
+        np.zeros((B, na)),
+    )
 
     T = p.max_steps + 1
     truth_buf = np.zeros((T, B, na, 2))
@@ -203,13 +232,26 @@ def simulate(
     while True:
         rows = batch.rows
         truth_buf[t, rows] = batch.truth
-        crb_buf[t, rows] = world_brain.true_crb(batch.wcfg, batch.truth)
+        if t % crb_every == 0:
+            crb_buf[t, rows] = world_brain.true_crb(batch.wcfg, batch.truth)
+        else:
+            crb_buf[t, rows] = crb_buf[t - 1, rows]
         lf = None
         if faults is not None:
             lf = _apply_faults(faults, t, batch, scen, events)
-        obs = world_brain.observe(
-            batch.wcfg, t, batch.truth, batch.beacons, with_truth=with_truth, faults=lf
-        )
+        if links:
+            obs = world_links.observe_links(
+                batch.wcfg,
+                t,
+                batch.truth,
+                batch.beacons,
+                with_truth=with_truth,
+                dense_anchors=cfg.anchor_slots == 0,
+            )
+        else:
+            obs = world_brain.observe(
+                batch.wcfg, t, batch.truth, batch.beacons, with_truth=with_truth, faults=lf
+            )
         if opts.estimator == "joint" and not with_truth:
             obs = _joint_override(scen, obs, batch)
         if on_observe is not None:
@@ -217,6 +259,7 @@ def simulate(
         prev_wp = batch.state.wp
         batch.state, rep = agent_brain.step(batch.cfg, batch.state, obs)
         _note_reached(batch, prev_wp, rep.wp)
+        batch.err2 = batch.err2 + ((rep.est - batch.truth) ** 2).sum(axis=-1)
         if record:
             _record(rec, T, B, t, rows, rep, obs)
         all_done = rep.done.all(axis=-1)
@@ -369,4 +412,5 @@ def _result(
         final_error=final_err,
         record=record,
         reach_error=batch.reach[i].copy(),
+        est_rms=np.sqrt(batch.err2[i] / (t + 1)),
     )
