@@ -1,4 +1,4 @@
-"""Run every benchmark once (`make bench`): the Fig. 4 study and the swarm benchmark.
+"""Run every benchmark once (`make bench`): the Fig. 4 study, the swarm, faults and view.
 
 Each benchmark times its own baseline in the same run and writes benchmarks/results/*.json;
 BENCHMARKS.md is written from those numbers by hand, with the date and load they were taken at.
@@ -16,7 +16,12 @@ HERE = Path(__file__).resolve().parent
 
 def main() -> int:
     code = 0
-    for script, args in (("bench_fig4.py", []), ("bench_swarm.py", []), ("bench_faults.py", [])):
+    for script, args in (
+        ("bench_fig4.py", []),
+        ("bench_swarm.py", []),
+        ("bench_faults.py", []),
+        ("bench_view.py", []),
+    ):
         path = HERE / script
         if not path.exists():
             print(f"(skipping {script}: not present)")

@@ -7,7 +7,8 @@ Foxglove 3-D scene on topic `scene` (`foxglove.SceneUpdate`, derived from truth 
 messages) and a numeric topic `isapf/<swarm>/world/metrics` for Foxglove's Plot panel.
 
 Scene: true positions (labelled spheres) with every truth message, estimates (a sphere and a
-translucent disc of radius sqrt(var)) with every report; anchors (cubes), lettered waypoints,
+translucent disc of radius sqrt(var)) with every report, radio links (line lists from the
+agent to each transmitter it heard) with every obs message; anchors (cubes), lettered waypoints,
 obstacles (cylinders) and each agent's true path (a line strip decimated to at most
 `max_path_points` points, so the file stays O(steps)) are re-sent every `path_every` truth
 steps, so that after a seek in Foxglove they are back within that many steps. Plot panel:

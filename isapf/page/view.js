@@ -233,16 +233,16 @@ function draw() {
       g.fill();
     }
   }
-  // paths: estimated (dashed) and true (solid)
-  const line = (pts, color, dash, alpha) => {
+  // paths: estimated (thin, faint) and true (solid)
+  const line = (pts, color, width, alpha) => {
     if (pts.length < 2) return;
-    g.strokeStyle = color; g.lineWidth = 2 * dpr; g.setLineDash(dash); g.globalAlpha = alpha;
+    g.strokeStyle = color; g.lineWidth = width * dpr; g.globalAlpha = alpha;
     g.beginPath(); g.moveTo(X(pts[0][0]), Y(pts[0][1]));
     for (const [x, y] of pts) g.lineTo(X(x), Y(y));
-    g.stroke(); g.setLineDash([]); g.globalAlpha = 1;
+    g.stroke(); g.globalAlpha = 1;
   };
-  for (const [aid, t] of Object.entries(S.estTrails)) line(t, agentColor(aid), [4 * dpr, 4 * dpr], 0.5);
-  for (const [aid, t] of Object.entries(S.trails)) line(t, agentColor(aid), [], 1);
+  for (const [aid, t] of Object.entries(S.estTrails)) line(t, agentColor(aid), 1, 0.35);
+  for (const [aid, t] of Object.entries(S.trails)) line(t, agentColor(aid), 2, 1);
   // waypoints and anchors
   g.textAlign = "center"; g.textBaseline = "bottom";
   for (const e of ents.filter((e) => e.id.startsWith("waypoints/"))) {
