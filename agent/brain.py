@@ -8,6 +8,7 @@ scenario's anchors (sorted by id) and agents (sorted by id; an agent's own slot 
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -238,6 +239,50 @@ def _pad_columns(obs: Obs, n: int) -> Obs:
     )
 
 
+def forces(
+    p: Params,
+    o: Options,
+    est: np.ndarray,
+    goal: np.ndarray,
+    dist: np.ndarray,
+    refs: Sequence[tuple[np.ndarray, np.ndarray]],
+    obstacles: np.ndarray,
+    radii: np.ndarray,
+    z_is: np.ndarray | float,
+    gradient: Callable[[], np.ndarray],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """f_a, f_r, f_is at `est` (Eq. 7, 9-10, 20 with the errata-6 options): repulsion from
+    each (positions, heard) of `refs` in order, then the obstacles; `gradient()` (the IS
+    objective's, asked only when some z_is > 0). The one sum of the forces: the agents'
+    step and the plots' force fields both call it."""
+    f_a = controller.attractive(
+        est, goal, p.z_a, combined=o.attraction == "combined", d_star=o.d_star
+    )
+    (pos0, heard0), *rest = refs
+    f_r = controller.repulsive(est, pos0, heard0, p.z_r, p.eta_thres)
+    for pos, heard in rest:
+        f_r = f_r + controller.repulsive(est, pos, heard, p.z_r, p.eta_thres)
+    if obstacles.shape[0]:
+        f_r = f_r + controller.repulsive(
+            est,
+            obstacles,
+            np.ones(obstacles.shape[0], bool),
+            p.z_r,
+            p.eta_thres,
+            radii,
+        )
+    if o.fade_is:
+        z_is = controller.faded_zis(z_is, dist, o.d_star)
+    if np.any(np.asarray(z_is) > 0):
+        grad = gradient()
+        if o.adapt_is:
+            z_is = controller.adaptive_zis(z_is, f_a, -controller.unit(grad), dist, o.adapt_radius)
+        f_is = controller.info_seeking(grad, z_is)
+    else:
+        f_is = np.zeros_like(f_a)
+    return f_a, f_r, f_is
+
+
 def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Report]:
     """One lockstep step: localize at step t, update the waypoint, command u(t).
 
@@ -308,30 +353,18 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
         dist = _dist(goal, est)
 
     # 3. Forces (Eq. 7, 9-10, 20) and the command (Eq. 5).
-    f_a = controller.attractive(
-        est, goal, p.z_a, combined=o.attraction == "combined", d_star=o.d_star
+    f_a, f_r, f_is = forces(
+        p,
+        o,
+        est,
+        goal,
+        dist,
+        [(full.n_pos, full.n_heard), (full.a_pos, full.a_heard)],
+        cfg.obstacles,
+        cfg.radii,
+        cfg.z_is,
+        lambda: is_gradient(cfg, est, obs, onehot),
     )
-    f_r = controller.repulsive(est, full.n_pos, full.n_heard, p.z_r, p.eta_thres)
-    f_r = f_r + controller.repulsive(est, full.a_pos, full.a_heard, p.z_r, p.eta_thres)
-    if cfg.obstacles.shape[0]:
-        f_r = f_r + controller.repulsive(
-            est,
-            cfg.obstacles,
-            np.ones(cfg.obstacles.shape[0], bool),
-            p.z_r,
-            p.eta_thres,
-            cfg.radii,
-        )
-    z_is = cfg.z_is
-    if o.fade_is:
-        z_is = controller.faded_zis(z_is, dist, o.d_star)
-    if np.any(z_is > 0):
-        grad = is_gradient(cfg, est, obs, onehot)
-        if o.adapt_is:
-            z_is = controller.adaptive_zis(z_is, f_a, -controller.unit(grad), dist, o.adapt_radius)
-        f_is = controller.info_seeking(grad, z_is)
-    else:
-        f_is = np.zeros_like(f_a)
     moving = ~done
     f_a, f_r, f_is = (np.where(moving[..., None], f, 0.0) for f in (f_a, f_r, f_is))
     u = controller.command(f_a + f_r + f_is, p.mu, o.u_max)

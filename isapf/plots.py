@@ -9,11 +9,15 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from agent import brain as agent_brain
+from isapf import controller, fisher
+from isapf.options import Options
 from isapf.record import PALETTE, RunRecord, read_run, waypoint_label
 
 log = logging.getLogger("isapf.plots")
@@ -37,6 +41,12 @@ def _save(fig: Any, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, format="png")
     return path
+
+
+def _options(rec: RunRecord) -> Options:
+    """The run's options (from its metadata; the defaults where it has none)."""
+    o = (rec.meta or {}).get("options")
+    return Options.from_dict(o) if isinstance(o, dict) else Options()
 
 
 def _info(rec: RunRecord) -> dict[str, Any]:
@@ -359,7 +369,7 @@ def plot_run(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Pat
                     from_dict(scen, where="recording"),
                     out / "force_fields.png",
                     z_is=info["zis"] if info["zis"] else 0.5,
-                    gradient=info["gradient"] if info["gradient"] != "?" else "exact",
+                    options=_options(rec),
                 )
             )
         except Exception as e:  # a field plot must never cost the other plots
@@ -468,20 +478,26 @@ def force_grid(
     z_is: float = 0.5,
     waypoint_index: int = 0,
     grid: int = 40,
-    gradient: str = "exact",
-    objective: str = "network",
+    gradient: str | None = None,
+    objective: str | None = None,
     agent: str | None = None,
+    options: Options | None = None,
 ) -> dict[str, np.ndarray]:
-    """The three forces on a grid for one agent going to one waypoint (others at their starts).
+    """The three forces and the command on a grid for one agent going to one waypoint
+    (others at their starts), from the agents' own force code (`agent.brain.forces`), so
+    with the run's `options` (attraction, d_star, fade_is, u_max, prior_info; `gradient`
+    and `objective` override theirs).
 
     Returns X, Y (grid, grid) (a point that falls on an anchor or another agent is moved by
-    1 mm), f_a, f_r, f_is (grid, grid, 2) and crb (grid, grid): the RMS CRB bound with the
-    agent at each grid point, m. Batched: the same arithmetic as
-    fisher.crb_gradient, over all grid points at once.
+    1 mm), f_a, f_r, f_is, u (grid, grid, 2) and crb (grid, grid): the RMS CRB bound with the
+    agent at each grid point, m. The IS gradient is the exact one at the true positions,
+    batched over all grid points (the same arithmetic as fisher.crb_gradient).
     """
-    from isapf import controller, fisher
-    from isapf.params import PRIOR_INFO
-
+    o = options or Options()
+    if gradient is not None:
+        o = replace(o, gradient=gradient)
+    if objective is not None:
+        o = replace(o, objective=objective)
     p = scen.params
     ids = scen.agent_ids
     k = 0 if agent is None else ids.index(agent)
@@ -501,25 +517,32 @@ def force_grid(
     P[near] += 1e-3
     X, Y = P[:, 0].reshape(X.shape), P[:, 1].reshape(Y.shape)
 
-    f_a = controller.attractive(P, goal, p.z_a)
-    f_r = controller.repulsive(P, anchors, np.ones(len(anchors), bool), p.z_r, p.eta_thres)
-    if len(others):
-        f_r = f_r + controller.repulsive(P, others, np.ones(len(others), bool), p.z_r, p.eta_thres)
-    obst, radii = scen.obstacle_arrays()
-    if len(obst):
-        f_r = f_r + controller.repulsive(
-            P, obst, np.ones(len(obst), bool), p.z_r, p.eta_thres, radii
-        )
-
     A = np.broadcast_to(starts, (len(P), *starts.shape)).copy()  # (G, Na, 2)
     A[:, k] = P
     aa, gg = fisher.link_masks(A, anchors, p.sens_range)
     F = fisher.regularised(
-        fisher.assemble(fisher.fim_blocks(A, anchors, aa, gg, p.gamma)), PRIOR_INFO
+        fisher.assemble(fisher.fim_blocks(A, anchors, aa, gg, p.gamma)), o.prior_info
     )
     Finv = fisher.inv_spd(F)
-    g = fisher.gradient(A, anchors, aa, gg, Finv, p.gamma, gradient, objective)[:, k]
-    f_is = controller.info_seeking(g, z_is)
+
+    def grad() -> np.ndarray:
+        return fisher.gradient(A, anchors, aa, gg, Finv, p.gamma, o.gradient, o.objective)[:, k]
+
+    obst, radii = scen.obstacle_arrays()
+    dist = np.linalg.norm(goal - P, axis=-1)
+    f_a, f_r, f_is = agent_brain.forces(
+        p,
+        o,
+        P,
+        goal,
+        dist,
+        [(others, np.ones(len(others), bool)), (anchors, np.ones(len(anchors), bool))],
+        obst,
+        radii,
+        np.full(len(P), z_is),
+        grad,
+    )
+    u = controller.command(f_a + f_r + f_is, p.mu, o.u_max)
     crb = np.sqrt(fisher.trace(Finv) / len(ids))
     shape = (grid, grid)
     return {
@@ -528,6 +551,7 @@ def force_grid(
         "f_a": f_a.reshape(*shape, 2),
         "f_r": f_r.reshape(*shape, 2),
         "f_is": f_is.reshape(*shape, 2),
+        "u": u.reshape(*shape, 2),
         "crb": crb.reshape(shape),
         "goal": goal,
         "agent": np.array(ids[k]),
@@ -541,9 +565,10 @@ def force_fields(
     z_is: float = 0.5,
     waypoint_index: int = 0,
     grid: int = 40,
-    gradient: str = "exact",
-    objective: str = "network",
+    gradient: str | None = None,
+    objective: str | None = None,
     agent: str | None = None,
+    options: Options | None = None,
 ) -> Path:
     """The paper's Fig. 2: attractive (red), repulsive (green) and information-seeking (blue)
     force fields, normalized arrows, for one agent going to one waypoint."""
@@ -558,7 +583,9 @@ def force_fields(
         gradient=gradient,
         objective=objective,
         agent=agent,
+        options=options,
     )
+    gradient = gradient or (options or Options()).gradient
     X, Y = f["X"], f["Y"]
     cell = min(X[0, 1] - X[0, 0], Y[1, 0] - Y[0, 0]) if grid > 1 else 1.0
     sd = scen.to_dict()

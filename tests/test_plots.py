@@ -231,6 +231,27 @@ def test_force_grid_fields_are_what_the_controller_says():
         plots.force_grid(scen, waypoint_index=7)
 
 
+def test_force_grid_honours_the_runs_options():
+    """The field is the agents' own force code: attraction, fade_is and u_max show in it."""
+    scen = scenario.load("noncollaborative")
+    base = plots.force_grid(scen, z_is=0.8, grid=20)
+    goal = base["goal"]
+    P = np.stack([base["X"], base["Y"]], -1)
+    dist = np.linalg.norm(goal - P, axis=-1)
+    near = dist < 1.0
+    assert near.any()
+    quad = plots.force_grid(scen, z_is=0.8, grid=20, options=Options(attraction="combined"))
+    # quadratic within d*: weaker than the conic pull close to the goal
+    na, nq = (np.linalg.norm(f["f_a"], axis=-1)[near] for f in (base, quad))
+    assert np.all(nq < na)
+    fade = plots.force_grid(scen, z_is=0.8, grid=20, options=Options(fade_is=True))
+    fi = np.linalg.norm(fade["f_is"], axis=-1)
+    assert np.allclose(fi[near], 0.8 * dist[near]) and np.allclose(fi[dist > 1.0], 0.8)
+    capped = plots.force_grid(scen, z_is=0.8, grid=20, options=Options(u_max=0.3))
+    assert np.linalg.norm(capped["u"], axis=-1).max() <= 0.3 + 1e-12
+    assert np.linalg.norm(base["u"], axis=-1).max() > 0.3
+
+
 def test_obstacles_are_drawn_and_repel(tmp_path):
     toml = tmp_path / "obst.toml"
     toml.write_text(
