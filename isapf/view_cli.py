@@ -136,6 +136,13 @@ def serve(
     finally:
         stop.set()
         pump.join()
+        dropped = sum(box.dropped.values())
+        print(
+            f"isapf view: {box.received} messages received, {dropped} dropped for newer ones, "
+            f"{state.rejects.total} malformed, {fx.sent} sent",
+            file=sys.stderr,
+            flush=True,
+        )
         if pages is not None:
             pages.stop()
         if feed is not None:

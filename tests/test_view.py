@@ -180,6 +180,9 @@ def test_foxglove_client_sees_the_runs_agents_and_steps(tmp_path: Path):
                 break
         assert c.server_info is not None and "services" in c.server_info["capabilities"]
         assert {"ctl/status", "ctl/pause", "ctl/resume", "ctl/stop"} <= set(c.services)
+        if run.poll() is None:  # the world's status through the Foxglove service call
+            st = c.call("ctl/status", {})
+            assert st["ok"] and set(st["agents"]) == {"agent1", "agent2"}
         schemas = {ch["topic"]: ch["schemaName"] for ch in c.channels.values()}
         assert schemas["scene"] == "foxglove.SceneUpdate"
         assert any(

@@ -87,6 +87,23 @@ class FoxgloveClient:
                 sid, ns = struct.unpack_from("<IQ", frame, 1)
                 yield self._subs[sid], json.loads(frame[13:]), ns
 
+    def call(self, service: str, request: dict[str, Any], timeout: float = 10.0) -> Any:
+        """Call a service (JSON request) and return its decoded JSON response."""
+        sid, cid, enc = self.services[service], 1 + len(self._subs) * 1000, b"json"
+        head = struct.pack("<BIII", 2, sid, cid, len(enc))
+        self.ws.send(head + enc + json.dumps(request).encode())
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            frame = self.ws.recv(timeout=timeout)
+            if isinstance(frame, str):
+                m = json.loads(frame)
+                if m["op"] == "serviceCallFailure" and m["callId"] == cid:
+                    raise RuntimeError(m["message"])
+            elif frame[0] == 3 and struct.unpack_from("<II", frame, 1) == (sid, cid):
+                n = struct.unpack_from("<I", frame, 9)[0]
+                return json.loads(frame[13 + n :])
+        raise TimeoutError(service)
+
     def abort(self) -> None:
         """Drop the TCP connection without a closing handshake (a vanished viewer)."""
         with contextlib.suppress(Exception):
