@@ -183,7 +183,9 @@ def add_run(sub: Any) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     from isapf import view_cli
 
-    view_cli.add_view_flag(p, "the run (an `isapf view` process beside it, with --control)")
+    view_cli.add_view_flag(
+        p, "also serve the run live (an `isapf view` process beside it, with --control)"
+    )
     options.add_args(p, "run")
     p.set_defaults(func=cmd_run)
 

@@ -388,7 +388,7 @@ def replay_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--topic", action="append", help="only these topics (glob, repeatable)")
     from isapf.view_cli import add_serving_args, add_view_flag
 
-    add_view_flag(p, "the recording instead of publishing it on Zenoh")
+    add_view_flag(p, "serve the recording live instead of publishing it on Zenoh")
     add_serving_args(p)
     add_connection_args(p)
     options.add_args(p, "replay")

@@ -269,7 +269,7 @@ def add_view_flag(p: argparse.ArgumentParser, what: str) -> None:
         nargs="?",
         const=DEFAULT_PORT,
         metavar="PORT",
-        help=f"also serve {what} live: Foxglove WebSocket on PORT (default {DEFAULT_PORT} "
+        help=f"{what}: Foxglove WebSocket on PORT (default {DEFAULT_PORT} "
         "when given without one), the page on PORT + 1 (isapf view --help)",
     )
 
