@@ -245,3 +245,6 @@ def test_new_options_processes_equal_inprocess(tmp_path):
     assert b["engine"] == "processes" and a["steps"] == b["steps"]
     assert a["truth_digest"] == b["truth_digest"]
     assert a["options"]["filter"] == b["options"]["filter"] == "ekf"
+    for aid in a["agents"]:  # the world reports the true distance at "reached" as the engine
+        assert a["agents"][aid]["reach_error"] == b["agents"][aid]["reach_error"]
+        assert len(a["agents"][aid]["reach_error"]) == a["agents"][aid]["waypoints_reached"]

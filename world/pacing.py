@@ -11,6 +11,7 @@ import numpy as np
 from isapf.protocol import encode
 from world import brain
 from world.messages import ObsLists, beacons_of, obs_message, truth_message
+from world.result import note_reached
 
 if TYPE_CHECKING:  # the node drives this loop; typing only
     from world.node import WorldNode
@@ -92,6 +93,7 @@ def run_mission(w: WorldNode) -> None:
         moving = np.zeros((1, na), dtype=bool)
         for aid, r in reports.items():
             s = w.agents[aid]
+            note_reached(w.record, aid, s.report, r, truth[0, s.index], w.waypoints[aid])
             s.report, s.last_step = r, t
             u[0, s.index] = r["u"]
             moving[0, s.index] = not r["done"]

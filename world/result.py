@@ -50,8 +50,25 @@ def agent_outcomes(
             "path_length": path,
             "waypoints_reached": int(min(r.get("wp", 0), len(waypoints[s.id]))),
             "final_error": fe,
+            "reach_error": list(record.reach.get(s.id, [])),
         }
     return truth, steps, agents
+
+
+def note_reached(
+    record: Record,
+    aid: str,
+    last: dict[str, Any] | None,
+    report: dict[str, Any],
+    pos: np.ndarray,
+    waypoints: list[list[float]],
+) -> None:
+    """If this report declares a waypoint reached (its wp went up), the agent's true distance
+    to it at that step (summary.json: agents.*.reach_error, as the in-process engine)."""
+    prev = int(last["wp"]) if last else 0
+    if report["wp"] > prev and prev < len(waypoints):
+        d = float(np.sqrt(((pos - np.asarray(waypoints[prev])) ** 2).sum()))
+        record.reach.setdefault(aid, []).append(d)
 
 
 def _done_step(report: dict[str, Any], record: Record) -> int:

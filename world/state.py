@@ -62,3 +62,5 @@ class Record:
     crb: list[float] = field(default_factory=list)
     beacon_pos: list[np.ndarray] = field(default_factory=list)
     beacon_var: list[np.ndarray] = field(default_factory=list)
+    #: per agent, the true distance to each waypoint at the step it was declared reached
+    reach: dict[str, list[float]] = field(default_factory=dict)
