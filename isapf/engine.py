@@ -254,6 +254,8 @@ def simulate(
             )
         if opts.estimator == "joint" and not with_truth:
             obs = _joint_override(scen, obs, batch)
+        if opts.neighbour_info == "current":
+            obs = _current_info(obs, batch)
         if on_observe is not None:
             on_observe(obs, batch.state)
         prev_wp = batch.state.wp
@@ -336,6 +338,16 @@ def _apply_faults(
     ).copy()
     na, nb = len(scen.agents), len(scen.anchors)
     return plan.link_faults(t, (np.ones(na, bool), np.ones(nb, bool)), np.ones(na, bool))
+
+
+def _current_info(obs: agent_brain.Obs, batch: _Batch) -> agent_brain.Obs:
+    """`--neighbour-info current`: each neighbour's anchor information recomputed with this
+    step's heard anchors at its beacon (where the swarm knows it to be), instead of what it
+    reported with last step's links at last step's estimate (a distributed swarm's view)."""
+    info = agent_brain.anchor_information(
+        batch.beacons.agent_pos, obs.a_pos, obs.a_heard, batch.cfg.params.gamma
+    )  # (b, Na, 3): agent j's information from the anchors it hears now
+    return replace(obs, n_info=np.broadcast_to(info[..., None, :, :], obs.n_info.shape))
 
 
 def _joint_override(scen: Scenario, obs: agent_brain.Obs, batch: _Batch) -> agent_brain.Obs:

@@ -96,3 +96,27 @@ def mc_rmse(
         err2 = ((est - tr) ** 2).sum(-1).sum(-1)  # (c, S)
         out[ts] = np.sqrt(err2.mean(axis=1) / na)
     return out
+
+
+def is_angles(scen: Scenario, opts: Options, record: dict[str, np.ndarray], truth: np.ndarray):
+    """Per agent-step where the IS force acts and a neighbour is heard: the angle (degrees)
+    between the force the agent used and minus the exact network CRB gradient at the true
+    positions with the step's heard links (the full network the agents' local networks are
+    parts of; REPRODUCTION.md section 7, a neighbour's information one step late)."""
+    from isapf import fisher
+
+    p, anchors = scen.params, scen.anchor_positions()
+    out = []
+    for t in range(len(record["f_is"])):
+        aa = record["a_heard"][t]
+        gg = record["n_heard"][t] & record["n_heard"][t].T
+        Fb = fisher.fim_blocks(truth[t], anchors, aa, gg, p.gamma)
+        Finv = fisher.inv_spd(fisher.regularised(fisher.assemble(Fb), opts.prior_info))
+        g = fisher.gradient(truth[t], anchors, aa, gg, Finv, p.gamma, "exact", "network")
+        for k in range(len(scen.agents)):
+            f = record["f_is"][t, k]
+            if record["done"][t, k] or not np.any(f) or not record["n_heard"][t, k].any():
+                continue
+            c = -g[k] @ f / (np.linalg.norm(g[k]) * np.linalg.norm(f))
+            out.append(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    return np.array(out)

@@ -102,6 +102,10 @@ def cmd_world(args: argparse.Namespace) -> int:
     opts = options.options_from(args)
     if opts.estimator == "joint":
         raise UsageError("--estimator joint is centralised: use --engine inprocess")
+    if opts.neighbour_info == "current":
+        raise UsageError(
+            "--neighbour-info current needs every agent's links at once: use --engine inprocess"
+        )
     faults = run_plan(scen, args.faults)
     wopts = WorldOptions(
         mode=args.mode,

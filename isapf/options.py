@@ -33,6 +33,7 @@ ESTIMATORS = ("distributed", "joint")
 WEIGHTS = ("inverse-variance", "paper")
 ATTRACTIONS = ("conic", "combined")
 FILTERS = ("none", "ekf")
+NEIGHBOUR_INFO = ("reported", "current")
 MODES = ("lockstep", "realtime")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 
@@ -257,6 +258,13 @@ class Options:
         "under the estimate's covariance (0 = off: the paper's test; use with --filter ekf)",
         lo=0.0,
         hi=0.999999,
+    )
+    neighbour_info: str = _method(
+        "reported",
+        "a neighbour's anchor information as a distributed swarm has it, reported a step "
+        "late (reported), or recomputed with this step's links at its beacon (current: "
+        "in-process engine only, to measure what the delay costs)",
+        choices=NEIGHBOUR_INFO,
     )
 
     def __post_init__(self) -> None:

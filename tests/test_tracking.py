@@ -248,3 +248,28 @@ def test_new_options_processes_equal_inprocess(tmp_path):
     for aid in a["agents"]:  # the world reports the true distance at "reached" as the engine
         assert a["agents"][aid]["reach_error"] == b["agents"][aid]["reach_error"]
         assert len(a["agents"][aid]["reach_error"]) == a["agents"][aid]["waypoints_reached"]
+
+
+def test_neighbour_info_current_removes_the_delay():
+    """With a neighbour's information one step late the local IS direction can be far from the
+    full network's; recomputed with the step's links (in process) it is the same to < 1 deg."""
+    from isapf.metrics import is_angles
+
+    scen = load("collaborative").with_params(max_steps=200)
+    out = {}
+    for info in ("reported", "current"):
+        opts = Options(positions="true", neighbour_info=info)
+        (r,) = engine.simulate(scen, opts, [1], [0.4], record=True)
+        out[info] = is_angles(scen, opts, r.record, r.truth)
+    assert out["current"].size > 50 and out["current"].max() < 1.0
+    assert out["reported"].max() > 5.0
+
+
+def test_neighbour_info_current_is_refused_over_processes(tmp_path):
+    from swarm_util import run_cli
+
+    p = run_cli(
+        ["run", "collaborative", "--neighbour-info", "current", "--out", str(tmp_path)],
+        check=False,
+    )
+    assert p.returncode == 2 and "--neighbour-info current" in p.stderr
