@@ -223,6 +223,7 @@ def finish_run(
         more = {
             "loop_s": res.get("loop_s"),
             "steps_per_s": res.get("steps_per_s"),
+            "missed_by_agent": res.get("missed_by_agent"),
             "aborted": res.get("aborted"),
             "run": res.get("run"),
         }

@@ -3,8 +3,11 @@ before a swarm starts, and a lockstep that waits for slow agents instead of miss
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 from swarm_util import alive_pids, run_cli, summary, swarm_name
 
@@ -58,3 +61,111 @@ def test_forked_nodes_join_with_progress_and_match_the_inprocess_engine(tmp_path
     assert len(pids) == 17 and None not in pids
     assert isinstance(b["spawner_pid"], int)
     assert not alive_pids([*pids, b["spawner_pid"]])  # every one of them is gone
+
+
+def _plan(path: Path, faults: list[dict]) -> Path:
+    lines = []
+    for f in faults:
+        lines.append("[[faults]]")
+        lines += [f"{k} = {json.dumps(v)}" for k, v in f.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _run(tmp: Path, name: str, *args: str) -> tuple[dict, Any]:
+    from isapf.record import read_run
+
+    out = tmp / name
+    base = ["run", "collaborative", "--zis", "0.4", "--seed", "1", "--no-plots", "--quiet"]
+    run_cli([*base, "--rmse-samples", "0", *args, "--out", str(out)], timeout=300)
+    return summary(out), read_run(out)
+
+
+def _step_times(out: Path) -> dict[int, float]:
+    from isapf.record import iter_messages
+
+    return {m["step"]: ns / 1e9 for topic, m, ns in iter_messages(out) if topic.endswith("/truth")}
+
+
+@pytest.mark.slow
+def test_agents_slower_than_the_step_deadline_are_waited_for(tmp_path: Path):
+    """Both agents slowed beyond the step deadline (the `slow` fault: 1.2 s and 0.9 s a step
+    against a 0.5 s step timeout) for 3 s: no missed step, the run is the clean one bit for
+    bit, and the steps are slow only while the fault lasts (no backlog after it)."""
+    S, DUR, TIMEOUT = 60, 3.0, 0.5
+    delays = {"agent1": 1200.0, "agent2": 900.0}
+    plan = _plan(
+        tmp_path / "slow.toml",
+        [
+            {"id": f"slow-{a}", "kind": "slow", "node": a, "delay_ms": ms, "step": S}
+            | {"duration": DUR}
+            for a, ms in delays.items()
+        ],
+    )
+    clean, _ = _run(tmp_path, "clean", "--engine", "inprocess", "--max-steps", "200")
+    s, rec = _run(
+        tmp_path,
+        "slow",
+        "--max-steps",
+        "200",
+        "--step-timeout",
+        str(TIMEOUT),
+        "--swarm",
+        swarm_name("slow"),
+        "--faults",
+        str(plan),
+    )
+    assert s["events"].get("missed_step", 0) == 0, s["events"]
+    assert s["missed_by_agent"] == {"agent1": 0, "agent2": 0}
+    assert s["truth_digest"] == clean["truth_digest"]  # every report was waited for
+    assert s["events"].get("slow_step", 0) >= 2  # it did wait beyond the deadline
+    ends = [e["step"] for e in rec.events if e["kind"] == "fault_end"]
+    assert len(ends) == 2
+    end = max(ends)
+    t = _step_times(tmp_path / "slow")
+    slow = [k for k in range(S, s["steps"]) if t[k + 1] - t[k] > 0.9 * min(delays.values()) / 1e3]
+    # slowed steps: while the fault lasted (~DUR / delay of them), none after its end
+    assert slow and min(slow) >= S and max(slow) <= end + 1, (slow, end)
+    assert len(slow) <= DUR / (min(delays.values()) / 1e3) + 2, slow
+
+
+@pytest.mark.slow
+def test_realtime_agent_that_cannot_keep_up_catches_up_without_a_backlog(tmp_path: Path):
+    """Realtime at 10 Hz, agent1 slowed to 350 ms a step for 2 s: it misses ticks (counted
+    for it in summary.json), meanwhile answers the newest step it has (every 3rd or 4th),
+    and keeps up again as soon as the fault ends: no queue of stale steps to work through."""
+    rate, delay, t0, dur = 10.0, 350.0, 2.0, 2.0
+    slow = {"id": "slow1", "kind": "slow", "node": "agent1", "delay_ms": delay, "time": t0}
+    plan = _plan(tmp_path / "slow.toml", [slow | {"duration": dur}])
+    s, rec = _run(
+        tmp_path,
+        "rt",
+        "--mode",
+        "realtime",
+        "--rate",
+        str(rate),
+        "--max-steps",
+        "80",
+        "--swarm",
+        swarm_name("rts"),
+        "--faults",
+        str(plan),
+    )
+    missed = s["missed_by_agent"]
+    assert missed["agent1"] > 0 and missed["agent1"] > missed["agent2"], missed
+    # at most the ticks of the fault's duration (and a margin for its edges) are missed: a
+    # backlog would go on costing ticks after the fault
+    assert missed["agent1"] <= dur * rate + 4, missed
+    k = rec.agent_ids.index("agent1")
+    answered = [t for t in range(rec.steps + 1) if not np.isnan(rec.est[t, k, 0])]
+    (start,) = [e["step"] for e in rec.events if e["kind"] == "fault_start"]
+    (end,) = [e["step"] for e in rec.events if e["kind"] == "fault_end"]
+    during = [t for t in answered if start + 1 < t < end]
+    assert during, "agent1 answered nothing while slow"
+    gaps = np.diff(during)
+    assert gaps.min() >= 2, during  # it skipped to the newest step, not the next one
+    # after the fault: it answers (nearly) every tick again
+    after = range(end + 3, rec.steps + 1)
+    assert len(after) >= 10
+    late = sorted(set(after) - set(answered))
+    assert len(late) <= 2, late

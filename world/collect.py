@@ -1,6 +1,14 @@
-"""Collecting a step's reports: lockstep waits for every expected agent (or the deadline),
-realtime takes what came before the next tick; a lockstep step is held while the router is
-away and its observations are sent again afterwards."""
+"""Collecting a step's reports: lockstep waits for every expected agent, realtime takes what
+came before the next tick; a lockstep step is held while the router is away and its
+observations are sent again afterwards.
+
+The lockstep step deadline is a failure detector, not a rate limit: an agent that says it is
+still computing the step (a `busy` message, every step_timeout / 4 while it holds the
+observation) is waited for, its deadline a step timeout after the last one; an agent that is
+silent for a step timeout (stopped, cut off, its messages lost) misses the step, and one
+whose liveliness token goes (dead, or its lease expired) is not waited for at all. So an
+overloaded swarm runs slower instead of missing steps.
+"""
 
 from __future__ import annotations
 
@@ -35,6 +43,21 @@ class Collector:
         self._drain = drain
         self._should_stop = should_stop
         self._none_alive_since: float | None = None
+        #: agent -> (step, when) of its last `busy` message
+        self._busy: dict[str, tuple[int, float]] = {}
+
+    def on_busy(self, aid: str, step: int) -> None:
+        """An agent says it holds step `step`'s observation and is still computing."""
+        self._busy[aid] = (step, time.monotonic())
+
+    def _busy_until(self, t: int, pending: set[str]) -> float:
+        """The latest deadline of the pending agents that said busy for step t (0: none)."""
+        out = 0.0
+        for a in pending:
+            b = self._busy.get(a)
+            if b is not None and b[0] == t:
+                out = max(out, b[1] + self.wopts.step_timeout)
+        return out
 
     def collect(
         self,
@@ -49,6 +72,7 @@ class Collector:
         lockstep step, the step is held and its observations are sent again afterwards."""
         got: dict[str, dict[str, Any]] = {}
         resend_at: float | None = None
+        waited = False
         if period is None:
             deadline = time.monotonic() + self.wopts.step_timeout
         else:
@@ -78,6 +102,19 @@ class Collector:
             expected = {a for a in expected if self.agents[a].alive}
             if period is None and expected and expected <= got.keys():
                 break
+            if now >= deadline and period is None:
+                # what came meanwhile first (a world that is itself short of CPU is late to
+                # read it); then slow agents (busy for this step) are waited for
+                for r in self._drain(0.0):
+                    self._take(r, t, got)
+                if expected <= got.keys():
+                    break
+                until = self._busy_until(t, expected - got.keys())
+                if until > now:
+                    if not waited:
+                        waited = True
+                        self.events.counts["slow_step"] += 1  # steps that waited for one
+                    deadline = until
             if now >= deadline or self._should_stop():
                 break
             again = {a for a in expected - got.keys() if self.agents[a].resend}
@@ -87,6 +124,7 @@ class Collector:
                 republish(again)
             for r in self._drain(min(0.05, max(deadline - now, 0.0))):
                 self._take(r, t, got)
+        self._busy.clear()
         for aid in expected - got.keys():
             s = self.agents[aid]
             s.missed += 1

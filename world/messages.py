@@ -62,6 +62,8 @@ def config_message(
     step: int,
     waypoints: list[list[float]] | None = None,
     slot: AgentSlot | None = None,
+    rate: float | None = None,
+    busy_s: float | None = None,
 ) -> dict[str, Any]:
     """What a node needs to run: scenario, options, seed, z_is, and (on a restart) the
     agent's last reported state, so that it recovers its estimate and mission progress."""
@@ -75,6 +77,10 @@ def config_message(
         "mode": mode,
         "step": int(step),
     }
+    if rate is not None:  # realtime: bounds how far ahead of the last a genuine step can be
+        msg["rate"] = float(rate)
+    if busy_s is not None:  # how often a slow agent says it is still computing
+        msg["busy_s"] = float(busy_s)
     if slot is not None:
         msg["waypoints"] = waypoints
         if slot.report is not None:

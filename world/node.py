@@ -148,6 +148,7 @@ class WorldNode(NodeShell):
         self.subscribe(f"{k.prefix}/hello/**", self.inbox.callback)
         self.subscribe(f"{k.prefix}/anchor/*/beacon", self.inbox.callback)
         self.subscribe(f"{k.prefix}/agent/*/report", self.inbox.callback)
+        self.subscribe(f"{k.prefix}/agent/*/busy", self.inbox.callback)
 
         def on_alive(sample: zenoh.Sample) -> None:
             kind = "alive+" if sample.kind == zenoh.SampleKind.PUT else "alive-"
@@ -171,6 +172,8 @@ class WorldNode(NodeShell):
             step=self.t,
             waypoints=self.waypoints.get(agent_id) if agent_id is not None else None,
             slot=self.agents.get(agent_id) if agent_id is not None else None,
+            rate=self.wopts.rate if self.wopts.mode == "realtime" else None,
+            busy_s=self.wopts.step_timeout / 4.0,
         )
 
     def _on_config(self, query: zenoh.Query) -> None:
@@ -228,6 +231,12 @@ class WorldNode(NodeShell):
                 self.rejects.add(BadMessage("wrong_run", f"run={m.get('run')!r}"), key)
                 return None
             return m
+        elif t == "busy" and len(parts) >= 4 and parts[-1] == "busy":
+            slot = self.agents.get(parts[-2])
+            if slot is None or m["id"] != slot.id or m["run"] != self.run_id:
+                self.rejects.add(BadMessage("unknown_sender", f"busy from {m['id']!r}"), key)
+                return None
+            self.collector.on_busy(slot.id, m["step"])
         else:
             self.rejects.add(BadMessage("unexpected_type", f"{t} on {key}"), key)
         return None

@@ -91,6 +91,8 @@ def build_result(
         "malformed_by_node": by_node,
         "faults": faults,
         "mode": mode,
+        # per agent: steps it missed (lockstep) or ticks (realtime); who could not keep up
+        "missed_by_agent": {s.id: s.missed for s in presence.agents.values()},
         "loop_s": wall,
         "steps_per_s": (steps + 1) / wall if wall > 0 else None,
         "run": run_id,
