@@ -42,7 +42,7 @@ def estimate(scen: Scenario) -> Estimate:
     """Memory (MB) a swarm of processes for `scen` needs, all processes together."""
     na, nb = len(scen.agents), len(scen.anchors)
     n = 2 * na  # the size of an agent's Fisher matrix when it hears every other agent
-    k = getattr(scen.params, "neighbours", None)
+    k = dict(scen.options).get("neighbours")  # K: a bounded local network
     if isinstance(k, int) and k > 0:
         n = 2 * min(na, k + 1)
     # a few n x n float64 arrays live at once in the brain's step

@@ -35,9 +35,12 @@ def test_too_large_swarm_is_refused_before_it_starts(tmp_path: Path):
 
 
 def test_memory_estimate_grows_with_the_swarm_and_names_a_bad_limit(monkeypatch):
+    from dataclasses import replace
+
     small, big = capacity.estimate(load("swarm-8")), capacity.estimate(load("swarm-256"))
-    assert big.total_mb > 10 * small.total_mb
-    assert big.agent_mb > small.agent_mb  # a bigger local network
+    assert big.total_mb > 8 * small.total_mb
+    unbounded = capacity.estimate(replace(load("swarm-256"), options=()))
+    assert unbounded.agent_mb > big.agent_mb  # K = 8 bounds an agent's local network
     monkeypatch.setenv(capacity.ENV, "lots")
     with pytest.raises(capacity.TooLarge, match="ISAPF_MEMORY_MB='lots'"):
         capacity.check_fits(load("swarm-8"))
