@@ -83,6 +83,11 @@ class ProcessGroup:
         e = dict(os.environ)
         e["ISAPF_PARENT_PID"] = str(os.getpid())
         e.setdefault("PYTHONUNBUFFERED", "1")
+        if role == "world":
+            # its one big BLAS call (the network CRB of the record, never fed back to the
+            # agents) is 15x slower on 2 threads when the cores are busy: OpenBLAS's threads
+            # spin while the swarm's processes wait for a core (BENCHMARKS.md)
+            e.setdefault("OPENBLAS_NUM_THREADS", "1")
         if env:
             e.update(env)
         key = (role, node_id)
@@ -352,6 +357,7 @@ class Launcher:
         self.recorder: Any = None
         self._progress: Any = None
         self._agent_wp: dict[str, str] = {}
+        self._n_wp = {a.id: len(a.waypoints) for a in spec.scen.agents}
         self._stop = threading.Event()
         self.faults = FaultExecutor(self)
         self.endpoint = ""
@@ -471,14 +477,18 @@ class Launcher:
                 self._started_at = time.monotonic()
             self.faults.on_event(m)
         if t == "report":
-            n_wp = len(next(a for a in self.spec.scen.agents if a.id == m["id"]).waypoints)
+            n_wp = self._n_wp.get(m["id"], 0)
             self._agent_wp[m["id"]] = "done" if m["done"] else f"{m['wp']}/{n_wp}"
         elif t == "truth" and self._progress is not None:
             now = time.monotonic()
             if now - self._last_bar < self._bar_interval:
                 return
             self._last_bar = now
-            wp = " ".join(f"{k}:{v}" for k, v in sorted(self._agent_wp.items()))
+            if len(self._n_wp) <= 6:
+                wp = " ".join(f"{k}:{v}" for k, v in sorted(self._agent_wp.items()))
+            else:  # a swarm: how many are done, not each one
+                done = sum(v == "done" for v in self._agent_wp.values())
+                wp = f"{done}/{len(self._n_wp)} done"
             self._progress.set_postfix_str(f"crb {m['crb']:.2f} m  wp {wp}", refresh=False)
             self._progress.update(m["step"] - self._progress.n)
         elif t == "event" and m["kind"] in (

@@ -202,6 +202,7 @@ class Spawner:
         self._tag = 0
         self.ready = threading.Event()
         self.template_pid: int | None = None
+        self._alive, self._alive_at = True, 0.0
         threading.Thread(target=self._read, daemon=True, name="spawner").start()
 
     def _read(self) -> None:
@@ -224,7 +225,10 @@ class Spawner:
             self._cv.notify_all()
 
     def alive(self) -> bool:
-        return self.proc.poll() is None
+        now = time.monotonic()  # asked for every child every 0.1 s: one waitpid will do
+        if now - self._alive_at > 0.05:
+            self._alive, self._alive_at = self.proc.poll() is None, now
+        return self._alive
 
     def wait_ready(self, timeout: float) -> bool:
         deadline = time.monotonic() + timeout
