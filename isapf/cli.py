@@ -89,6 +89,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             max_steps=args.max_steps,
             timeout=args.timeout,
             restart=args.restart,
+            view=args.view,
             secure=args.secure,
             tls=args.tls,
         )
@@ -180,6 +181,9 @@ def add_run(sub: Any) -> None:
     )
     p.add_argument("--no-plots", action="store_true", help="skip the plots")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    from isapf import view_cli
+
+    view_cli.add_view_flag(p, "the run (an `isapf view` process beside it, with --control)")
     options.add_args(p, "run")
     p.set_defaults(func=cmd_run)
 
@@ -272,10 +276,11 @@ def build_parser() -> argparse.ArgumentParser:
         "anchor processes over Eclipse Zenoh, an in-process engine, sweeps and plots.",
     )
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    from isapf import compose, nodes_cli, reproduce, sweep
+    from isapf import compare, compose, nodes_cli, reproduce, sweep, view_cli
 
     add_run(sub)
     sweep.add_parser(sub)
+    compare.add_parser(sub)
     add_scenarios(sub)
     add_plot(sub)
     reproduce.add_parser(sub)
@@ -284,6 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     secrets.add_parser(sub)
     compose.add_parser(sub)
+    view_cli.add_parser(sub)
     return p
 
 

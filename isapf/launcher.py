@@ -327,6 +327,7 @@ class LaunchSpec:
     max_steps: int | None = None
     timeout: float | None = None
     restart: str = "never"
+    view: int | None = None  # serve the run live on this port (`isapf view` beside it)
     secure: bool = False
     tls: bool = False
 
@@ -435,6 +436,8 @@ class Launcher:
         conn = ["--swarm", self.swarm, "--connect", self.endpoint]
         world_args = [s.scenario_arg, *conn, *argv_for("world", values)]
         world_args += ["--fault-executor", "launcher"]
+        if s.view is not None:
+            self.start_view([*conn, *argv_for("view", values), *self._login("observer")], s.view)
         self.procs.start("world", "world", node_argv("world", *world_args, *self._login("world")))
         for role, nodes in (("anchor", s.scen.anchors), ("agent", s.scen.agents)):
             role_args = argv_for(role, values)
@@ -466,6 +469,20 @@ class Launcher:
             "secrets": "secrets/",
             "acl_denied": count_denials(self.procs.log_dir / "router-router.log"),
         }
+
+    def start_view(self, common: list[str], port: int) -> None:
+        """`isapf run --view PORT`: an observer process beside the run (it may die: the run
+        goes on without it)."""
+        from isapf.view_cli import page_port_for, view_argv
+
+        argv = [sys.executable, "-m", "isapf.cli", "view", *common, *view_argv(port)]
+        self.procs.start("view", "view", argv)
+        page = page_port_for(port, None)
+        print(
+            f"isapf: view: Foxglove ws://127.0.0.1:{port}, page http://127.0.0.1:{page}/",
+            file=sys.stderr,
+            flush=True,
+        )
 
     # -- progress ----------------------------------------------------------------------------
     def _on_message(self, key: str, m: dict[str, Any]) -> None:
