@@ -136,6 +136,13 @@ def serve(
     finally:
         stop.set()
         pump.join()
+        dropped = sum(box.dropped.values())
+        print(
+            f"isapf view: {box.received} messages received, {dropped} dropped for newer ones, "
+            f"{state.rejects.total} malformed, {fx.sent} sent",
+            file=sys.stderr,
+            flush=True,
+        )
         if pages is not None:
             pages.stop()
         if feed is not None:
@@ -262,7 +269,7 @@ def add_view_flag(p: argparse.ArgumentParser, what: str) -> None:
         nargs="?",
         const=DEFAULT_PORT,
         metavar="PORT",
-        help=f"also serve {what} live: Foxglove WebSocket on PORT (default {DEFAULT_PORT} "
+        help=f"{what}: Foxglove WebSocket on PORT (default {DEFAULT_PORT} "
         "when given without one), the page on PORT + 1 (isapf view --help)",
     )
 
