@@ -23,6 +23,7 @@ from isapf.params import Options
 from isapf.scenario import Scenario
 from world import brain as world_brain
 from world import links as world_links
+from world import mission
 
 
 @dataclass
@@ -188,79 +189,144 @@ def simulate(
         np.zeros((B, na)),
     )
 
-    T = p.max_steps + 1
-    truth_buf = np.zeros((T, B, na, 2))
-    crb_buf = np.zeros((T, B))
-    rec: dict[str, np.ndarray] = {}
-    results: list[MissionResult | None] = [None] * B
-    events: list[dict[str, Any]] = []
-    with_truth = opts.positions == "true"
+    steps = _InProcess(
+        scen,
+        opts,
+        batch,
+        seeds=seeds,
+        zis=zis_a,
+        record=record,
+        on_done=on_done,
+        faults=faults,
+        on_observe=on_observe,
+        links=links,
+        crb_every=crb_every,
+    )
+    mission.run(steps, starts, p.max_steps)
+    return [r for r in steps.results if r is not None]
 
-    t = 0
-    while True:
-        rows = batch.rows
-        truth_buf[t, rows] = batch.truth
-        if t % crb_every == 0:
-            crb_buf[t, rows] = world_brain.true_crb(batch.wcfg, batch.truth)
-        else:
-            crb_buf[t, rows] = crb_buf[t - 1, rows]
-        lf = None
-        if faults is not None:
-            lf = _apply_faults(faults, t, batch, scen, events)
-        if links:
+
+class _InProcess:
+    """`world.mission.Steps` in process: B missions at once, the agents' brains called
+    directly, the missions that end compacted out of the batch."""
+
+    def __init__(
+        self,
+        scen: Scenario,
+        opts: Options,
+        batch: _Batch,
+        *,
+        seeds: Sequence[int],
+        zis: np.ndarray,
+        record: bool,
+        on_done: Callable[[MissionResult], None] | None,
+        faults: FaultPlan | None,
+        on_observe: Callable[[agent_brain.Obs, agent_brain.AgentState], None] | None,
+        links: bool,
+        crb_every: int,
+    ) -> None:
+        B, na = batch.truth.shape[:2]
+        self.scen, self.opts, self.batch = scen, opts, batch
+        self.seeds, self.zis = seeds, zis
+        self.T = T = scen.params.max_steps + 1
+        self.truth_buf = np.zeros((T, B, na, 2))
+        self.crb_buf = np.zeros((T, B))
+        self.rec: dict[str, np.ndarray] | None = {} if record else None
+        self.results: list[MissionResult | None] = [None] * B
+        self.events: list[dict[str, Any]] = []
+        self.on_done, self.plan, self.on_observe = on_done, faults, on_observe
+        self.links, self.crb_every = links, crb_every
+        self.with_truth = opts.positions == "true"
+        self.obs: agent_brain.Obs | None = None
+        self.rep: agent_brain.Report | None = None
+
+    def begin(self, t: int) -> bool:
+        return True  # nothing comes between the steps of a batch
+
+    def faults(self, t: int) -> world_brain.LinkFaults | None:
+        if self.plan is None:
+            return None
+        return _apply_faults(self.plan, t, self.batch, self.scen, self.events)
+
+    def observe(
+        self, t: int, truth: np.ndarray, cuts: world_brain.LinkFaults | None
+    ) -> agent_brain.Obs:
+        batch, opts = self.batch, self.opts
+        if self.links:
             obs = world_links.observe_links(
                 batch.wcfg,
                 t,
-                batch.truth,
+                truth,
                 batch.beacons,
-                with_truth=with_truth,
-                dense_anchors=cfg.anchor_slots == 0,
+                with_truth=self.with_truth,
+                dense_anchors=batch.cfg.anchor_slots == 0,
             )
         else:
             obs = world_brain.observe(
-                batch.wcfg, t, batch.truth, batch.beacons, with_truth=with_truth, faults=lf
+                batch.wcfg, t, truth, batch.beacons, with_truth=self.with_truth, faults=cuts
             )
-        if opts.estimator == "joint" and not with_truth:
-            obs = _joint_override(scen, obs, batch)
+        if opts.estimator == "joint" and not self.with_truth:
+            obs = _joint_override(self.scen, obs, batch)
         if opts.neighbour_info == "current":
             obs = _current_info(obs, batch)
-        if on_observe is not None:
-            on_observe(obs, batch.state)
+        return obs
+
+    def send(self, t: int, obs: agent_brain.Obs) -> None:
+        self.obs = obs
+        if self.on_observe is not None:
+            self.on_observe(obs, self.batch.state)
+
+    def bookkeeping(self, t: int, truth: np.ndarray, obs: agent_brain.Obs) -> None:
+        rows = self.batch.rows
+        self.truth_buf[t, rows] = truth
+        if t % self.crb_every == 0:
+            self.crb_buf[t, rows] = world_brain.true_crb(self.batch.wcfg, truth)
+        else:
+            self.crb_buf[t, rows] = self.crb_buf[t - 1, rows]
+
+    def collect(self, t: int, truth: np.ndarray) -> mission.Moves:
+        batch, obs = self.batch, self.obs
+        assert obs is not None
         prev_wp = batch.state.wp
         batch.state, rep = agent_brain.step(batch.cfg, batch.state, obs)
+        self.rep = rep
         _note_reached(batch, prev_wp, rep.wp)
-        batch.err2 = batch.err2 + ((rep.est - batch.truth) ** 2).sum(axis=-1)
-        if record:
-            _record(rec, T, B, t, rows, rep, obs)
-        all_done = rep.done.all(axis=-1)
-        finished = all_done | (t >= p.max_steps)
-        if t < p.max_steps:
-            moving = ~rep.done
-            new_truth = world_brain.transition(batch.wcfg, t, batch.truth, rep.u, moving)
-            step_len = np.sqrt(((new_truth - batch.truth) ** 2).sum(axis=-1))
-        if finished.any():
-            for i in np.flatnonzero(finished):
-                m = int(rows[i])
-                res = _result(
-                    m,
-                    seeds[m],
-                    float(zis_a[m]),
-                    t,
-                    truth_buf[: t + 1, m],
-                    crb_buf[: t + 1, m],
-                    batch,
-                    rep,
-                    int(i),
-                    rec if record else None,
-                )
-                if faults is not None:
-                    res.events = list(events)
-                results[m] = res
-                if on_done is not None:
-                    on_done(res)
-        if finished.all() or t >= p.max_steps:
-            break
-        # advance the missions still running
+        batch.err2 = batch.err2 + ((rep.est - truth) ** 2).sum(axis=-1)
+        if self.rec is not None:
+            _record(self.rec, self.T, len(self.results), t, batch.rows, rep, obs)
+        return mission.Moves(rep.u, ~rep.done, np.asarray(rep.done.all(axis=-1)))
+
+    def end(self, t: int, truth: np.ndarray, ended: np.ndarray) -> None:
+        batch, rep = self.batch, self.rep
+        assert rep is not None
+        for i in np.flatnonzero(ended):
+            m = int(batch.rows[i])
+            res = _result(
+                m,
+                self.seeds[m],
+                float(self.zis[m]),
+                t,
+                self.truth_buf[: t + 1, m],
+                self.crb_buf[: t + 1, m],
+                batch,
+                rep,
+                int(i),
+                self.rec,
+            )
+            if self.plan is not None:
+                res.events = list(self.events)
+            self.results[m] = res
+            if self.on_done is not None:
+                self.on_done(res)
+
+    def advance(
+        self, t: int, truth: np.ndarray, moves: mission.Moves, keep: np.ndarray
+    ) -> np.ndarray:
+        """Every row moves (rows are independent), then the ended ones are dropped."""
+        batch, rep = self.batch, self.rep
+        assert rep is not None
+        new_truth = world_brain.transition(batch.wcfg, t, truth, moves.u, moves.moving)
+        step_len = np.sqrt(((new_truth - truth) ** 2).sum(axis=-1))
         batch.truth = new_truth
         batch.path = batch.path + step_len
         batch.beacons = world_brain.Beacons(
@@ -269,10 +335,9 @@ def simulate(
             agent_var=rep.beacon_var,
             agent_info=rep.info,
         )
-        if finished.any():
-            batch = batch.take(np.asarray(~finished))
-        t += 1
-    return [r for r in results if r is not None]
+        if not keep.all():
+            self.batch = batch = batch.take(np.asarray(keep))
+        return batch.truth
 
 
 def _note_reached(batch: _Batch, prev_wp: np.ndarray, wp: np.ndarray) -> None:

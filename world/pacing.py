@@ -1,5 +1,6 @@
-"""The world's mission loop and its pacing: lockstep (a step when every report is in, or its
-deadline) or realtime (a step a tick, at `rate`); pauses, stops, faults between steps."""
+"""The world's side of the mission steps (`world.mission`) and their pacing: lockstep (a
+step when every report is in, or its deadline) or realtime (a step a tick, at `rate`);
+pauses, stops and faults between steps."""
 
 from __future__ import annotations
 
@@ -8,84 +9,116 @@ from typing import Any
 
 import numpy as np
 
+from isapf.observation import LinkFaults, Obs
 from isapf.protocol import encode
-from world import brain
+from world import brain, mission
 from world.messages import ObsLists, beacons_of, obs_message, truth_message
 from world.result import note_reached
 
 
-def run_mission(w: Any) -> None:
-    """Steps until every agent is done, max_steps, or a stop (`w`: the world node)."""
-    na = len(w.agents)
-    truth = w.scen.starts()[None].copy()
-    w.loop_t0 = time.monotonic()
-    w.faults.set_realtime(w.wopts.mode == "realtime")  # fault times: from the start
-    period = 1.0 / w.wopts.rate if w.wopts.mode == "realtime" else None
-    next_tick = time.monotonic()
-    t = 0
-    rss_next = (0, brain.rss_noise(w.wcfg, 0))  # (step, its RSS noise)
-    while True:
+class WorldSteps:
+    """`mission.Steps` over processes: one mission (B = 1), the agents on the network.
+
+    `w` is the world node (its presence, control, faults, publishers and record)."""
+
+    def __init__(self, w: Any) -> None:
+        self.w = w
+        self.period = 1.0 / w.wopts.rate if w.wopts.mode == "realtime" else None
+        self.next_tick = time.monotonic()
+        self.rss_next = (0, brain.rss_noise(w.wcfg, 0))  # (step, its RSS noise)
+        self.motion: np.ndarray | None = None
+        self.beacons: brain.Beacons | None = None
+        self.lists: ObsLists | None = None
+        self.expected: set[str] = set()
+        self.truth_msg = b""
+        self.crb = 0.0
+
+    def begin(self, t: int) -> bool:
+        w = self.w
         w.t = t
         w.apply_commands()
         if w.control.paused.is_set():
             while w.control.paused.is_set() and not w.should_stop():
                 w.drain(0.05)
                 w.apply_commands()
-            next_tick = time.monotonic()  # the clock restarts after a pause
-        if period is not None and next_tick + period < time.monotonic():
+            self.next_tick = time.monotonic()  # the clock restarts after a pause
+        if self.period is not None and self.next_tick + self.period < time.monotonic():
             # the world fell behind its rate: skip ahead rather than burst through steps
             w.events.counts["tick_overrun"] += 1
-            next_tick = time.monotonic()
+            self.next_tick = time.monotonic()
         if w.should_stop():
             w.event("stopped")
-            break
+            return False
+        return True
+
+    def faults(self, t: int) -> LinkFaults | None:
+        w = self.w
         starts, ends = w.faults.transitions(t)
         for f in starts:
             w.fault_runner.start(f, w.t, w.drain, w.should_stop)
         for f in ends:
             w.fault_runner.end(f)
-        beacons, fresh = beacons_of(w.presence, w.faults, w.scen, t)
-        lf = w.faults.link_faults(t, w.presence.alive_mask(), fresh)
-        obs = brain.observe(
+        self.beacons, fresh = beacons_of(w.presence, w.faults, w.scen, t)
+        return w.faults.link_faults(t, w.presence.alive_mask(), fresh)  # type: ignore[no-any-return]
+
+    def observe(self, t: int, truth: np.ndarray, cuts: LinkFaults | None) -> Obs:
+        w = self.w
+        assert self.beacons is not None
+        return brain.observe(
             w.wcfg,
             t,
             truth,
-            beacons,
+            self.beacons,
             with_truth=w.opts.positions == "true",
-            faults=lf,
-            noise=rss_next[1] if rss_next[0] == t else None,
+            faults=cuts,
+            noise=self.rss_next[1] if self.rss_next[0] == t else None,
         )
-        lists = ObsLists.of(obs, beacons, w.scen)
-        expected = set()
+
+    def send(self, t: int, obs: Obs) -> None:
+        w = self.w
+        assert self.beacons is not None
+        self.lists = lists = ObsLists.of(obs, self.beacons, w.scen)
+        self.expected = set()
         for s in w.agents.values():
             if s.alive and s.joined:
                 w.obs_pub[s.id].put(encode(obs_message(lists, s.index, t, w.run_id)))
                 s.resend = False
                 if s.responsive:
-                    expected.add(s.id)
-        # the agents are computing now: the ground-truth bookkeeping is off their path
-        crb = float(brain.true_crb(w.wcfg, truth)[0])
+                    self.expected.add(s.id)
+
+    def bookkeeping(self, t: int, truth: np.ndarray, obs: Obs) -> None:
+        """Off the agents' path: they are computing now."""
+        w = self.w
+        assert self.beacons is not None
+        self.crb = crb = float(brain.true_crb(w.wcfg, truth)[0])
         w.record.truth.append(truth[0].copy())
         w.record.crb.append(crb)
-        w.record.beacon_pos.append(beacons.agent_pos[0].copy())
-        w.record.beacon_var.append(beacons.agent_var[0].copy())
-        truth_msg = encode(truth_message(t, list(w.agents), truth, crb, obs))
-        w.truth_pub.put(truth_msg)
+        w.record.beacon_pos.append(self.beacons.agent_pos[0].copy())
+        w.record.beacon_var.append(self.beacons.agent_var[0].copy())
+        self.truth_msg = encode(truth_message(t, list(w.agents), truth, crb, obs))
+        w.truth_pub.put(self.truth_msg)
         # keyed draws of this step's motion and the next step's RSS, also while they compute
-        motion = brain.transition_noise(w.wcfg, t)
-        rss_next = (t + 1, brain.rss_noise(w.wcfg, t + 1))
+        self.motion = brain.transition_noise(w.wcfg, t)
+        self.rss_next = (t + 1, brain.rss_noise(w.wcfg, t + 1))
+
+    def collect(self, t: int, truth: np.ndarray) -> mission.Moves:
+        w = self.w
+        expected = self.expected
         if not expected:
             # nobody answers: wait (a step timeout) for the agents that may catch up
             # rather than race to max_steps; with none alive, this paces the world
             expected = {s.id for s in w.agents.values() if s.alive and s.joined}
+        lists, m = self.lists, self.truth_msg
+        assert lists is not None
 
-        def republish(ids: set[str], lists: ObsLists = lists, t: int = t, m=truth_msg) -> None:
+        def republish(ids: set[str]) -> None:
             w.truth_pub.put(m)  # the recording may have missed it too
             for aid in sorted(ids):
                 k = w.agents[aid].index
                 w.obs_pub[aid].put(encode(obs_message(lists, k, t, w.run_id)))
 
-        reports = w.collector.collect(t, expected, period, next_tick, republish)
+        reports = w.collector.collect(t, expected, self.period, self.next_tick, republish)
+        na = len(w.agents)
         u = np.zeros((1, na, 2))
         moving = np.zeros((1, na), dtype=bool)
         for aid, r in reports.items():
@@ -94,12 +127,27 @@ def run_mission(w: Any) -> None:
             s.report, s.last_step = r, t
             u[0, s.index] = r["u"]
             moving[0, s.index] = not r["done"]
-        w.last_crb = crb
-        if w.presence.all_done() or t >= w.max_steps:
-            break
-        truth = brain.transition(w.wcfg, t, truth, u, moving, motion)
-        t += 1
-        if period is not None:
-            next_tick += period
+        w.last_crb = self.crb
+        return mission.Moves(u, moving, np.array([w.presence.all_done()]))
+
+    def end(self, t: int, truth: np.ndarray, ended: np.ndarray) -> None:
+        pass  # the result is built from the record when the node publishes it
+
+    def advance(
+        self, t: int, truth: np.ndarray, moves: mission.Moves, keep: np.ndarray
+    ) -> np.ndarray:
+        new = brain.transition(self.w.wcfg, t, truth, moves.u, moves.moving, self.motion)
+        if self.period is not None:
+            self.next_tick += self.period
+        return new
+
+
+def run_mission(w: Any) -> None:
+    """Steps until every agent is done, max_steps, or a stop (`w`: the world node)."""
+    truth = w.scen.starts()[None].copy()
+    w.loop_t0 = time.monotonic()
+    w.faults.set_realtime(w.wopts.mode == "realtime")  # fault times: from the start
+    steps = WorldSteps(w)  # the tick clock starts here, after the plan's clock
+    t = mission.run(steps, truth, w.max_steps)
     w.t = t
     w.event("finished", steps=t, completed=w.presence.all_done())
