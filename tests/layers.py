@@ -55,8 +55,12 @@ FLOORS: list[tuple[str, tuple[str, ...]]] = [
         (
             "isapf.mission",
             "isapf.engine",
+            "isapf.record_consts",
+            "isapf.record_schemas",
+            "isapf.scene",
+            "isapf.record_writer",
+            "isapf.record_reader",
             "isapf.record",
-            "isapf.records",
             "isapf.summary",
             "isapf.rundir",
             "isapf.recorder",

@@ -1,0 +1,236 @@
+"""Writing a run's recording (MCAP): protocol messages, scene, metrics; crash-safe chunks
+(isapf/record.py has the format)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+from mcap.writer import CompressionType, Writer
+
+from isapf import __version__
+from isapf.record_consts import META_NAME, SCENE_TOPIC
+from isapf.record_schemas import (
+    _jsonable,
+    _schema_parts,
+    dumps,
+    known_types,
+    message_schema,
+)
+from isapf.scene import Scene, scene_update_schema
+
+log = logging.getLogger("isapf.record")
+
+# -- the writer -----------------------------------------------------------------------------
+
+
+class _FlushingFile:
+    """A file that `mcap.writer.Writer` writes to; chunk writes reach the OS immediately."""
+
+    def __init__(self, path: Path) -> None:
+        self._f = open(path, "wb")  # noqa: SIM115 - closed by RecordWriter.close
+        self._pos = 0
+
+    def write(self, data: bytes) -> int:
+        n = self._f.write(data)
+        self._pos += n
+        return n
+
+    def tell(self) -> int:
+        """The bytes written so far, counted: the file's own tell() is an lseek system call
+        per message (it released the GIL, and the recorder thread then waited to get it back)."""
+        return self._pos
+
+    def flush(self) -> None:
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def _compression(name: str) -> CompressionType:
+    if name == "auto":
+        try:
+            import lz4.frame  # noqa: F401
+        except ImportError:
+            return CompressionType.NONE
+        return CompressionType.LZ4
+    table = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
+    if name not in table:
+        raise ValueError(f"compression={name!r}: expected auto, none, lz4 or zstd")
+    return table[name]
+
+
+class RecordWriter:
+    """An MCAP recording of one run: thread-safe, a context manager, readable after a kill."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        meta: dict[str, Any],
+        swarm: str | None = None,
+        compression: str = "auto",
+        chunk_size: int = 64 * 1024,
+        flush_interval_s: float = 1.0,
+        scene: bool = True,
+        path_every: int = 25,
+        max_path_points: int = 250,
+    ) -> None:
+        """Open `path` (truncating it) and write the header, metadata and scenario.json."""
+        self.path = Path(path)
+        self.meta = dict(meta)
+        self.swarm = swarm or self.meta.get("swarm")
+        self._lock = threading.Lock()
+        self._closed = False
+        comp = _compression(compression)  # fail before creating the file
+        self._file = _FlushingFile(self.path)
+        self._writer = Writer(
+            self._file,  # type: ignore[arg-type]
+            chunk_size=int(chunk_size),
+            compression=comp,
+        )
+        self._flush_interval = float(flush_interval_s)
+        self._last_flush = time.monotonic()
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[tuple[str, str], int] = {}
+        self._seq: Counter[int] = Counter()
+        self.counts: Counter[str] = Counter()
+        self._truth_ns: dict[int, int] = {}  # step -> log time of its truth message
+        self._last_ns = 0
+        scen = self.meta.get("scenario")
+        self._scene = (
+            Scene(scen if isinstance(scen, dict) else None, path_every, max_path_points)
+            if scene
+            else None
+        )
+        w = self._writer
+        w.start(profile="", library=f"isapf/{__version__}")
+        w.add_metadata(META_NAME, {str(k): dumps(v).decode() for k, v in self.meta.items()})
+        body = scen if isinstance(scen, dict) else self.meta
+        w.add_attachment(
+            create_time=time.time_ns(),
+            log_time=0,
+            name="scenario.json",
+            media_type="application/json",
+            data=json.dumps(_jsonable(body), indent=2).encode(),
+        )
+        self._file.flush()
+
+    # -- context manager ----------------------------------------------------------------
+    def __enter__(self) -> RecordWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    # -- channels -----------------------------------------------------------------------
+    def _schema_id(self, kind: str) -> int:
+        if kind not in self._schemas:
+            if kind == "scene":
+                name, body = "foxglove.SceneUpdate", scene_update_schema()
+            elif kind in known_types():
+                name, body = _schema_parts(kind)[0], message_schema(kind)
+            else:
+                self._schemas[kind] = 0  # unknown type: schemaless JSON
+                return 0
+            self._schemas[kind] = self._writer.register_schema(
+                name=name, encoding="jsonschema", data=json.dumps(body).encode()
+            )
+        return self._schemas[kind]
+
+    def _channel(self, topic: str, kind: str) -> int:
+        key = (topic, kind)
+        if key not in self._channels:
+            self._channels[key] = self._writer.register_channel(
+                topic=topic, message_encoding="json", schema_id=self._schema_id(kind)
+            )
+        return self._channels[key]
+
+    def _add(self, topic: str, kind: str, data: bytes, ns: int) -> None:
+        cid = self._channel(topic, kind)
+        before = self._file.tell()
+        self._writer.add_message(
+            channel_id=cid, log_time=ns, data=data, publish_time=ns, sequence=self._seq[cid]
+        )
+        self._seq[cid] += 1
+        self.counts[topic] += 1
+        now = time.monotonic()
+        if self._file.tell() != before:  # a chunk was finished: hand it to the OS now
+            self._file.flush()
+            self._last_flush = now
+        elif now - self._last_flush >= self._flush_interval:
+            self._writer.flush()
+            self._file.flush()
+            self._last_flush = now
+
+    # -- public API ---------------------------------------------------------------------
+    def write(self, topic: str, msg: dict[str, Any], log_time_ns: int) -> None:
+        """Record one protocol message (a decoded dict with "type"); derive the scene from it."""
+        kind = str(msg.get("type", ""))
+        ns = max(int(log_time_ns), 0)
+        data = dumps(msg)
+        with self._lock:
+            if self._closed:
+                log.debug("write to a closed recording dropped (%s)", topic)
+                return
+            if self.swarm is None and topic.startswith("isapf/"):
+                self.swarm = topic.split("/")[1]
+            self._add(topic, kind, data, ns)
+            self._last_ns = max(self._last_ns, ns)
+            if kind == "truth" and isinstance(msg.get("step"), int):
+                self._truth_ns[msg["step"]] = ns
+            if self._scene is not None and kind in ("truth", "report", "obs"):
+                upd = self._scene.update(kind, msg, ns)
+                if upd is not None and upd["entities"]:
+                    self._add(SCENE_TOPIC, "scene", dumps(upd), ns)
+
+    def metrics_topic(self) -> str:
+        """isapf/<swarm>/world/metrics (swarm from the constructor, meta or the topics seen)."""
+        return f"isapf/{self.swarm or 'default'}/world/metrics"
+
+    def write_metrics(
+        self, step: int, crb: float, rmse: float | None, log_time_ns: int | None = None
+    ) -> None:
+        """Record the numbers a Plot panel wants for step t: CRB bound and RMSE, in m.
+
+        Without `log_time_ns`, the metrics take the log time of step t's truth message, so that
+        metrics computed after the run still line up with the mission on Foxglove's timeline.
+        """
+        msg = {"type": "metrics", "step": int(step), "crb": crb, "rmse": rmse}
+        data = dumps(msg)
+        with self._lock:
+            if self._closed:
+                return
+            if log_time_ns is None:
+                log_time_ns = self._truth_ns.get(int(step), self._last_ns)
+            self._add(self.metrics_topic(), "metrics", data, max(int(log_time_ns), 0))
+
+    def flush(self) -> None:
+        """Finish the chunk in progress and hand everything to the OS."""
+        with self._lock:
+            if not self._closed:
+                self._writer.flush()
+                self._file.flush()
+                self._last_flush = time.monotonic()
+
+    def close(self) -> None:
+        """Write the summary and footer (indexed file) and close; safe to call twice."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            try:
+                self._writer.finish()
+                self._file.flush()
+            finally:
+                self._file.close()
