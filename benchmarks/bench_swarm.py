@@ -288,11 +288,14 @@ def scale_scenario(n: int) -> str:
         return f"swarm-{n}"
 
 
-def scaling(sizes: list[int], steps: int, rate: float) -> list[dict[str, Any]]:
-    """N agent processes, lockstep and realtime (`rate` Hz), one run each, in this order."""
+def scaling(
+    sizes: list[int], steps: int, rate: float, swarms: list[int] | None = None
+) -> list[dict[str, Any]]:
+    """N agent processes, lockstep and realtime (`rate` Hz), one run each, in this order:
+    field-N for `sizes`, then swarm-N (the dense stress test) for `swarms`."""
     rows = []
-    for n in sizes:
-        scen = scale_scenario(n)
+    todo = [(n, scale_scenario(n)) for n in sizes] + [(n, f"swarm-{n}") for n in swarms or []]
+    for n, scen in todo:
         row: dict[str, Any] = {"n": n, "scenario": scen}
         for mode in ("lockstep", "realtime"):
             print(f"{scen} {mode} ...", flush=True)
@@ -374,12 +377,14 @@ def main() -> int:
         "lockstep and realtime runs of field-N (swarm-N where field-N does not exist)",
     )
     ap.add_argument("--scale-steps", type=int, default=200, help="steps of each scaling run")
+    ap.add_argument("--swarms", default="", help="with --scale: swarm-N runs too (e.g. 64)")
     ap.add_argument("--rate", type=float, default=10.0, help="realtime rate of the scaling runs")
     a = ap.parse_args()
     res: dict[str, Any] = {"machine": machine()}
     if a.scale:
         sizes = [int(x) for x in a.scale.split(",")]
-        res["process_scaling"] = scaling(sizes, a.scale_steps, a.rate)
+        swarms = [int(x) for x in a.swarms.split(",") if x]
+        res["process_scaling"] = scaling(sizes, a.scale_steps, a.rate, swarms)
         res["machine"]["loadavg_end"] = os.getloadavg()
         out = Path(a.out).with_name("scale.json") if a.out.endswith("swarm.json") else Path(a.out)
         out.parent.mkdir(parents=True, exist_ok=True)
