@@ -318,6 +318,10 @@ def scaling(
     return rows
 
 
+def _mb(x: float | None) -> str:
+    return "-" if not x else f"{x:.1f}"
+
+
 def scaling_markdown(rows: list[dict[str, Any]], rate: float) -> str:
     lines = [
         f"| agent processes | scenario | lockstep steps/s | missed steps | realtime {rate:g} Hz: "
@@ -337,7 +341,7 @@ def scaling_markdown(rows: list[dict[str, Any]], rate: float) -> str:
         lines.append(
             f"| {row['n']} | {row['scenario']} | {lk['steps_per_s']:.1f} | {lk['missed_steps']} "
             f"| {rts[0]} | {rts[1]} | {lk['agent_rss_mb_median']:.1f} / "
-            f"{lk['agent_rss_mb_max']:.1f} | {lk['agent_uss_mb_median'] or 0:.1f} "
+            f"{lk['agent_rss_mb_max']:.1f} | {_mb(lk['agent_uss_mb_median'])} "
             f"| {lk['startup_s']:.1f} |"
         )
     return "\n".join(lines)

@@ -69,7 +69,10 @@ class ProcessGroup:
     spawner_pid: int | None = None
 
     def start_spawner(self) -> None:
-        """Start the template process (it imports the node code while the router starts)."""
+        """Start the template process (it imports the node code while the router starts);
+        ISAPF_SPAWN=exec starts every node with its own `python -m <role>` instead."""
+        if os.environ.get("ISAPF_SPAWN") == "exec":
+            return
         e = dict(os.environ)
         e["ISAPF_PARENT_PID"] = str(os.getpid())
         e.setdefault("PYTHONUNBUFFERED", "1")

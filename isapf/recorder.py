@@ -6,9 +6,7 @@ Subscribes to `isapf/<swarm>/**`; a callback only queues samples, a writer threa
 
 from __future__ import annotations
 
-import contextlib
 import logging
-import os
 import queue
 import threading
 import time
@@ -99,14 +97,9 @@ class Recorder:
             self._urgent.put((key, payload))
         self.q.put((key, payload, time.time_ns()))
 
-    #: The writer thread's nice value: under CPU contention the swarm's step (world, router,
-    #: agents) goes first and the recording catches up when there is time (its queue keeps
-    #: what arrived meanwhile, with its arrival time).
-    NICE = 10
-
     def _loop(self) -> None:
-        with contextlib.suppress(OSError, AttributeError):  # Linux: a thread's own priority
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.NICE)
+        # (not at a lower priority: a writer thread holding the GIL without a core would
+        # stall the session's callbacks, and through them the router's link to us)
         while True:
             item = self.q.get()
             if item is None:
