@@ -46,13 +46,17 @@ def cmd_run(args: argparse.Namespace) -> int:
             seed=args.seed,
             z_is=args.z_is,
             out=out,
-            plots=not args.no_plots,
             rmse_samples=args.rmse_samples,
             faults=_inprocess_faults(scen, faults),
         )
     else:
         if opts.estimator == "joint":
             raise UsageError("--estimator joint is centralised: it needs --engine inprocess")
+        if opts.neighbour_info == "current":
+            raise UsageError(
+                "--neighbour-info current needs every agent's links at once: "
+                "it needs --engine inprocess"
+            )
         from isapf.capacity import TooLarge, check_fits
 
         try:  # before anything starts
@@ -82,7 +86,6 @@ def cmd_run(args: argparse.Namespace) -> int:
             step_timeout=args.step_timeout,
             lease_ms=args.lease_ms,
             faults_file=args.faults,
-            plots=not args.no_plots,
             progress=not args.quiet,
             rmse_samples=args.rmse_samples,
             log_level=args.log_level,
@@ -98,9 +101,20 @@ def cmd_run(args: argparse.Namespace) -> int:
         except LaunchError as e:
             print(f"isapf run: {e}", file=sys.stderr)
             print(f"isapf run: what was recorded is in {out}", file=sys.stderr)
+            _plots(args, out)
             return EXIT_RUNTIME
+    _plots(args, out)
     _print_run(s, out)
     return 0
+
+
+def _plots(args: argparse.Namespace, out: Path) -> None:
+    """The run's figures, once its recording and summary are on disk (a run of the engines
+    writes no figure: the plots sit on the floor above them)."""
+    if not args.no_plots and (out / "summary.json").exists():
+        from isapf.plots import make_plots
+
+        make_plots(out)
 
 
 def _inprocess_faults(scen: Scenario, plan: list[Fault]) -> FaultPlan | None:
@@ -206,7 +220,11 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
         )
         if s.description:
             print(f"    {s.description}")
-    print("\nswarm-N (any N) is generated: N agents crossing a circle, 9 anchors.")
+    print(
+        "\nswarm-N (N = 1..512) is generated: N agents crossing a circle, 9 anchors, K = 8."
+        "\nfield-N (N = 1..10000) is generated at constant density: one agent per 15 m cell,"
+        " anchors on a 30 m lattice, K = 4."
+    )
     return 0
 
 

@@ -1,4 +1,4 @@
-"""summary.json: the run's outcome, in the same form for both engines (DESIGN.md, Outputs)."""
+"""summary.json: the run's outcome, in the same form for both engines (README.md, "Outputs")."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from isapf import __version__
-from isapf.engine import truth_digest
+from isapf.digest import truth_digest
 from isapf.params import Options
 from isapf.scenario import Scenario
 

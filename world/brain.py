@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.brain import Obs
 from isapf import channel, controller, fisher, rng
+from isapf.observation import LinkFaults, Obs
 from isapf.params import Options, Params
 from isapf.scenario import Scenario
 
@@ -24,7 +24,7 @@ class WorldConfig:
     agent_keys: np.ndarray  # (Na,) uint64
     anchor_keys: np.ndarray  # (Nb,) uint64
     anchors: np.ndarray  # (Nb, 2) true (surveyed) anchor positions
-    prior_info: float = Options.prior_info  # the run's Options.prior_info (ERRATA E3)
+    prior_info: float = Options.prior_info  # the run's Options.prior_info (errata 3)
 
     @classmethod
     def for_scenario(
@@ -38,14 +38,6 @@ class WorldConfig:
             anchors=scen.anchor_positions(),
             prior_info=(opts or Options()).prior_info,
         )
-
-
-@dataclass
-class LinkFaults:
-    """Radio faults for one step, as masks that remove links (True = link cut)."""
-
-    aa_cut: np.ndarray | None = None  # (..., Na, Nb)
-    gg_cut: np.ndarray | None = None  # (..., Na, Na), symmetric
 
 
 @dataclass

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.brain import Obs
 from isapf import channel, rng
 from isapf.neighbourhood import cross_within, hearing_range, pairs_within
+from isapf.observation import Obs
 from world.brain import Beacons, WorldConfig
 
 
