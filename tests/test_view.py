@@ -203,8 +203,9 @@ def test_foxglove_client_sees_the_runs_agents_and_steps(tmp_path: Path):
 
 @pytest.mark.slow
 def test_a_viewer_that_vanishes_mid_run_leaves_the_truth_unchanged(tmp_path: Path):
-    """`isapf view` joins a running swarm; its client vanishes (no closing handshake), then
-    the view process is SIGKILLed, mid-run: the run's truth digest is the in-process one."""
+    """`isapf view --no-links` joins a running swarm; its client vanishes (no closing
+    handshake), then the view process is SIGKILLed, mid-run: the run's truth digest is the
+    in-process one."""
     steps = ["--max-steps", "1200"]
     run_cli(
         ["run", *RUN, *steps, "--quiet", "--engine", "inprocess", "--out", str(tmp_path / "in")]
@@ -215,7 +216,17 @@ def test_a_viewer_that_vanishes_mid_run_leaves_the_truth_unchanged(tmp_path: Pat
     run = _start_run(out, *steps, "--listen", f"tcp/127.0.0.1:{router}", "--swarm", swarm)
     view_log = tmp_path / "view.log"
     view = subprocess.Popen(
-        [*ISAPF, "view", "--connect", f"tcp/127.0.0.1:{router}", "--swarm", swarm, "--port", "0"],
+        [
+            *ISAPF,
+            "view",
+            "--connect",
+            f"tcp/127.0.0.1:{router}",
+            "--swarm",
+            swarm,
+            "--port",
+            "0",
+            "--no-links",
+        ],
         stdout=subprocess.DEVNULL,
         stderr=open(view_log, "wb"),  # noqa: SIM115
     )
@@ -232,6 +243,7 @@ def test_a_viewer_that_vanishes_mid_run_leaves_the_truth_unchanged(tmp_path: Pat
                 if len(seen_steps) >= 10:
                     break
         assert len(seen_steps) >= 10, "the view showed no steps"
+        assert not [ch for ch in c.channels.values() if ch["topic"].endswith("/obs")]  # --no-links
         assert run.poll() is None, "the run ended before the viewer left: make it longer"
         c.abort()
         time.sleep(0.5)
