@@ -151,13 +151,17 @@ def _start_run(out: Path, *extra: str) -> subprocess.Popen[bytes]:
 @pytest.mark.slow
 def test_foxglove_client_sees_the_runs_agents_and_steps(tmp_path: Path):
     """A Foxglove-protocol client on `isapf run --view`: scene and metrics decode to the
-    run's agents and advancing steps; the control plane is offered as services."""
+    run's agents and advancing steps, while another client that never reads is connected;
+    the control plane is offered as services."""
     out = tmp_path / "run"
     port = free_port()
     run = _start_run(out, "--max-steps", "1500", "--view", str(port), "--swarm", swarm_name("v"))
     try:
         ws_port, _ = _view_line(out / "logs" / "view-view.log")
         assert ws_port == port
+        stalled = FoxgloveClient(f"ws://127.0.0.1:{port}")  # subscribes to all, never reads
+        stalled.subscribe_topics(lambda t: True)
+        next(stalled.messages(timeout=5.0), None)
         c = FoxgloveClient(f"ws://127.0.0.1:{port}")
         c.subscribe_topics(lambda t: t == "scene" or t.endswith(("/world/metrics", "/world/truth")))
         entity_ids: set[str] = set()
@@ -195,6 +199,7 @@ def test_foxglove_client_sees_the_runs_agents_and_steps(tmp_path: Path):
         assert len(metric_steps) >= 20 and metric_steps == sorted(metric_steps)
         assert metric_steps[-1] > metric_steps[0]
         c.close()
+        stalled.abort()
         assert run.wait(300) == 0
     finally:
         kill_tree(run.pid)
