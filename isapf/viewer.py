@@ -118,8 +118,12 @@ class LiveState:
     def metrics_topic(self) -> str:
         return f"isapf/{self.swarm}/world/metrics"
 
-    def handle(self, key: str, payload: bytes, ns: int) -> list[Output]:
-        """Decode (a malformed message is counted and dropped) and derive the outputs."""
+    def handle(
+        self, key: str, payload: bytes, ns: int, wants: Callable[[str, str], bool] | None = None
+    ) -> list[Output]:
+        """Decode (a malformed message is counted and dropped) and derive the outputs; only
+        those of topics that `wants(topic, kind)` (someone subscribed), but the scene's state
+        (the paths) follows every truth message all the same."""
         from isapf.record import SCENE_TOPIC, dumps
 
         try:
@@ -127,11 +131,13 @@ class LiveState:
         except BadMessage as e:
             self.rejects.add(e, key)
             return []
+        want = wants or (lambda _t, _k: True)
         kind = m["type"]
         self.counts[kind] += 1
-        out = [Output(key, kind, dumps(m), ns)]
-        upd = self._scene.update(kind, m, ns)
-        if upd is not None and upd["entities"]:
+        out = [Output(key, kind, dumps(m), ns)] if want(key, kind) else []
+        scene = want(SCENE_TOPIC, "scene")
+        upd = self._scene.update(kind, m, ns) if scene or kind == "truth" else None
+        if scene and upd is not None and upd["entities"]:
             out.append(Output(SCENE_TOPIC, "scene", dumps(upd), ns))
         if kind == "truth":
             self.step = max(self.step, int(m["step"]))
@@ -140,7 +146,7 @@ class LiveState:
                 del self._truths[s]
         elif kind == "report":
             self._reports[str(m["id"])] = m
-        if kind in ("truth", "report"):
+        if kind in ("truth", "report") and want(self.metrics_topic, "metrics"):
             met = self._metrics(ns)
             if met is not None:
                 out.append(Output(self.metrics_topic, "metrics", dumps(met), ns))
@@ -242,6 +248,10 @@ class FoxgloveServer:
             self._channels[topic] = ch
         return ch
 
+    def wants(self, topic: str, kind: str) -> bool:
+        """Whether a client subscribed to `topic` (its channel is advertised on first ask)."""
+        return bool(self._channel(topic, kind).has_sinks())
+
     def log(self, o: Output) -> None:
         self._channel(o.topic, o.kind).log(o.data, log_time=o.ns)
         self.sent += 1
@@ -252,7 +262,7 @@ class FoxgloveServer:
 
 class Pump:
     """The publishing thread: takes what the mailbox holds, at most `max_rate` times a second,
-    and logs the outputs to the server (which sends only to subscribed clients)."""
+    and logs the outputs of subscribed topics to the server (no client: little work)."""
 
     def __init__(
         self, box: Mailbox, state: LiveState, server: FoxgloveServer, max_rate: float = 30.0
@@ -291,7 +301,7 @@ class Pump:
         """One publishing round; returns how many messages went out."""
         n = 0
         for key, payload, ns in self.box.take():
-            for o in self.state.handle(key, payload, ns):
+            for o in self.state.handle(key, payload, ns, self.server.wants):
                 try:
                     self.server.log(o)
                     n += 1

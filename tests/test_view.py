@@ -93,6 +93,17 @@ def test_live_state_derives_the_recordings_scene_and_metrics():
     assert st.rejects.total == 1
 
 
+def test_live_state_skips_unsubscribed_topics_but_keeps_the_paths():
+    st = LiveState("x", None, path_every=1)
+    for s in range(5):
+        assert st.handle("isapf/x/world/truth", _truth(s), s, lambda t, k: False) == []
+        assert st.handle("isapf/x/agent/a1/report", _report(s), s, lambda t, k: False) == []
+    out = st.handle("isapf/x/world/truth", _truth(5), 5, lambda t, k: k == "scene")
+    assert [o.topic for o in out] == ["scene"]
+    path = next(e for e in json.loads(out[0].data)["entities"] if e["id"] == "agent/a1/path")
+    assert len(path["lines"][0]["points"]) == 6  # steps 0..5, seen while nobody watched
+
+
 def test_page_is_package_data_without_external_scripts():
     from isapf.viewpage import page_bytes
 
