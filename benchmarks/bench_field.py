@@ -39,7 +39,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--sizes", type=int, nargs="*", default=[100, 200, 400, 700, 1000])
-    ap.add_argument("--dense-max", type=int, default=200, help="largest N for the baseline")
+    ap.add_argument("--dense-max", type=int, default=100, help="largest N for the baseline")
     a = ap.parse_args()
     rows = []
     for n in a.sizes:

@@ -49,49 +49,69 @@ def anchor_slots(anchors: np.ndarray, p: Params) -> int:
     return min(nb, max(1, int(np.bincount(ci, minlength=centres.shape[0]).max())))
 
 
-def _grid(points: np.ndarray, c: float) -> np.ndarray:
-    return np.floor(points / c).astype(np.int64)
-
-
-def _key(cell: np.ndarray) -> np.ndarray:
-    return (cell[:, 0] << np.int64(32)) + cell[:, 1]
-
-
 def cross_within(points: np.ndarray, others: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
     """All (i, j) with |points[i] - others[j]| <= r, on a grid of cell side r.
 
-    Returns index arrays sorted by (i, j). Work grows with the number of pairs found.
+    Returns index arrays sorted by (i, j). Work grows with the number of pairs found (and
+    the cells of the grid the points span).
     """
     P = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     Q = np.asarray(others, dtype=np.float64).reshape(-1, 2)
+    e = np.zeros(0, dtype=np.int64)
     if P.shape[0] == 0 or Q.shape[0] == 0:
-        e = np.zeros(0, dtype=np.int64)
         return e, e
-    cq = _grid(Q, r)
-    kq = _key(cq)
+    lo = np.minimum(P.min(axis=0), Q.min(axis=0))
+    cq = np.floor((Q - lo) / r).astype(np.int64)
+    cp = np.floor((P - lo) / r).astype(np.int64)
+    gx = int(max(cq[:, 0].max(), cp[:, 0].max())) + 3
+    gy = int(max(cq[:, 1].max(), cp[:, 1].max())) + 3
+    if gx * gy > 16 * (P.shape[0] + Q.shape[0]) + 4096:  # sparse points: a coarser grid
+        return _cross_sorted(P, Q, r)
+    # cells shifted by one so that every neighbour cell of a point is inside the table
+    kq = (cq[:, 0] + 1) * gy + (cq[:, 1] + 1)
+    order = np.argsort(kq, kind="stable")
+    count = np.bincount(kq, minlength=gx * gy)
+    start = np.concatenate([[0], np.cumsum(count)[:-1]])
+    kp = (cp[:, 0] + 1) * gy + (cp[:, 1] + 1)
+    offs = np.array([dx * gy + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)])
+    cells = kp[:, None] + offs[None, :]  # (n, 9)
+    n = count[cells].ravel()
+    tot = int(n.sum())
+    if tot == 0:
+        return e, e
+    i = np.repeat(np.repeat(np.arange(P.shape[0]), 9), n)
+    first = np.repeat(start[cells].ravel(), n)
+    within = np.arange(tot) - np.repeat(np.cumsum(n) - n, n)
+    j = order[first + within]
+    d = P[i] - Q[j]
+    keep = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= r * r
+    i, j = i[keep], j[keep]
+    o = np.argsort(i * np.int64(Q.shape[0]) + j, kind="stable")
+    return i[o], j[o]
+
+
+def _cross_sorted(P: np.ndarray, Q: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
+    """cross_within for points spread over many empty cells: by sorted cell keys."""
+    cq = np.floor(Q / r).astype(np.int64)
+    kq = (cq[:, 0] << np.int64(32)) + cq[:, 1]
     order = np.argsort(kq, kind="stable")
     kq_sorted = kq[order]
-    cp = _grid(P, r)
+    cp = np.floor(P / r).astype(np.int64)
     ii, jj = [], []
     for dx in (-1, 0, 1):
         for dy in (-1, 0, 1):
-            k = _key(cp + np.array([dx, dy]))
+            k = ((cp[:, 0] + dx) << np.int64(32)) + (cp[:, 1] + dy)
             lo = np.searchsorted(kq_sorted, k, side="left")
-            hi = np.searchsorted(kq_sorted, k, side="right")
-            n = hi - lo
+            n = np.searchsorted(kq_sorted, k, side="right") - lo
             tot = int(n.sum())
             if tot == 0:
                 continue
-            i = np.repeat(np.arange(P.shape[0]), n)
-            start = np.repeat(lo - np.concatenate([[0], np.cumsum(n)[:-1]]), n)
-            j = order[start + np.arange(tot)]
-            ii.append(i)
-            jj.append(j)
+            ii.append(np.repeat(np.arange(P.shape[0]), n))
+            jj.append(order[np.repeat(lo - (np.cumsum(n) - n), n) + np.arange(tot)])
     if not ii:
         e = np.zeros(0, dtype=np.int64)
         return e, e
-    i = np.concatenate(ii)
-    j = np.concatenate(jj)
+    i, j = np.concatenate(ii), np.concatenate(jj)
     d = P[i] - Q[j]
     keep = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= r * r
     i, j = i[keep], j[keep]

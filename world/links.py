@@ -12,20 +12,15 @@ import numpy as np
 
 from agent.brain import Obs
 from isapf import channel, rng
-from isapf.neighbourhood import cross_within, hearing_range, pairs_within
+from isapf.neighbourhood import cross_within, hearing_range
 from world.brain import Beacons, WorldConfig
 
 
-def _rows(
-    rows: np.ndarray, cols: np.ndarray, n: int, *vals: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
-    """(row, col) entries sorted by (row, col) -> column position within each row, widths."""
-    o = np.lexsort((cols, rows))
-    rows, cols = rows[o], cols[o]
+def _rows(rows: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Entries sorted by row -> each one's column position within its row, and row widths."""
     counts = np.bincount(rows, minlength=n)
-    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    pos = np.arange(rows.size) - start[rows]
-    return pos, counts, [rows, cols, *(v[o] for v in vals)]
+    start = np.cumsum(counts) - counts
+    return np.arange(rows.size) - start[rows], counts
 
 
 def observe_links(
@@ -46,14 +41,17 @@ def observe_links(
     per_b = []
     for b in range(B):
         x = truth[b]
-        i, j = pairs_within(x, r)
-        ka, kb = rng.pair_keys(cfg.agent_keys[i], cfg.agent_keys[j])
+        # directed links (i hears j), sorted by (i, j): the draw is keyed by the unordered
+        # pair and the distance is symmetric, so both directions get the same sample
+        rows, cols = cross_within(x, x, r)
+        keep = rows != cols
+        rows, cols = rows[keep], cols[keep]
+        ka, kb = rng.pair_keys(cfg.agent_keys[rows], cfg.agent_keys[cols])
         z = rng.normal(seeds[b], rng.RSS, t, ka, kb)
-        rg = x[i] - x[j]
+        rg = x[rows] - x[cols]
         dg = np.sqrt(rg[:, 0] ** 2 + rg[:, 1] ** 2)
-        g_rss = channel.sample(np.maximum(dg, 1e-3), z, p)
-        rows, cols = np.concatenate([i, j]), np.concatenate([j, i])
-        pos, counts, (rows, cols, rss) = _rows(rows, cols, na, np.concatenate([g_rss, g_rss]))
+        rss = channel.sample(np.maximum(dg, 1e-3), z, p)
+        pos, counts = _rows(rows, na)
         a = None
         if not dense_anchors:
             ia, ja = cross_within(x, cfg.anchors, r)
@@ -62,7 +60,8 @@ def observe_links(
             ra = x[ia] - cfg.anchors[ja]
             da = np.sqrt(ra[:, 0] ** 2 + ra[:, 1] ** 2)
             a_rss = channel.sample(np.maximum(da, 1e-3), za, p)
-            a = _rows(ia, ja, na, a_rss)
+            pa, ca = _rows(ia, na)
+            a = (pa, ca, (ia, ja, a_rss))
         per_b.append(((pos, counts, rows, cols, rss), a))
     M = max(1, max(int(e[0][1].max(initial=0)) for e in per_b))
     n_slot = np.full((B, na, M), -1, dtype=np.int64)
