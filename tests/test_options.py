@@ -301,6 +301,15 @@ def test_a_scenario_file_with_a_bad_key_exits_2(tmp_path: Path):
     assert p.returncode == 2 and "params.z_is 9.0: must be <= 2" in p.stderr, p.stderr
 
 
+def test_world_options_are_checked():
+    from world.state import WorldOptions
+
+    with pytest.raises(UsageError, match="world option rate 0: must be > 0"):
+        WorldOptions(mode="realtime", rate=0)
+    with pytest.raises(UsageError, match=re.escape("world option step_timeout -1.0: must be > 0")):
+        WorldOptions(step_timeout=-1.0)
+
+
 def test_options_from_dict_refuses_unknown_and_bad_keys():
     with pytest.raises(UsageError, match="unknown option neighbors"):
         Options.from_dict({"neighbors": 3})

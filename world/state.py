@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from isapf.options import BY_NAME
+from isapf.options import BY_NAME, check
 
 
 @dataclass
@@ -52,6 +52,11 @@ class WorldOptions:
     #: recorded as not applied)
     fault_executor: str = ""
     fault_ack_timeout: float = 5.0
+
+    def __post_init__(self) -> None:
+        """Each value in the table's range (a realtime world divides by its rate)."""
+        for name in ("mode", "rate", "step_timeout", "join_timeout", "max_steps"):
+            check(BY_NAME[name], getattr(self, name), f"world option {name}")
 
 
 @dataclass
