@@ -256,9 +256,9 @@ SPECS: dict[str, tuple[dict[str, Callable[[Any, str], Any]], tuple[str, ...]]] =
             "run": _str,
             "scenario": _any,
             "options": _options,
-            "seed": _option("seed"),
-            "z_is": _option("z_is"),
-            "mode": _option("mode"),
+            # the run's options an agent takes from the world (isapf/options.py: seed, z_is,
+            # mode), each checked against the table
+            **{o.name: _option(o.name) for o in opt_table.RUN if o.agent},
             "step": _int,
             "waypoints": _any,
             "resume": _any,
