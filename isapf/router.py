@@ -1,4 +1,5 @@
-"""The embedded Zenoh router (`isapf router`, `python -m isapf.router`).
+"""The embedded Zenoh router (`isapf router`; the launcher starts it as
+`python -m isapf.nodes_cli router`).
 
 With an ACL in its config (`isapf secrets`), the router logs one line per message its ACL
 denies ("Msg intercepted!", counted by `count_denials`); `acl_log="detail"` logs every ACL
@@ -84,9 +85,3 @@ def run_router(
     finally:
         session.close()
     return 0
-
-
-if __name__ == "__main__":
-    from isapf.nodes_cli import role_main
-
-    sys.exit(role_main("router"))
