@@ -1,5 +1,4 @@
-"""The embedded Zenoh router (`isapf router`; the launcher starts it as
-`python -m isapf.nodes_cli router`).
+"""The embedded Zenoh router (`isapf router`, `python -m isapf.nodes_cli router`).
 
 With an ACL in its config (`isapf secrets`), the router logs one line per message its ACL
 denies ("Msg intercepted!", counted by `count_denials`); `acl_log="detail"` logs every ACL
