@@ -50,13 +50,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             faults=_inprocess_faults(scen, faults),
         )
     else:
-        if opts.estimator == "joint":
-            raise UsageError("--estimator joint is centralised: it needs --engine inprocess")
-        if opts.neighbour_info == "current":
-            raise UsageError(
-                "--neighbour-info current needs every agent's links at once: "
-                "it needs --engine inprocess"
-            )
+        options.check_processes(opts)
         from isapf.capacity import TooLarge, check_fits
 
         try:  # before anything starts

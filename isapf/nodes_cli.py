@@ -100,12 +100,7 @@ def cmd_world(args: argparse.Namespace) -> int:
     if args.max_steps is not None:
         scen = scen.with_params(max_steps=args.max_steps)
     opts = options.options_from(args)
-    if opts.estimator == "joint":
-        raise UsageError("--estimator joint is centralised: use --engine inprocess")
-    if opts.neighbour_info == "current":
-        raise UsageError(
-            "--neighbour-info current needs every agent's links at once: use --engine inprocess"
-        )
+    options.check_processes(opts)
     faults = run_plan(scen, args.faults)
     wopts = WorldOptions(
         mode=args.mode,

@@ -69,6 +69,8 @@ class Opt:
     none_help: str = ""  # what None means, for --help
     defaults: tuple[tuple[str, Any], ...] = ()  # (command, default) where it differs
     group: str = "run"  # "method" or "run"
+    inprocess_only: tuple[str, ...] = ()  # values only the in-process engine computes
+    inprocess_why: str = ""  # why, for the error message
 
     @property
     def flag_name(self) -> str:
@@ -196,6 +198,8 @@ class Options:
         "per-agent WLS (what agent processes run) or the paper's joint Eq. 3 (in-process "
         "engine only)",
         choices=ESTIMATORS,
+        inprocess_only=("joint",),
+        inprocess_why="is centralised",
     )
     weights: str = _method(
         "inverse-variance",
@@ -265,6 +269,8 @@ class Options:
         "late (reported), or recomputed with this step's links at its beacon (current: "
         "in-process engine only, to measure what the delay costs)",
         choices=NEIGHBOUR_INFO,
+        inprocess_only=("current",),
+        inprocess_why="needs every agent's links at once",
     )
 
     def __post_init__(self) -> None:
@@ -528,6 +534,14 @@ def check_flags(args: argparse.Namespace, command: str) -> None:
         v = getattr(args, o.name, None)
         if v is not None:
             check(o, v, o.flag_name)
+
+
+def check_processes(opts: Options) -> None:
+    """Refuse the method's values that only the in-process engine computes."""
+    for o in METHOD:
+        v = getattr(opts, o.name)
+        if v in o.inprocess_only:
+            raise UsageError(f"{o.flag_name} {v} {o.inprocess_why}: it needs --engine inprocess")
 
 
 def in_effect(values: Mapping[str, Any]) -> str:

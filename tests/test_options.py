@@ -73,9 +73,11 @@ duration = 0.2
 
 
 def _values(tmp_path: Path, **over: Any) -> dict[str, Any]:
+    """VALUES for a processes run: the in-process engine's own values keep their defaults."""
     plan = tmp_path / "plan.toml"
     plan.write_text(PLAN)
-    return {**VALUES, "faults": str(plan), "estimator": "distributed", **over}
+    inprocess = {o.name: o.default for o in METHOD if VALUES[o.name] in o.inprocess_only}
+    return {**VALUES, "faults": str(plan), **inprocess, **over}
 
 
 def test_values_cover_the_table():
