@@ -73,9 +73,11 @@ duration = 0.2
 
 
 def _values(tmp_path: Path, **over: Any) -> dict[str, Any]:
+    """VALUES for a processes run: the in-process engine's own values keep their defaults."""
     plan = tmp_path / "plan.toml"
     plan.write_text(PLAN)
-    return {**VALUES, "faults": str(plan), "estimator": "distributed", **over}
+    inprocess = {o.name: o.default for o in METHOD if VALUES[o.name] in o.inprocess_only}
+    return {**VALUES, "faults": str(plan), **inprocess, **over}
 
 
 def test_values_cover_the_table():
@@ -299,6 +301,15 @@ def test_a_scenario_file_with_a_bad_key_exits_2(tmp_path: Path):
     f = _scenario_file(tmp_path, {"z_is": 9.0})
     p = run_cli(["run", str(f), "--engine", "inprocess"], check=False)
     assert p.returncode == 2 and "params.z_is 9.0: must be <= 2" in p.stderr, p.stderr
+
+
+def test_world_options_are_checked():
+    from world.state import WorldOptions
+
+    with pytest.raises(UsageError, match="world option rate 0: must be > 0"):
+        WorldOptions(mode="realtime", rate=0)
+    with pytest.raises(UsageError, match=re.escape("world option step_timeout -1.0: must be > 0")):
+        WorldOptions(step_timeout=-1.0)
 
 
 def test_options_from_dict_refuses_unknown_and_bad_keys():
