@@ -132,7 +132,6 @@ OPTION_STRATEGIES: dict[str, Any] = {
     "gn_iters": st.sampled_from([1, 3, 20]) | st.integers(1, 50),
     "prior_info": st.sampled_from([PRIOR_INFO, 1e-8, 1e-2]) | st.floats(1e-9, 1.0),
     "neighbours": st.integers(0, 4),
-    "neighbour_info": st.sampled_from(NEIGHBOUR_INFO),  # the engine's, not the brain's input
     # beyond the paper: the scalar step does not implement these (supports() -> brain.step)
     "filter": st.sampled_from(("none", "none", "none", "ekf")),
     "adapt_is": st.sampled_from((False, False, False, True)),
