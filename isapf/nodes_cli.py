@@ -100,12 +100,7 @@ def cmd_world(args: argparse.Namespace) -> int:
     if args.max_steps is not None:
         scen = scen.with_params(max_steps=args.max_steps)
     opts = options.options_from(args)
-    if opts.estimator == "joint":
-        raise UsageError("--estimator joint is centralised: use --engine inprocess")
-    if opts.neighbour_info == "current":
-        raise UsageError(
-            "--neighbour-info current needs every agent's links at once: use --engine inprocess"
-        )
+    options.check_processes(opts)
     faults = run_plan(scen, args.faults)
     wopts = WorldOptions(
         mode=args.mode,
@@ -395,7 +390,7 @@ def replay_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--topic", action="append", help="only these topics (glob, repeatable)")
     from isapf.view_cli import add_serving_args, add_view_flag
 
-    add_view_flag(p, "the recording instead of publishing it on Zenoh")
+    add_view_flag(p, "serve the recording live instead of publishing it on Zenoh")
     add_serving_args(p)
     add_connection_args(p)
     options.add_args(p, "replay")
