@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 from isapf import options
 from isapf.cmdline import EXIT_RUNTIME, HelpFormatter, UsageError, load_scenario, run_parser
+from isapf.protocol import swarm_name
 
 if TYPE_CHECKING:
     from isapf.faults import Fault, FaultPlan
@@ -179,7 +180,9 @@ def add_run(sub: Any) -> None:
         "embedded router, every node logs in as itself (SECURITY.md)",
     )
     p.add_argument("--tls", action="store_true", help="with --secure: mutual TLS as well")
-    p.add_argument("--swarm", help="swarm name (key prefix isapf/<swarm>/); default: random")
+    p.add_argument(
+        "--swarm", type=swarm_name, help="swarm name (key prefix isapf/<swarm>/); default: random"
+    )
     p.add_argument("--timeout", type=float, help="give up after this many seconds")
     p.add_argument(
         "--restart",

@@ -30,6 +30,7 @@ from typing import Any
 
 from isapf import options
 from isapf.cmdline import HelpFormatter
+from isapf.protocol import swarm_name
 from isapf.scenario import Scenario, load
 
 ROUTER_PORT = 7447
@@ -253,7 +254,7 @@ def _emit(v: Any, indent: int) -> str:
 
 def compose_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario name, swarm-N, or a .toml path")
-    p.add_argument("--swarm", default="compose", help="default of ISAPF_SWARM")
+    p.add_argument("--swarm", type=swarm_name, default="compose", help="default of ISAPF_SWARM")
     p.add_argument("--image", default="isapf:latest", help="default of ISAPF_IMAGE")
     p.add_argument("--runs", default="./runs/compose", help="default of ISAPF_RUNS")
     p.add_argument(

@@ -8,6 +8,7 @@ log once per kind. Keys (all under `isapf/<swarm>/`) are built by `Keys`.
 
 from __future__ import annotations
 
+import argparse
 import logging
 import math
 from collections import Counter
@@ -550,12 +551,24 @@ def sum_counts(maps: Iterable[Mapping[str, int]]) -> Counter[str]:
     return total
 
 
+def swarm_name(text: str) -> str:
+    """A swarm name that can prefix key expressions (an argparse `type`: the command exits 2
+    naming it)."""
+    if not text or any(c in text for c in "/*$?#"):
+        raise argparse.ArgumentTypeError(
+            f"swarm name {text!r}: must be non-empty, without / * $ ? #"
+        )
+    return text
+
+
 class Keys:
     """Key expressions of one swarm: everything lives under isapf/<swarm>/ (contract)."""
 
     def __init__(self, swarm: str) -> None:
-        if not swarm or any(c in swarm for c in "/*$?#"):
-            raise ValueError(f"swarm name {swarm!r}: must be non-empty, without / * $ ? #")
+        try:
+            swarm_name(swarm)
+        except argparse.ArgumentTypeError as e:
+            raise ValueError(str(e)) from None
         self.swarm = swarm
         self.prefix = f"isapf/{swarm}"
 

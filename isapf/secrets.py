@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from isapf.protocol import swarm_name
 from isapf.scenario import Scenario
 
 #: Every message kind the Zenoh ACL knows (eclipse-zenoh 1.10).
@@ -463,6 +464,7 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--scenario", required=True, help="scenario name or TOML file")
     p.add_argument(
         "--swarm",
+        type=swarm_name,
         default=os.environ.get("ISAPF_SWARM", "default"),
         help="swarm name the ACL is for: keys isapf/<swarm>/... (env ISAPF_SWARM)",
     )

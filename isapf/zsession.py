@@ -28,7 +28,7 @@ import zenoh
 
 from isapf import __version__
 from isapf.options import BY_NAME
-from isapf.protocol import Keys, Rejects, encode
+from isapf.protocol import Keys, Rejects, encode, swarm_name
 
 log = logging.getLogger("isapf.zenoh")
 
@@ -602,6 +602,7 @@ def add_connection_args(p: Any) -> None:
     )
     p.add_argument(
         "--swarm",
+        type=swarm_name,
         default=env("swarm", "default"),
         help="swarm name: every key lives under isapf/<swarm>/ (env ISAPF_SWARM)",
     )

@@ -250,6 +250,8 @@ def test_compose_variables_come_from_the_table():
         (["run", "noncollaborative", "--d-star", "0"], "--d-star 0.0: must be > 0"),
         (["run", "noncollaborative", "--prior-info", "nan"], "--prior-info nan: expected a fin"),
         (["compose", "collaborative", "--zis", "-1"], "--zis -1.0: must be >= 0"),
+        (["run", "noncollaborative", "--swarm", "a/b"], "swarm name 'a/b': must be non-empty"),
+        (["agent", "--id", "a1", "--swarm", "a*"], "swarm name 'a*': must be non-empty"),
     ],
     ids=lambda v: v if isinstance(v, str) else " ".join(v[:4]),
 )
