@@ -105,7 +105,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def _plots(args: argparse.Namespace, out: Path) -> None:
     """The run's figures, once its recording and summary are on disk (a run of the engines
     writes no figure: the plots sit on the floor above them)."""
-    if not args.no_plots and (out / "summary.json").exists():
+    if not args.no_plots and (out / "summary.json").exists() and (out / "recording.mcap").exists():
         from isapf.plots import make_plots
 
         make_plots(out)

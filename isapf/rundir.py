@@ -157,6 +157,12 @@ def beacons_used(scen: Scenario, res: engine.MissionResult) -> tuple[np.ndarray,
     return bp, bv
 
 
+#: Above this many agents `isapf run --engine inprocess` writes summary.json only: every link
+#: and report of every step would take tens of GB at 1,000 agents (about 57 bytes per agent
+#: pair per step for the dense record) and minutes to write; the mission itself is cheap.
+FULL_RECORD_MAX_AGENTS = 256
+
+
 def run_inprocess(
     scen: Scenario,
     opts: Options,
@@ -177,6 +183,10 @@ def run_inprocess(
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    if len(scen.agents) > FULL_RECORD_MAX_AGENTS:
+        return _run_unrecorded(
+            scen, opts, seed=seed, z_is=z_is, out=out, swarm=swarm, faults=faults
+        )
     t0 = time.monotonic()
     res = engine.simulate(scen, opts, [seed], [z_is], record=True, faults=faults)[0]
     wall = time.monotonic() - t0
@@ -218,6 +228,47 @@ def run_inprocess(
         faults=faults.applied() if faults is not None else [],
         events=_count_events(res.events),
         extra={"swarm": swarm},
+    )
+    summary.write(out / "summary.json", s)
+    return s
+
+
+def _run_unrecorded(
+    scen: Scenario, opts: Options, *, seed: int, z_is: float, out: Path, swarm: str, faults: Any
+) -> dict[str, Any]:
+    """A large in-process run: the mission and its summary.json, no recording (no RMSE,
+    which needs the recorded beacons; no plots, which read the recording)."""
+    from tqdm import tqdm
+
+    t0 = time.monotonic()
+    bar = tqdm(total=scen.params.max_steps + 1, desc=scen.name, unit="step", leave=False)
+    res = engine.simulate(
+        scen, opts, [seed], [z_is], faults=faults, on_observe=lambda obs, st: bar.update(1)
+    )[0]
+    bar.close()
+    wall = time.monotonic() - t0
+    (out / "recording.mcap").unlink(missing_ok=True)
+    s = summary.build(
+        scen=scen,
+        opts=opts,
+        engine="inprocess",
+        mode="lockstep",
+        seed=seed,
+        z_is=z_is,
+        steps=res.steps,
+        completed=res.completed,
+        wall_s=wall,
+        agents=agents_summary(scen, res),
+        truth=res.truth,
+        crb=res.crb,
+        rmse=None,
+        nodes=[{"role": "inprocess", "id": "engine", "pid": os.getpid()}],
+        faults=faults.applied() if faults is not None else [],
+        events=_count_events(res.events),
+        extra={
+            "swarm": swarm,
+            "recording": f"none: more than {FULL_RECORD_MAX_AGENTS} agents in process",
+        },
     )
     summary.write(out / "summary.json", s)
     return s

@@ -7,6 +7,7 @@ keeps the engines' contracts: the scalar brain's bits, batch independence, deter
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -244,3 +245,16 @@ def test_crb_every_k_holds_the_last_value() -> None:
     assert a.truth_digest == b.truth_digest
     assert np.array_equal(a.crb[::10], b.crb[::10])
     assert np.array_equal(b.crb[10:20], np.full(10, b.crb[10]))
+
+
+def test_a_large_inprocess_run_writes_its_summary_without_a_recording(tmp_path) -> None:
+    from isapf import rundir
+
+    n = rundir.FULL_RECORD_MAX_AGENTS + 1
+    scen = scenario.load(f"field-{n}")
+    scen = replace(scen, params=scen.params.with_(max_steps=3))
+    s = rundir.run_inprocess(scen, Options(neighbours=4), seed=1, z_is=0.3, out=tmp_path)
+    assert s["steps"] == 3 and s["recording"].startswith("none")
+    assert (tmp_path / "summary.json").exists() and not (tmp_path / "recording.mcap").exists()
+    r = engine.simulate(scen, Options(neighbours=4), [1], [0.3])[0]
+    assert s["truth_digest"] == r.truth_digest
