@@ -308,7 +308,12 @@ def run_sweep(
     total = len(the_cells) * runs
     caps = {i: batch_cap(s) if batch is None else int(batch) for i, s in scens.items()}
     cap = min(caps.values())
-    payloads = _payloads(todo, the_cells, scens, plans, cap, jobs if scheduler is None else 8)
+    # pieces per engine configuration: one per local worker; on Dask four per worker (rows
+    # come back as a task ends, and a lost worker's rerun is smaller), --jobs or 8 workers
+    # assumed for a --scheduler's cluster
+    dask = scheduler is not None or executor == "dask"
+    pieces = 4 * (jobs if jobs > 1 or scheduler is None else 8) if dask else jobs
+    payloads = _payloads(todo, the_cells, scens, plans, cap, pieces)
 
     bar = None
     if progress:
