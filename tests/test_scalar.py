@@ -137,6 +137,7 @@ OPTION_STRATEGIES: dict[str, Any] = {
     "adapt_is": st.sampled_from((False, False, False, True)),
     "adapt_radius": st.sampled_from([3.0, 0.5]),
     "goal_confidence": st.sampled_from([0.0, 0.0, 0.0, 0.9]),
+    "neighbour_info": st.sampled_from(NEIGHBOUR_INFO),  # the engine's, not the agent's step
 }
 
 
