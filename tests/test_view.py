@@ -93,6 +93,17 @@ def test_live_state_derives_the_recordings_scene_and_metrics():
     assert st.rejects.total == 1
 
 
+def test_live_state_skips_unsubscribed_topics_but_keeps_the_paths():
+    st = LiveState("x", None, path_every=1)
+    for s in range(5):
+        assert st.handle("isapf/x/world/truth", _truth(s), s, lambda t, k: False) == []
+        assert st.handle("isapf/x/agent/a1/report", _report(s), s, lambda t, k: False) == []
+    out = st.handle("isapf/x/world/truth", _truth(5), 5, lambda t, k: k == "scene")
+    assert [o.topic for o in out] == ["scene"]
+    path = next(e for e in json.loads(out[0].data)["entities"] if e["id"] == "agent/a1/path")
+    assert len(path["lines"][0]["points"]) == 6  # steps 0..5, seen while nobody watched
+
+
 def test_page_is_package_data_without_external_scripts():
     from isapf.viewpage import page_bytes
 
@@ -151,13 +162,17 @@ def _start_run(out: Path, *extra: str) -> subprocess.Popen[bytes]:
 @pytest.mark.slow
 def test_foxglove_client_sees_the_runs_agents_and_steps(tmp_path: Path):
     """A Foxglove-protocol client on `isapf run --view`: scene and metrics decode to the
-    run's agents and advancing steps; the control plane is offered as services."""
+    run's agents and advancing steps, while another client that never reads is connected;
+    the control plane is offered as services."""
     out = tmp_path / "run"
     port = free_port()
     run = _start_run(out, "--max-steps", "1500", "--view", str(port), "--swarm", swarm_name("v"))
     try:
         ws_port, _ = _view_line(out / "logs" / "view-view.log")
         assert ws_port == port
+        stalled = FoxgloveClient(f"ws://127.0.0.1:{port}")  # subscribes to all, never reads
+        stalled.subscribe_topics(lambda t: True)
+        next(stalled.messages(timeout=5.0), None)
         c = FoxgloveClient(f"ws://127.0.0.1:{port}")
         c.subscribe_topics(lambda t: t == "scene" or t.endswith(("/world/metrics", "/world/truth")))
         entity_ids: set[str] = set()
@@ -195,6 +210,7 @@ def test_foxglove_client_sees_the_runs_agents_and_steps(tmp_path: Path):
         assert len(metric_steps) >= 20 and metric_steps == sorted(metric_steps)
         assert metric_steps[-1] > metric_steps[0]
         c.close()
+        stalled.abort()
         assert run.wait(300) == 0
     finally:
         kill_tree(run.pid)
