@@ -363,9 +363,11 @@ def test_the_page_draws_the_agents_and_the_step_advances(tmp_path: Path):
         later = wait_for(lambda s: s["step"] > first["step"] + 20)
         assert later["rows"] == 2 and later["pause"]
         browser.evaluate("document.getElementById('pause').click()")
-        paused = wait_for(lambda s: s["state"] == "paused", 30)
-        time.sleep(1.5)
-        assert page_state()["step"] <= paused["step"] + 2  # the world stopped stepping
+        wait_for(lambda s: s["state"] == "paused", 30)
+        time.sleep(2.0)  # what was in flight when the world paused has been drawn by now
+        paused = page_state()
+        time.sleep(2.0)
+        assert page_state()["step"] == paused["step"]  # the world stopped stepping
         browser.evaluate("document.getElementById('resume').click()")
         resumed = wait_for(lambda s: s["state"] == "running" and s["step"] > paused["step"] + 5)
         wait_for(lambda s: s["step"] > 300, 120)
