@@ -37,6 +37,8 @@ ROUTER_PORT = 7447
 SCENARIO_MOUNT = "/scenarios"
 #: where the world writes the run directory in its container
 RUNS_MOUNT = "/runs"
+#: where a secured file mounts each node's credentials (`isapf secrets ... --base` this)
+SECRETS_MOUNT = "/run/secrets"
 
 _YAML_WORDS = {"y", "n", "yes", "no", "true", "false", "on", "off", "null", "~", ""}
 _PLAIN = re.compile(r"^[A-Za-z_/][A-Za-z0-9_./-]*$")
@@ -53,11 +55,20 @@ def _variables(values: dict[str, Any], services: str) -> dict[str, str]:
     return {o.env_name: _var(o.env_name, options.format_value(o, values[o.name])) for o in rows}
 
 
-def compose_variables() -> list[str]:
-    """Every compose-time variable of a generated file."""
+def compose_variables(secure: bool = False) -> list[str]:
+    """Every compose-time variable of a generated file (a secured one also ISAPF_SECRETS)."""
     table = [o.env_name for o in options.rows("compose") if o.compose in ("world", "every")]
     local = ["ISAPF_SWARM", "ISAPF_RUNS", "ISAPF_HOST_PORT", "ISAPF_IMAGE", "ISAPF_UID"]
-    return [*table, *local, "ISAPF_GID"]
+    return [*table, *local, "ISAPF_GID", *(["ISAPF_SECRETS"] if secure else [])]
+
+
+def secrets_command(scenario: str, swarm: str, *, tls: bool = False) -> str:
+    """The `isapf secrets` command a secured compose file wants run beside it first."""
+    extra = " --tls --host router" if tls else ""
+    return (
+        f"isapf secrets ./secrets --scenario {scenario} --swarm {swarm} "
+        f"--base {SECRETS_MOUNT}{extra}"
+    )
 
 
 def service_names(scen: Scenario) -> dict[tuple[str, str], str]:
@@ -97,6 +108,8 @@ def compose_dict(
     join_timeout: float = _OPT["join_timeout"].default,
     world_args: Sequence[str] = (),
     build: bool = True,
+    secure: bool = False,
+    tls: bool = False,
 ) -> dict[str, Any]:
     """The compose file as a dict (what `compose_yaml` prints).
 
@@ -104,7 +117,9 @@ def compose_dict(
     mounted read-only in the world's container (a relative path is relative to the compose
     file's directory). `world_args`: extra `isapf world` flags (e.g. --max-steps 300,
     --positions true). `build`: give the router service a build section (Dockerfile at the
-    repository root; every service uses the image it tags).
+    repository root; every service uses the image it tags). `secure`: every node logs in
+    with its own credentials from `isapf secrets` (SECURITY.md), mounted read-only from
+    ${ISAPF_SECRETS:-./secrets}: each container sees only its own file; `tls`: mutual TLS.
     """
     values = {"seed": seed, "z_is": zis, "mode": mode, "lease_ms": lease_ms}
     values |= {"log_level": log_level, "join_timeout": join_timeout}
@@ -119,7 +134,26 @@ def compose_dict(
         scen_file = Path(scen.source)  # load_file names the scenario by its path
         if not scen_file.is_file():
             raise ValueError(f"{scen.name}: {scen.source!r} is not the scenario's file")
-    connect = f"tcp/router:{ROUTER_PORT}"
+    if tls and not secure:
+        raise ValueError("--tls: needs --secure")
+    proto = "tls" if tls else "tcp"
+    connect = f"{proto}/router:{ROUTER_PORT}"
+    secrets_dir = _var("ISAPF_SECRETS", "./secrets")
+    owner = _var("ISAPF_UID", 0) + ":" + _var("ISAPF_GID", 0)
+
+    def creds(user: str, *extra: str) -> dict[str, Any]:
+        """A secured node's environment and mounts: its own client config, read-only; run
+        as the files' owner (they are 0600), root by default like the world."""
+        if not secure:
+            return {}
+        files = [f"{user}.json5", *extra]
+        mounts = [f"{secrets_dir}/{f}:{SECRETS_MOUNT}/{f}:ro" for f in files]
+        return {
+            "env": {"ISAPF_ZENOH_CONFIG": f"{SECRETS_MOUNT}/{user}.json5"},
+            "volumes": mounts,
+            "user": owner,
+        }
+
     common = {"ISAPF_SWARM": _var("ISAPF_SWARM", swarm), **_variables(values, "every")}
     node_env = {"ISAPF_CONNECT": connect, **common}
     img = _var("ISAPF_IMAGE", image)
@@ -134,11 +168,13 @@ def compose_dict(
         s["restart"] = "no"
         return s
 
+    rc = creds("router", "passwords.txt")
     router = service(
         "router",
         ["router"],
-        {"ISAPF_LISTEN": f"tcp/0.0.0.0:{ROUTER_PORT}", **common},
+        {"ISAPF_LISTEN": f"{proto}/0.0.0.0:{ROUTER_PORT}", **common, **rc.get("env", {})},
         ports=[_var("ISAPF_HOST_PORT", host_port) + f":{ROUTER_PORT}"],
+        **{k: v for k, v in rc.items() if k != "env"},
     )
     if build:
         # one build for every service: they all run the image it tags
@@ -156,6 +192,9 @@ def compose_dict(
     if scen_file is not None:
         world_env["ISAPF_SCENARIO"] = f"{SCENARIO_MOUNT}/{scen_file.name}"
         volumes.append(f"{scen_file.parent.as_posix()}:{SCENARIO_MOUNT}:ro")
+    wc = creds("world")
+    world_env.update(wc.get("env", {}))
+    volumes += wc.get("volumes", [])
     services["world"] = service(
         "world",
         ["world", *world_args],
@@ -171,8 +210,9 @@ def compose_dict(
     # agents wait for the world, anchors for its config: twice the world's join timeout
     node_join = f"{float(join_timeout) * 2:g}"
     for (role, nid), name in service_names(scen).items():
-        env = {"ISAPF_ID": nid, **node_env, "ISAPF_JOIN_TIMEOUT": node_join}
-        services[name] = service(name, [role], env, depends_on=["router"])
+        nc = creds(f"{role}-{nid}")
+        env = {"ISAPF_ID": nid, **node_env, "ISAPF_JOIN_TIMEOUT": node_join, **nc.pop("env", {})}
+        services[name] = service(name, [role], env, depends_on=["router"], **nc)
     return {"services": services, "networks": {"isapf": {}}}
 
 
@@ -186,17 +226,30 @@ def compose_yaml(scenario: str | Scenario, **kw: Any) -> str:
         for o in options.rows("compose")
         if o.name in table and table[o.name] != o.default
     }
-    cmd = " ".join(["isapf compose", name, *options.argv_for("compose", changed)])
+    flags = [*options.argv_for("compose", changed)]
+    flags += ["--secure"] if kw.get("secure") else []
+    flags += ["--tls"] if kw.get("tls") else []
+    cmd = " ".join(["isapf compose", name, *flags])
     head = [
         f"# isapf on docker-compose: the {name} scenario, one container per node.",
         f"# Generated by `{cmd}`",
         "# (isapf/compose.py): regenerate, do not edit.",
+        *(
+            [
+                "# Secured (SECURITY.md): first write the credentials beside this file, with",
+                f"#   {secrets_command(name, kw.get('swarm', 'compose'), tls=bool(kw.get('tls')))}",
+                "# (the ACL names the swarm: keep ISAPF_SWARM; ISAPF_UID/GID: the files' owner).",
+            ]
+            if kw.get("secure")
+            else []
+        ),
         "#   docker compose up --build --exit-code-from world   # docker users",
         "#   containers/build.sh && containers/up.sh [FILE]     # podman, no registry",
         "# The run directory (recording.mcap, summary.json, plots) appears in",
         f"# {kw.get('runs', './runs/compose')} beside this file (ISAPF_RUNS).",
         *_wrap(
-            f"# Compose-time variables: {', '.join(compose_variables())} (containers/README.md).",
+            f"# Compose-time variables: {', '.join(compose_variables(bool(kw.get('secure'))))} "
+            "(containers/README.md).",
             90,
         ),
     ]
@@ -263,6 +316,14 @@ def compose_parser(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-build", action="store_true", help="no build section (image only)")
     p.add_argument(
+        "--secure",
+        action="store_true",
+        help="every node logs in with its own credentials of `isapf secrets`, mounted "
+        "read-only from ISAPF_SECRETS (default ./secrets); the router enforces their "
+        "default-deny ACL (SECURITY.md)",
+    )
+    p.add_argument("--tls", action="store_true", help="with --secure: mutual TLS as well")
+    p.add_argument(
         "--world-arg",
         action="append",
         default=[],
@@ -291,11 +352,16 @@ def cmd_compose(args: argparse.Namespace) -> int:
             join_timeout=args.join_timeout,
             world_args=args.world_arg,
             build=not args.no_build,
+            secure=args.secure,
+            tls=args.tls,
         )
     except ValueError as e:  # ScenarioError is a ValueError
         print(f"isapf compose: {e}", file=sys.stderr)
         return 2
     sys.stdout.write(text)
+    if args.secure:
+        cmd = secrets_command(args.scenario, args.swarm, tls=args.tls)
+        print(f"isapf compose: secured; write its credentials with: {cmd}", file=sys.stderr)
     return 0
 
 

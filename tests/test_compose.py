@@ -247,3 +247,45 @@ def test_docker_compose_validates_generated_files(tmp_path: Path, scenario: str)
     d = _yaml(_docker_compose(["config"], tmp_path))
     if d is not None:
         check_deployment(d, scenario)
+
+
+@pytest.mark.parametrize("tls", [False, True], ids=["usrpwd", "mtls"])
+def test_secured_file_mounts_each_node_its_own_credentials(tls: bool):
+    d = compose.compose_dict("collaborative", secure=True, tls=tls, build=False)
+    if not tls:  # (it checks the tcp endpoints)
+        check_deployment(d, "collaborative")
+    proto = "tls" if tls else "tcp"
+    services = d["services"]
+    assert services["router"]["environment"]["ISAPF_LISTEN"] == f"{proto}/0.0.0.0:7447"
+    for name, v in services.items():
+        env = v["environment"]
+        mounts = [m for m in v.get("volumes", []) if ":/run/secrets/" in m]
+        if name == "router":
+            user = "router"
+            assert any(m.endswith("/passwords.txt:ro") for m in mounts), mounts
+        else:
+            assert env["ISAPF_CONNECT"] == f"{proto}/router:7447"
+            role = v["command"][0]
+            user = "world" if role == "world" else f"{role}-{env['ISAPF_ID']}"
+        mine = f"${{ISAPF_SECRETS:-./secrets}}/{user}.json5:/run/secrets/{user}.json5:ro"
+        assert mine in mounts, (name, mounts)
+        # only its own file (and the router its dictionary), read-only
+        assert len(mounts) == (2 if name == "router" else 1) and all(
+            m.endswith(":ro") for m in mounts
+        )
+        assert env["ISAPF_ZENOH_CONFIG"] == f"/run/secrets/{user}.json5"
+        assert v["user"] == "${ISAPF_UID:-0}:${ISAPF_GID:-0}"
+    text = compose.compose_yaml("collaborative", secure=True, swarm="s9")
+    assert "isapf secrets ./secrets --scenario collaborative --swarm s9 --base /run/secrets" in (
+        text
+    )
+    with pytest.raises(ValueError, match="--tls"):
+        compose.compose_dict("collaborative", tls=True)
+
+
+@needs_docker_compose
+def test_docker_compose_validates_a_secured_file(tmp_path: Path):
+    (tmp_path / "docker-compose.yml").write_text(
+        compose.compose_yaml("collaborative", secure=True, build=False)
+    )
+    _docker_compose(["config", "-q"], tmp_path)

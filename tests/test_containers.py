@@ -188,3 +188,69 @@ def test_compose_deployment_with_podman(image: str, tmp_path: Path):
         + ", ".join(f"{k} {v:.0f}" for k, v in TIMES.items())
         + f"; world loop {s['wall_s']:.1f} s for {s['steps']} steps"
     )
+
+
+@pytest.mark.timeout(2400)
+def test_secured_compose_deployment_with_podman(image: str, tmp_path: Path):
+    """`isapf compose --secure`: every container logs in with its own credentials (mounted
+    read-only, its file only), the router enforces the default-deny ACL; the mission
+    completes with the in-process engine's ground truth, and the host's observer reads it."""
+    project = f"isapfs{uuid.uuid4().hex[:6]}"
+    runs = tmp_path / "runs"
+    seed, zis, swarm = 2, 0.4, f"cs-{uuid.uuid4().hex[:6]}"
+    file = tmp_path / "docker-compose.yml"
+    p = run_cli(
+        [
+            "compose",
+            "collaborative",
+            "--secure",
+            "--no-build",
+            "--swarm",
+            swarm,
+            "--world-arg=--max-steps=300",
+        ]
+    )
+    file.write_text(p.stdout)
+    assert "ISAPF_ZENOH_CONFIG" in p.stdout
+    sec = tmp_path / "secrets"
+    run_cli(
+        [
+            "secrets",
+            str(sec),
+            "--scenario",
+            "collaborative",
+            "--swarm",
+            swarm,
+            "--base",
+            "/run/secrets",
+        ]
+    )
+    env = {
+        "ISAPF_PROJECT": project,
+        "ISAPF_RUNS": str(runs),
+        "ISAPF_HOST_PORT": f"127.0.0.1:{free_port()}",
+        "ISAPF_SEED": str(seed),
+        "ISAPF_ZIS": str(zis),
+        "ISAPF_UP_TIMEOUT": "900",
+    }
+    try:
+        p = _run(["bash", str(UP), str(file)], 1200, **env)
+    finally:
+        left = _leftovers(project)
+        if left:
+            _run(["podman", "rm", "-f", "-t", "2", *left], 120)
+    assert p.returncode == 0, f"containers/up.sh exited {p.returncode}\n{p.stdout}\n{p.stderr}"
+    s = json.loads((runs / "summary.json").read_text())
+    assert s["steps"] == 300, s
+    assert s.get("swarm") == swarm
+    router_log = (runs / "logs" / "router_1.log").read_text()
+    assert "ACL on" in router_log, router_log[-2000:]
+    run_cli(
+        [
+            *("run", "collaborative", "--engine", "inprocess", "--max-steps", "300"),
+            *("--seed", str(seed), "--zis", str(zis), "--no-plots", "--rmse-samples", "0"),
+            *("--quiet", "--out", str(tmp_path / "inprocess")),
+        ]
+    )
+    ref = json.loads((tmp_path / "inprocess" / "summary.json").read_text())
+    assert (s["steps"], s["truth_digest"]) == (ref["steps"], ref["truth_digest"])
