@@ -70,7 +70,7 @@ def test_the_tests_errata_names_exist():
 
 
 #: Files cited by work in progress, to be written by the issue named (remove when landed).
-PROMISED = {"SECURITY.md": "issue 10"}
+PROMISED: dict[str, str] = {}
 
 
 def test_cited_md_files_exist_and_nothing_outside_is_cited():
