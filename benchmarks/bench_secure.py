@@ -59,8 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     digests = {r["truth_digest"] for r in runs}
     assert len(digests) == 1, f"the variants disagree: {digests}"
     med = {
-        v: statistics.median(r["steps_per_s"] for r in runs if r["variant"] == v)
-        for v in VARIANTS
+        v: statistics.median(r["steps_per_s"] for r in runs if r["variant"] == v) for v in VARIANTS
     }
     res = {
         "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
