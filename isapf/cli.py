@@ -50,13 +50,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             faults=_inprocess_faults(scen, faults),
         )
     else:
-        if opts.estimator == "joint":
-            raise UsageError("--estimator joint is centralised: it needs --engine inprocess")
-        if opts.neighbour_info == "current":
-            raise UsageError(
-                "--neighbour-info current needs every agent's links at once: "
-                "it needs --engine inprocess"
-            )
+        options.check_processes(opts)
         from isapf.capacity import TooLarge, check_fits
 
         try:  # before anything starts
@@ -111,7 +105,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def _plots(args: argparse.Namespace, out: Path) -> None:
     """The run's figures, once its recording and summary are on disk (a run of the engines
     writes no figure: the plots sit on the floor above them)."""
-    if not args.no_plots and (out / "summary.json").exists():
+    if not args.no_plots and (out / "summary.json").exists() and (out / "recording.mcap").exists():
         from isapf.plots import make_plots
 
         make_plots(out)
