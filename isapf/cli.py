@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 from isapf import options
 from isapf.cmdline import EXIT_RUNTIME, HelpFormatter, UsageError, load_scenario, run_parser
+from isapf.protocol import swarm_name
 
 if TYPE_CHECKING:
     from isapf.faults import Fault, FaultPlan
@@ -50,13 +51,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             faults=_inprocess_faults(scen, faults),
         )
     else:
-        if opts.estimator == "joint":
-            raise UsageError("--estimator joint is centralised: it needs --engine inprocess")
-        if opts.neighbour_info == "current":
-            raise UsageError(
-                "--neighbour-info current needs every agent's links at once: "
-                "it needs --engine inprocess"
-            )
+        options.check_processes(opts)
         from isapf.capacity import TooLarge, check_fits
 
         try:  # before anything starts
@@ -111,7 +106,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def _plots(args: argparse.Namespace, out: Path) -> None:
     """The run's figures, once its recording and summary are on disk (a run of the engines
     writes no figure: the plots sit on the floor above them)."""
-    if not args.no_plots and (out / "summary.json").exists():
+    if not args.no_plots and (out / "summary.json").exists() and (out / "recording.mcap").exists():
         from isapf.plots import make_plots
 
         make_plots(out)
@@ -185,7 +180,9 @@ def add_run(sub: Any) -> None:
         "embedded router, every node logs in as itself (SECURITY.md)",
     )
     p.add_argument("--tls", action="store_true", help="with --secure: mutual TLS as well")
-    p.add_argument("--swarm", help="swarm name (key prefix isapf/<swarm>/); default: random")
+    p.add_argument(
+        "--swarm", type=swarm_name, help="swarm name (key prefix isapf/<swarm>/); default: random"
+    )
     p.add_argument("--timeout", type=float, help="give up after this many seconds")
     p.add_argument(
         "--restart",

@@ -93,6 +93,17 @@ def test_live_state_derives_the_recordings_scene_and_metrics():
     assert st.rejects.total == 1
 
 
+def test_live_state_skips_unsubscribed_topics_but_keeps_the_paths():
+    st = LiveState("x", None, path_every=1)
+    for s in range(5):
+        assert st.handle("isapf/x/world/truth", _truth(s), s, lambda t, k: False) == []
+        assert st.handle("isapf/x/agent/a1/report", _report(s), s, lambda t, k: False) == []
+    out = st.handle("isapf/x/world/truth", _truth(5), 5, lambda t, k: k == "scene")
+    assert [o.topic for o in out] == ["scene"]
+    path = next(e for e in json.loads(out[0].data)["entities"] if e["id"] == "agent/a1/path")
+    assert len(path["lines"][0]["points"]) == 6  # steps 0..5, seen while nobody watched
+
+
 def test_page_is_package_data_without_external_scripts():
     from isapf.viewpage import page_bytes
 
@@ -151,13 +162,17 @@ def _start_run(out: Path, *extra: str) -> subprocess.Popen[bytes]:
 @pytest.mark.slow
 def test_foxglove_client_sees_the_runs_agents_and_steps(tmp_path: Path):
     """A Foxglove-protocol client on `isapf run --view`: scene and metrics decode to the
-    run's agents and advancing steps; the control plane is offered as services."""
+    run's agents and advancing steps, while another client that never reads is connected;
+    the control plane is offered as services."""
     out = tmp_path / "run"
     port = free_port()
     run = _start_run(out, "--max-steps", "1500", "--view", str(port), "--swarm", swarm_name("v"))
     try:
         ws_port, _ = _view_line(out / "logs" / "view-view.log")
         assert ws_port == port
+        stalled = FoxgloveClient(f"ws://127.0.0.1:{port}")  # subscribes to all, never reads
+        stalled.subscribe_topics(lambda t: True)
+        next(stalled.messages(timeout=5.0), None)
         c = FoxgloveClient(f"ws://127.0.0.1:{port}")
         c.subscribe_topics(lambda t: t == "scene" or t.endswith(("/world/metrics", "/world/truth")))
         entity_ids: set[str] = set()
@@ -195,6 +210,7 @@ def test_foxglove_client_sees_the_runs_agents_and_steps(tmp_path: Path):
         assert len(metric_steps) >= 20 and metric_steps == sorted(metric_steps)
         assert metric_steps[-1] > metric_steps[0]
         c.close()
+        stalled.abort()
         assert run.wait(300) == 0
     finally:
         kill_tree(run.pid)
@@ -203,8 +219,9 @@ def test_foxglove_client_sees_the_runs_agents_and_steps(tmp_path: Path):
 
 @pytest.mark.slow
 def test_a_viewer_that_vanishes_mid_run_leaves_the_truth_unchanged(tmp_path: Path):
-    """`isapf view` joins a running swarm; its client vanishes (no closing handshake), then
-    the view process is SIGKILLed, mid-run: the run's truth digest is the in-process one."""
+    """`isapf view --no-links` joins a running swarm; its client vanishes (no closing
+    handshake), then the view process is SIGKILLed, mid-run: the run's truth digest is the
+    in-process one."""
     steps = ["--max-steps", "1200"]
     run_cli(
         ["run", *RUN, *steps, "--quiet", "--engine", "inprocess", "--out", str(tmp_path / "in")]
@@ -215,7 +232,17 @@ def test_a_viewer_that_vanishes_mid_run_leaves_the_truth_unchanged(tmp_path: Pat
     run = _start_run(out, *steps, "--listen", f"tcp/127.0.0.1:{router}", "--swarm", swarm)
     view_log = tmp_path / "view.log"
     view = subprocess.Popen(
-        [*ISAPF, "view", "--connect", f"tcp/127.0.0.1:{router}", "--swarm", swarm, "--port", "0"],
+        [
+            *ISAPF,
+            "view",
+            "--connect",
+            f"tcp/127.0.0.1:{router}",
+            "--swarm",
+            swarm,
+            "--port",
+            "0",
+            "--no-links",
+        ],
         stdout=subprocess.DEVNULL,
         stderr=open(view_log, "wb"),  # noqa: SIM115
     )
@@ -232,6 +259,7 @@ def test_a_viewer_that_vanishes_mid_run_leaves_the_truth_unchanged(tmp_path: Pat
                 if len(seen_steps) >= 10:
                     break
         assert len(seen_steps) >= 10, "the view showed no steps"
+        assert not [ch for ch in c.channels.values() if ch["topic"].endswith("/obs")]  # --no-links
         assert run.poll() is None, "the run ended before the viewer left: make it longer"
         c.abort()
         time.sleep(0.5)
@@ -335,9 +363,11 @@ def test_the_page_draws_the_agents_and_the_step_advances(tmp_path: Path):
         later = wait_for(lambda s: s["step"] > first["step"] + 20)
         assert later["rows"] == 2 and later["pause"]
         browser.evaluate("document.getElementById('pause').click()")
-        paused = wait_for(lambda s: s["state"] == "paused", 30)
-        time.sleep(1.5)
-        assert page_state()["step"] <= paused["step"] + 2  # the world stopped stepping
+        wait_for(lambda s: s["state"] == "paused", 30)
+        time.sleep(2.0)  # what was in flight when the world paused has been drawn by now
+        paused = page_state()
+        time.sleep(2.0)
+        assert page_state()["step"] == paused["step"]  # the world stopped stepping
         browser.evaluate("document.getElementById('resume').click()")
         resumed = wait_for(lambda s: s["state"] == "running" and s["step"] > paused["step"] + 5)
         wait_for(lambda s: s["step"] > 300, 120)
