@@ -207,7 +207,7 @@ class AgentNode(NodeShell):
             return newest
         if m["step"] == self.last_step and self._last_report is not None:
             # the world sent this step again (its router restarted): send the same report
-            self.report_pub.put(self._last_report)
+            self.report_pub.put(self._last_report, step=self.last_step)
             return newest
         if m["step"] <= self.last_step:
             self.rejects.add(BadMessage("stale_step", f"step {m['step']} <= {self.last_step}"), key)
@@ -243,7 +243,7 @@ class AgentNode(NodeShell):
         if dropped is not None:  # the world adds them up (summary.json: malformed_by_node)
             msg["malformed"] = dropped
         self._last_report = encode(msg)
-        self.report_pub.put(self._last_report)
+        self.report_pub.put(self._last_report, step=self.last_step)
         self.steps += 1
 
     def _new_waypoints(self, wps: list[list[float]]) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from isapf.protocol import encode
+from isapf.protocol import MSG_BEACON, encode
 from isapf.zsession import NodeShell
 
 
@@ -50,7 +50,7 @@ class AnchorNode(NodeShell):
         dropped = self.rejects.field(self.incarnation)
         if dropped is not None:  # the world adds them up (summary.json: malformed_by_node)
             msg["malformed"] = dropped
-        self.pub.put(encode(msg))
+        self.pub.put(encode(msg), step=self.seq, message=MSG_BEACON)
         self.seq += 1
 
     def run(self) -> int:

@@ -151,7 +151,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from isapf.rundir import run_inprocess
 
     scen = load_scenario(args.scenario, args.max_steps)
-    faults = run_plan(scen, args.faults)  # validated before anything starts
+    faults = run_plan(scen, args.faults, args.mode)  # validated before anything starts
     opts = options_from(args)
     out = Path(args.out or f"runs/{scen.name}-z{args.zis:g}-s{args.seed}-{args.engine}")
     if not 0.0 <= args.zis <= 10.0:
@@ -207,18 +207,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _inprocess_faults(scen: Scenario, plan: list[Fault]) -> FaultPlan | None:
-    """The run's fault plan for the in-process engine: radio faults only."""
-    from isapf.faults import RADIO, FaultPlan
+    """The run's fault plan for the in-process engine: every kind, in steps (lockstep;
+    isapf.fault_emulation says what process and network faults do there)."""
+    from isapf.faults import FaultPlan
 
-    if not plan:
-        return None
-    other = sorted({f.kind for f in plan if f.kind not in RADIO})
-    if other:
-        raise UsageError(
-            f"--engine inprocess applies radio faults only; {', '.join(other)} "
-            "need --engine processes"
-        )
-    return FaultPlan(scen, plan)
+    return FaultPlan(scen, plan) if plan else None
 
 
 def _print_run(s: dict[str, Any], out: Path) -> None:

@@ -15,9 +15,9 @@ from typing import Any
 import numpy as np
 
 from agent import brain as agent_brain
-from isapf import channel
+from isapf import channel, fault_emulation
 from isapf.estimators import wls_joint
-from isapf.faults import RADIO, FaultPlan
+from isapf.faults import FaultPlan
 from isapf.params import Options
 from isapf.scenario import Scenario
 from world import brain as world_brain
@@ -139,21 +139,16 @@ def simulate(
     `on_observe(obs, state)`: called with what the agents' brain step is given, every step
     (the batched arrays; e.g. to replay one agent's inputs through `agent.scalar`).
 
-    `faults`: a plan of radio faults (the only kind a channel without processes has), applied
-    exactly as the world process applies them; one mission at a time (its keyed draws use the
-    mission's seed).
+    `faults`: a lockstep fault plan, applied as the world process applies it: radio faults
+    on the channel, process and network faults in steps (`isapf.fault_emulation`); one
+    mission at a time (its keyed draws use the mission's seed).
     """
     p = scen.params
     B = len(seeds)
     if len(z_is) != B:
         raise ValueError("seeds and z_is must have the same length")
     if faults is not None:
-        other = [f.kind for f in faults.faults if f.kind not in RADIO]
-        if other:
-            raise ValueError(
-                f"the in-process engine applies radio faults only, not {other[0]!r}"
-                " (network and process faults need --engine processes)"
-            )
+        fault_emulation.check(faults)
         if B != 1:
             raise ValueError("faults: one mission at a time")
         faults.seed = int(seeds[0])
@@ -172,6 +167,7 @@ def simulate(
         agent_info=np.zeros((B, na, 3)),
     )
     batch = _Batch(np.arange(B), starts, state, beacons, cfg, wcfg, np.zeros((B, na)))
+    view = fault_emulation.WorldView.start(state, beacons.agent_info) if faults else None
 
     T = p.max_steps + 1
     truth_buf = np.zeros((T, B, na, 2))
@@ -188,7 +184,8 @@ def simulate(
         crb_buf[t, rows] = world_brain.true_crb(batch.wcfg, batch.truth)
         lf = None
         if faults is not None:
-            lf = _apply_faults(faults, t, batch, scen, events)
+            assert view is not None
+            lf, ag_in = _apply_faults(faults, t, batch, scen, events, view)
         obs = world_brain.observe(
             batch.wcfg, t, batch.truth, batch.beacons, with_truth=with_truth, faults=lf
         )
@@ -196,13 +193,24 @@ def simulate(
             obs = _joint_override(scen, obs, batch)
         if on_observe is not None:
             on_observe(obs, batch.state)
+        before = batch.state
         batch.state, rep = agent_brain.step(batch.cfg, batch.state, obs)
+        moving = ~rep.done
         if record:
             _record(rec, T, B, t, rows, rep, obs)
+        if faults is not None:
+            assert view is not None
+            rx = fault_emulation.received(faults, scen, t, ag_in, events)
+            batch.state, rep, moving = fault_emulation.after_step(
+                t, before, batch.state, rep, ag_in, rx, view
+            )
+            if record:
+                _record_flags(rec, T, B, t, rows, ag_in, rx)
         all_done = rep.done.all(axis=-1)
         finished = all_done | (t >= p.max_steps)
+        if faults is not None and faults.pending():
+            finished &= t >= p.max_steps  # a mission does not end while a fault runs
         if t < p.max_steps:
-            moving = ~rep.done
             new_truth = world_brain.transition(batch.wcfg, t, batch.truth, rep.u, moving)
             step_len = np.sqrt(((new_truth - batch.truth) ** 2).sum(axis=-1))
         if finished.any():
@@ -243,25 +251,29 @@ def simulate(
 
 
 def _apply_faults(
-    plan: FaultPlan, t: int, batch: _Batch, scen: Scenario, events: list[dict[str, Any]]
-) -> world_brain.LinkFaults | None:
-    """This step's radio faults, in the world process's order: transitions (events), anchor
-    beacons (mis-surveyed offsets), then the link masks (every node alive and fresh)."""
+    plan: FaultPlan,
+    t: int,
+    batch: _Batch,
+    scen: Scenario,
+    events: list[dict[str, Any]],
+    view: fault_emulation.WorldView,
+) -> tuple[world_brain.LinkFaults | None, np.ndarray]:
+    """This step's faults, in the world process's order: transitions (events), anchor
+    beacons (mis-surveyed offsets), then the link masks (nodes out by a fault are silent, and
+    so is an agent whose last report the world heard is not of the step before). Returns the
+    masks and which agents are in (not out)."""
     starts, ends = plan.transitions(t)
-    ev = {"type": "event", "step": t}
-    events.extend(
-        {**ev, "kind": "fault_start", "node": f.node or "", "detail": f.to_dict()} for f in starts
-    )
-    events.extend(
-        {**ev, "kind": "fault_end", "node": f.node or "", "detail": {"id": f.id, "kind": f.kind}}
-        for f in ends
-    )
+    for f in starts:
+        if f.kind == "router_restart":  # the world holds the step: over at the same step
+            plan.end_now(f.id, t)
+            ends.append(f)
+    events.extend(fault_emulation.transition_events(t, starts, ends))
     base = scen.anchor_positions()[None]
     batch.beacons.anchor_pos = np.broadcast_to(
         plan.anchor_positions(t, base), batch.beacons.anchor_pos.shape
     ).copy()
-    na, nb = len(scen.agents), len(scen.anchors)
-    return plan.link_faults(t, (np.ones(na, bool), np.ones(nb, bool)), np.ones(na, bool))
+    ag_in, an_in = fault_emulation.out_masks(plan, scen, t)
+    return plan.link_faults(t, (ag_in, an_in), view.fresh(t)), ag_in
 
 
 def _joint_override(scen: Scenario, obs: agent_brain.Obs, batch: _Batch) -> agent_brain.Obs:
@@ -299,6 +311,22 @@ def _record(
     for name, v in fields:
         if name not in rec:
             rec[name] = np.zeros((T, B, *v.shape[1:]), dtype=v.dtype)
+        rec[name][t, rows] = v
+
+
+def _record_flags(
+    rec: dict[str, np.ndarray],
+    T: int,
+    B: int,
+    t: int,
+    rows: np.ndarray,
+    ag_in: np.ndarray,
+    rx: np.ndarray,
+) -> None:
+    """Which agents the world sent an observation (`sent`) and heard a report from (`rx`)."""
+    for name, v in (("sent", ag_in), ("rx", rx)):
+        if name not in rec:
+            rec[name] = np.ones((T, B, len(v)), dtype=bool)
         rec[name][t, rows] = v
 
 

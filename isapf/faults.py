@@ -2,7 +2,11 @@
 
 A plan is a list of faults, from the scenario's `[[faults]]`, a `--faults FILE`, or
 `isapf ctl fault` at runtime. Each has a kind, a target, a start (`step` in lockstep, `time`
-in seconds in realtime) and an optional `duration` (steps or seconds; omitted = to the end).
+in seconds in realtime) and an optional `duration` (omitted = to the end).
+
+Lockstep: every fault starts at its step and lasts `duration` steps; the world ends it at
+its end step and holds that step until the node is back, so a run is a function of (scenario,
+seed, plan). Realtime: network and process faults last seconds of wall clock.
 
 Who applies what:
 - radio faults (link_cut, beacon_loss, anchor_silence, anchor_offset) are masks the world
@@ -24,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from isapf import rng
+from isapf.protocol import MSG_REPORT
 
 if TYPE_CHECKING:
     from isapf.scenario import Scenario
@@ -33,6 +38,13 @@ RADIO = ("link_cut", "beacon_loss", "anchor_silence", "anchor_offset")
 NETWORK = ("delay", "drop", "partition", "router_restart")
 PROCESS = ("kill", "stop", "restart")
 KINDS = RADIO + NETWORK + PROCESS
+#: Kinds that take their target out (no observations, no report, its robot holds still) for
+#: their steps; the world holds their end step until the node is back (lockstep).
+OUT = ("kill", "stop", "partition")
+#: Kinds whose end the world holds until the node is back (restart: 0 steps out).
+HELD = (*OUT, "restart")
+#: Lockstep durations (steps) of the kinds that always end.
+DEFAULT_STEPS = {"stop": 30, "partition": 50}
 
 #: Fields each kind accepts besides kind/step/time/duration/id.
 _FIELDS: dict[str, tuple[str, ...]] = {
@@ -80,8 +92,8 @@ class Fault:
     def active(self, step: int, elapsed: float | None = None) -> bool:
         """Whether the fault holds at this step (lockstep) or elapsed time (realtime).
 
-        Network and process faults act on the wall clock: the world only starts them (at
-        their step or time); their executor times their `duration` in seconds.
+        Network and process faults: whether they have started (their end is the plan's
+        business: `FaultPlan.transitions`, in steps in lockstep, seconds in realtime).
         """
         if self.kind not in RADIO:
             if self.step is not None:
@@ -96,6 +108,23 @@ class Fault:
                 return False
             return self.duration is None or elapsed < self.time + self.duration
         return False
+
+    def steps(self) -> int | None:
+        """How many steps the fault lasts in lockstep (defaults included); None: to the end
+        of the run (e.g. a kill without restart)."""
+        if self.kind in ("restart", "router_restart"):
+            return 0
+        d = self.duration
+        if self.kind == "kill" and self.restart_after is not None:
+            d = self.restart_after
+        if d is None:
+            d = DEFAULT_STEPS.get(self.kind)
+        return None if d is None else math.ceil(d)
+
+    def end_step(self) -> int | None:
+        """The lockstep step at which the fault ends (its target is back from then on)."""
+        n = self.steps()
+        return None if n is None or self.step is None else self.step + n
 
     def wall_duration(self) -> float | None:
         """How long a network or process fault lasts on the wall clock (its executor's
@@ -211,6 +240,25 @@ def parse_fault(raw: Any, scen: Scenario, where: str, index: int = 0) -> Fault:
     return f
 
 
+def check_fault(f: Fault, mode: str, max_steps: int, where: str) -> None:
+    """A fault that cannot run in this mode raises FaultError naming the field: lockstep
+    counts in steps (no `time`), and every fault that ends does so by the last step."""
+    if mode == "realtime":
+        return
+    if f.time is not None:
+        raise FaultError(
+            f"{where}.time: a start in seconds is for --mode realtime; lockstep counts in "
+            "steps (step = N, duration = D steps)"
+        )
+    end = f.end_step()
+    if end is not None and end > max_steps:
+        field_ = "restart_after" if f.kind == "kill" and f.restart_after is not None else "duration"
+        raise FaultError(
+            f"{where}.{field_}: the fault would end at step {end}, after the mission's last "
+            f"step {max_steps} (--max-steps): a mission does not end while a fault runs"
+        )
+
+
 def parse_plan(
     raw: list[Any], scen: Scenario, *, where: str = "", prefix: str = "faults"
 ) -> list[Fault]:
@@ -235,15 +283,29 @@ def parse_plan(
     return out
 
 
-def run_plan(scen: Scenario, faults_file: str | Path | None = None) -> list[Fault]:
+def run_plan(
+    scen: Scenario, faults_file: str | Path | None = None, mode: str | None = None
+) -> list[Fault]:
     """The faults of a run: the scenario's [[faults]], then those of a `--faults` file; a
-    fault id may not be in both (the second would never start)."""
+    fault id may not be in both (the second would never start). With `mode`, faults that
+    cannot run in it are refused (check_fault)."""
     from isapf.scenario import ScenarioError
 
     plan = parse_plan(list(scen.faults), scen, where=scen.source)
+    if mode is not None:
+        for i, f in enumerate(plan):
+            try:
+                check_fault(f, mode, scen.params.max_steps, f"faults[{i}]")
+            except FaultError as e:
+                raise ScenarioError(f"{scen.source}: {e}") from None
     if faults_file:
         ids = {f.id for f in plan}
         for i, f in enumerate(load_plan_file(faults_file, scen)):
+            if mode is not None:
+                try:
+                    check_fault(f, mode, scen.params.max_steps, f"faults[{i}]")
+                except FaultError as e:
+                    raise ScenarioError(f"{faults_file}: {e}") from None
             if f.id in ids:
                 raise ScenarioError(
                     f"{faults_file}: faults[{i}].id: {f.id!r} is also the id of a fault of "
@@ -285,6 +347,8 @@ class FaultPlan:
     _started_wall: dict[str, float] = field(default_factory=dict)
     _ended: dict[str, int] = field(default_factory=dict)
     _not_applied: dict[str, str] = field(default_factory=dict)
+    _hold: dict[str, dict[str, Any]] = field(default_factory=dict)
+    _drops: dict[str, int] = field(default_factory=dict)
 
     @classmethod
     def empty(cls, scen: Scenario) -> FaultPlan:
@@ -308,8 +372,11 @@ class FaultPlan:
 
     def transitions(self, step: int) -> tuple[list[Fault], list[Fault]]:
         """Faults that start and end at this step (each reported once). Radio faults end
-        by their step (or time) window; network and process faults when their wall-clock
-        duration has passed since their start (their executor times them the same way)."""
+        by their step (or time) window. Lockstep: every other fault ends at its end step
+        (a router_restart when the world sees the router back: `end_now`); a fault of 0
+        steps (restart) starts and ends at the same step. Realtime: network and process
+        faults end when their wall-clock duration has passed since their start (their
+        executor times them the same way)."""
         starts, ends = [], []
         now = time.monotonic()
         el = now - self.t0 if self._realtime else None
@@ -319,9 +386,14 @@ class FaultPlan:
                 self._started[f.id] = step
                 self._started_wall[f.id] = now
                 starts.append(f)
-            elif f.id in self._started and f.id not in self._ended:
+                if f.kind in RADIO or self._realtime:
+                    continue
+            if f.id in self._started and f.id not in self._ended:
                 if f.kind in RADIO:
                     over = not on
+                elif not self._realtime:
+                    end = f.end_step()
+                    over = f.kind != "router_restart" and end is not None and step >= end
                 else:
                     d = f.wall_duration()
                     over = d is not None and now - self._started_wall[f.id] >= d
@@ -329,6 +401,75 @@ class FaultPlan:
                     self._ended[f.id] = step
                     ends.append(f)
         return starts, ends
+
+    def end_now(self, fault_id: str, step: int) -> bool:
+        """End a started fault at this step (the world decides: a router_restart is over
+        when the router is back); False if it was not running."""
+        if fault_id not in self._started or fault_id in self._ended:
+            return False
+        self._ended[fault_id] = step
+        return True
+
+    # -- lockstep schedule ---------------------------------------------------------------
+    @property
+    def lockstep(self) -> bool:
+        return not self._realtime
+
+    def _running(self, kinds: tuple[str, ...]) -> list[Fault]:
+        return [
+            f
+            for f in self.faults
+            if f.kind in kinds
+            and f.id in self._started
+            and f.id not in self._ended
+            and f.id not in self._not_applied
+        ]
+
+    def out(self, step: int) -> set[str]:
+        """Lockstep: the nodes a kill, stop or partition takes out at this step (no
+        observations, no report, not heard: their robot holds still). Empty in realtime,
+        where the world only sees what liveliness and the deadline tell it."""
+        if self._realtime:
+            return set()
+        return {f.node for f in self._running(OUT) if f.node is not None}
+
+    def dropped(self, step: int, node: str) -> bool:
+        """Lockstep: whether a running `drop` fault loses this node's report of this step
+        (the node draws the same keyed number and does not send it)."""
+        if self._realtime:
+            return False
+        return any(
+            f.node == node and rng.drop(self.seed, f.probability, step, node, MSG_REPORT)
+            for f in self._running(("drop",))
+        )
+
+    def pending(self) -> bool:
+        """Lockstep: a started fault that the world will end is still running (the mission
+        does not end before it has ended and its node is back)."""
+        if self._realtime:
+            return False
+        return any(f.end_step() is not None for f in self._running(KINDS))
+
+    def note_hold(self, fault_id: str, held_steps: int, hold_s: float, back: bool) -> None:
+        """What the world's hold for a fault's node cost: steps held, wall seconds, whether
+        the node came back within the grace."""
+        self._hold[fault_id] = {"held_steps": held_steps, "hold_s": round(hold_s, 4), "back": back}
+
+    def note_dropped(self, fault_id: str) -> None:
+        self._drops[fault_id] = self._drops.get(fault_id, 0) + 1
+
+    def drop_fault(self, step: int, node: str) -> Fault | None:
+        """The running `drop` fault that loses this node's report of this step, if any."""
+        for f in self._running(("drop",)):
+            if f.node == node and rng.drop(self.seed, f.probability, step, node, MSG_REPORT):
+                return f
+        return None
+
+    def check_mode(self, mode: str, max_steps: int, where: str = "faults") -> None:
+        """Faults that cannot run in this mode: in lockstep a start in seconds (`time`),
+        or an end after the mission's last step (the mission would end while it runs)."""
+        for i, f in enumerate(self.faults):
+            check_fault(f, mode, max_steps, f"{where}[{i}]")
 
     # -- radio ------------------------------------------------------------------------------
     def anchor_positions(self, step: int, apos: np.ndarray) -> np.ndarray:
@@ -427,6 +568,9 @@ class FaultPlan:
         f = parse_fault(body, self.scen, "fault")
         if any(g.id == f.id for g in self.faults):
             raise FaultError(f"fault.id: duplicate fault id {f.id!r}")
+        check_fault(f, mode, self.scen.params.max_steps, "fault")
+        if mode != "realtime" and f.step is not None and f.step <= now_step:
+            raise FaultError(f"fault.step: {f.step} has passed (the world is at step {now_step})")
         return f.to_dict()
 
     def add_runtime(self, spec: dict[str, Any]) -> Fault:
@@ -440,14 +584,30 @@ class FaultPlan:
     def not_applied(self, fault_id: str, why: str) -> None:
         self._not_applied[fault_id] = why
 
-    def applied(self) -> list[dict[str, Any]]:
-        """Faults that took effect: kind, target, start step and end step (None = to the end)."""
+    def applied(self, last_step: int | None = None) -> list[dict[str, Any]]:
+        """Faults that took effect: kind, target, start step and end step (None = to the end),
+        and what each did in steps: `out_steps` (steps its target was out: cut, dead, stopped,
+        partitioned, or, for a drop, steps whose report was lost), `held_steps` and `hold_s`
+        (the steps the world held waiting for the node to be back, and their wall time)."""
         out = []
         for f in self.faults:
             if f.id in self._started:
                 d = f.to_dict()
-                d["started_step"] = self._started[f.id]
-                d["ended_step"] = self._ended.get(f.id)
+                s0, s1 = self._started[f.id], self._ended.get(f.id)
+                d["started_step"] = s0
+                d["ended_step"] = s1
+                if f.kind == "drop":
+                    d["out_steps"] = self._drops.get(f.id, 0)
+                elif f.kind in RADIO or f.kind in OUT:
+                    last = s1 if s1 is not None else last_step + 1 if last_step is not None else s0
+                    d["out_steps"] = max(last - s0, 0)
+                else:
+                    d["out_steps"] = 0
+                hold = self._hold.get(f.id, {})
+                d["held_steps"] = hold.get("held_steps", 0)
+                d["hold_s"] = hold.get("hold_s", 0.0)
+                if "back" in hold:
+                    d["back"] = hold["back"]
                 d["target"] = f.node or (
                     list(f.between)
                     if f.between

@@ -162,11 +162,21 @@ class ProcessGroup:
 class FaultExecutor:
     """Executes the process and router faults the world announces (kill, stop, restart,
     router_restart) on the processes this launcher owns, and acknowledges each to the world,
-    which holds the step until then so that a fault lands on its step."""
+    which holds the step until then so that a fault lands on its step.
+
+    Lockstep: a kill's restart and a stop's SIGCONT wait for the world's `fault_end` (at the
+    fault's end step, which the world holds until the node is back); realtime: they are
+    timed in seconds."""
 
     def __init__(self, launcher: Launcher) -> None:
         self.l = launcher
         self.applied: list[dict[str, Any]] = []
+        self._ends: dict[str, Any] = {}  # fault id -> what ends it (lockstep)
+        self._lock = threading.Lock()
+
+    @property
+    def lockstep(self) -> bool:
+        return self.l.spec.mode != "realtime"
 
     def role_of(self, node: str) -> str:
         scen = self.l.spec.scen
@@ -177,6 +187,9 @@ class FaultExecutor:
         raise LaunchError(f"fault target {node!r} is not a node of the scenario")
 
     def on_event(self, m: dict[str, Any]) -> None:
+        if m["kind"] == "fault_end":
+            self._on_end(m)
+            return
         if m["kind"] != "fault_start":
             return
         d = m.get("detail") or {}
@@ -210,6 +223,41 @@ class FaultExecutor:
         )
         if kind != "router_restart":
             self.ack(d.get("id", "?"), ok, err)
+
+    def _on_end(self, m: dict[str, Any]) -> None:
+        """Lockstep: the world ended a fault at its end step: restart / continue the node (in
+        a thread: the recorder's callback must not wait for a process to start)."""
+        d = m.get("detail") or {}
+        fid = str(d.get("id"))
+        with self._lock:
+            end = self._ends.pop(fid, None)
+        if end is None:
+            return
+        kind, node, fn = end
+
+        def run() -> None:
+            from isapf.zsession import fault_confirmed
+
+            if not fault_confirmed(self.l.session, self.l.keys, fid, kind, node, ended=True):
+                log.warning("fault %s (%s): the world did not confirm its end: ignored", fid, kind)
+                with self._lock:
+                    self._ends[fid] = end  # a forged end: the real one is still to come
+                return
+            try:
+                fn()
+            except Exception as e:  # report, never crash the launcher
+                log.warning("fault %s (%s): ending it failed: %s", fid, kind, e)
+
+        threading.Thread(target=run, daemon=True, name=f"fault-end-{fid}").start()
+
+    def _at_end(self, d: dict[str, Any], delay: float | None, fn: Any, *args: Any) -> None:
+        """Run fn(*args) when the fault ends: at the world's fault_end (lockstep), after
+        `delay` s (realtime; None: never)."""
+        if self.lockstep:
+            with self._lock:
+                self._ends[str(d.get("id"))] = (d["kind"], d.get("node"), lambda: fn(*args))
+        elif delay is not None:
+            self._later(float(delay), fn, *args)
 
     def ack(self, fid: str, ok: bool, err: str | None) -> None:
         import json
@@ -251,7 +299,7 @@ class FaultExecutor:
                 c.popen.wait(5)
             back = d.get("restart_after", dur)  # restart_after, else duration; None = stays dead
             if back is not None:
-                self._later(float(back), procs.restart, role, node)
+                self._at_end(d, back, procs.restart, role, node)
         elif kind == "stop":
             procs.kill(c, signal.SIGSTOP)
             c.stopped = True
@@ -260,7 +308,7 @@ class FaultExecutor:
                 procs.kill(c, signal.SIGCONT)
                 c.stopped = False
 
-            self._later(float(dur if dur is not None else 3.0), cont)
+            self._at_end(d, dur if dur is not None else 3.0, cont)
         elif kind == "restart":
             procs.restart(role, node)
 

@@ -76,7 +76,7 @@ def cmd_world(args: argparse.Namespace) -> int:
     opts = options_from(args)
     if opts.estimator == "joint":
         raise UsageError("--estimator joint is centralised: use --engine inprocess")
-    faults = run_plan(scen, args.faults)
+    faults = run_plan(scen, args.faults, args.mode)
     wopts = WorldOptions(
         mode=args.mode,
         rate=args.rate,

@@ -27,6 +27,10 @@ MAX_KINDS = 64
 
 log = logging.getLogger("isapf.protocol")
 
+#: Keys of the messages a `drop` fault draws for (rng.drop: seed, step, node, message).
+MSG_REPORT = 0
+MSG_BEACON = 1
+
 
 class BadMessage(ValueError):
     """A message that is dropped; `kind` says why (counted per kind)."""
@@ -250,8 +254,12 @@ SPECS: dict[str, tuple[dict[str, Callable[[Any, str], Any]], tuple[str, ...]]] =
             "delay_ms": _nonneg,
             "probability": _nonneg,
             "step": _int,
+            "steps": _opt(_int),
+            "lockstep": _bool,
+            "seed": _int,
+            "end": _bool,
         },
-        ("duration_s", "delay_ms", "probability", "step"),
+        ("duration_s", "delay_ms", "probability", "step", "steps", "lockstep", "seed", "end"),
     ),
 }
 

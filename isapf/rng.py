@@ -25,6 +25,7 @@ TRANSITION = 2
 MONTE_CARLO = 3
 BEACON_LOSS = 4
 HOSTILE = 5
+DROP = 6
 
 
 def entity_key(name: str) -> int:
@@ -83,6 +84,14 @@ def normal(seed: int | np.ndarray, stream: int, *keys: np.ndarray | int) -> np.n
         u1 = _unit(_mix(h ^ _C1))
         u2 = _unit(_mix(h ^ _C2))
     return np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
+
+
+def drop(seed: int, probability: float, step: int, node: str, message: int) -> bool:
+    """Whether a `drop` fault loses a node's message: keyed by (seed, step, node, message), so
+    the node that drops it and the world that stops waiting for it draw the same number."""
+    k = np.array([step, entity_key(node), message], dtype=np.uint64)
+    u = uniform(seed, DROP, k[0:1], k[1:2], k[2:3])[0]
+    return bool(u < probability)
 
 
 def pair_keys(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

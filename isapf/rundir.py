@@ -88,7 +88,11 @@ def inprocess_messages(
             obs: dict[str, Any] = {"type": "obs", "id": aid, "step": t, "links": links}
             if opts.positions == "true":
                 obs["true_pos"] = res.truth[t, i].tolist()
+            if "sent" in rec and not rec["sent"][t, i]:
+                continue  # out (a process or network fault): no observation, no report
             out.append((k.obs(aid), obs, t))
+            if "rx" in rec and not rec["rx"][t, i]:
+                continue  # its report was lost (a drop fault)
             out.append(
                 (
                     k.report(aid),
@@ -161,7 +165,7 @@ def run_inprocess(
 ) -> dict[str, Any]:
     """`isapf run --engine inprocess`: one mission, its recording, summary and plots.
 
-    `faults` (a FaultPlan of radio faults) is applied as the world process would apply it.
+    `faults` (a lockstep FaultPlan) is applied as the world process would apply it.
     """
     from isapf.record import RecordWriter
 
@@ -205,7 +209,7 @@ def run_inprocess(
         crb=res.crb,
         rmse=rmse,
         nodes=[{"role": "inprocess", "id": "engine", "pid": os.getpid()}],
-        faults=faults.applied() if faults is not None else [],
+        faults=faults.applied(res.steps) if faults is not None else [],
         events=_count_events(res.events),
         extra={"swarm": swarm},
     )

@@ -14,7 +14,6 @@ import json
 import logging
 import os
 import queue
-import random
 import signal
 import socket
 import sys
@@ -165,21 +164,29 @@ def die_with_parent() -> None:
 
 
 def fault_confirmed(
-    session: zenoh.Session | None, keys: Keys, fault_id: str, kind: str, node: str | None
+    session: zenoh.Session | None,
+    keys: Keys,
+    fault_id: str,
+    kind: str,
+    node: str | None,
+    *,
+    ended: bool = False,
+    timeout: float = 2.0,
 ) -> bool:
     """Whether the world (asked on ctl/fault_check) started this fault, of this kind, on this
-    node: a fault command is a put, which anyone on the router could forge."""
+    node (with `ended`: and has ended it): a fault command is a put, which anyone on the
+    router could forge."""
     if session is None:
         return False
     body = json.dumps({"id": fault_id}).encode()
     try:
-        for reply in session.get(keys.ctl("fault_check"), payload=body, timeout=2.0):
+        for reply in session.get(keys.ctl("fault_check"), payload=body, timeout=timeout):
             if reply.ok is None:
                 continue
             r = json.loads(reply.ok.payload.to_bytes())
             f = r.get("fault") or {}
             if r.get("started") and f.get("kind") == kind and f.get("node") == node:
-                return True
+                return bool(r.get("ended")) if ended else True
     except Exception as e:
         log.debug("fault_check: %s", e)
     return False
@@ -221,8 +228,10 @@ class Pub:
             reliability=zenoh.Reliability.RELIABLE,
         )
 
-    def put(self, payload: bytes) -> None:
-        self.shell.send(self, payload)
+    def put(self, payload: bytes, step: int | None = None, message: int = 0) -> None:
+        """Send (through the node's network faults); `step` and `message` key a drop's
+        draw (a report: its step; a beacon: its sequence number)."""
+        self.shell.send(self, payload, step, message)
 
     def undeclare(self) -> None:
         if self.pub is not None:
@@ -232,13 +241,54 @@ class Pub:
 
 
 @dataclass
-class NetFaults:
-    """Network faults a node applies to its own outgoing traffic (fault kinds delay, drop)."""
+class NetFault:
+    """One running delay or drop of this node. Lockstep: it acts on the messages of its steps
+    [first, end) (a report's step), and on unstepped ones (beacons) until the world ends it;
+    realtime: until its wall-clock duration is over."""
 
-    drop_p: float = 0.0
-    delay_s: float = 0.0
+    id: str
+    kind: str
+    value: float  # drop: probability; delay: seconds
+    seed: int = 0
+    first: int | None = None
+    end: int | None = None
+
+    def covers(self, step: int | None, message: int) -> bool:
+        if self.first is None or step is None or message != 0:
+            return True
+        return step >= self.first and (self.end is None or step < self.end)
+
+
+@dataclass
+class NetFaults:
+    """Network faults a node applies to its own outgoing traffic (fault kinds delay, drop).
+    A drop's draw is keyed by (seed, step, node, message) (rng.drop): the world, which knows
+    the plan, draws the same number and does not wait for a report that is dropped."""
+
+    running: dict[str, NetFault] = field(default_factory=dict)
     dropped: int = 0
     delayed: int = 0
+    sent: int = 0  # messages without a step: their draws are keyed by this count
+
+    def drops(self, node: str, step: int | None, message: int) -> bool:
+        from isapf import rng
+
+        if step is None:
+            step, message = self.sent, message + 2
+        return any(
+            f.kind == "drop"
+            and f.covers(step, message)
+            and rng.drop(f.seed, f.value, step, node, message)
+            for f in list(self.running.values())
+        )
+
+    def delay_s(self, step: int | None, message: int) -> float:
+        ds = [
+            f.value
+            for f in list(self.running.values())
+            if f.kind == "delay" and f.covers(step, message)
+        ]
+        return max(ds, default=0.0)
 
 
 class NodeShell:
@@ -408,17 +458,20 @@ class NodeShell:
             self.session.put(key, encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
 
     # -- sending with the node's network faults -------------------------------------------------
-    def send(self, pub: Pub, payload: bytes) -> None:
+    def send(self, pub: Pub, payload: bytes, step: int | None = None, message: int = 0) -> None:
         net = self.net
         if self.partitioned.is_set():
             return
-        if net.drop_p > 0.0 and random.random() < net.drop_p:
-            net.dropped += 1
-            return
-        if net.delay_s > 0.0:
-            net.delayed += 1
-            self._schedule(pub, payload, time.monotonic() + net.delay_s)
-            return
+        if net.running:
+            net.sent += step is None
+            if net.drops(self.node_id, step, message):
+                net.dropped += 1
+                return
+            delay = net.delay_s(step, message)
+            if delay > 0.0:
+                net.delayed += 1
+                self._schedule(pub, payload, time.monotonic() + delay)
+                return
         with self._lock:
             if pub.pub is not None:
                 pub.pub.put(payload)
@@ -473,43 +526,90 @@ class NodeShell:
         threading.Thread(target=self.apply_fault, args=(m,), daemon=True, name="fault").start()
 
     def apply_fault(self, m: dict[str, Any]) -> None:
-        """delay / drop for `duration_s` (or until the end), partition for `duration_s`.
+        """delay / drop, partition: for `steps` steps in lockstep (the world ends them: a
+        message with `end`, or, for a partition, its answer to the node's probes), for
+        `duration_s` seconds in realtime (none: to the end).
 
         Called with one of `_fault_checks` taken (by `_on_fault`); frees it once the world has
-        answered whether it started this fault."""
-        kind, dur = m["kind"], m.get("duration_s")
+        answered whether it started (or, for an end, ended) this fault."""
+        from isapf.protocol import BadMessage
+
+        kind, dur, fid = m["kind"], m.get("duration_s"), m["fault_id"]
+        end = bool(m.get("end"))
         try:
-            ok = fault_confirmed(self.session, self.keys, m["fault_id"], kind, self.node_id)
+            ok = fault_confirmed(self.session, self.keys, fid, kind, self.node_id, ended=end)
         finally:
             self._fault_checks.release()
         if not ok:
-            from isapf.protocol import BadMessage
-
-            self.rejects.add(BadMessage("unconfirmed_fault", f"{m['fault_id']} ({kind})"))
+            self.rejects.add(BadMessage("unconfirmed_fault", f"{fid} ({kind})"))
             return
-        self.log.warning(
-            "fault %s: %s for %s s",
-            m.get("fault_id"),
-            kind,
-            "the rest of the run" if dur is None else f"{dur:g}",
-        )
-        if kind == "delay":
-            self.net.delay_s = float(m.get("delay_ms", 0.0)) / 1000.0
-        elif kind == "drop":
-            self.net.drop_p = float(m.get("probability", 1.0))
+        if end:
+            if self.net.running.pop(fid, None) is not None:
+                self.log.warning("fault %s: %s ended", fid, kind)
+            return
+        lockstep = bool(m.get("lockstep"))
+        steps = m.get("steps")
+        n, unit = (steps, "steps") if lockstep else (dur, "s")
+        how_long = None if n is None else f"{n:g} {unit}"
+        self.log.warning("fault %s: %s for %s", fid, kind, how_long or "the rest of the run")
+        if kind in ("delay", "drop"):
+            first = int(m.get("step", 0)) if lockstep else None
+            value = m.get("delay_ms", 0.0) / 1000.0 if kind == "delay" else m.get("probability")
+            self.net.running[fid] = NetFault(
+                fid,
+                kind,
+                float(value if value is not None else 1.0),
+                seed=int(m.get("seed", 0)),
+                first=first,
+                end=None if first is None or steps is None else first + int(steps),
+            )
         elif kind == "partition":
-            self.partition(dur if dur is not None else 5.0)
+            if lockstep:
+                self.partition_until_ended(fid)
+            else:
+                self.partition(dur if dur is not None else 5.0)
             return
         else:
             self.log.warning("fault kind %r is not applied by nodes", kind)
             return
-        if dur is not None:
+        if dur is not None and not lockstep:
             self.stop.wait(dur)
-            if kind == "delay":
-                self.net.delay_s = 0.0
-            else:
-                self.net.drop_p = 0.0
-            self.log.warning("fault %s: %s ended", m.get("fault_id"), kind)
+            self.net.running.pop(fid, None)
+            self.log.warning("fault %s: %s ended", fid, kind)
+
+    #: A node partitioned in lockstep looks for the world's end of its partition this often.
+    PROBE_S = 0.1
+
+    def partition_until_ended(self, fault_id: str) -> None:
+        """Lockstep: cut this node from the router until the world has ended the partition
+        (at its end step). Every PROBE_S the node opens a session that declares nothing (the
+        world does not see it back) and asks ctl/fault_check; once the answer is `ended`, that
+        session becomes the node's own, with everything declared again."""
+        with self._lock:
+            self.partitioned.set()
+            self._close_session()
+        self.log.warning("partitioned from the router until the world ends %s", fault_id)
+        while not self.stop.wait(self.PROBE_S):
+            try:
+                probe = zenoh.open(self._cfg)
+            except zenoh.ZError:
+                continue
+            if fault_confirmed(
+                probe, self.keys, fault_id, "partition", self.node_id, ended=True, timeout=1.0
+            ):
+                with self._lock:
+                    self.session = probe
+                    try:
+                        for kind, spec in self._decls:
+                            self._declare(kind, spec)
+                    finally:
+                        self.partitioned.clear()
+                    if self._announced:
+                        self.put(self.keys.hello(self.role, self.node_id), self.hello_message())
+                self.log.warning("partition over: reconnected")
+                return
+            with contextlib.suppress(Exception):
+                probe.close()
 
     def partition(self, duration_s: float) -> None:
         """Cut this node from the router: close the session, wait, open a new one and declare
