@@ -7,10 +7,13 @@ carries the wall clock `t` at which the world decided it) and the fault's start 
 
 - detection: from the fault's start to the world's reaction (node_lost, router_lost, the
   first missed_step), seconds;
-- recovery: from the end of the fault (its start + its duration: the executor's timing) to
-  the node being back (node_recovered, router_recovered), seconds; for radio faults, steps
-  from the end of the fault until the affected agent's 10-step mean estimate error is back
-  under 1.5 m (the world applies radio faults at their step: detection is not a question).
+- recovery: from the end of the fault (lockstep: its fault_end event, at its end step;
+  realtime: its start + its duration, the executor's timing) to the node being back
+  (node_recovered, router_recovered), seconds; for radio faults, steps from the end of the
+  fault until the affected agent's 10-step mean estimate error is back under 1.5 m (the
+  world applies radio faults at their step: detection is not a question);
+- lockstep, from summary.json: the steps the node was out (`out_steps`), the steps the world
+  held waiting for it (`held_steps`) and the wall time of that hold (`hold_s`).
 
 Medians (and min-max) over the runs; writes benchmarks/results/faults.json and prints a
 markdown table.
@@ -123,17 +126,22 @@ def _recovery_steps(rec: Any, aids: list[str], end: int) -> int | None:
 
 
 def m_process(node: str, back_s: float | None) -> Callable[[dict, Any], dict[str, Any]]:
+    """`back_s`: the realtime duration (s); lockstep times recovery from the fault_end."""
+
     def f(s: dict, rec: Any) -> dict[str, Any]:
         (start,) = _ev(rec, "fault_start")
         lost = _first(rec, "node_lost", node)
         miss = _first(rec, "missed_step", node)
         back = _first(rec, "node_recovered", node, after=lost["step"] if lost else 0)
+        end = _first(rec, "fault_end")
         out: dict[str, Any] = {"completed": s["completed"]}
         if miss:
             out["first_missed_step_s"] = miss["t"] - start["t"]
         if lost:
             out["detect_s"] = lost["t"] - start["t"]
-        if back and back_s is not None:
+        if back and s.get("mode") == "lockstep" and end:
+            out["recover_s"] = back["t"] - end["t"]
+        elif back and back_s is not None:
             out["recover_s"] = back["t"] - (start["t"] + back_s)
         if back and lost:
             out["outage_steps"] = back["step"] - lost["step"]
@@ -221,10 +229,19 @@ def m_drop(node: str, dur: float) -> Callable[[dict, Any], dict[str, Any]]:
         out: dict[str, Any] = {"completed": s["completed"], "missed_steps": len(miss)}
         if miss:
             out["detect_s"] = miss[0]["t"] - start["t"]
-            out["last_miss_after_end_s"] = miss[-1]["t"] - (start["t"] + dur)
+            if s.get("mode") == "realtime":
+                out["last_miss_after_end_s"] = miss[-1]["t"] - (start["t"] + dur)
         return out
 
     return f
+
+
+def fault_steps(s: dict) -> dict[str, Any]:
+    """What the fault did in steps, and the world's hold for it (summary.json, lockstep)."""
+    if s.get("mode") != "lockstep" or len(s.get("faults", [])) != 1:
+        return {}
+    (f,) = s["faults"]
+    return {k: f[k] for k in ("out_steps", "held_steps", "hold_s") if k in f}
 
 
 #: kind -> (fault table, extra run args, z_is, measurement, what the reference run is for)
@@ -260,19 +277,19 @@ CASES: dict[str, tuple[dict[str, Any], tuple[str, ...], float, Any]] = {
         m_radio(["agent1", "agent2"]),
     ),
     "delay": (
-        {"kind": "delay", "node": "agent1", "delay_ms": 40.0, "step": S, "duration": 1.5},
+        {"kind": "delay", "node": "agent1", "delay_ms": 40.0, "step": S, "duration": 100},
         (),
         0.4,
         m_delay(40.0),
     ),
     "drop": (
-        {"kind": "drop", "node": "agent1", "probability": 0.5, "step": S, "duration": 1.5},
-        ("--step-timeout", "0.25"),
+        {"kind": "drop", "node": "agent1", "probability": 0.5, "step": S, "duration": 100},
+        (),
         0.4,
         m_drop("agent1", 1.5),
     ),
     "partition": (
-        {"kind": "partition", "node": "agent1", "step": S, "duration": 2.5},
+        {"kind": "partition", "node": "agent1", "step": S, "duration": 100},
         (),
         0.4,
         m_process("agent1", 2.5),
@@ -284,19 +301,19 @@ CASES: dict[str, tuple[dict[str, Any], tuple[str, ...], float, Any]] = {
         m_router(1.0),
     ),
     "kill": (
-        {"kind": "kill", "node": "agent2", "restart_after": 1.0, "step": S},
+        {"kind": "kill", "node": "agent2", "duration": 100, "step": S},
         (),
         0.0,
         m_process("agent2", 1.0),
     ),
     "kill_anchor": (
-        {"kind": "kill", "node": "N5", "restart_after": 0.5, "step": 50},
+        {"kind": "kill", "node": "N5", "duration": 50, "step": 50},
         (),
         0.0,
         m_process("N5", 0.5),
     ),
     "stop": (
-        {"kind": "stop", "node": "agent2", "duration": 4.0, "step": S},
+        {"kind": "stop", "node": "agent2", "duration": 100, "step": S},
         (),
         0.0,
         m_process("agent2", 4.0),
@@ -406,6 +423,15 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 #: Kinds whose times are wall-clock (process and network faults): also measured in realtime.
 REALTIME_KINDS = ("kill", "kill_anchor", "stop", "restart", "partition", "router_restart")
+#: Realtime durations (s) of the cases whose lockstep duration is in steps.
+REALTIME_DURATION = {
+    "kill": 1.0,
+    "kill_anchor": 0.5,
+    "stop": 4.0,
+    "partition": 2.5,
+    "delay": 1.5,
+    "drop": 1.5,
+}
 
 
 def fault_step(kind: str) -> int:
@@ -460,6 +486,8 @@ def main(argv: list[str] | None = None) -> int:
                         if args.realtime:
                             fault = {k: v for k, v in fault.items() if k != "step"}
                             fault["time"] = fault_step(kind) / args.realtime
+                            if kind in REALTIME_DURATION:
+                                fault["duration"] = REALTIME_DURATION[kind]
                             extra = (*extra, "--mode", "realtime", "--rate", str(args.realtime))
                         s, rec = run_swarm(
                             tmp,
@@ -469,7 +497,7 @@ def main(argv: list[str] | None = None) -> int:
                             zis=zis,
                             extra=extra,
                         )
-                        rows.append(measure(s, rec))
+                        rows.append({**measure(s, rec), **fault_steps(s)})
                 except Exception as e:  # report and go on with the other kinds
                     rows.append({"error": f"{type(e).__name__}: {e}"[:300]})
                 print(f"{kind} run {i + 1}/{args.runs}: {rows[-1]}", flush=True)

@@ -581,6 +581,9 @@ class FaultPlan:
     def is_started(self, fault_id: str) -> bool:
         return fault_id in self._started
 
+    def was_applied(self, fault_id: str) -> bool:
+        return fault_id in self._started and fault_id not in self._not_applied
+
     def not_applied(self, fault_id: str, why: str) -> None:
         self._not_applied[fault_id] = why
 

@@ -1,7 +1,9 @@
-"""One test per fault kind, over real processes (`isapf run --faults`): each checks an invariant
-before the fault (the run equals the clean one up to the fault's step, bit for bit) and again
-after recovery (the mission completes, the estimate error returns under a bound, the record
-is complete), plus what the swarm must do during the fault (FAULTS.md).
+"""Fault plans and the radio faults over real processes (`isapf run --faults`): each checks an
+invariant before the fault (the run equals the clean one up to the fault's step, bit for bit)
+and again after recovery (the mission completes, the estimate error returns under a bound,
+the record is complete), plus what the swarm must do during the fault (FAULTS.md). The
+network and process faults in lockstep are checked by tests/test_fault_examples.py (one test
+per example plan); this file keeps the lone agent's kill and the realtime faults.
 
 The clean reference is the in-process engine with the same scenario and seed (the contract of
 test_swarm.py: a fault-free lockstep run over processes gives the same truth).
@@ -30,8 +32,6 @@ SIGMA_TR = 0.001  # the scenario's motion noise (params.sigma_tr)
 #: geometry (its neighbour parked out of range after a long outage) at 2-2.7 m; an estimate
 #: that was lost, or a restart from anywhere but the last estimate, is off by 5 m or more.
 ERR_BOUND = 3.0
-#: process faults cost wall-clock time while the lockstep world runs on: room to finish
-LONG = ("--max-steps", "6000")
 
 
 # -- helpers ------------------------------------------------------------------------------------
@@ -222,13 +222,6 @@ def fault_entry(r: Run, fid: str) -> dict[str, Any]:
 
 def links_of(obs: dict[str, Any], kind: str | None = None) -> set[str]:
     return {ln["tx"] for ln in obs["links"] if kind is None or ln["kind"] == kind}
-
-
-def lost_interval(r: Run, node: str) -> tuple[int, int]:
-    (lost,) = r.events("node_lost", node)
-    rec = [e for e in r.events("node_recovered", node) if e["step"] >= lost["step"]]
-    assert rec, f"{node} was not recovered"
-    return int(lost["step"]), int(rec[0]["step"])
 
 
 # -- examples -----------------------------------------------------------------------------------
@@ -475,139 +468,6 @@ def test_anchor_offset_biases_then_recovers(tmp_path: Path, tmp_path_factory: An
     assert_record_complete(r)
 
 
-# -- network ------------------------------------------------------------------------------------
-
-
-@pytest.mark.slow
-def test_delay_below_the_step_timeout_changes_nothing(tmp_path: Path, tmp_path_factory: Any):
-    S, MS, DUR = 100, 40.0, 1.5
-    clean = clean_run(tmp_path_factory)
-    r = faulted_run(
-        tmp_path,
-        [
-            {
-                "id": "slow",
-                "kind": "delay",
-                "node": "agent1",
-                "delay_ms": MS,
-                "step": S,
-                "duration": DUR,
-            }
-        ],
-    )
-    assert r.s["truth_digest"] == clean.s["truth_digest"]
-    assert r.s["events"].get("missed_step", 0) == 0
-    # the delay did happen: steps from S on took >= the delay, for about DUR seconds
-    from isapf.record import iter_messages
-
-    t_ns = {m["step"]: ns for topic, m, ns in iter_messages(r.out) if topic.endswith("/truth")}
-    dt = np.diff([t_ns[t] for t in range(S, S + 60)]) / 1e9
-    slow = int((dt > 0.9 * MS / 1000).sum())
-    assert slow >= 20, dt
-    f = fault_entry(r, "slow")
-    assert f["ended_step"] is not None and S < f["ended_step"] < S + 80
-    assert_record_complete(r)
-
-
-@pytest.mark.slow
-def test_drop_misses_steps_and_the_robot_holds_still(tmp_path: Path, tmp_path_factory: Any):
-    S, P, DUR = 100, 0.5, 1.5
-    clean = clean_run(tmp_path_factory)
-    r = faulted_run(
-        tmp_path,
-        [
-            {
-                "id": "lossy",
-                "kind": "drop",
-                "node": "agent1",
-                "probability": P,
-                "step": S,
-                "duration": DUR,
-            }
-        ],
-        extra=("--step-timeout", "0.25"),
-    )
-    assert same_prefix(r, clean, S)
-    missed = r.events("missed_step")
-    assert missed and {e["node"] for e in missed} == {"agent1"}
-    assert r.s["events"]["missed_step"] == len(missed)
-    f = fault_entry(r, "lossy")
-    end = f["ended_step"]
-    assert end is not None
-    steps = [e["step"] for e in missed]
-    assert min(steps) >= S and max(steps) <= end + 1
-    # the reports that never came (missed ones, and ones the world did not wait for)
-    k, rec = r.k("agent1"), r.rec
-    absent = {t for t in range(S, end + 2) if np.isnan(rec.est[t, k, 0])}
-    assert set(steps) <= absent
-    for t in absent:
-        # no command for agent1 at step t: it holds still (no motion, no motion noise)
-        assert np.array_equal(rec.truth[t + 1, k], rec.truth[t, k])
-    # after: every step answered, the mission completes
-    assert_completed(r)
-    assert_record_complete(r, absent={"agent1": absent})
-
-
-@pytest.mark.slow
-def test_partition_from_the_router(tmp_path: Path, tmp_path_factory: Any):
-    S, DUR = 100, 2.5
-    clean = clean_run(tmp_path_factory)
-    r = faulted_run(
-        tmp_path,
-        [{"id": "part", "kind": "partition", "node": "agent1", "step": S, "duration": DUR}],
-        extra=LONG,
-    )
-    assert same_prefix(r, clean, S)
-    lost, back = lost_interval(r, "agent1")
-    k, rec = r.k("agent1"), r.rec
-    # the swarm goes on without it (lockstep does not stall) and it holds still meanwhile
-    assert back - lost > 20
-    assert np.all(rec.truth[lost + 1 : back + 1, k] == rec.truth[lost + 1, k])
-    assert np.sqrt(((rec.truth[back, 1 - k] - rec.truth[lost, 1 - k]) ** 2).sum()) > 1.0
-    (ev_lost,) = r.events("node_lost", "agent1")
-    (start,) = r.events("fault_start")
-    assert ev_lost["t"] - start["t"] < 3.0  # within the lease
-    # it rejoins: reports again at every step, the mission completes
-    # accounting: the fault's wall-clock interval closes (fault_end), the plots shade it
-    from isapf.plots import fault_intervals
-
-    f = fault_entry(r, "part")
-    assert f["ended_step"] is not None and f["ended_step"] > f["started_step"] == S
-    assert fault_intervals(r.rec) == [(S, f["ended_step"], "partition")]
-    assert_completed(r)
-    absent = set(range(lost - 1, back + 1))
-    assert_record_complete(r, absent={"agent1": absent})
-    assert_error_back(r, clean, "agent1", back + 30)
-
-
-@pytest.mark.slow
-def test_router_restart_equals_the_clean_run(tmp_path: Path, tmp_path_factory: Any):
-    """The world holds the step while the router is away and sends it again: the lockstep
-    result is the clean run's, and every node reconnects."""
-    S = 150
-    clean = clean_run(tmp_path_factory)
-    r = faulted_run(
-        tmp_path, [{"id": "bounce", "kind": "router_restart", "down_s": 1.0, "step": S}]
-    )
-    assert r.s["truth_digest"] == clean.s["truth_digest"]
-    ev = r.s["events"]
-    assert ev.get("router_lost") == 1 and ev.get("router_recovered") == 1
-    assert ev.get("reconnects", 0) == 7  # 5 anchors + 2 agents
-    assert ev.get("missed_step", 0) == 0 and ev.get("node_lost", 0) == 0
-    (lost,) = r.events("router_lost")
-    (back,) = r.events("router_recovered")
-    assert S <= lost["step"] == back["step"] <= S + 1
-    assert back["detail"]["down_s"] >= 1.0
-    f = fault_entry(r, "bounce")
-    assert f["ended_step"] is not None
-    assert [x["kind"] for x in r.s["executed_faults"]] == ["router_restart"]
-    assert_completed(r)
-    assert_record_complete(r)
-
-
-# -- process ------------------------------------------------------------------------------------
-
-
 def _check_recovered_state(r: Run, aid: str, step: int) -> int:
     """The new process, started at `step` (the old one's last report is step - 1: a process
     fault lands before its step's observations), resumed from that last report: the same
@@ -625,111 +485,33 @@ def _check_recovered_state(r: Run, aid: str, step: int) -> int:
     return after
 
 
-@pytest.mark.slow
-def test_kill_and_restart_recovers_estimate_and_progress(tmp_path: Path, tmp_path_factory: Any):
-    S, BACK = 100, 1.0
-    clean = clean_run(tmp_path_factory, zis=0.0)
-    r = faulted_run(
-        tmp_path,
-        [{"id": "k9", "kind": "kill", "node": "agent2", "step": S, "restart_after": BACK}],
-        zis=0.0,
-        extra=LONG,
-    )
-    assert same_prefix(r, clean, S)
-    lost, back = lost_interval(r, "agent2")
-    assert lost == S  # a dead process is seen at once (its token dies with its connection)
-    (start,) = r.events("fault_start")
-    (ev_lost,) = r.events("node_lost", "agent2")
-    assert ev_lost["t"] - start["t"] < 1.0
-    k, rec = r.k("agent2"), r.rec
-    # the world goes on: agent1 moves, the dead robot holds still, nobody hears its stale beacon
-    assert back - lost > 20
-    assert np.all(rec.truth[lost + 1 : back + 1, k] == rec.truth[lost + 1, k])
-    obs = r.messages("obs")
-    assert not any("agent2" in links_of(obs[("agent1", t)]) for t in range(lost + 1, back))
-    assert r.s["events"].get("restarts") == 1
-    assert len(r.events("node_recovered", "agent2")) == 1
-    _check_recovered_state(r, "agent2", S)
-    assert_completed(r)
-    assert_record_complete(r, absent={"agent2": set(range(lost, back + 1))})
-    assert_error_back(r, clean, "agent2", back + 30)
+# -- network and process faults in lockstep: tests/test_fault_examples.py runs each example ----
 
 
 @pytest.mark.slow
-def test_kill_of_the_only_agent_paces_the_world(tmp_path: Path, tmp_path_factory: Any):
-    """No agent alive: the lockstep world takes a step timeout a step (it does not burn the
-    mission's steps in a second), so the restarted agent finds its mission and completes it."""
-    S, ST = 100, 0.5
-    clean = clean_run(tmp_path_factory, zis=0.0, scen="noncollaborative")
-    r = faulted_run(
-        tmp_path,
-        [{"id": "k9", "kind": "kill", "node": "agent1", "step": S, "restart_after": 1.0}],
+def test_kill_of_the_only_agent_holds_its_end_step(tmp_path: Path, tmp_path_factory: Any):
+    """No agent left: the lockstep world runs the fault's steps without waiting for anyone
+    (the plan has it out), then holds the end step until the new process has rejoined; the
+    run is the in-process engine's with the same plan."""
+    S, D = 100, 40
+    plan = [{"id": "k9", "kind": "kill", "node": "agent1", "step": S, "duration": D}]
+    r = faulted_run(tmp_path, plan, zis=0.0, scen="noncollaborative")
+    inproc = clean_run(
+        tmp_path_factory,
         zis=0.0,
         scen="noncollaborative",
-        extra=("--step-timeout", str(ST)),
+        extra=("--faults", str(tmp_path / "run.toml")),
     )
-    assert same_prefix(r, clean, S)
-    lost, back = lost_interval(r, "agent1")
-    (ev_lost,) = r.events("node_lost", "agent1")
-    (ev_back,) = r.events("node_recovered", "agent1")
-    # paced: about one step per step timeout while nobody is alive
-    assert 1 <= back - lost <= (ev_back["t"] - ev_lost["t"]) / ST + 2
-    k = r.k("agent1")
-    assert np.all(r.rec.truth[lost + 1 : back + 1, k] == r.rec.truth[lost + 1, k])
-    _check_recovered_state(r, "agent1", S)
-    assert_completed(r)
-    assert r.s["steps"] < clean.s["steps"] + 50
-
-
-@pytest.mark.slow
-def test_stop_is_noticed_through_the_lease(tmp_path: Path, tmp_path_factory: Any):
-    S, DUR = 100, 4.0
-    clean = clean_run(tmp_path_factory, zis=0.0)
-    r = faulted_run(
-        tmp_path,
-        [{"id": "hang", "kind": "stop", "node": "agent2", "step": S, "duration": DUR}],
-        zis=0.0,
-        extra=LONG,
-    )
-    assert same_prefix(r, clean, S)
-    (miss,) = r.events("missed_step", "agent2")  # one deadline, then it is not waited for
-    assert miss["step"] == S
-    lost, back = lost_interval(r, "agent2")
-    (start,) = r.events("fault_start")
-    (ev_lost,) = r.events("node_lost", "agent2")
-    assert 1.5 < ev_lost["t"] - start["t"] < 6.0  # the transport lease (2.5 s) + debounce
-    k, rec = r.k("agent2"), r.rec
-    assert back > lost > S
-    assert np.all(rec.truth[S + 1 : back + 1, k] == rec.truth[S + 1, k])
-    obs = r.messages("obs")
-    assert not any("agent2" in links_of(obs[("agent1", t)]) for t in range(S + 1, back))
-    assert r.s["events"].get("restarts", 0) == 0  # the same process came back
-    assert_completed(r)
-    assert_record_complete(r, absent={"agent2": set(range(S, back + 2))})
-    assert_error_back(r, clean, "agent2", back + 30)
-
-
-@pytest.mark.slow
-def test_restart_recovers_estimate_and_progress(tmp_path: Path, tmp_path_factory: Any):
-    S = 200
-    clean = clean_run(tmp_path_factory, zis=0.0)
-    r = faulted_run(
-        tmp_path,
-        [{"id": "re", "kind": "restart", "node": "agent2", "step": S}],
-        zis=0.0,
-        extra=LONG,
-    )
-    assert same_prefix(r, clean, S)
-    # the old process stops (SIGTERM), a new one starts at once: it may be back before the
-    # world's 0.25 s loss debounce runs out (no node_lost then); either way it is a restart,
-    # not a forged hello, and it is sent the step it missed instead of being timed out
-    assert r.s["events"].get("restarts") == 1
-    assert "forged_hello" not in r.s["malformed"]
+    assert r.s["truth_digest"] == inproc.s["truth_digest"]
+    assert [e["step"] for e in r.events("node_lost", "agent1")] == [S]
+    assert [e["step"] for e in r.events("node_recovered", "agent1")] == [S + D]
     assert r.s["events"].get("missed_step", 0) == 0
-    first = _check_recovered_state(r, "agent2", S)
+    k = r.k("agent1")
+    assert np.all(r.rec.truth[S + 1 : S + D + 1, k] == r.rec.truth[S + 1, k])
+    _check_recovered_state(r, "agent1", S + D)
+    f = fault_entry(r, "k9")
+    assert (f["out_steps"], f["held_steps"], f["back"]) == (D, 1, True)
     assert_completed(r)
-    assert_record_complete(r, absent={"agent2": set(range(S, first))})
-    assert_error_back(r, clean, "agent2", first + 30)
 
 
 # -- realtime and runtime faults ----------------------------------------------------------------
