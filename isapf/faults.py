@@ -581,6 +581,9 @@ class FaultPlan:
     def is_started(self, fault_id: str) -> bool:
         return fault_id in self._started
 
+    def is_ended(self, fault_id: str) -> bool:
+        return fault_id in self._ended
+
     def was_applied(self, fault_id: str) -> bool:
         return fault_id in self._started and fault_id not in self._not_applied
 

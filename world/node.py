@@ -29,6 +29,7 @@ from isapf.protocol import BadMessage, decode, encode, sum_counts
 from isapf.scenario import Scenario
 from isapf.zsession import Inbox, NodeShell
 from world import brain
+from world.fault_holds import FaultHolds
 
 
 @dataclass
@@ -57,6 +58,7 @@ class AnchorSlot:
     alive: bool = False
     pid: int | None = None
     lost_by_router: bool = False
+    beacon_t: float = 0.0  # monotonic time of its last beacon
 
 
 @dataclass
@@ -178,6 +180,9 @@ class WorldNode(NodeShell):
         self._t0 = time.monotonic()
         self._loop_t0: float | None = None
         self.result: dict[str, Any] | None = None
+        self.holds = FaultHolds(self)
+        self.presence = self  # (the split's name for the presence bookkeeping)
+        self._router_fault: tuple[str, float] | None = None
 
     # -- events -------------------------------------------------------------------------------
     def event(
@@ -315,7 +320,9 @@ class WorldNode(NodeShell):
             fid = body.get("id")
             f = next((g for g in self.faults.faults if g.id == fid), None)
             started = f is not None and self.faults.is_started(f.id)
-            return {"ok": True, "started": started, "fault": f.to_dict() if f else None}
+            ended = f is not None and self.faults.is_ended(f.id)
+            fd = f.to_dict() if f else None
+            return {"ok": True, "started": started, "ended": ended, "fault": fd}
         if verb == "fault_ack":
             fid = body.get("id")
             if not isinstance(fid, str):
@@ -367,6 +374,7 @@ class WorldNode(NodeShell):
                 return None
             a.seq = max(a.seq, m["seq"])
             a.pos = pos
+            a.beacon_t = time.monotonic()
             if "malformed" in m:
                 self._note_malformed(a.id, m["malformed"])
         elif t == "report" and len(parts) >= 4 and parts[-1] == "report":
@@ -384,6 +392,9 @@ class WorldNode(NodeShell):
 
     #: Incarnations (processes) of one node whose counts are kept; more are not counted.
     MAX_INCARNATIONS = 64
+
+    def note_malformed(self, nid: str, field: dict[str, Any]) -> None:
+        self._note_malformed(nid, field)
 
     def _note_malformed(self, nid: str, field: dict[str, Any]) -> None:
         """A node's own counts (cumulative in its process): the highest seen per kind, kept
@@ -476,7 +487,7 @@ class WorldNode(NodeShell):
             return
         was = slot.alive
         slot.alive = True
-        if self.state == "running" and not was:
+        if self.state == "running" and not was and nid not in self.holds.quiet:
             if isinstance(slot, AgentSlot):
                 slot.responsive = True  # wait for it again (e.g. a process that was stopped)
             self.event("node_recovered", nid, role=role)
@@ -506,7 +517,7 @@ class WorldNode(NodeShell):
                 slot.lost_by_router = True
                 if self.state == "running":  # not the swarm being stopped after the mission
                     self._router_lost()
-            elif self.state == "running":
+            elif self.state == "running" and slot.id not in self.holds.quiet:
                 self.event("node_lost", slot.id, role=k[0])
 
     def _drain(self, timeout: float) -> list[dict[str, Any]]:
@@ -677,10 +688,12 @@ class WorldNode(NodeShell):
             starts, ends = self.faults.transitions(t)
             for f in starts:
                 self._start_fault(f)
+                self.holds.started(f)
             for f in ends:
-                self.event("fault_end", f.node or "", detail={"id": f.id, "kind": f.kind})
+                self._end_fault(f)
+            self.holds.hold_anchors(self._drain, self._should_stop)
             beacons, fresh = self._beacons(t)
-            lf = self.faults.link_faults(t, self._alive_mask(), fresh)
+            lf = self.faults.link_faults(t, self.holds.alive_mask(self._alive_mask()), fresh)
             obs = brain.observe(
                 self.wcfg,
                 t,
@@ -692,11 +705,15 @@ class WorldNode(NodeShell):
             )
             lists = _ObsLists.of(obs, beacons, self.scen)
             expected = set()
+            out, back = self.holds.out(), self.holds.returning
+            dropped = self.holds.dropped()
             for s in self.agents.values():
-                if s.alive and s.joined:
+                if s.id in out:
+                    continue  # the plan has it out: no observation, not waited for
+                if (s.alive and s.joined) or s.id in back:
                     self.obs_pub[s.id].put(encode(self._obs_message(lists, s.index, t)))
                     s.resend = False
-                    if s.responsive:
+                    if s.responsive and s.id not in back and s.id not in dropped:
                         expected.add(s.id)
             # the agents are computing now: the ground-truth bookkeeping is off their path
             crb = float(brain.true_crb(self.wcfg, truth)[0])
@@ -718,10 +735,15 @@ class WorldNode(NodeShell):
             # keyed draws of this step's motion and the next step's RSS, also while they compute
             motion = brain.transition_noise(self.wcfg, t)
             rss_next = (t + 1, brain.rss_noise(self.wcfg, t + 1))
+            planned = out | dropped | set(back)  # the plan says who does not answer now
             if not expected:
                 # nobody answers: wait (a step timeout) for the agents that may catch up
                 # rather than race to max_steps; with none alive, this paces the world
-                expected = {s.id for s in self.agents.values() if s.alive and s.joined}
+                expected = {
+                    s.id
+                    for s in self.agents.values()
+                    if s.alive and s.joined and s.id not in planned
+                }
 
             def republish(ids: set[str], lists: _ObsLists = lists, t: int = t, m=truth_msg):
                 self.truth_pub.put(m)  # the recording may have missed it too
@@ -729,7 +751,14 @@ class WorldNode(NodeShell):
                     k = self.agents[aid].index
                     self.obs_pub[aid].put(encode(self._obs_message(lists, k, t)))
 
-            reports = self._collect(t, expected, period, next_tick, republish)
+            if expected or len(planned) < na:
+                reports = self._collect(t, expected, period, next_tick, republish)
+            else:
+                reports = {}  # every agent is out, lost or due back by the plan
+            reports = {a: r for a, r in reports.items() if a not in out and a not in dropped}
+            if back:
+                self.holds.hold_agents(reports, republish, self._drain, self._should_stop)
+            self._end_router_fault(t)
             u = np.zeros((1, na, 2))
             moving = np.zeros((1, na), dtype=bool)
             for aid, r in reports.items():
@@ -738,8 +767,8 @@ class WorldNode(NodeShell):
                 u[0, s.index] = r["u"]
                 moving[0, s.index] = not r["done"]
             self._last_crb = crb
-            if self._all_done() or t >= self.max_steps:
-                break
+            if t >= self.max_steps or (self._all_done() and not self.faults.pending()):
+                break  # (a lockstep mission does not end while a fault is still to end)
             truth = brain.transition(self.wcfg, t, truth, u, moving, motion)
             t += 1
             if period is not None:
@@ -761,7 +790,10 @@ class WorldNode(NodeShell):
                 "duration_s": f.duration,
                 "delay_ms": f.delay_ms,
                 "probability": f.probability,
+                "seed": self.seed,
             }
+            if self.wopts.mode != "realtime":
+                msg.update(lockstep=True, steps=f.steps())
             self.put(f"{self.keys.prefix}/fault/{role}/{f.node}", msg)
         elif f.executor == "launcher":
             if not self.wopts.fault_executor:
@@ -778,11 +810,34 @@ class WorldNode(NodeShell):
                     if not ack.get("ok", True):
                         self.faults.not_applied(f.id, str(ack.get("error")))
                     elif f.kind == "router_restart":
+                        self._router_fault = (f.id, time.monotonic())
                         self._hold_until_router_gone(f.id, deadline)
                     return
                 self._drain(0.02)
             self.faults.not_applied(f.id, "the executor did not acknowledge it")
             self.log.warning("fault %s was not acknowledged by the launcher", f.id)
+
+    def _end_fault(self, f: Any) -> None:
+        """A fault's end step: recorded; a node-executed one is told (lockstep: its steps
+        are over); a node the fault had out is due back (the hold)."""
+        self.event("fault_end", f.node or "", detail={"id": f.id, "kind": f.kind})
+        if f.executor == "node" and self.wopts.mode != "realtime" and f.kind != "partition":
+            role = self._agent_role.get(f.node or "", "agent")
+            msg = {"type": "fault", "fault_id": f.id, "kind": f.kind, "end": True}
+            with contextlib.suppress(Exception):
+                self.put(f"{self.keys.prefix}/fault/{role}/{f.node}", msg)
+        self.holds.ended(f)
+
+    def _end_router_fault(self, t: int) -> None:
+        """Lockstep: a router_restart ends when the world has the router back (it held the
+        step meanwhile)."""
+        if self._router_fault is None or self.router_down or self.wopts.mode == "realtime":
+            return
+        fid, t0 = self._router_fault
+        self._router_fault = None
+        if self.faults.end_now(fid, t):
+            self.faults.note_hold(fid, 1, time.monotonic() - t0, back=True)
+            self.event("fault_end", "", detail={"id": fid, "kind": "router_restart"})
 
     def _hold_until_router_gone(self, fid: str, deadline: float) -> None:
         """A router_restart is acknowledged before the kill (the world could not hear it
@@ -1019,7 +1074,7 @@ class WorldNode(NodeShell):
             "events": dict(self.event_counts),
             "malformed": dict(sum_counts(by_node.values())),
             "malformed_by_node": by_node,
-            "faults": self.faults.applied(),
+            "faults": self.faults.applied(steps),
             "mode": self.wopts.mode,
             "loop_s": wall,
             "steps_per_s": (steps + 1) / wall if wall > 0 else None,
