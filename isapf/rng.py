@@ -25,7 +25,8 @@ TRANSITION = 2
 MONTE_CARLO = 3
 BEACON_LOSS = 4
 HOSTILE = 5
-DROP = 6
+SCENARIO = 6  # generated scenarios' layouts (seed 0)
+DROP = 7
 
 
 def entity_key(name: str) -> int:
