@@ -275,12 +275,13 @@ def test_router_restart(tmp_path: Path, ref: dict[str, Run]):
 # -- process ------------------------------------------------------------------------------------
 
 
-def check_resumed(r: Run, aid: str, step: int) -> None:
-    """A new process at `step` resumed from its last report (step - 1): the same waypoint, an
-    estimate next to the last one (not the truth)."""
+def check_resumed(r: Run, aid: str, start: int, back: int) -> None:
+    """A new process, back at step `back`, resumed from the last report of the old one (the
+    step before the fault's `start`): the same waypoint, an estimate next to the last one
+    (not the truth)."""
     rep = r.messages("report")
-    last = rep[(aid, step - 1)]
-    first = rep[(aid, min(t for (a, t) in rep if a == aid and t >= step))]
+    last = rep[(aid, start - 1)]
+    first = rep[(aid, back)]
     assert first["wp"] == last["wp"]
     d = math.dist(first["est"], last["beacon"]["pos"])
     assert d < 3.0 * math.sqrt(last["beacon"]["var"]) + 1.0
@@ -310,7 +311,7 @@ def test_kill(tmp_path: Path, ref: dict[str, Run]):
     check_common(r, ref, "kill", clean_digest=False)
     check_out(r, "agent2", 150, 250)
     assert r.s["events"].get("restarts") == 1
-    check_resumed(r, "agent2", 250)
+    check_resumed(r, "agent2", 150, 250)
 
 
 def test_stop(tmp_path: Path, ref: dict[str, Run]):
@@ -327,7 +328,7 @@ def test_restart(tmp_path: Path, ref: dict[str, Run]):
     assert r.steps_of("node_lost", "agent2") == r.steps_of("node_recovered", "agent2") == [150]
     assert r.s["events"].get("restarts") == 1
     assert "forged_hello" not in r.s["malformed"]
-    check_resumed(r, "agent2", 150)
+    check_resumed(r, "agent2", 150, 150)
 
 
 #: the kinds whose effect is not the world's own masks: run twice over processes

@@ -50,13 +50,19 @@ class FaultHolds:
         return "agent" if node in self.w.agents else "anchor"
 
     # -- starts and ends ----------------------------------------------------------------------
+    def starting(self, f: Fault) -> None:
+        """Before the executor applies a fault: its node's liveliness is quiet from now on
+        (the token of a killed or restarted process goes while the world waits for the ack)."""
+        if self.lockstep and f.kind in HELD and f.node is not None:
+            self.quiet[f.node] = f.id
+
     def started(self, f: Fault) -> None:
         """After the executor applied a fault: a node it takes out is lost, at this step."""
-        if not self.lockstep or f.kind not in HELD or f.node is None:
+        if f.node is None or self.quiet.get(f.node) != f.id:
             return
         if not self.w.faults.was_applied(f.id):
+            del self.quiet[f.node]
             return
-        self.quiet[f.node] = f.id
         self.w.event("node_lost", f.node, role=self._role(f.node), reason=f.kind, fault=f.id)
 
     def ended(self, f: Fault) -> None:
@@ -83,6 +89,20 @@ class FaultHolds:
                 an[self.w.anchors[node].index] = on
         return ag, an
 
+    def fresh(self, fresh: np.ndarray) -> np.ndarray:
+        """Whose beacon is of the step before: for the nodes the plan has out or due back,
+        whether their last report is (not whether their token is there: a restarted
+        process's old token may go a moment before its step's observations)."""
+        if not self.lockstep or not self.quiet:
+            return fresh
+        fresh = fresh.copy()
+        for node in self.quiet:
+            s = self.w.agents.get(node)
+            if s is not None:
+                t = self.w.t
+                fresh[s.index] = t == 0 or (s.report is not None and s.last_step == t - 1)
+        return fresh
+
     def dropped(self) -> set[str]:
         """Agents whose report of this step a drop loses: a missed step, recorded now (the
         world does not wait for it); their robots hold still."""
@@ -106,7 +126,8 @@ class FaultHolds:
                 continue
             a = self.w.anchors[node]
             deadline = r.since + self.w.wopts.join_timeout
-            while not (a.alive and a.beacon_t > r.since):
+            settled = self.w.presence.settled
+            while not (a.alive and a.beacon_t > r.since and settled("anchor", node)):
                 if time.monotonic() > deadline or should_stop():
                     self._not_back(node, r)
                     break
@@ -122,7 +143,8 @@ class FaultHolds:
         should_stop: Callable[[], bool],
     ) -> None:
         """After the step's other reports: wait for each agent due back to answer this
-        step's observation (and to be alive), sending it again every REPUBLISH_S."""
+        step's observation (and to be alive, with no loss of an old token still pending),
+        sending it again every REPUBLISH_S."""
         waiting = {a: r for a, r in self.returning.items() if a in self.w.agents}
         t = self.w.t
         last = time.monotonic()
@@ -130,7 +152,7 @@ class FaultHolds:
             now = time.monotonic()
             for aid, r in list(waiting.items()):
                 s = self.w.agents[aid]
-                if aid in got and s.alive:
+                if aid in got and s.alive and self.w.presence.settled("agent", aid):
                     del waiting[aid]
                     self._back(aid, r)
                 elif now > r.since + self.w.wopts.join_timeout or should_stop():

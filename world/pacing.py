@@ -43,6 +43,7 @@ def run_mission(w: WorldNode) -> None:
             break
         starts, ends = w.faults.transitions(t)
         for f in starts:
+            w.holds.starting(f)
             w.fault_runner.start(f, w.t, w.drain, w.should_stop)
             w.holds.started(f)
         for f in ends:
@@ -50,7 +51,8 @@ def run_mission(w: WorldNode) -> None:
             w.holds.ended(f)
         w.holds.hold_anchors(w.drain, w.should_stop)
         beacons, fresh = beacons_of(w.presence, w.faults, w.scen, t)
-        lf = w.faults.link_faults(t, w.holds.alive_mask(w.presence.alive_mask()), fresh)
+        alive = w.holds.alive_mask(w.presence.alive_mask())
+        lf = w.faults.link_faults(t, alive, w.holds.fresh(fresh))
         obs = brain.observe(
             w.wcfg,
             t,

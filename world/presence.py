@@ -117,6 +117,10 @@ class Presence:
             self.note_malformed(a.id, m["malformed"])
 
     # -- liveliness ---------------------------------------------------------------------------
+    def settled(self, role: str, nid: str) -> bool:
+        """No token loss of this node waits for its debounce (a restart's old token)."""
+        return (role, nid) not in self._pending_loss
+
     def on_liveliness(self, key: str, alive: bool) -> None:
         parts = key.split("/")
         if len(parts) < 2:
