@@ -53,6 +53,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         if opts.estimator == "joint":
             raise UsageError("--estimator joint is centralised: it needs --engine inprocess")
+        from isapf.capacity import TooLarge, check_fits
+
+        try:  # before anything starts
+            check_fits(scen)
+        except TooLarge as e:
+            raise UsageError(str(e)) from None
         if args.tls and not args.secure:
             raise UsageError("--tls: needs --secure")
         if args.secure and args.connect:
@@ -83,6 +89,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             max_steps=args.max_steps,
             timeout=args.timeout,
             restart=args.restart,
+            view=args.view,
             secure=args.secure,
             tls=args.tls,
         )
@@ -167,6 +174,9 @@ def add_run(sub: Any) -> None:
     )
     p.add_argument("--no-plots", action="store_true", help="skip the plots")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    from isapf import view_cli
+
+    view_cli.add_view_flag(p, "the run (an `isapf view` process beside it, with --control)")
     options.add_args(p, "run")
     p.set_defaults(func=cmd_run)
 
@@ -259,10 +269,11 @@ def build_parser() -> argparse.ArgumentParser:
         "anchor processes over Eclipse Zenoh, an in-process engine, sweeps and plots.",
     )
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    from isapf import compose, nodes_cli, reproduce, sweep
+    from isapf import compare, compose, nodes_cli, reproduce, sweep, view_cli
 
     add_run(sub)
     sweep.add_parser(sub)
+    compare.add_parser(sub)
     add_scenarios(sub)
     add_plot(sub)
     reproduce.add_parser(sub)
@@ -271,6 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     secrets.add_parser(sub)
     compose.add_parser(sub)
+    view_cli.add_parser(sub)
     return p
 
 

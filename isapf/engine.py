@@ -21,6 +21,7 @@ from isapf.faults import FaultPlan
 from isapf.params import Options
 from isapf.scenario import Scenario
 from world import brain as world_brain
+from world import links as world_links
 
 
 @dataclass
@@ -41,6 +42,9 @@ class MissionResult:
     final_error: np.ndarray  # (Na,)
     record: dict[str, np.ndarray] | None = None
     events: list[dict[str, Any]] | None = None
+    #: (Na, W) the true distance to each waypoint at the step it was declared reached (NaN
+    #: where it was not): what "reached" meant under the estimate's uncertainty
+    reach_error: np.ndarray | None = None
 
     @property
     def truth_digest(self) -> str:
@@ -83,6 +87,7 @@ class _Batch:
     cfg: agent_brain.AgentConfig
     wcfg: world_brain.WorldConfig
     path: np.ndarray  # (b, Na)
+    reach: np.ndarray  # (b, Na, W) true distance to waypoint w when reached, NaN before
 
     def take(self, keep: np.ndarray) -> _Batch:
         """The rows in `keep` (per-mission arrays only; shared arrays stay as they are)."""
@@ -90,7 +95,9 @@ class _Batch:
         return _Batch(
             rows=self.rows[keep],
             truth=self.truth[keep],
-            state=agent_brain.AgentState(**{k: v[keep] for k, v in vars(st).items()}),
+            state=agent_brain.AgentState(
+                **{k: None if v is None else v[keep] for k, v in vars(st).items()}  # type: ignore[arg-type]
+            ),
             beacons=world_brain.Beacons(**{k: v[keep] for k, v in vars(self.beacons).items()}),
             cfg=replace(
                 self.cfg,
@@ -101,6 +108,7 @@ class _Batch:
             ),
             wcfg=replace(self.wcfg, seed=self.wcfg.seed[keep]),
             path=self.path[keep],
+            reach=self.reach[keep],
         )
 
 
@@ -142,6 +150,8 @@ def simulate(
     on_done: Callable[[MissionResult], None] | None = None,
     faults: FaultPlan | None = None,
     on_observe: Callable[[agent_brain.Obs, agent_brain.AgentState], None] | None = None,
+    links: bool | None = None,
+    crb_every: int = 1,
 ) -> list[MissionResult]:
     """Run len(seeds) missions in one batch; `on_done` is called as each one finishes.
 
@@ -151,6 +161,11 @@ def simulate(
     `faults`: a lockstep fault plan, applied as the world process applies it: radio faults
     on the channel, process and network faults in steps (`isapf.fault_emulation`); one
     mission at a time (its keyed draws use the mission's seed).
+
+    `links`: observe on link lists (`world.links`, work growing with the links, same bits);
+    default: when K bounds the local networks and neither faults nor a record need the
+    dense arrays. `crb_every`: the network CRB at every k-th step only (the others hold
+    the last value; the result's `crb_every` says which).
     """
     p = scen.params
     B = len(seeds)
@@ -168,6 +183,12 @@ def simulate(
     lead = (B, na)
     cfg = agent_config(scen, opts, zis_a[:, None], lead, np.arange(na))
     wcfg = world_brain.WorldConfig.for_scenario(scen, seeds_a, opts)
+    if links is None:
+        links = cfg.bounded and faults is None and not record and opts.estimator != "joint"
+    elif links and not cfg.bounded:
+        raise ValueError("links=True needs a bounded local network (neighbours = K < N-1)")
+    if crb_every < 1:
+        raise ValueError(f"crb_every={crb_every}: must be >= 1")
     state = agent_brain.initial_state(cfg, starts)
     beacons = world_brain.Beacons(
         anchor_pos=np.broadcast_to(scen.anchor_positions(), (B, len(scen.anchors), 2)).copy(),
@@ -175,7 +196,9 @@ def simulate(
         agent_var=state.beacon_var.copy(),
         agent_info=np.zeros((B, na, 3)),
     )
-    batch = _Batch(np.arange(B), starts, state, beacons, cfg, wcfg, np.zeros((B, na)))
+    n_w = cfg.waypoints.shape[-2]
+    reach0 = np.full((B, na, n_w), np.nan)
+    batch = _Batch(np.arange(B), starts, state, beacons, cfg, wcfg, np.zeros((B, na)), reach0)
     view = fault_emulation.WorldView.start(state, beacons.agent_info) if faults else None
 
     T = p.max_steps + 1
@@ -190,19 +213,33 @@ def simulate(
     while True:
         rows = batch.rows
         truth_buf[t, rows] = batch.truth
-        crb_buf[t, rows] = world_brain.true_crb(batch.wcfg, batch.truth)
+        if t % crb_every == 0:
+            crb_buf[t, rows] = world_brain.true_crb(batch.wcfg, batch.truth)
+        else:
+            crb_buf[t, rows] = crb_buf[t - 1, rows]
         lf = None
         if faults is not None:
             assert view is not None
             lf, ag_in = _apply_faults(faults, t, batch, scen, events, view)
-        obs = world_brain.observe(
-            batch.wcfg, t, batch.truth, batch.beacons, with_truth=with_truth, faults=lf
-        )
+        if links:
+            obs = world_links.observe_links(
+                batch.wcfg,
+                t,
+                batch.truth,
+                batch.beacons,
+                with_truth=with_truth,
+                dense_anchors=cfg.anchor_slots == 0,
+            )
+        else:
+            obs = world_brain.observe(
+                batch.wcfg, t, batch.truth, batch.beacons, with_truth=with_truth, faults=lf
+            )
         if opts.estimator == "joint" and not with_truth:
             obs = _joint_override(scen, obs, batch)
         if on_observe is not None:
             on_observe(obs, batch.state)
         before = batch.state
+        prev_wp = batch.state.wp
         batch.state, rep = agent_brain.step(batch.cfg, batch.state, obs)
         moving = ~rep.done
         if record:
@@ -215,6 +252,7 @@ def simulate(
             )
             if record:
                 _record_flags(rec, T, B, t, rows, ag_in, rx)
+        _note_reached(batch, prev_wp, batch.state.wp)
         all_done = rep.done.all(axis=-1)
         finished = all_done | (t >= p.max_steps)
         if faults is not None and faults.pending():
@@ -257,6 +295,17 @@ def simulate(
             batch = batch.take(np.asarray(~finished))
         t += 1
     return [r for r in results if r is not None]
+
+
+def _note_reached(batch: _Batch, prev_wp: np.ndarray, wp: np.ndarray) -> None:
+    """Where an agent declared waypoint prev_wp reached this step, its true distance to it."""
+    hit = wp > prev_wp
+    if not hit.any():
+        return
+    wps = batch.cfg.waypoints  # (b, Na, W, 2)
+    onehot = np.arange(wps.shape[-2]) == prev_wp[..., None]  # (b, Na, W)
+    d = np.sqrt(((batch.truth[..., None, :] - wps) ** 2).sum(axis=-1))  # (b, Na, W)
+    batch.reach = np.where(hit[..., None] & onehot, d, batch.reach)
 
 
 def _apply_faults(
@@ -316,6 +365,8 @@ def _record(
 ) -> None:
     """Store step t of the report's RECORD_FIELDS and the observation's OBS_RECORD_FIELDS."""
     fields = [(name, np.asarray(getattr(rep, name))) for name in RECORD_FIELDS]
+    if rep.cov is not None:  # --filter ekf: the estimate's covariance
+        fields.append(("cov", rep.cov))
     fields += [(name, getattr(obs, name)) for name in OBS_RECORD_FIELDS]
     for name, v in fields:
         if name not in rec:
@@ -372,4 +423,5 @@ def _result(
         path_length=batch.path[i].copy(),
         final_error=final_err,
         record=record,
+        reach_error=batch.reach[i].copy(),
     )

@@ -6,7 +6,7 @@ robot holds still, nobody hears it, and its state is the one of its last report 
 process resumes from it; a stopped one never moved on). A `drop` loses the reports its keyed
 draws say (the agent computed its step; the world did not hear it). The world keeps what it
 last heard of each agent: its beacon, whether it is done, and whether that report is of the
-step before (a beacon that is not fresh is not heard). `delay`, `restart` and
+step before (a beacon that is not fresh is not heard). `delay`, `slow`, `restart` and
 `router_restart` change nothing in steps (the world waits; a restart resumes exactly).
 """
 
@@ -24,7 +24,17 @@ if TYPE_CHECKING:
     from isapf.scenario import Scenario
 
 #: Kinds the in-process engine runs: every kind, in steps (realtime faults need processes).
-EMULATED = (*RADIO, "kill", "stop", "partition", "restart", "drop", "delay", "router_restart")
+EMULATED = (
+    *RADIO,
+    "kill",
+    "stop",
+    "partition",
+    "restart",
+    "drop",
+    "delay",
+    "router_restart",
+    "slow",
+)
 
 
 @dataclass
@@ -138,11 +148,16 @@ def after_step(
 
     out = ~ag_in[None, :]  # (1, Na)
     if out.any():
-        after = type(after)(**{k: pick(out, getattr(before, k), v) for k, v in vars(after).items()})
+        kept: dict[str, Any] = {
+            k: v if v is None else pick(out, getattr(before, k), v) for k, v in vars(after).items()
+        }
+        after = type(after)(**kept)
     got = rx[None, :]
-    fields: dict[str, Any] = {
-        k: pick(got, v, getattr(view.rep, k)) for k, v in vars(rep).items() if k != "step"
-    }
+    fields: dict[str, Any] = {}
+    for k, v in vars(rep).items():
+        old = getattr(view.rep, k)
+        if k != "step" and v is not None:  # (optional fields: the filter's, None otherwise)
+            fields[k] = v if old is None else pick(got, v, old)
     view.rep = replace(rep, **fields)
     view.last_rx = np.where(rx, t, view.last_rx)
     seen = replace(view.rep, step=rep.step, u=pick(got, rep.u, np.zeros_like(rep.u)))

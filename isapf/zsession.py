@@ -296,13 +296,18 @@ class NetFaults:
             for f in list(self.running.values())
         )
 
-    def delay_s(self, step: int | None, message: int) -> float:
+    def delay_s(self, step: int | None, message: int, kind: str = "delay") -> float:
         ds = [
             f.value
             for f in list(self.running.values())
-            if f.kind == "delay" and f.covers(step, message)
+            if f.kind == kind and f.covers(step, message)
         ]
         return max(ds, default=0.0)
+
+    def slow_s(self, step: int) -> float:
+        """The compute fault `slow`: extra seconds an agent's brain step of `step` takes (not a
+        network fault, but applied by the same shell code)."""
+        return self.delay_s(step, 0, "slow")
 
 
 class NodeShell:
@@ -540,7 +545,7 @@ class NodeShell:
         threading.Thread(target=self.apply_fault, args=(m,), daemon=True, name="fault").start()
 
     def apply_fault(self, m: dict[str, Any]) -> None:
-        """delay / drop, partition: for `steps` steps in lockstep (the world ends them: a
+        """delay / drop / slow, partition: for `steps` steps in lockstep (the world ends them: a
         message with `end`, or, for a partition, its answer to the node's probes), for
         `duration_s` seconds in realtime (none: to the end).
 
@@ -566,9 +571,9 @@ class NodeShell:
         n, unit = (steps, "steps") if lockstep else (dur, "s")
         how_long = None if n is None else f"{n:g} {unit}"
         self.log.warning("fault %s: %s for %s", fid, kind, how_long or "the rest of the run")
-        if kind in ("delay", "drop"):
+        if kind in ("delay", "drop") or (kind == "slow" and self.role == "agent"):
             first = int(m.get("step", 0)) if lockstep else None
-            value = m.get("delay_ms", 0.0) / 1000.0 if kind == "delay" else m.get("probability")
+            value = m.get("delay_ms", 0.0) / 1000.0 if kind != "drop" else m.get("probability")
             self.net.running[fid] = NetFault(
                 fid,
                 kind,
@@ -577,8 +582,11 @@ class NodeShell:
                 first=first,
                 end=None if first is None or steps is None else first + int(steps),
             )
+            if lockstep:
+                self._ack_fault(fid)
         elif kind == "partition":
             if lockstep:
+                self._ack_fault(fid)  # (before the cut: the world could not hear it after)
                 self.partition_until_ended(fid)
             else:
                 self.partition(dur if dur is not None else 5.0)
@@ -590,6 +598,20 @@ class NodeShell:
             self.stop.wait(dur)
             self.net.running.pop(fid, None)
             self.log.warning("fault %s: %s ended", fid, kind)
+
+    def _ack_fault(self, fault_id: str) -> None:
+        """Lockstep: tell the world the fault is applied (it holds the fault's step until
+        then, so that the fault lands on its step)."""
+        body = json.dumps({"id": fault_id, "ok": True}).encode()
+        for _ in range(10):
+            session = self.session
+            if session is None:
+                return
+            with contextlib.suppress(Exception):
+                if list(session.get(self.keys.ctl("fault_ack"), payload=body, timeout=1.0)):
+                    return
+            if self.stop.wait(0.1):
+                return
 
     #: A node partitioned in lockstep looks for the world's end of its partition this often.
     PROBE_S = 0.1

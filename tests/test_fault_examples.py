@@ -125,7 +125,7 @@ def test_inprocess_engine_emulates_every_kind_in_steps(ref: dict[str, Run]):
     node taken out is lost at its start and back at its end; drops are keyed draws."""
     clean = ref["clean"].digest
     assert ref["kill"].digest == ref["stop"].digest != clean
-    for name in ("delay", "restart", "router_restart"):
+    for name in ("delay", "restart", "router_restart", "slow"):
         assert ref[name].digest == clean, name
     for name in ("drop", "partition", "kill", "link_cut", "beacon_loss"):
         assert ref[name].digest != clean, name
@@ -226,6 +226,20 @@ def test_delay(tmp_path: Path, ref: dict[str, Run]):
     t_ns = {m["step"]: ns for topic, m, ns in iter_messages(r.out) if topic.endswith("/truth")}
     dt = np.diff([t_ns[t] for t in range(100, 200)]) / 1e9
     assert (dt > 0.045).sum() >= 50, dt  # the delay did happen (a lower bound: load adds)
+
+
+@pytest.mark.skipif(
+    "busy" not in (ROOT / "world" / "collect.py").read_text(),
+    reason="the lockstep world's wait for a busy agent (world/collect.py) has not landed yet",
+)
+def test_slow(tmp_path: Path, ref: dict[str, Run]):
+    r = run_example(tmp_path, "slow")
+    check_common(r, ref, "slow", clean_digest=True)
+    assert r.s["events"].get("missed_step", 0) == 0
+    from isapf.record import iter_messages
+
+    t_ns = {m["step"]: ns for topic, m, ns in iter_messages(r.out) if topic.endswith("/truth")}
+    assert (t_ns[102] - t_ns[100]) / 1e9 > 2 * 2.5  # its two steps took 2.5 s longer each
 
 
 def test_drop(tmp_path: Path, ref: dict[str, Run]):
@@ -332,7 +346,7 @@ def test_restart(tmp_path: Path, ref: dict[str, Run]):
 
 
 #: the kinds whose effect is not the world's own masks: run twice over processes
-TWICE = ("delay", "drop", "kill", "partition", "restart", "router_restart", "stop")
+TWICE = ("delay", "drop", "kill", "partition", "restart", "router_restart", "slow", "stop")
 
 
 @pytest.mark.slow

@@ -65,6 +65,10 @@ class FaultRunner:
             if self.plan.lockstep:  # it lasts steps; the world ends it
                 msg.update(lockstep=True, steps=f.steps())
             self._put(f"{self.prefix}/fault/{role}/{f.node}", msg)
+            # lockstep: the node acknowledges once it applies it (the fault lands on its step)
+            if self.plan.lockstep and self._wait_ack(f, drain, should_stop) is None:
+                self.plan.not_applied(f.id, "the node did not acknowledge it")
+                self.log.warning("fault %s was not acknowledged by %s", f.id, f.node)
         elif f.executor == "launcher":
             if not self.executor:
                 self.log.warning(
@@ -73,18 +77,28 @@ class FaultRunner:
                 self.plan.not_applied(f.id, "no executor (start the swarm with isapf run)")
                 return
             deadline = time.monotonic() + self.ack_timeout
-            while time.monotonic() < deadline and not should_stop():
-                ack = self.control.take_ack(f.id)
-                if ack is not None:
-                    if not ack.get("ok", True):
-                        self.plan.not_applied(f.id, str(ack.get("error")))
-                    elif f.kind == "router_restart":
-                        self._router_fault = (f.id, time.monotonic())
-                        self._hold_until_router_gone(f.id, deadline, drain, should_stop)
-                    return
-                drain(0.02)
-            self.plan.not_applied(f.id, "the executor did not acknowledge it")
-            self.log.warning("fault %s was not acknowledged by the launcher", f.id)
+            ack = self._wait_ack(f, drain, should_stop)
+            if ack is None:
+                self.plan.not_applied(f.id, "the executor did not acknowledge it")
+                self.log.warning("fault %s was not acknowledged by the launcher", f.id)
+            elif not ack.get("ok", True):
+                self.plan.not_applied(f.id, str(ack.get("error")))
+            elif f.kind == "router_restart":
+                self._router_fault = (f.id, time.monotonic())
+                self._hold_until_router_gone(f.id, deadline, drain, should_stop)
+
+    def _wait_ack(
+        self, f: Fault, drain: Callable[[float], Any], should_stop: Callable[[], bool]
+    ) -> dict[str, Any] | None:
+        """The executor's acknowledgement of a fault (ctl/fault_ack), or None after the ack
+        timeout (the world holds the step meanwhile)."""
+        deadline = time.monotonic() + self.ack_timeout
+        while time.monotonic() < deadline and not should_stop():
+            ack = self.control.take_ack(f.id)
+            if ack is not None:
+                return ack
+            drain(0.02)
+        return None
 
     def end(self, f: Fault) -> None:
         """A fault's end (lockstep: its end step): recorded, and a delay or drop told that its
