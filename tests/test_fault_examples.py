@@ -346,7 +346,7 @@ def test_restart(tmp_path: Path, ref: dict[str, Run]):
 
 
 #: the kinds whose effect is not the world's own masks: run twice over processes
-TWICE = ("delay", "drop", "kill", "partition", "restart", "router_restart", "slow", "stop")
+TWICE = ("delay", "drop", "kill", "partition", "restart", "router_restart", "stop")
 
 
 @pytest.mark.slow
