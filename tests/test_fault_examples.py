@@ -83,25 +83,52 @@ def run_example(tmp: Path, name: str, *extra: str, tag: str = "") -> Run:
     return Run(out)
 
 
+class Ref:
+    """The in-process engine's run of a plan (no recording: what the checks compare)."""
+
+    def __init__(self, name: str | None) -> None:
+        from isapf import engine
+        from isapf.faults import FaultPlan, run_plan
+        from isapf.params import Options
+        from isapf.scenario import load
+
+        args = shipped_command(name or "kill")
+        scen = load(args[1])
+        file = EXAMPLES / f"{name}.toml" if name else None
+        plan = FaultPlan(scen, run_plan(scen, file, "lockstep")) if name else None
+        seed, z_is = int(args[args.index("--seed") + 1]), float(args[args.index("--zis") + 1])
+        (res,) = engine.simulate(scen, Options(), [seed], [z_is], faults=plan)
+        self.digest = res.truth_digest
+        self.faults = plan.applied(res.steps) if plan else []
+        self.events = res.events or []
+        self.completed = dict(zip(scen.agent_ids, res.agent_completed.tolist(), strict=True))
+
+    def fault(self) -> dict[str, Any]:
+        (f,) = self.faults
+        return dict(f)
+
+    def steps_of(self, kind: str, node: str | None = None) -> list[int]:
+        return [
+            int(e["step"])
+            for e in self.events
+            if e["kind"] == kind and (node is None or e.get("node") == node)
+        ]
+
+
+class Refs(dict):  # type: ignore[type-arg]
+    """name -> Ref, each run when first asked for ("clean": no plan)."""
+
+    def __missing__(self, name: str) -> Ref:
+        self[name] = Ref(None if name == "clean" else name)
+        return self[name]
+
+
 @pytest.fixture(scope="module")
-def ref(tmp_path_factory: Any) -> dict[str, Run]:
-    """In-process runs (the CLI called in this process: no start-up to pay): the clean
-    mission and every example's plan."""
-    from isapf.cli import main
-
-    tmp = tmp_path_factory.mktemp("inprocess")
-    args = shipped_command("kill")
-    plain = [a for i, a in enumerate(args) if a != "--faults" and args[i - 1] != "--faults"]
-    out: dict[str, Run] = {}
-    for name in [None, *sorted(p.stem for p in EXAMPLES.glob("*.toml"))]:
-        d = tmp / (name or "clean")
-        cmd = shipped_command(name) if name else plain
-        assert main([*cmd, "--engine", "inprocess", *QUIET, "--out", str(d)]) == 0
-        out[name or "clean"] = Run(d)
-    return out
+def ref() -> Refs:
+    return Refs()
 
 
-def check_common(r: Run, ref: dict[str, Run], name: str, *, clean_digest: bool) -> None:
+def check_common(r: Run, ref: Refs, name: str, *, clean_digest: bool) -> None:
     """What every example claims: it completes, its fault starts and ends at the plan's
     steps, and its digest is the in-process engine's, and the clean run's or not."""
     assert r.completed(), {a: v["waypoints_reached"] for a, v in r.s["agents"].items()}
@@ -119,7 +146,7 @@ def links_of(obs: dict[str, Any], kind: str | None = None) -> set[str]:
     return {ln["tx"] for ln in obs["links"] if kind is None or ln["kind"] == kind}
 
 
-def test_inprocess_engine_emulates_every_kind_in_steps(ref: dict[str, Run]):
+def test_inprocess_engine_emulates_every_kind_in_steps(ref: Refs):
     """What the examples claim, in process (no swarm: fast): a stop and a kill of the same
     steps are the same run; delay, restart and router_restart change nothing in steps; a
     node taken out is lost at its start and back at its end; drops are keyed draws."""
@@ -132,7 +159,7 @@ def test_inprocess_engine_emulates_every_kind_in_steps(ref: dict[str, Run]):
     p = ref["partition"]
     assert p.steps_of("node_lost", "agent1") == [150]
     assert p.steps_of("node_recovered", "agent1") == [250]
-    assert p.s["agents"]["agent1"]["completed"]
+    assert p.completed["agent1"]
     d = ref["drop"]
     assert 15 <= len(d.steps_of("missed_step", "agent1")) == d.fault()["out_steps"] <= 45
 
@@ -160,7 +187,7 @@ def test_a_lockstep_plan_counts_in_steps(tmp_path: Path, fault: str, needle: str
 # -- radio ------------------------------------------------------------------------------------
 
 
-def test_anchor_offset(tmp_path: Path, ref: dict[str, Run]):
+def test_anchor_offset(tmp_path: Path, ref: Refs):
     r = run_example(tmp_path, "anchor_offset")
     check_common(r, ref, "anchor_offset", clean_digest=False)
     assert (r.fault()["started_step"], r.fault()["ended_step"]) == (200, 350)
@@ -168,7 +195,7 @@ def test_anchor_offset(tmp_path: Path, ref: dict[str, Run]):
     assert np.nanmean(err[220:350]) > np.nanmean(err[150:200])  # biased during the fault
 
 
-def test_anchor_silence(tmp_path: Path, ref: dict[str, Run]):
+def test_anchor_silence(tmp_path: Path, ref: Refs):
     r = run_example(tmp_path, "anchor_silence")
     check_common(r, ref, "anchor_silence", clean_digest=False)
     obs = r.messages("obs")
@@ -177,7 +204,7 @@ def test_anchor_silence(tmp_path: Path, ref: dict[str, Run]):
     assert any(t < 200 for t in heard) and any(t >= 400 for t in heard)
 
 
-def test_beacon_loss(tmp_path: Path, ref: dict[str, Run]):
+def test_beacon_loss(tmp_path: Path, ref: Refs):
     r = run_example(tmp_path, "beacon_loss")
     check_common(r, ref, "beacon_loss", clean_digest=False)
     obs = r.messages("obs")
@@ -189,7 +216,7 @@ def test_beacon_loss(tmp_path: Path, ref: dict[str, Run]):
     assert 0.3 * before < during < 0.7 * before  # about half of the links
 
 
-def test_link_cut(tmp_path: Path, ref: dict[str, Run]):
+def test_link_cut(tmp_path: Path, ref: Refs):
     r = run_example(tmp_path, "link_cut")
     check_common(r, ref, "link_cut", clean_digest=False)
     obs = r.messages("obs")
@@ -199,7 +226,7 @@ def test_link_cut(tmp_path: Path, ref: dict[str, Run]):
         assert links_of(obs[("agent1", t)], "anchor")
 
 
-def test_link_cut_node(tmp_path: Path, ref: dict[str, Run]):
+def test_link_cut_node(tmp_path: Path, ref: Refs):
     r = run_example(tmp_path, "link_cut_node")
     check_common(r, ref, "link_cut_node", clean_digest=False)
     obs, k = r.messages("obs"), r.k("agent1")
@@ -217,7 +244,7 @@ def test_link_cut_node(tmp_path: Path, ref: dict[str, Run]):
 # -- network ------------------------------------------------------------------------------------
 
 
-def test_delay(tmp_path: Path, ref: dict[str, Run]):
+def test_delay(tmp_path: Path, ref: Refs):
     r = run_example(tmp_path, "delay")
     check_common(r, ref, "delay", clean_digest=True)
     assert r.s["events"].get("missed_step", 0) == 0
@@ -232,7 +259,7 @@ def test_delay(tmp_path: Path, ref: dict[str, Run]):
     "busy" not in (ROOT / "world" / "collect.py").read_text(),
     reason="the lockstep world's wait for a busy agent (world/collect.py) has not landed yet",
 )
-def test_slow(tmp_path: Path, ref: dict[str, Run]):
+def test_slow(tmp_path: Path, ref: Refs):
     r = run_example(tmp_path, "slow")
     check_common(r, ref, "slow", clean_digest=True)
     assert r.s["events"].get("missed_step", 0) == 0
@@ -242,7 +269,7 @@ def test_slow(tmp_path: Path, ref: dict[str, Run]):
     assert (t_ns[102] - t_ns[100]) / 1e9 > 2 * 2.5  # its two steps took 2.5 s longer each
 
 
-def test_drop(tmp_path: Path, ref: dict[str, Run]):
+def test_drop(tmp_path: Path, ref: Refs):
     r = run_example(tmp_path, "drop")
     check_common(r, ref, "drop", clean_digest=False)
     missed = r.steps_of("missed_step")
@@ -257,7 +284,7 @@ def test_drop(tmp_path: Path, ref: dict[str, Run]):
     assert r.s["events"].get("node_lost", 0) == 0
 
 
-def test_partition(tmp_path: Path, ref: dict[str, Run]):
+def test_partition(tmp_path: Path, ref: Refs):
     """The acceptance case: the long-mission agent partitioned; it completes, fault_end
     recorded, node_recovered once."""
     r = run_example(tmp_path, "partition")
@@ -276,7 +303,7 @@ def test_partition(tmp_path: Path, ref: dict[str, Run]):
     assert math.dist(other[150], other[250]) > 1.0  # the world ran on without it
 
 
-def test_router_restart(tmp_path: Path, ref: dict[str, Run]):
+def test_router_restart(tmp_path: Path, ref: Refs):
     r = run_example(tmp_path, "router_restart")
     check_common(r, ref, "router_restart", clean_digest=True)
     ev = r.s["events"]
@@ -320,7 +347,7 @@ def check_out(r: Run, aid: str, s0: int, s1: int) -> None:
     assert r.s["events"].get("missed_step", 0) == 0  # the world never waited for it
 
 
-def test_kill(tmp_path: Path, ref: dict[str, Run]):
+def test_kill(tmp_path: Path, ref: Refs):
     r = run_example(tmp_path, "kill")
     check_common(r, ref, "kill", clean_digest=False)
     check_out(r, "agent2", 150, 250)
@@ -328,7 +355,7 @@ def test_kill(tmp_path: Path, ref: dict[str, Run]):
     check_resumed(r, "agent2", 150, 250)
 
 
-def test_stop(tmp_path: Path, ref: dict[str, Run]):
+def test_stop(tmp_path: Path, ref: Refs):
     r = run_example(tmp_path, "stop")
     check_common(r, ref, "stop", clean_digest=False)
     check_out(r, "agent2", 150, 250)
@@ -336,7 +363,7 @@ def test_stop(tmp_path: Path, ref: dict[str, Run]):
     assert r.digest == ref["kill"].digest  # as its comment says
 
 
-def test_restart(tmp_path: Path, ref: dict[str, Run]):
+def test_restart(tmp_path: Path, ref: Refs):
     r = run_example(tmp_path, "restart")
     check_common(r, ref, "restart", clean_digest=True)
     assert r.steps_of("node_lost", "agent2") == r.steps_of("node_recovered", "agent2") == [150]
