@@ -102,6 +102,10 @@ def cmd_world(args: argparse.Namespace) -> int:
     opts = options.options_from(args)
     if opts.estimator == "joint":
         raise UsageError("--estimator joint is centralised: use --engine inprocess")
+    if opts.neighbour_info == "current":
+        raise UsageError(
+            "--neighbour-info current needs every agent's links at once: use --engine inprocess"
+        )
     faults = run_plan(scen, args.faults, args.mode)
     wopts = WorldOptions(
         mode=args.mode,
@@ -139,7 +143,7 @@ def _world_with_recorder(node: Any, args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     session = connect_session(
-        client_config(connect_list(args), lease_ms=args.lease_ms),
+        client_config(connect_list(args), **_node_kw(args)),
         connect_list(args),
         timeout_s=args.join_timeout,
     )
@@ -174,10 +178,13 @@ def _world_with_recorder(node: Any, args: argparse.Namespace) -> int:
             z_is=node.z_is,
             mode=node.wopts.mode,
             wall_s=time.monotonic() - t0,
-            plots=not args.no_plots,
             extra={"swarm": node.keys.swarm},
         )
         session.close()
+    if not args.no_plots:
+        from isapf.plots import make_plots
+
+        make_plots(out)
     print(f"summary: {out / 'summary.json'} (truth_digest {s['truth_digest']})")
     return code
 
@@ -388,7 +395,7 @@ def replay_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--topic", action="append", help="only these topics (glob, repeatable)")
     from isapf.view_cli import add_serving_args, add_view_flag
 
-    add_view_flag(p, "the recording instead of publishing it on Zenoh")
+    add_view_flag(p, "serve the recording live instead of publishing it on Zenoh")
     add_serving_args(p)
     add_connection_args(p)
     options.add_args(p, "replay")

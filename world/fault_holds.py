@@ -15,14 +15,11 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from isapf.faults import HELD, Fault
-
-if TYPE_CHECKING:  # the mission loop drives this; typing only
-    from world.node import WorldNode
 
 #: While the world holds a step for a node, it sends the node that step's observation
 #: again this often (it may have subscribed again after the first one went out).
@@ -36,7 +33,7 @@ class Returning:
 
 
 class FaultHolds:
-    def __init__(self, w: WorldNode) -> None:
+    def __init__(self, w: Any) -> None:  # the WorldNode (it drives this: no import up)
         self.w = w
         #: node -> the fault that has it out or returning (its liveliness events are quiet)
         self.quiet: dict[str, str] = {}

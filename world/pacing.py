@@ -4,20 +4,18 @@ deadline) or realtime (a step a tick, at `rate`); pauses, stops, faults between 
 from __future__ import annotations
 
 import time
-from typing import TYPE_CHECKING
+from typing import Any
 
 import numpy as np
 
 from isapf.protocol import encode
 from world import brain
 from world.messages import ObsLists, beacons_of, obs_message, truth_message
-
-if TYPE_CHECKING:  # the node drives this loop; typing only
-    from world.node import WorldNode
+from world.result import note_reached
 
 
-def run_mission(w: WorldNode) -> None:
-    """Steps until every agent is done, max_steps, or a stop."""
+def run_mission(w: Any) -> None:
+    """Steps until every agent is done, max_steps, or a stop (`w`: the world node)."""
     na = len(w.agents)
     truth = w.scen.starts()[None].copy()
     w.loop_t0 = time.monotonic()
@@ -111,6 +109,7 @@ def run_mission(w: WorldNode) -> None:
         moving = np.zeros((1, na), dtype=bool)
         for aid, r in reports.items():
             s = w.agents[aid]
+            note_reached(w.record, aid, s.report, r, truth[0, s.index], w.waypoints[aid])
             s.report, s.last_step = r, t
             u[0, s.index] = r["u"]
             moving[0, s.index] = not r["done"]
