@@ -114,7 +114,9 @@ def _rules_of(n: Node, p: str, control: bool) -> list[tuple[list[str], str, list
     r, i = n.role, n.id
     own_in = [f"{p}/fault/{r}/{i}"]
     puts = [f"{p}/hello/{r}/{i}"]
-    queries = [f"{p}/world/config", f"{p}/ctl/fault_check"]
+    # fault_ack: a lockstep node-side fault (delay, drop, slow, partition) is acknowledged by
+    # its node before the world sends the fault's step (world/fault_exec.py)
+    queries = [f"{p}/world/config", f"{p}/ctl/fault_check", f"{p}/ctl/fault_ack"]
     if r == "agent":
         own_in += [f"{p}/agent/{i}/obs", f"{p}/agent/{i}/mission"]
         puts.append(f"{p}/agent/{i}/report")
