@@ -19,6 +19,7 @@ SOURCES = (
     "scripts",
     "docs",
     "examples",
+    "containers",
 )
 
 
@@ -80,11 +81,12 @@ def test_cited_md_files_exist_and_nothing_outside_is_cited():
         rel = p.relative_to(ROOT)
         for m in re.finditer(r"(?<![\w/.-])((?:\.\./)*(?:[\w-]+/)*[A-Z][\w-]*\.md)\b", text):
             name = m.group(1)
-            if name.startswith("../") or "shared/" in name:
+            near = (p.parent / name).resolve()
+            if "shared/" in name or (name.startswith("../") and ROOT not in near.parents):
                 bad.append(f"{rel}: cites {name} (outside the repository)")
             elif name in PROMISED:
                 continue
-            elif not ((ROOT / name).is_file() or (p.parent / name).is_file()):
+            elif not ((ROOT / name).is_file() or near.is_file()):
                 bad.append(f"{rel}: cites {name}, which is not in the repository")
         if re.search(r"\bDESIGN\.md|\.\./shared\b|\bshared/paper\b", text) and p != Path(__file__):
             bad.append(f"{rel}: cites the project brief")
