@@ -8,6 +8,7 @@ log once per kind. Keys (all under `isapf/<swarm>/`) are built by `Keys`.
 
 from __future__ import annotations
 
+import argparse
 import logging
 import math
 from collections import Counter
@@ -28,6 +29,10 @@ MAX_STR = 256
 MAX_KINDS = 64
 
 log = logging.getLogger("isapf.protocol")
+
+#: Keys of the messages a `drop` fault draws for (rng.drop: seed, step, node, message).
+MSG_REPORT = 0
+MSG_BEACON = 1
 
 
 class BadMessage(ValueError):
@@ -279,8 +284,12 @@ SPECS: dict[str, tuple[dict[str, Callable[[Any, str], Any]], tuple[str, ...]]] =
             "delay_ms": _nonneg,
             "probability": _nonneg,
             "step": _int,
+            "steps": _opt(_int),
+            "lockstep": _bool,
+            "seed": _int,
+            "end": _bool,
         },
-        ("duration_s", "delay_ms", "probability", "step"),
+        ("duration_s", "delay_ms", "probability", "step", "steps", "lockstep", "seed", "end"),
     ),
 }
 
@@ -550,12 +559,24 @@ def sum_counts(maps: Iterable[Mapping[str, int]]) -> Counter[str]:
     return total
 
 
+def swarm_name(text: str) -> str:
+    """A swarm name that can prefix key expressions (an argparse `type`: the command exits 2
+    naming it)."""
+    if not text or any(c in text for c in "/*$?#"):
+        raise argparse.ArgumentTypeError(
+            f"swarm name {text!r}: must be non-empty, without / * $ ? #"
+        )
+    return text
+
+
 class Keys:
     """Key expressions of one swarm: everything lives under isapf/<swarm>/ (contract)."""
 
     def __init__(self, swarm: str) -> None:
-        if not swarm or any(c in swarm for c in "/*$?#"):
-            raise ValueError(f"swarm name {swarm!r}: must be non-empty, without / * $ ? #")
+        try:
+            swarm_name(swarm)
+        except argparse.ArgumentTypeError as e:
+            raise ValueError(str(e)) from None
         self.swarm = swarm
         self.prefix = f"isapf/{swarm}"
 

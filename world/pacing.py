@@ -41,11 +41,16 @@ def run_mission(w: Any) -> None:
             break
         starts, ends = w.faults.transitions(t)
         for f in starts:
+            w.holds.starting(f)
             w.fault_runner.start(f, w.t, w.drain, w.should_stop)
+            w.holds.started(f)
         for f in ends:
             w.fault_runner.end(f)
+            w.holds.ended(f)
+        w.holds.hold_anchors(w.drain, w.should_stop)
         beacons, fresh = beacons_of(w.presence, w.faults, w.scen, t)
-        lf = w.faults.link_faults(t, w.presence.alive_mask(), fresh)
+        alive = w.holds.alive_mask(w.presence.alive_mask())
+        lf = w.faults.link_faults(t, alive, w.holds.fresh(fresh))
         obs = brain.observe(
             w.wcfg,
             t,
@@ -57,11 +62,15 @@ def run_mission(w: Any) -> None:
         )
         lists = ObsLists.of(obs, beacons, w.scen)
         expected = set()
+        # lockstep faults: the plan says who is out, whose report is lost, who is due back
+        out, back, dropped = w.holds.out(), w.holds.returning, w.holds.dropped()
         for s in w.agents.values():
-            if s.alive and s.joined:
+            if s.id in out:
+                continue  # no observation, not waited for
+            if (s.alive and s.joined) or s.id in back:
                 w.obs_pub[s.id].put(encode(obs_message(lists, s.index, t, w.run_id)))
                 s.resend = False
-                if s.responsive:
+                if s.responsive and s.id not in back and s.id not in dropped:
                     expected.add(s.id)
         # the agents are computing now: the ground-truth bookkeeping is off their path
         crb = float(brain.true_crb(w.wcfg, truth)[0])
@@ -74,10 +83,13 @@ def run_mission(w: Any) -> None:
         # keyed draws of this step's motion and the next step's RSS, also while they compute
         motion = brain.transition_noise(w.wcfg, t)
         rss_next = (t + 1, brain.rss_noise(w.wcfg, t + 1))
+        planned = out | dropped | set(back)
         if not expected:
             # nobody answers: wait (a step timeout) for the agents that may catch up
             # rather than race to max_steps; with none alive, this paces the world
-            expected = {s.id for s in w.agents.values() if s.alive and s.joined}
+            expected = {
+                s.id for s in w.agents.values() if s.alive and s.joined and s.id not in planned
+            }
 
         def republish(ids: set[str], lists: ObsLists = lists, t: int = t, m=truth_msg) -> None:
             w.truth_pub.put(m)  # the recording may have missed it too
@@ -85,7 +97,14 @@ def run_mission(w: Any) -> None:
                 k = w.agents[aid].index
                 w.obs_pub[aid].put(encode(obs_message(lists, k, t, w.run_id)))
 
-        reports = w.collector.collect(t, expected, period, next_tick, republish)
+        if expected or len(planned) < na:
+            reports = w.collector.collect(t, expected, period, next_tick, republish)
+        else:
+            reports = {}  # every agent is out, lost or due back by the plan: nobody to wait for
+        reports = {a: r for a, r in reports.items() if a not in out and a not in dropped}
+        if back:
+            w.holds.hold_agents(reports, republish, w.drain, w.should_stop)
+        w.fault_runner.end_router_fault(t)
         u = np.zeros((1, na, 2))
         moving = np.zeros((1, na), dtype=bool)
         for aid, r in reports.items():
@@ -95,8 +114,8 @@ def run_mission(w: Any) -> None:
             u[0, s.index] = r["u"]
             moving[0, s.index] = not r["done"]
         w.last_crb = crb
-        if w.presence.all_done() or t >= w.max_steps:
-            break
+        if t >= w.max_steps or (w.presence.all_done() and not w.faults.pending()):
+            break  # (a lockstep mission does not end while a fault is still to end)
         truth = brain.transition(w.wcfg, t, truth, u, moving, motion)
         t += 1
         if period is not None:
