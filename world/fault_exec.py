@@ -38,6 +38,7 @@ class FaultRunner:
         self.executor = executor
         self.ack_timeout = ack_timeout
         self.log = log
+        self._router_fault: tuple[str, float] | None = None  # a router_restart running
 
     def start(
         self,
@@ -59,8 +60,15 @@ class FaultRunner:
                 "duration_s": f.duration,
                 "delay_ms": f.delay_ms,
                 "probability": f.probability,
+                "seed": self.plan.seed,  # a drop's keyed draws
             }
+            if self.plan.lockstep:  # it lasts steps; the world ends it
+                msg.update(lockstep=True, steps=f.steps())
             self._put(f"{self.prefix}/fault/{role}/{f.node}", msg)
+            # lockstep: the node acknowledges once it applies it (the fault lands on its step)
+            if self.plan.lockstep and self._wait_ack(f, drain, should_stop) is None:
+                self.plan.not_applied(f.id, "the node did not acknowledge it")
+                self.log.warning("fault %s was not acknowledged by %s", f.id, f.node)
         elif f.executor == "launcher":
             if not self.executor:
                 self.log.warning(
@@ -69,20 +77,51 @@ class FaultRunner:
                 self.plan.not_applied(f.id, "no executor (start the swarm with isapf run)")
                 return
             deadline = time.monotonic() + self.ack_timeout
-            while time.monotonic() < deadline and not should_stop():
-                ack = self.control.take_ack(f.id)
-                if ack is not None:
-                    if not ack.get("ok", True):
-                        self.plan.not_applied(f.id, str(ack.get("error")))
-                    elif f.kind == "router_restart":
-                        self._hold_until_router_gone(f.id, deadline, drain, should_stop)
-                    return
-                drain(0.02)
-            self.plan.not_applied(f.id, "the executor did not acknowledge it")
-            self.log.warning("fault %s was not acknowledged by the launcher", f.id)
+            ack = self._wait_ack(f, drain, should_stop)
+            if ack is None:
+                self.plan.not_applied(f.id, "the executor did not acknowledge it")
+                self.log.warning("fault %s was not acknowledged by the launcher", f.id)
+            elif not ack.get("ok", True):
+                self.plan.not_applied(f.id, str(ack.get("error")))
+            elif f.kind == "router_restart":
+                self._router_fault = (f.id, time.monotonic())
+                self._hold_until_router_gone(f.id, deadline, drain, should_stop)
+
+    def _wait_ack(
+        self, f: Fault, drain: Callable[[float], Any], should_stop: Callable[[], bool]
+    ) -> dict[str, Any] | None:
+        """The executor's acknowledgement of a fault (ctl/fault_ack), or None after the ack
+        timeout (the world holds the step meanwhile)."""
+        deadline = time.monotonic() + self.ack_timeout
+        while time.monotonic() < deadline and not should_stop():
+            ack = self.control.take_ack(f.id)
+            if ack is not None:
+                return ack
+            drain(0.02)
+        return None
 
     def end(self, f: Fault) -> None:
+        """A fault's end (lockstep: its end step): recorded, and a delay or drop told that its
+        steps are over (a partitioned node cannot hear it: it asks the world itself)."""
         self.events.emit("fault_end", f.node or "", detail={"id": f.id, "kind": f.kind})
+        if f.executor == "node" and self.plan.lockstep and f.kind != "partition":
+            role = self.roles.get(f.node or "", "agent")
+            msg = {"type": "fault", "fault_id": f.id, "kind": f.kind, "end": True}
+            try:
+                self._put(f"{self.prefix}/fault/{role}/{f.node}", msg)
+            except Exception as e:  # the end is also in its steps: never fatal
+                self.log.warning("fault %s: end not sent: %s", f.id, e)
+
+    def end_router_fault(self, step: int) -> None:
+        """Lockstep: a router_restart is over when the world has the router back (it held
+        the step meanwhile): its end, at that step, with the hold's wall time."""
+        if self._router_fault is None or self.router.down or not self.plan.lockstep:
+            return
+        fid, t0 = self._router_fault
+        self._router_fault = None
+        if self.plan.end_now(fid, step):
+            self.plan.note_hold(fid, 1, time.monotonic() - t0, back=True)
+            self.events.emit("fault_end", "", detail={"id": fid, "kind": "router_restart"})
 
     def _hold_until_router_gone(
         self,

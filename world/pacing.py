@@ -30,6 +30,9 @@ class WorldSteps:
         self.beacons: brain.Beacons | None = None
         self.lists: ObsLists | None = None
         self.expected: set[str] = set()
+        self.out: set[str] = set()
+        self.back: Any = ()
+        self.dropped: set[str] = set()
         self.truth_msg = b""
         self.crb = 0.0
 
@@ -55,11 +58,16 @@ class WorldSteps:
         w = self.w
         starts, ends = w.faults.transitions(t)
         for f in starts:
+            w.holds.starting(f)
             w.fault_runner.start(f, w.t, w.drain, w.should_stop)
+            w.holds.started(f)
         for f in ends:
             w.fault_runner.end(f)
+            w.holds.ended(f)
+        w.holds.hold_anchors(w.drain, w.should_stop)
         self.beacons, fresh = beacons_of(w.presence, w.faults, w.scen, t)
-        return w.faults.link_faults(t, w.presence.alive_mask(), fresh)  # type: ignore[no-any-return]
+        alive = w.holds.alive_mask(w.presence.alive_mask())
+        return w.faults.link_faults(t, alive, w.holds.fresh(fresh))  # type: ignore[no-any-return]
 
     def observe(self, t: int, truth: np.ndarray, cuts: LinkFaults | None) -> Obs:
         w = self.w
@@ -79,11 +87,19 @@ class WorldSteps:
         assert self.beacons is not None
         self.lists = lists = ObsLists.of(obs, self.beacons, w.scen)
         self.expected = set()
+        # lockstep faults: the plan says who is out, whose report is lost, who is due back
+        self.out, self.back, self.dropped = out, back, dropped = (
+            w.holds.out(),
+            w.holds.returning,
+            w.holds.dropped(),
+        )
         for s in w.agents.values():
-            if s.alive and s.joined:
+            if s.id in out:
+                continue  # no observation, not waited for
+            if (s.alive and s.joined) or s.id in back:
                 w.obs_pub[s.id].put(encode(obs_message(lists, s.index, t, w.run_id)))
                 s.resend = False
-                if s.responsive:
+                if s.responsive and s.id not in back and s.id not in dropped:
                     self.expected.add(s.id)
 
     def bookkeeping(self, t: int, truth: np.ndarray, obs: Obs) -> None:
@@ -104,10 +120,14 @@ class WorldSteps:
     def collect(self, t: int, truth: np.ndarray) -> mission.Moves:
         w = self.w
         expected = self.expected
+        out, back, dropped = self.out, self.back, self.dropped
+        planned = out | dropped | set(back)
         if not expected:
             # nobody answers: wait (a step timeout) for the agents that may catch up
             # rather than race to max_steps; with none alive, this paces the world
-            expected = {s.id for s in w.agents.values() if s.alive and s.joined}
+            expected = {
+                s.id for s in w.agents.values() if s.alive and s.joined and s.id not in planned
+            }
         lists, m = self.lists, self.truth_msg
         assert lists is not None
 
@@ -117,8 +137,15 @@ class WorldSteps:
                 k = w.agents[aid].index
                 w.obs_pub[aid].put(encode(obs_message(lists, k, t, w.run_id)))
 
-        reports = w.collector.collect(t, expected, self.period, self.next_tick, republish)
         na = len(w.agents)
+        if expected or len(planned) < na:
+            reports = w.collector.collect(t, expected, self.period, self.next_tick, republish)
+        else:
+            reports = {}  # every agent is out, lost or due back by the plan: nobody to wait for
+        reports = {a: r for a, r in reports.items() if a not in out and a not in dropped}
+        if back:
+            w.holds.hold_agents(reports, republish, w.drain, w.should_stop)
+        w.fault_runner.end_router_fault(t)
         u = np.zeros((1, na, 2))
         moving = np.zeros((1, na), dtype=bool)
         for aid, r in reports.items():
@@ -128,7 +155,9 @@ class WorldSteps:
             u[0, s.index] = r["u"]
             moving[0, s.index] = not r["done"]
         w.last_crb = self.crb
-        return mission.Moves(u, moving, np.array([w.presence.all_done()]))
+        # (a lockstep mission does not end while a fault is still to end)
+        done = w.presence.all_done() and not w.faults.pending()
+        return mission.Moves(u, moving, np.array([done]))
 
     def end(self, t: int, truth: np.ndarray, ended: np.ndarray) -> None:
         pass  # the result is built from the record when the node publishes it
