@@ -31,6 +31,8 @@ SUBPROTOCOL = "foxglove.sdk.v1"
 CONTROL_VERBS = ("pause", "resume", "stop")
 #: Events kept between two publishing rounds; older ones are dropped (and counted).
 MAX_EVENTS = 256
+#: Agents the view keeps state for before it knows the scenario.
+MAX_AGENTS = 4096
 
 
 class Mailbox:
@@ -114,6 +116,14 @@ class LiveState:
         self._scene = _Scene(scenario, self.path_every, self.max_path_points)
         self._scene.paths = old.paths  # keep the paths drawn so far
 
+    def _known(self, aid: str) -> bool:
+        """An agent of the scenario (before it is known: one of the first MAX_AGENTS seen), so
+        that forged ids cannot grow the view's state without bound."""
+        agents = (self.scenario or {}).get("agents")
+        if isinstance(agents, list):
+            return any(isinstance(a, dict) and str(a.get("id")) == aid for a in agents)
+        return aid in self._reports or len(self._reports) < MAX_AGENTS
+
     @property
     def metrics_topic(self) -> str:
         return f"isapf/{self.swarm}/world/metrics"
@@ -131,8 +141,11 @@ class LiveState:
         except BadMessage as e:
             self.rejects.add(e, key)
             return []
-        want = wants or (lambda _t, _k: True)
         kind = m["type"]
+        if kind in ("report", "obs") and not self._known(str(m["id"])):
+            self.rejects.add(BadMessage("unknown_agent", f"id={str(m['id'])[:40]!r}"), key)
+            return []
+        want = wants or (lambda _t, _k: True)
         self.counts[kind] += 1
         out = [Output(key, kind, dumps(m), ns)] if want(key, kind) else []
         scene = want(SCENE_TOPIC, "scene")

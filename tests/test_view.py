@@ -91,6 +91,9 @@ def test_live_state_derives_the_recordings_scene_and_metrics():
     assert links["id"] == "agent/a1/links" and len(links["lines"][0]["points"]) == 2
     assert st.handle("isapf/x/world/truth", b"\xc1garbage", 4) == []
     assert st.rejects.total == 1
+    forged = _report(2).replace(b"a1", b"zz")  # an id that is not the scenario's
+    assert st.handle("isapf/x/agent/zz/report", forged, 5) == []
+    assert st.rejects.counts["unknown_agent"] == 1
 
 
 def test_live_state_skips_unsubscribed_topics_but_keeps_the_paths():
