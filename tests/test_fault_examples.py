@@ -373,7 +373,7 @@ def test_restart(tmp_path: Path, ref: Refs):
 
 
 #: the kinds whose effect is not the world's own masks: run twice over processes
-TWICE = ("delay", "drop", "kill", "partition", "restart", "router_restart", "stop")
+TWICE = ("delay", "drop", "kill", "partition", "restart", "router_restart", "slow", "stop")
 
 
 @pytest.mark.slow
