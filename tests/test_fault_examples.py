@@ -255,10 +255,6 @@ def test_delay(tmp_path: Path, ref: Refs):
     assert (dt > 0.045).sum() >= 50, dt  # the delay did happen (a lower bound: load adds)
 
 
-@pytest.mark.skipif(
-    "busy" not in (ROOT / "world" / "collect.py").read_text(),
-    reason="the lockstep world's wait for a busy agent (world/collect.py) has not landed yet",
-)
 def test_slow(tmp_path: Path, ref: Refs):
     r = run_example(tmp_path, "slow")
     check_common(r, ref, "slow", clean_digest=True)
