@@ -508,7 +508,7 @@ def test_kill_of_the_only_agent_holds_its_end_step(tmp_path: Path, tmp_path_fact
     assert r.s["events"].get("missed_step", 0) == 0
     k = r.k("agent1")
     assert np.all(r.rec.truth[S + 1 : S + D + 1, k] == r.rec.truth[S + 1, k])
-    _check_recovered_state(r, "agent1", S + D)
+    assert _check_recovered_state(r, "agent1", S) == S + D  # its first report: the end step
     f = fault_entry(r, "k9")
     assert (f["out_steps"], f["held_steps"], f["back"]) == (D, 1, True)
     assert_completed(r)
