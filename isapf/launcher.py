@@ -91,6 +91,9 @@ class ProcessGroup:
             # agents) is 15x slower on 2 threads when the cores are busy: OpenBLAS's threads
             # spin while the swarm's processes wait for a core (BENCHMARKS.md)
             e.setdefault("OPENBLAS_NUM_THREADS", "1")
+            # a loaded launcher may take seconds to ask for the result; it stops the world
+            # as soon as it has it
+            e.setdefault("ISAPF_RESULT_LINGER", "10")
         if env:
             e.update(env)
         key = (role, node_id)
