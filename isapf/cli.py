@@ -35,7 +35,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     options.resolve(args, "run", scen)  # flag, else ISAPF_*, else the file's [params]
     if args.max_steps is not None:
         scen = scen.with_params(max_steps=args.max_steps)
-    faults = run_plan(scen, args.faults)  # validated before anything starts
+    faults = run_plan(scen, args.faults, args.mode)  # validated before anything starts
     opts = options.options_from(args)
     out = Path(args.out or f"runs/{scen.name}-z{args.z_is:g}-s{args.seed}-{args.engine}")
     if args.engine == "inprocess":
@@ -113,18 +113,11 @@ def _plots(args: argparse.Namespace, out: Path) -> None:
 
 
 def _inprocess_faults(scen: Scenario, plan: list[Fault]) -> FaultPlan | None:
-    """The run's fault plan for the in-process engine: radio faults only."""
-    from isapf.faults import RADIO, FaultPlan
+    """The run's fault plan for the in-process engine: every kind, in steps (lockstep;
+    isapf.fault_emulation says what process and network faults do there)."""
+    from isapf.faults import FaultPlan
 
-    if not plan:
-        return None
-    other = sorted({f.kind for f in plan if f.kind not in RADIO})
-    if other:
-        raise UsageError(
-            f"--engine inprocess applies radio faults only; {', '.join(other)} "
-            "need --engine processes"
-        )
-    return FaultPlan(scen, plan)
+    return FaultPlan(scen, plan) if plan else None
 
 
 def _print_run(s: dict[str, Any], out: Path) -> None:

@@ -101,7 +101,7 @@ def cmd_world(args: argparse.Namespace) -> int:
         scen = scen.with_params(max_steps=args.max_steps)
     opts = options.options_from(args)
     options.check_processes(opts)
-    faults = run_plan(scen, args.faults)
+    faults = run_plan(scen, args.faults, args.mode)
     wopts = WorldOptions(
         mode=args.mode,
         rate=args.rate,

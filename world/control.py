@@ -64,7 +64,9 @@ class Control:
             fid = body.get("id")
             f = next((g for g in self.faults.faults if g.id == fid), None)
             started = f is not None and self.faults.is_started(f.id)
-            return {"ok": True, "started": started, "fault": f.to_dict() if f else None}
+            ended = f is not None and self.faults.is_ended(f.id)
+            fd = f.to_dict() if f else None
+            return {"ok": True, "started": started, "ended": ended, "fault": fd}
         if verb == "fault_ack":
             fid = body.get("id")
             if not isinstance(fid, str):

@@ -28,6 +28,7 @@ from world.collect import Collector
 from world.control import Control, status_of
 from world.events import EventLog
 from world.fault_exec import FaultRunner
+from world.fault_holds import FaultHolds
 from world.messages import config_message
 from world.pacing import run_mission
 from world.presence import Presence
@@ -118,6 +119,8 @@ class WorldNode(NodeShell):
         self._t0 = time.monotonic()
         self.loop_t0: float | None = None
         self.result: dict[str, Any] | None = None
+        self.holds = FaultHolds(self)
+        self.presence.quiet = self.holds.quiet  # the plan's losses are the plan's events
 
     @property
     def state(self) -> str:
@@ -334,7 +337,7 @@ class WorldNode(NodeShell):
             completed=completed,
             aborted=aborted,
             events=dict(self.events.counts),
-            faults=self.faults.applied(),
+            faults=self.faults.applied(max(len(self.record.truth) - 1, 0)),
             mode=self.wopts.mode,
             wall=time.monotonic() - (self.loop_t0 or self._t0),
             run_id=self.run_id,

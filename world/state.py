@@ -36,6 +36,7 @@ class AnchorSlot:
     alive: bool = False
     pid: int | None = None
     lost_by_router: bool = False
+    beacon_t: float = 0.0  # monotonic time of its last beacon
 
 
 @dataclass
