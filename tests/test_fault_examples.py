@@ -255,10 +255,6 @@ def test_delay(tmp_path: Path, ref: Refs):
     assert (dt > 0.045).sum() >= 50, dt  # the delay did happen (a lower bound: load adds)
 
 
-@pytest.mark.skipif(
-    "busy" not in (ROOT / "world" / "collect.py").read_text(),
-    reason="the lockstep world's wait for a busy agent (world/collect.py) has not landed yet",
-)
 def test_slow(tmp_path: Path, ref: Refs):
     r = run_example(tmp_path, "slow")
     check_common(r, ref, "slow", clean_digest=True)
@@ -373,7 +369,7 @@ def test_restart(tmp_path: Path, ref: Refs):
 
 
 #: the kinds whose effect is not the world's own masks: run twice over processes
-TWICE = ("delay", "drop", "kill", "partition", "restart", "router_restart", "stop")
+TWICE = ("delay", "drop", "kill", "partition", "restart", "router_restart", "slow", "stop")
 
 
 @pytest.mark.slow
