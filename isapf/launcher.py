@@ -599,8 +599,8 @@ class Launcher:
             return
         n = len(self._joined & self._node_keys)
         last_t, last_n = self._join_shown
-        if now - last_t < (1.0 if sys.stderr.isatty() else 5.0) or n == last_n:
-            return
+        if now - last_t < (1.0 if sys.stderr.isatty() else 5.0) or n in (last_n, total):
+            return  # (all joined: the mission's start says so)
         self._join_shown = (now, n)
         missing = [i for r, i in sorted(self._node_keys - self._joined)]
         more = f" +{len(missing) - 6} more" if len(missing) > 6 else ""
