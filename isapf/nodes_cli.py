@@ -370,8 +370,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
             connect_list(args),
             swarm=args.swarm,
             speed=args.speed,
-            lease_ms=args.lease_ms,
             topics=args.topic,
+            session_kw=_node_kw(args),
         )
     except FileNotFoundError as e:  # raised before connecting: a bad argument
         raise UsageError(str(e)) from None

@@ -6,6 +6,7 @@ import fnmatch
 import logging
 import time
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -23,6 +24,7 @@ def replay(
     speed: float = 1.0,
     lease_ms: int = DEFAULT_LEASE_MS,
     topics: list[str] | None = None,
+    session_kw: dict[str, Any] | None = None,
 ) -> int:
     """Publish every recorded protocol message in log-time order; returns how many.
 
@@ -35,7 +37,8 @@ def replay(
     if not mcap.exists():
         raise FileNotFoundError(f"{mcap}: no recording")
     n = 0
-    with connect_session(client_config(connect, lease_ms=lease_ms), connect, timeout_s=30.0) as s:
+    kw = {"lease_ms": lease_ms, **(session_kw or {})}  # credentials: --zenoh-config, --user
+    with connect_session(client_config(connect, **kw), connect, timeout_s=30.0) as s:
         t_first: int | None = None
         wall0 = time.monotonic()
         for topic, msg, t_ns in iter_messages(mcap):
