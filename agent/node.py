@@ -255,7 +255,7 @@ class AgentNode(NodeShell):
             return newest
         if m["step"] == self.last_step and self._last_report is not None:
             # the world sent this step again (its router restarted): send the same report
-            self.report_pub.put(self._last_report)
+            self.report_pub.put(self._last_report, step=self.last_step)
             return newest
         if m["step"] <= self.last_step:
             self.rejects.add(BadMessage("stale_step", f"step {m['step']} <= {self.last_step}"), key)
@@ -321,8 +321,9 @@ class AgentNode(NodeShell):
         self._accepted = (m["step"], time.monotonic())
         if self._holding is None:  # (the callback may have seen it set by the last step)
             self._holding = self._accepted[1]
-        if self.net.slow_s > 0.0:  # the `slow` fault: this step's computing takes longer
-            self.stop.wait(self.net.slow_s)
+        slow = self.net.slow_s(m["step"]) if self.net.running else 0.0
+        if slow > 0.0:  # the `slow` fault: this step's computing takes longer
+            self.stop.wait(slow)
         obs = obs_from_message(m, self.scen, self.anchor_slot, self.agent_slot, self.rejects)
         self.state, rep = scalar.step(self.cfg, self.state, obs)
         self.last_step = m["step"]
@@ -331,7 +332,7 @@ class AgentNode(NodeShell):
         if dropped is not None:  # the world adds them up (summary.json: malformed_by_node)
             msg["malformed"] = dropped
         self._last_report = encode(msg)
-        self.report_pub.put(self._last_report)
+        self.report_pub.put(self._last_report, step=self.last_step)
         self.steps += 1
         # answered: idle, unless a newer observation came meanwhile (taken next turn)
         self._holding = None if self.inbox.q.empty() else time.monotonic()

@@ -54,6 +54,7 @@ FLOORS: list[tuple[str, tuple[str, ...]]] = [
         "engines: in process, over processes, their records",
         (
             "isapf.mission",
+            "isapf.fault_emulation",
             "isapf.engine",
             "isapf.record",
             "isapf.records",
