@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 from isapf import options
 from isapf.cmdline import EXIT_RUNTIME, HelpFormatter, UsageError, load_scenario, run_parser
+from isapf.protocol import swarm_name
 
 if TYPE_CHECKING:
     from isapf.faults import Fault, FaultPlan
@@ -34,7 +35,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     options.resolve(args, "run", scen)  # flag, else ISAPF_*, else the file's [params]
     if args.max_steps is not None:
         scen = scen.with_params(max_steps=args.max_steps)
-    faults = run_plan(scen, args.faults)  # validated before anything starts
+    faults = run_plan(scen, args.faults, args.mode)  # validated before anything starts
     opts = options.options_from(args)
     out = Path(args.out or f"runs/{scen.name}-z{args.z_is:g}-s{args.seed}-{args.engine}")
     if args.engine == "inprocess":
@@ -105,25 +106,18 @@ def cmd_run(args: argparse.Namespace) -> int:
 def _plots(args: argparse.Namespace, out: Path) -> None:
     """The run's figures, once its recording and summary are on disk (a run of the engines
     writes no figure: the plots sit on the floor above them)."""
-    if not args.no_plots and (out / "summary.json").exists():
+    if not args.no_plots and (out / "summary.json").exists() and (out / "recording.mcap").exists():
         from isapf.plots import make_plots
 
         make_plots(out)
 
 
 def _inprocess_faults(scen: Scenario, plan: list[Fault]) -> FaultPlan | None:
-    """The run's fault plan for the in-process engine: radio faults only."""
-    from isapf.faults import RADIO, FaultPlan
+    """The run's fault plan for the in-process engine: every kind, in steps (lockstep;
+    isapf.fault_emulation says what process and network faults do there)."""
+    from isapf.faults import FaultPlan
 
-    if not plan:
-        return None
-    other = sorted({f.kind for f in plan if f.kind not in RADIO})
-    if other:
-        raise UsageError(
-            f"--engine inprocess applies radio faults only; {', '.join(other)} "
-            "need --engine processes"
-        )
-    return FaultPlan(scen, plan)
+    return FaultPlan(scen, plan) if plan else None
 
 
 def _print_run(s: dict[str, Any], out: Path) -> None:
@@ -179,7 +173,9 @@ def add_run(sub: Any) -> None:
         "embedded router, every node logs in as itself (SECURITY.md)",
     )
     p.add_argument("--tls", action="store_true", help="with --secure: mutual TLS as well")
-    p.add_argument("--swarm", help="swarm name (key prefix isapf/<swarm>/); default: random")
+    p.add_argument(
+        "--swarm", type=swarm_name, help="swarm name (key prefix isapf/<swarm>/); default: random"
+    )
     p.add_argument("--timeout", type=float, help="give up after this many seconds")
     p.add_argument(
         "--restart",

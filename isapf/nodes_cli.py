@@ -101,7 +101,7 @@ def cmd_world(args: argparse.Namespace) -> int:
         scen = scen.with_params(max_steps=args.max_steps)
     opts = options.options_from(args)
     options.check_processes(opts)
-    faults = run_plan(scen, args.faults)
+    faults = run_plan(scen, args.faults, args.mode)
     wopts = WorldOptions(
         mode=args.mode,
         rate=args.rate,
@@ -370,8 +370,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
             connect_list(args),
             swarm=args.swarm,
             speed=args.speed,
-            lease_ms=args.lease_ms,
             topics=args.topic,
+            session_kw=_node_kw(args),
         )
     except FileNotFoundError as e:  # raised before connecting: a bad argument
         raise UsageError(str(e)) from None

@@ -91,6 +91,9 @@ def test_live_state_derives_the_recordings_scene_and_metrics():
     assert links["id"] == "agent/a1/links" and len(links["lines"][0]["points"]) == 2
     assert st.handle("isapf/x/world/truth", b"\xc1garbage", 4) == []
     assert st.rejects.total == 1
+    forged = _report(2).replace(b"a1", b"zz")  # an id that is not the scenario's
+    assert st.handle("isapf/x/agent/zz/report", forged, 5) == []
+    assert st.rejects.counts["unknown_agent"] == 1
 
 
 def test_live_state_skips_unsubscribed_topics_but_keeps_the_paths():
@@ -363,9 +366,11 @@ def test_the_page_draws_the_agents_and_the_step_advances(tmp_path: Path):
         later = wait_for(lambda s: s["step"] > first["step"] + 20)
         assert later["rows"] == 2 and later["pause"]
         browser.evaluate("document.getElementById('pause').click()")
-        paused = wait_for(lambda s: s["state"] == "paused", 30)
-        time.sleep(1.5)
-        assert page_state()["step"] <= paused["step"] + 2  # the world stopped stepping
+        wait_for(lambda s: s["state"] == "paused", 30)
+        time.sleep(2.0)  # what was in flight when the world paused has been drawn by now
+        paused = page_state()
+        time.sleep(2.0)
+        assert page_state()["step"] == paused["step"]  # the world stopped stepping
         browser.evaluate("document.getElementById('resume').click()")
         resumed = wait_for(lambda s: s["state"] == "running" and s["step"] > paused["step"] + 5)
         wait_for(lambda s: s["step"] > 300, 120)

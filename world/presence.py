@@ -37,6 +37,9 @@ class Presence:
         self._pending_loss: dict[tuple[str, str], float] = {}
         #: the mission runs (losses and recoveries are events then, not before or after)
         self.running = False
+        #: nodes a lockstep fault has out or due back: their losses and returns are the
+        #: plan's events (world.fault_holds), not liveliness's
+        self.quiet: dict[str, str] = {}
 
     def slots(self) -> list[AgentSlot | AnchorSlot]:
         return [*self.agents.values(), *self.anchors.values()]
@@ -109,10 +112,15 @@ class Presence:
             return
         a.seq = max(a.seq, m["seq"])
         a.pos = pos
+        a.beacon_t = time.monotonic()
         if "malformed" in m:
             self.note_malformed(a.id, m["malformed"])
 
     # -- liveliness ---------------------------------------------------------------------------
+    def settled(self, role: str, nid: str) -> bool:
+        """No token loss of this node waits for its debounce (a restart's old token)."""
+        return (role, nid) not in self._pending_loss
+
     def on_liveliness(self, key: str, alive: bool) -> None:
         parts = key.split("/")
         if len(parts) < 2:
@@ -137,7 +145,7 @@ class Presence:
             return
         was = slot.alive
         slot.alive = True
-        if self.running and not was:
+        if self.running and not was and nid not in self.quiet:
             if isinstance(slot, AgentSlot):
                 slot.responsive = True  # wait for it again (e.g. a process that was stopped)
             self.events.emit("node_recovered", nid, role=role)
@@ -168,7 +176,7 @@ class Presence:
                 slot.lost_by_router = True
                 if self.running:  # not the swarm being stopped after the mission
                     router_lost()
-            elif self.running:
+            elif self.running and slot.id not in self.quiet:
                 self.events.emit("node_lost", slot.id, role=k[0])
 
     # -- what the nodes dropped ---------------------------------------------------------------
