@@ -91,3 +91,23 @@ def test_cited_md_files_exist_and_nothing_outside_is_cited():
         if re.search(r"\bDESIGN\.md|\.\./shared\b|\bshared/paper\b", text) and p != Path(__file__):
             bad.append(f"{rel}: cites the project brief")
     assert not bad, bad
+
+
+def test_the_readme_protocol_table_names_every_field_of_the_protocol():
+    """Every message type of `protocol.SPECS` has a row in README.md's protocol table, and
+    the row names each of its fields (the table cannot drift from the wire format)."""
+    from isapf.protocol import SPECS
+
+    rows: dict[str, str] = {}
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    for line in readme.splitlines():
+        m = re.match(r"^\| `[^`]+` \| (\w+) \| [^|]+ \| (.*) \|$", line.strip())
+        if m:
+            rows[m.group(1)] = rows.get(m.group(1), "") + m.group(2)
+    missing = [
+        f"{t}.{f}" if t in rows else t
+        for t, (spec, _) in SPECS.items()
+        for f in (spec if t in rows else [""])
+        if t not in rows or f"`{f}`" not in rows[t]
+    ]
+    assert missing == [], f"README.md's protocol table lacks: {sorted(set(missing))}"
