@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from isapf.neighbourhood import cross_within
 from isapf.params import PRIOR_INFO, Params
 
 _TABLE_I = Params()
@@ -438,8 +439,6 @@ def crb_strips(
     (Schur complements) and one backward sweep. Work: links plus strips x (agents per
     strip)^3, instead of (2N)^3. Equal to the dense trace to round-off (tests).
     """
-    from isapf.neighbourhood import cross_within
-
     P = np.asarray(agents, dtype=np.float64).reshape(-1, 2)
     B = np.asarray(anchors, dtype=np.float64).reshape(-1, 2)
     na = P.shape[0]

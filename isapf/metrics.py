@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from isapf import channel, rng
+from isapf import channel, fisher, rng
 from isapf.estimators import wls_joint, wls_single
 from isapf.params import Options
 from isapf.scenario import Scenario
@@ -103,8 +103,6 @@ def is_angles(scen: Scenario, opts: Options, record: dict[str, np.ndarray], trut
     between the force the agent used and minus the exact network CRB gradient at the true
     positions with the step's heard links (the full network the agents' local networks are
     parts of; REPRODUCTION.md section 7, a neighbour's information one step late)."""
-    from isapf import fisher
-
     p, anchors = scen.params, scen.anchor_positions()
     out = []
     for t in range(len(record["f_is"])):

@@ -19,6 +19,7 @@ from agent import brain as agent_brain
 from isapf import controller, fisher
 from isapf.options import Options
 from isapf.record import PALETTE, RunRecord, read_run, waypoint_label
+from isapf.scenario import Scenario, from_dict, load
 
 log = logging.getLogger("isapf.plots")
 
@@ -84,8 +85,6 @@ def _scenario_dict(rec: RunRecord) -> dict[str, Any]:
     name = (rec.summary or {}).get("scenario")
     if isinstance(name, str):
         try:
-            from isapf.scenario import load
-
             return load(name).to_dict()
         except Exception:
             pass
@@ -361,8 +360,6 @@ def plot_run(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Pat
     scen = (rec.meta or {}).get("scenario")
     if isinstance(scen, dict):  # the paper's Fig. 2 for this run's scenario and options
         try:
-            from isapf.scenario import from_dict
-
             info = _info(rec)
             made.append(
                 force_fields(
@@ -572,8 +569,6 @@ def force_fields(
 ) -> Path:
     """The paper's Fig. 2: attractive (red), repulsive (green) and information-seeking (blue)
     force fields, normalized arrows, for one agent going to one waypoint."""
-    from isapf.scenario import Scenario, load
-
     scen = scenario if isinstance(scenario, Scenario) else load(str(scenario))
     f = force_grid(
         scen,

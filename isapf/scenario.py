@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from isapf import rng
 from isapf.errors import ScenarioError
 from isapf.faults import parse_plan
 from isapf.options import BY_NAME, TOML_KEYS, UsageError, check
@@ -392,8 +393,6 @@ def field_n(n: int) -> Scenario:
         for i in range(ax + 1)
         for j in range(ay + 1)
     ]
-    from isapf import rng
-
     ids = [f"agent{i:05d}" for i in range(n)]
     keys = np.array([entity_key(a) for a in ids], dtype=np.uint64)
     u = rng.uniform(0, rng.SCENARIO, keys[:, None], np.arange(3)[None, :])

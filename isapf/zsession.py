@@ -25,9 +25,9 @@ from typing import Any
 
 import zenoh
 
-from isapf import __version__
+from isapf import __version__, rng
 from isapf.options import BY_NAME
-from isapf.protocol import Keys, Rejects, encode, swarm_name
+from isapf.protocol import BadMessage, Keys, Rejects, decode, encode, swarm_name
 
 log = logging.getLogger("isapf.zenoh")
 
@@ -288,8 +288,6 @@ class NetFaults:
     sent: int = 0  # messages without a step: their draws are keyed by this count
 
     def drops(self, node: str, step: int | None, message: int) -> bool:
-        from isapf import rng
-
         if step is None:
             step, message = self.sent, message + 2
         return any(
@@ -435,8 +433,6 @@ class NodeShell:
     def fetch_config(self, timeout_s: float) -> dict[str, Any] | None:
         """Ask the world for the run's configuration (retrying until it answers, `timeout_s`
         passes, or we are stopped); a bad reply is logged and asked again."""
-        from isapf.protocol import BadMessage, decode
-
         assert self.session is not None
         deadline = time.monotonic() + timeout_s
         last = 0.0
@@ -532,8 +528,6 @@ class NodeShell:
         self.subscribe(f"{self.keys.prefix}/fault/{self.role}/{self.node_id}", self._on_fault)
 
     def _on_fault(self, sample: zenoh.Sample) -> None:
-        from isapf.protocol import BadMessage, decode
-
         try:
             m = decode(sample.payload.to_bytes(), "fault")
         except BadMessage as e:
@@ -554,8 +548,6 @@ class NodeShell:
 
         Called with one of `_fault_checks` taken (by `_on_fault`); frees it once the world has
         answered whether it started (or, for an end, ended) this fault."""
-        from isapf.protocol import BadMessage
-
         kind, dur, fid = m["kind"], m.get("duration_s"), m["fault_id"]
         end = bool(m.get("end"))
         try:
