@@ -68,6 +68,7 @@ FLOORS: list[tuple[str, tuple[str, ...]]] = [
             "isapf.replay",
             "isapf.router",
             "isapf.netns",
+            "isapf.acl",
             "isapf.secrets",
             "isapf.capacity",
             "isapf.spawner",
