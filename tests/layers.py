@@ -39,6 +39,7 @@ FLOORS: list[tuple[str, tuple[str, ...]]] = [
     (
         "description: scenarios, fault plans, measures, the node shell",
         (
+            "isapf.fault_parse",
             "isapf.faults",
             "isapf.scenario",
             "isapf.metrics",
