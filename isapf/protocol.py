@@ -213,85 +213,481 @@ _malformed = _map({"incarnation": _int, "counts": _counts})
 
 
 # -- message types ----------------------------------------------------------------------------
+# One table (`MESSAGES`) holds, per message type, its key, publisher -> subscribers and, per
+# field, its validator, its JSON Schema fragment (with the description) and its README note;
+# `SPECS` (the validators), the recordings' JSON Schemas (isapf/record_schemas.py) and the
+# README's protocol table (`markdown_table`) are derived from it.
 
-SPECS: dict[str, tuple[dict[str, Callable[[Any, str], Any]], tuple[str, ...]]] = {
-    "hello": (
-        {"role": _str, "id": _str, "pid": _int, "host": _str, "version": _str, "incarnation": _int},
-        ("host", "version", "incarnation"),
-    ),
-    "beacon": (
-        {"id": _str, "pos": _vec2, "P0": _num, "seq": _int, "malformed": _malformed},
-        ("P0", "malformed"),
-    ),
-    "obs": (
-        {"id": _str, "step": _int, "links": _links, "true_pos": _opt(_vec2), "run": _str},
-        ("true_pos", "run"),
-    ),
-    "report": (
-        {
-            "id": _str,
-            "step": _int,
-            "est": _vec2,
-            "var": _nonneg,
-            "u": _vec2,
-            "wp": _int,
-            "done": _bool,
-            "beacon": _map({"pos": _vec2, "var": _nonneg, "info": _vec3}),
-            "forces": _map({"a": _vec2, "r": _vec2, "is": _vec2}),
-            "track": _map({"cov": _vec3, "cusum": _nonneg}),
-            "refs": _int,
-            "determined": _bool,
-            "done_step": lambda x, n: _int(x, n, -1),
-            "run": _str,
-            "malformed": _malformed,
+
+def _jnum(desc: str) -> dict[str, Any]:
+    return {"type": "number", "description": desc}
+
+
+def _jnonneg(desc: str) -> dict[str, Any]:
+    return {"type": "number", "description": desc, "minimum": 0}
+
+
+def _jint(desc: str, minimum: int | None = 0) -> dict[str, Any]:
+    s: dict[str, Any] = {"type": "integer", "description": desc}
+    if minimum is not None:
+        s["minimum"] = minimum
+    return s
+
+
+def _jstr(desc: str) -> dict[str, Any]:
+    return {"type": "string", "maxLength": MAX_STR, "description": desc}
+
+
+def _jbool(desc: str) -> dict[str, Any]:
+    return {"type": "boolean", "description": desc}
+
+
+def _jvec(n: int, desc: str) -> dict[str, Any]:
+    return {
+        "type": "array",
+        "items": {"type": "number"},
+        "minItems": n,
+        "maxItems": n,
+        "description": desc,
+    }
+
+
+def _jobj(props: dict[str, Any], required: list[str], desc: str) -> dict[str, Any]:
+    return {
+        "type": "object",
+        "description": desc,
+        "properties": props,
+        "required": required,
+        "additionalProperties": True,
+    }
+
+
+def _jany(desc: str) -> dict[str, Any]:
+    return {"description": desc}
+
+
+@dataclass(frozen=True)
+class Field:
+    """One field of a message: its validator, its JSON Schema fragment (with its description),
+    whether it may be left out, and its note in the README's protocol table."""
+
+    check: Callable[[Any, str], Any]
+    schema: dict[str, Any]
+    optional: bool = False
+    note: str = ""
+
+    @property
+    def description(self) -> str:
+        return str(self.schema.get("description", ""))
+
+
+@dataclass(frozen=True)
+class Message:
+    """One message type: its key (under isapf/<swarm>/), publisher -> subscribers, schema
+    title and description, and its fields in wire order."""
+
+    key: str
+    route: str
+    title: str
+    description: str
+    fields: dict[str, Field]
+    note: str = ""
+
+
+def _fd(
+    check: Callable[[Any, str], Any],
+    schema: dict[str, Any],
+    note: str = "",
+    *,
+    optional: bool = False,
+) -> Field:
+    return Field(check, schema, optional, note)
+
+
+_MALFORMED_SCHEMA = _jobj(
+    {
+        "incarnation": _jint("the sending process's incarnation (as in its hello)"),
+        "counts": {
+            "type": "object",
+            "additionalProperties": {"type": "integer", "minimum": 0},
+            "maxProperties": MAX_KINDS,
+            "description": "messages this process dropped, per kind, since it started",
         },
-        ("forces", "track", "refs", "determined", "done_step", "run", "malformed"),
-    ),
-    "truth": (
-        {"step": _int, "ids": _ids, "pos": _points, "crb": _num, "links": _int},
-        ("links",),
-    ),
-    "event": (
-        {"step": _int, "kind": _str, "node": _str, "detail": _any, "t": _num},
-        ("detail", "t", "node"),
-    ),
-    "result": ({"summary": _any}, ()),
-    "config": (
+    },
+    ["incarnation", "counts"],
+    "the sender's own dropped-message counts (sent once it has dropped one)",
+)
+_INFO = "own anchor Fisher information at the estimate [Fxx, Fxy, Fyy], m^-2"
+_LINK_SCHEMA = _jobj(
+    {
+        "tx": _jstr("transmitter id (an anchor or a neighbour agent)"),
+        "kind": {"enum": ["anchor", "agent"], "description": "transmitter kind"},
+        "rss": _jnum("received signal strength sample, dB (Eq. 1, errata 1)"),
+        "pos": _jvec(2, "transmitter's beaconed position [x, y], m"),
+        "var": _jnonneg("transmitter's position variance (covariance trace), m^2"),
+        "info": _jvec(3, "neighbour's " + _INFO),
+        "seq": _jint("transmitter's beacon sequence number"),
+    },
+    ["tx", "kind", "rss", "pos"],
+    "one link the channel let through this step",
+)
+
+#: Schema fragments of the run options the config message carries (`_option` validates them).
+_OPTION_SCHEMAS: dict[str, dict[str, Any]] = {
+    "seed": _jint("run seed"),
+    "z_is": _jnum("information-seeking weight z_is (Eq. 20), dimensionless"),
+    "mode": _jstr("timing: lockstep or realtime"),
+}
+
+
+def _option_field(o: opt_table.Opt) -> Field:
+    return _fd(_option(o.name), _OPTION_SCHEMAS.get(o.name) or _jany(o.help))
+
+
+MESSAGES: dict[str, Message] = {
+    "hello": Message(
+        "hello/<role>/<id>",
+        "every node → world",
+        "isapf.Hello",
+        "a node announces itself (role, id, process)",
         {
-            "run": _str,
-            "scenario": _any,
-            "options": _options,
+            "role": _fd(_str, _jstr("node role: world, agent, anchor, recorder, ctl ...")),
+            "id": _fd(_str, _jstr("node id")),
+            "pid": _fd(_int, _jint("operating-system process id")),
+            "host": _fd(_str, _jstr("host name"), optional=True),
+            "version": _fd(_str, _jstr("isapf version of the node"), optional=True),
+            "incarnation": _fd(_int, _jint("restart counter of the node"), optional=True),
+        },
+    ),
+    "beacon": Message(
+        "anchor/<id>/beacon",
+        "anchor → world",
+        "isapf.Beacon",
+        "an anchor's beacon: its surveyed position",
+        {
+            "id": _fd(_str, _jstr("anchor id")),
+            "pos": _fd(_vec2, _jvec(2, "surveyed position [x, y], m"), "[x, y]"),
+            "P0": _fd(
+                _num,
+                _jnum("received power at the reference distance d0, dB"),
+                "(received power at d0, dB)",
+                optional=True,
+            ),
+            "seq": _fd(_int, _jint("beacon sequence number")),
+            "malformed": _fd(_malformed, _MALFORMED_SCHEMA, optional=True),
+        },
+    ),
+    "obs": Message(
+        "agent/<id>/obs",
+        "world → that agent",
+        "isapf.Obs",
+        "world -> agent: one step's measurements for one agent",
+        {
+            "id": _fd(_str, _jstr("receiving agent id")),
+            "step": _fd(_int, _jint("lockstep step t")),
+            "links": _fd(
+                _links,
+                {
+                    "type": "array",
+                    "items": _LINK_SCHEMA,
+                    "maxItems": MAX_LINKS,
+                    "description": "links heard this step (range, faults)",
+                },
+                "[{`tx`, `kind` anchor\\|agent, `rss` dB, `pos` [x, y], `var` m², "
+                "`info` [Fxx, Fxy, Fyy] (agents), `seq`}]",
+            ),
+            "true_pos": _fd(
+                _opt(_vec2),
+                {
+                    "type": ["array", "null"],
+                    "items": {"type": "number"},
+                    "minItems": 2,
+                    "maxItems": 2,
+                    "description": "agent's true position [x, y], m ('true positions' runs only)",
+                },
+                "[x, y] (true-position runs only)",
+                optional=True,
+            ),
+            "run": _fd(_str, _jstr("run id"), optional=True),
+        },
+    ),
+    "report": Message(
+        "agent/<id>/report",
+        "agent → world, recorder",
+        "isapf.Report",
+        "agent -> world: estimate, command and mission state for step t (also its beacon)",
+        {
+            "id": _fd(_str, _jstr("agent id")),
+            "step": _fd(_int, _jint("lockstep step t")),
+            "est": _fd(_vec2, _jvec(2, "position estimate [x, y] at step t, m"), "[x, y]"),
+            "var": _fd(_nonneg, _jnonneg("estimate variance (covariance trace), m^2")),
+            "u": _fd(
+                _vec2,
+                _jvec(2, "command u(t) = mu (f_a + f_r + f_is) (Eq. 5), m per step"),
+                "[ux, uy] m/step",
+            ),
+            "wp": _fd(
+                _int,
+                _jint("index of the current waypoint (= waypoints reached)"),
+                "(waypoints reached)",
+            ),
+            "done": _fd(_bool, _jbool("mission completed")),
+            "beacon": _fd(
+                _map({"pos": _vec2, "var": _nonneg, "info": _vec3}),
+                _jobj(
+                    {
+                        "pos": _jvec(2, "predicted position for step t+1 (est + u), m"),
+                        "var": _jnonneg("its variance, m^2"),
+                        "info": _jvec(3, _INFO),
+                    },
+                    ["pos", "var", "info"],
+                    "what neighbours receive with this agent's signal at step t+1",
+                ),
+                "{`pos` (est+u), `var`, `info`}",
+            ),
+            "forces": _fd(
+                _map({"a": _vec2, "r": _vec2, "is": _vec2}),
+                _jobj(
+                    {
+                        "a": _jvec(2, "attractive force f_a (Eq. 7), dimensionless (x z_a)"),
+                        "r": _jvec(2, "repulsive force f_r (Eq. 9-10), dimensionless (x z_r)"),
+                        "is": _jvec(2, "information-seeking force f_is (Eq. 20), |f_is| = z_is"),
+                    },
+                    ["a", "r", "is"],
+                    "the three IS-APF forces at step t",
+                ),
+                "{`a`, `r`, `is`}",
+                optional=True,
+            ),
+            "track": _fd(
+                _map({"cov": _vec3, "cusum": _nonneg}),
+                _jobj(
+                    {
+                        "cov": _jvec(3, "the estimate's covariance [xx, xy, yy], m^2"),
+                        "cusum": _jnonneg("the filter's divergence statistic"),
+                    },
+                    ["cov", "cusum"],
+                    "the tracking filter's state (--filter ekf only)",
+                ),
+                "{`cov`, `cusum`} (`--filter ekf`)",
+                optional=True,
+            ),
+            "refs": _fd(
+                _int,
+                _jint("references (anchors and neighbours) used by the estimator"),
+                optional=True,
+            ),
+            "determined": _fd(
+                _bool,
+                _jbool("ranges alone fixed the estimate (>= 3 references)"),
+                optional=True,
+            ),
+            "done_step": _fd(
+                lambda x, n: _int(x, n, -1),
+                _jint("step at which the mission was completed, -1 if not", -1),
+                optional=True,
+            ),
+            "run": _fd(_str, _jstr("run id"), optional=True),
+            "malformed": _fd(_malformed, _MALFORMED_SCHEMA, optional=True),
+        },
+    ),
+    "truth": Message(
+        "world/truth",
+        "world → observers",
+        "isapf.Truth",
+        "world -> observers: ground truth of step t",
+        {
+            "step": _fd(_int, _jint("lockstep step t")),
+            "ids": _fd(
+                _ids, {"type": "array", "items": _jstr("agent id"), "description": "agent ids"}
+            ),
+            "pos": _fd(
+                _points,
+                {
+                    "type": "array",
+                    "items": _jvec(2, "true position [x, y], m"),
+                    "description": "true positions, in the order of `ids`, m",
+                },
+                "[[x, y]...]",
+            ),
+            "crb": _fd(
+                _num,
+                _jnum("RMS position error bound sqrt(tr(CRB) / Na) at the true positions, m"),
+                "(RMS bound, m)",
+            ),
+            "links": _fd(_int, _jint("number of links the channel let through"), optional=True),
+        },
+    ),
+    "event": Message(
+        "world/event",
+        "world → observers",
+        "isapf.Event",
+        "world -> observers: something happened (fault_start, fault_end, node_lost ...)",
+        {
+            "step": _fd(_int, _jint("step at which it happened")),
+            "kind": _fd(_str, _jstr("event kind")),
+            "node": _fd(_str, _jstr("node concerned"), optional=True),
+            "detail": _fd(_any, _jany("kind-specific detail (fault events: {id})"), optional=True),
+            "t": _fd(
+                _num, _jnum("wall-clock time, s since the Unix epoch"), "(unix s)", optional=True
+            ),
+        },
+    ),
+    "result": Message(
+        "world/result",
+        "world → launcher/recorder (also a queryable)",
+        "isapf.Result",
+        "world -> observers: the run's summary (summary.json)",
+        {
+            "summary": _fd(
+                _any,
+                {"type": "object", "description": "the run summary"},
+                ": the world's part of summary.json, with the ground truth",
+            )
+        },
+    ),
+    "config": Message(
+        "world/config",
+        "world → nodes (a queryable)",
+        "isapf.Config",
+        "world -> nodes: the run's configuration",
+        {
+            "run": _fd(_str, _jstr("run id")),
+            "scenario": _fd(
+                _any, {"type": "object", "description": "the scenario (Scenario.to_dict)"}
+            ),
+            "options": _fd(
+                _options, {"type": "object", "description": "the run options (Options.to_dict)"}
+            ),
             # the run's options an agent takes from the world (isapf/options.py: seed, z_is,
             # mode), each checked against the table
-            **{o.name: _option(o.name) for o in opt_table.RUN if o.agent},
-            "step": _int,
-            "waypoints": _any,
-            "resume": _any,
-            "rate": _nonneg,
-            "busy_s": _nonneg,
+            **{o.name: _option_field(o) for o in opt_table.RUN if o.agent},
+            "step": _fd(_int, _jint("step the run is at")),
+            "waypoints": _fd(
+                _any,
+                _jany("waypoints changed since the start, per agent, m"),
+                optional=True,
+            ),
+            "resume": _fd(
+                _any,
+                _jany("what a restarted node resumes from"),
+                "(a restarted agent's last report)",
+                optional=True,
+            ),
+            "rate": _fd(_nonneg, _jany("rate (see isapf/protocol.py)"), optional=True),
+            "busy_s": _fd(_nonneg, _jany("busy_s (see isapf/protocol.py)"), optional=True),
         },
-        ("waypoints", "resume", "rate", "busy_s"),
     ),
-    "mission": ({"id": _str, "waypoints": _points, "step": _int}, ()),
+    "mission": Message(
+        "agent/<id>/mission",
+        "world → agent",
+        "isapf.Mission",
+        "control plane: new waypoints for one agent",
+        {
+            "id": _fd(_str, _jstr("agent id")),
+            "waypoints": _fd(
+                _points,
+                {
+                    "type": "array",
+                    "items": _jvec(2, "waypoint [x, y], m"),
+                    "description": "the agent's new waypoints, m",
+                },
+                "[[x, y]...]",
+            ),
+            "step": _fd(_int, _jint("step from which they apply")),
+        },
+        "(realtime `ctl waypoints`)",
+    ),
     # agent -> world: "I hold step `step`'s observation and am still computing" (a slow agent
     # is waited for in lockstep; a silent one is a missed step)
-    "busy": ({"id": _str, "step": _int, "run": _str}, ()),
-    "fault": (
+    "busy": Message(
+        "agent/<id>/busy",
+        "agent → world",
+        "isapf.Busy",
+        "isapf busy message",
         {
-            "fault_id": _str,
-            "kind": _str,
-            "duration_s": _opt(_nonneg),
-            "delay_ms": _nonneg,
-            "probability": _nonneg,
-            "step": _int,
-            "steps": _opt(_int),
-            "lockstep": _bool,
-            "seed": _int,
-            "end": _bool,
+            "id": _fd(_str, _jany("id (see isapf/protocol.py)")),
+            "step": _fd(_int, _jany("step (see isapf/protocol.py)")),
+            "run": _fd(_str, _jany("run (see isapf/protocol.py)")),
         },
-        ("duration_s", "delay_ms", "probability", "step", "steps", "lockstep", "seed", "end"),
+        ": still computing step `step` (every `busy_s` while it holds an unanswered observation)",
+    ),
+    "fault": Message(
+        "fault/<role>/<id>",
+        "world → node",
+        "isapf.Fault",
+        "isapf fault message",
+        {
+            "fault_id": _fd(_str, _jany("fault_id (see isapf/protocol.py)")),
+            "kind": _fd(_str, _jany("kind (see isapf/protocol.py)"), "delay\\|drop\\|partition"),
+            "duration_s": _fd(
+                _opt(_nonneg), _jany("duration_s (see isapf/protocol.py)"), optional=True
+            ),
+            "delay_ms": _fd(_nonneg, _jany("delay_ms (see isapf/protocol.py)"), optional=True),
+            "probability": _fd(
+                _nonneg, _jany("probability (see isapf/protocol.py)"), optional=True
+            ),
+            "step": _fd(_int, _jany("step (see isapf/protocol.py)"), optional=True),
+            "steps": _fd(
+                _opt(_int),
+                _jany("steps (see isapf/protocol.py)"),
+                "(lockstep: it lasts steps)",
+                optional=True,
+            ),
+            "lockstep": _fd(_bool, _jany("lockstep (see isapf/protocol.py)"), optional=True),
+            "seed": _fd(
+                _int,
+                _jany("seed (see isapf/protocol.py)"),
+                "(a drop's keyed draws)",
+                optional=True,
+            ),
+            "end": _fd(
+                _bool, _jany("end (see isapf/protocol.py)"), "(the world ended it)", optional=True
+            ),
+        },
     ),
 }
+
+#: type -> (field validators, optional fields): what `decode` checks (derived from MESSAGES).
+SPECS: dict[str, tuple[dict[str, Callable[[Any, str], Any]], tuple[str, ...]]] = {
+    t: (
+        {k: f.check for k, f in m.fields.items()},
+        tuple(k for k, f in m.fields.items() if f.optional),
+    )
+    for t, m in MESSAGES.items()
+}
+
+#: Rows of the README's protocol table that are not messages: (key, kind, route, what).
+_OTHER_ROWS = (
+    ("alive/<role>/<id>", "liveliness token", "every node", "presence (kill -9 is seen in ms)"),
+    (
+        "ctl/<verb>",
+        "queryable",
+        "`isapf ctl` → world",
+        "status, pause, resume, stop, waypoints, fault, fault_ack (JSON bodies)",
+    ),
+)
+
+
+def markdown_table() -> str:
+    """README.md's protocol table, generated from `MESSAGES` (`python -m isapf.protocol
+    --markdown`)."""
+    lines = [
+        "| key (under `isapf/<swarm>/`) | type | publisher → subscribers | fields |",
+        "|---|---|---|---|",
+    ]
+    for t, m in MESSAGES.items():
+        cells = []
+        for k, f in m.fields.items():
+            sep = "" if f.note.startswith(":") else " "
+            cells.append(f"`{k}`" + (sep + f.note if f.note else ""))
+        what = ", ".join(cells)
+        if m.note:
+            what += ("" if m.note.startswith(":") else " ") + m.note
+        lines.append(f"| `{m.key}` | {t} | {m.route} | {what} |")
+    for key, kind, route, what in _OTHER_ROWS:
+        lines.append(f"| `{key}` | {kind} | {route} | {what} |")
+    return "\n".join(lines) + "\n"
 
 
 # -- fast paths for the per-step messages ------------------------------------------------------
@@ -616,3 +1012,19 @@ class Keys:
     @property
     def all(self) -> str:
         return f"{self.prefix}/**"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m isapf.protocol --markdown`: print README.md's protocol table."""
+    ap = argparse.ArgumentParser(prog="python -m isapf.protocol", description=main.__doc__)
+    ap.add_argument("--markdown", action="store_true", help="print the README's protocol table")
+    args = ap.parse_args(argv)
+    if not args.markdown:
+        ap.print_help()
+        return 2
+    print(markdown_table(), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -9,246 +9,28 @@ from typing import Any
 import numpy as np
 import orjson
 
-from isapf.protocol import SPECS
+from isapf.protocol import MESSAGES
 from isapf.record_consts import DIALECT
 
 # -- JSON Schemas of the protocol messages --------------------------------------------------
+# Generated from `protocol.MESSAGES` (each field's JSON Schema fragment and description live
+# beside its validator); `metrics` is a recording-only type, described here.
 
-
-def _num(desc: str) -> dict[str, Any]:
-    return {"type": "number", "description": desc}
-
-
-def _int(desc: str, minimum: int | None = 0) -> dict[str, Any]:
-    s: dict[str, Any] = {"type": "integer", "description": desc}
-    if minimum is not None:
-        s["minimum"] = minimum
-    return s
-
-
-def _str(desc: str) -> dict[str, Any]:
-    return {"type": "string", "maxLength": 256, "description": desc}
-
-
-def _bool(desc: str) -> dict[str, Any]:
-    return {"type": "boolean", "description": desc}
-
-
-def _vec(n: int, desc: str) -> dict[str, Any]:
-    return {
-        "type": "array",
-        "items": {"type": "number"},
-        "minItems": n,
-        "maxItems": n,
-        "description": desc,
-    }
-
-
-def _obj(
-    props: dict[str, Any], required: list[str], desc: str, *, extra: bool = True
-) -> dict[str, Any]:
-    return {
-        "type": "object",
-        "description": desc,
-        "properties": props,
-        "required": required,
-        "additionalProperties": extra,
-    }
-
-
-_MALFORMED = _obj(
-    {
-        "incarnation": _int("the sending process's incarnation (as in its hello)"),
-        "counts": {
-            "type": "object",
-            "additionalProperties": {"type": "integer", "minimum": 0},
-            "maxProperties": 64,
-            "description": "messages this process dropped, per kind, since it started",
-        },
-    },
-    ["incarnation", "counts"],
-    "the sender's own dropped-message counts (sent once it has dropped one)",
-)
-_INFO = "own anchor Fisher information at the estimate [Fxx, Fxy, Fyy], m^-2"
-_LINK = _obj(
-    {
-        "tx": _str("transmitter id (an anchor or a neighbour agent)"),
-        "kind": {"enum": ["anchor", "agent"], "description": "transmitter kind"},
-        "rss": _num("received signal strength sample, dB (Eq. 1, errata 1)"),
-        "pos": _vec(2, "transmitter's beaconed position [x, y], m"),
-        "var": _num("transmitter's position variance (covariance trace), m^2") | {"minimum": 0},
-        "info": _vec(3, "neighbour's " + _INFO),
-        "seq": _int("transmitter's beacon sequence number"),
-    },
-    ["tx", "kind", "rss", "pos"],
-    "one link the channel let through this step",
-)
-
-#: type -> (schema name, description, properties, required); `type` is always required.
-_MESSAGES: dict[str, tuple[str, str, dict[str, Any], list[str]]] = {
-    "hello": (
-        "isapf.Hello",
-        "a node announces itself (role, id, process)",
-        {
-            "role": _str("node role: world, agent, anchor, recorder, ctl ..."),
-            "id": _str("node id"),
-            "pid": _int("operating-system process id"),
-            "host": _str("host name"),
-            "version": _str("isapf version of the node"),
-            "incarnation": _int("restart counter of the node"),
-        },
-        ["role", "id", "pid"],
-    ),
-    "beacon": (
-        "isapf.Beacon",
-        "an anchor's beacon: its surveyed position",
-        {
-            "id": _str("anchor id"),
-            "pos": _vec(2, "surveyed position [x, y], m"),
-            "P0": _num("received power at the reference distance d0, dB"),
-            "seq": _int("beacon sequence number"),
-            "malformed": _MALFORMED,
-        },
-        ["id", "pos", "seq"],
-    ),
-    "obs": (
-        "isapf.Obs",
-        "world -> agent: one step's measurements for one agent",
-        {
-            "id": _str("receiving agent id"),
-            "step": _int("lockstep step t"),
-            "links": {
-                "type": "array",
-                "items": _LINK,
-                "maxItems": 4096,
-                "description": "links heard this step (range, faults)",
-            },
-            "true_pos": {
-                "type": ["array", "null"],
-                "items": {"type": "number"},
-                "minItems": 2,
-                "maxItems": 2,
-                "description": "agent's true position [x, y], m ('true positions' runs only)",
-            },
-            "run": _str("run id"),
-        },
-        ["id", "step", "links"],
-    ),
-    "report": (
-        "isapf.Report",
-        "agent -> world: estimate, command and mission state for step t (also its beacon)",
-        {
-            "id": _str("agent id"),
-            "step": _int("lockstep step t"),
-            "est": _vec(2, "position estimate [x, y] at step t, m"),
-            "var": _num("estimate variance (covariance trace), m^2") | {"minimum": 0},
-            "u": _vec(2, "command u(t) = mu (f_a + f_r + f_is) (Eq. 5), m per step"),
-            "wp": _int("index of the current waypoint (= waypoints reached)"),
-            "done": _bool("mission completed"),
-            "beacon": _obj(
-                {
-                    "pos": _vec(2, "predicted position for step t+1 (est + u), m"),
-                    "var": _num("its variance, m^2") | {"minimum": 0},
-                    "info": _vec(3, _INFO),
-                },
-                ["pos", "var", "info"],
-                "what neighbours receive with this agent's signal at step t+1",
-            ),
-            "forces": _obj(
-                {
-                    "a": _vec(2, "attractive force f_a (Eq. 7), dimensionless (x z_a)"),
-                    "r": _vec(2, "repulsive force f_r (Eq. 9-10), dimensionless (x z_r)"),
-                    "is": _vec(2, "information-seeking force f_is (Eq. 20), |f_is| = z_is"),
-                },
-                ["a", "r", "is"],
-                "the three IS-APF forces at step t",
-            ),
-            "track": _obj(
-                {
-                    "cov": _vec(3, "the estimate's covariance [xx, xy, yy], m^2"),
-                    "cusum": _num("the filter's divergence statistic") | {"minimum": 0},
-                },
-                ["cov", "cusum"],
-                "the tracking filter's state (--filter ekf only)",
-            ),
-            "refs": _int("references (anchors and neighbours) used by the estimator"),
-            "determined": _bool("ranges alone fixed the estimate (>= 3 references)"),
-            "done_step": _int("step at which the mission was completed, -1 if not", -1),
-            "run": _str("run id"),
-            "malformed": _MALFORMED,
-        },
-        ["id", "step", "est", "var", "u", "wp", "done", "beacon"],
-    ),
-    "truth": (
-        "isapf.Truth",
-        "world -> observers: ground truth of step t",
-        {
-            "step": _int("lockstep step t"),
-            "ids": {"type": "array", "items": _str("agent id"), "description": "agent ids"},
-            "pos": {
-                "type": "array",
-                "items": _vec(2, "true position [x, y], m"),
-                "description": "true positions, in the order of `ids`, m",
-            },
-            "crb": _num("RMS position error bound sqrt(tr(CRB) / Na) at the true positions, m"),
-            "links": _int("number of links the channel let through"),
-        },
-        ["step", "ids", "pos", "crb"],
-    ),
-    "event": (
-        "isapf.Event",
-        "world -> observers: something happened (fault_start, fault_end, node_lost ...)",
-        {
-            "step": _int("step at which it happened"),
-            "kind": _str("event kind"),
-            "node": _str("node concerned"),
-            "detail": {"description": "kind-specific detail (fault events: {id})"},
-            "t": _num("wall-clock time, s since the Unix epoch"),
-        },
-        ["step", "kind"],
-    ),
-    "result": (
-        "isapf.Result",
-        "world -> observers: the run's summary (summary.json)",
-        {"summary": {"type": "object", "description": "the run summary"}},
-        ["summary"],
-    ),
-    "config": (
-        "isapf.Config",
-        "world -> nodes: the run's configuration",
-        {
-            "run": _str("run id"),
-            "scenario": {"type": "object", "description": "the scenario (Scenario.to_dict)"},
-            "options": {"type": "object", "description": "the run options (Options.to_dict)"},
-            "seed": _int("run seed"),
-            "z_is": _num("information-seeking weight z_is (Eq. 20), dimensionless"),
-            "mode": _str("timing: lockstep or realtime"),
-            "step": _int("step the run is at"),
-            "waypoints": {"description": "waypoints changed since the start, per agent, m"},
-            "resume": {"description": "what a restarted node resumes from"},
-        },
-        ["run", "scenario", "options", "seed", "z_is", "mode", "step"],
-    ),
-    "mission": (
-        "isapf.Mission",
-        "control plane: new waypoints for one agent",
-        {
-            "id": _str("agent id"),
-            "waypoints": {
-                "type": "array",
-                "items": _vec(2, "waypoint [x, y], m"),
-                "description": "the agent's new waypoints, m",
-            },
-            "step": _int("step from which they apply"),
-        },
-        ["id", "waypoints", "step"],
-    ),
+#: Recording-only types: type -> (schema name, description, properties, required).
+_RECORD_ONLY: dict[str, tuple[str, str, dict[str, Any], list[str]]] = {
     "metrics": (
         "isapf.Metrics",
         "numbers per step for plotting: the CRB bound and the achieved RMSE",
         {
-            "step": _int("lockstep step t"),
-            "crb": _num("RMS position error bound sqrt(tr(CRB) / Na), m"),
+            "step": {
+                "type": "integer",
+                "description": "lockstep step t",
+                "minimum": 0,
+            },
+            "crb": {
+                "type": "number",
+                "description": "RMS position error bound sqrt(tr(CRB) / Na), m",
+            },
             "rmse": {
                 "type": ["number", "null"],
                 "description": "RMS position error sqrt(sum |p - p_hat|^2 / Na), m",
@@ -260,19 +42,18 @@ _MESSAGES: dict[str, tuple[str, str, dict[str, Any], list[str]]] = {
 
 
 def _schema_parts(msg_type: str) -> tuple[str, str, dict[str, Any], list[str]]:
-    """Name, description, properties and required fields; the protocol's SPECS decide which
-    fields exist and which are required, the table above describes them."""
+    """Name, description, properties and required fields of a type, from `protocol.MESSAGES`
+    (or the recording-only table; an unknown type gets a generic, open schema)."""
+    m = MESSAGES.get(msg_type)
+    if m is not None:
+        props = {k: f.schema for k, f in m.fields.items()}
+        required = [k for k, f in m.fields.items() if not f.optional]
+        return m.title, m.description, props, required
     camel = "".join(w.capitalize() for w in msg_type.split("_"))
-    name, desc, props, required = _MESSAGES.get(
+    name, desc, props, required = _RECORD_ONLY.get(
         msg_type, (f"isapf.{camel}", f"isapf {msg_type} message", {}, [])
     )
-    props = dict(props)
-    if msg_type in SPECS:
-        spec, optional = SPECS[msg_type]
-        for k in spec:
-            props.setdefault(k, {"description": f"{k} (see isapf/protocol.py)"})
-        required = [k for k in spec if k not in optional]
-    return name, desc, props, required
+    return name, desc, dict(props), list(required)
 
 
 def message_schema(msg_type: str) -> dict[str, Any]:
@@ -295,7 +76,7 @@ def message_schema(msg_type: str) -> dict[str, Any]:
 
 def known_types() -> list[str]:
     """Message types that get a schema: the protocol's, plus metrics."""
-    return sorted({*SPECS, *_MESSAGES})
+    return sorted({*MESSAGES, *_RECORD_ONLY})
 
 
 def schema_names() -> dict[str, str]:

@@ -5,6 +5,8 @@ of the repository, and nothing outside it (the project brief is not part of the 
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -111,3 +113,27 @@ def test_the_readme_protocol_table_names_every_field_of_the_protocol():
         if t not in rows or f"`{f}`" not in rows[t]
     ]
     assert missing == [], f"README.md's protocol table lacks: {sorted(set(missing))}"
+
+
+def test_the_readme_protocol_table_is_the_generated_one():
+    """README.md's protocol table is `protocol.markdown_table()` (from protocol.MESSAGES), as
+    `python -m isapf.protocol --markdown` prints it: one source for wire format and docs."""
+    from isapf import protocol
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    m = re.search(
+        r"<!-- protocol table: generated [^\n]*-->\n(.*?)<!-- end of protocol table -->",
+        readme,
+        re.S,
+    )
+    assert m, "README.md lacks the generated protocol table's markers"
+    assert m.group(1) == protocol.markdown_table(), (
+        "regenerate: python -m isapf.protocol --markdown"
+    )
+    out = subprocess.run(
+        [sys.executable, "-m", "isapf.protocol", "--markdown"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    assert out == protocol.markdown_table()
