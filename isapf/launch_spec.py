@@ -1,0 +1,58 @@
+"""What `isapf run --engine processes` is asked to run: the run spec and the option values
+its nodes get."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from isapf.options import BY_NAME
+from isapf.params import Options
+from isapf.scenario import Scenario
+
+
+@dataclass
+class LaunchSpec:
+    """Everything `isapf run --engine processes` needs."""
+
+    scen: Scenario
+    scenario_arg: str
+    opts: Options
+    seed: int
+    z_is: float
+    out: Path
+    mode: str = "lockstep"
+    rate: float = 10.0
+    listen: str | None = None
+    connect: str | None = None
+    swarm: str | None = None
+    join_timeout: float = BY_NAME["join_timeout"].default
+    step_timeout: float = BY_NAME["step_timeout"].default
+    lease_ms: int = BY_NAME["lease_ms"].default
+    faults_file: str | None = None
+    progress: bool = True
+    rmse_samples: int = 100
+    log_level: str = BY_NAME["log_level"].default_for("run")
+    max_steps: int | None = None
+    timeout: float | None = None
+    restart: str = "never"
+    view: int | None = None  # serve the run live on this port (`isapf view` beside it)
+    secure: bool = False
+    tls: bool = False
+
+    def values(self) -> dict[str, Any]:
+        """The table's option values of this run (isapf/options.py): what the nodes get."""
+        return {
+            **self.opts.to_dict(),
+            "seed": self.seed,
+            "z_is": self.z_is,
+            "mode": self.mode,
+            "rate": self.rate,
+            "max_steps": self.max_steps,
+            "join_timeout": self.join_timeout,
+            "step_timeout": self.step_timeout,
+            "lease_ms": self.lease_ms,
+            "faults": self.faults_file,
+            "log_level": self.log_level,
+        }
