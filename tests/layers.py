@@ -90,6 +90,9 @@ FLOORS: list[tuple[str, tuple[str, ...]]] = [
     (
         "studies: sweeps, reproduction, plots",
         (
+            "isapf.plots_base",
+            "isapf.plots_run",
+            "isapf.plots_fields",
             "isapf.plots",
             "isapf.pool",
             "isapf.stats",
