@@ -574,8 +574,12 @@ MESSAGES: dict[str, Message] = {
                 "(a restarted agent's last report)",
                 optional=True,
             ),
-            "rate": _fd(_nonneg, _jany("rate (see isapf/protocol.py)"), optional=True),
-            "busy_s": _fd(_nonneg, _jany("busy_s (see isapf/protocol.py)"), optional=True),
+            "rate": _fd(_nonneg, _jany("realtime tick rate, Hz"), optional=True),
+            "busy_s": _fd(
+                _nonneg,
+                _jany("how often a slow agent says it is still computing, s"),
+                optional=True,
+            ),
         },
     ),
     "mission": Message(
@@ -604,11 +608,11 @@ MESSAGES: dict[str, Message] = {
         "agent/<id>/busy",
         "agent → world",
         "isapf.Busy",
-        "isapf busy message",
+        "agent -> world: it holds step `step`'s observation and is still computing",
         {
-            "id": _fd(_str, _jany("id (see isapf/protocol.py)")),
-            "step": _fd(_int, _jany("step (see isapf/protocol.py)")),
-            "run": _fd(_str, _jany("run (see isapf/protocol.py)")),
+            "id": _fd(_str, _jany("agent id")),
+            "step": _fd(_int, _jany("the step whose observation it holds")),
+            "run": _fd(_str, _jany("run id")),
         },
         ": still computing step `step` (every `busy_s` while it holds an unanswered observation)",
     ),
@@ -616,33 +620,41 @@ MESSAGES: dict[str, Message] = {
         "fault/<role>/<id>",
         "world → node",
         "isapf.Fault",
-        "isapf fault message",
+        "world -> node: start (or end) a network fault at this node",
         {
-            "fault_id": _fd(_str, _jany("fault_id (see isapf/protocol.py)")),
-            "kind": _fd(_str, _jany("kind (see isapf/protocol.py)"), "delay\\|drop\\|partition"),
+            "fault_id": _fd(_str, _jany("fault id (as in the plan)")),
+            "kind": _fd(
+                _str,
+                _jany("fault kind: delay, drop, slow, partition"),
+                "delay\\|drop\\|slow\\|partition",
+            ),
             "duration_s": _fd(
-                _opt(_nonneg), _jany("duration_s (see isapf/protocol.py)"), optional=True
+                _opt(_nonneg),
+                _jany("realtime: how long it lasts, s (null: to the end)"),
+                optional=True,
             ),
-            "delay_ms": _fd(_nonneg, _jany("delay_ms (see isapf/protocol.py)"), optional=True),
+            "delay_ms": _fd(_nonneg, _jany("delay and slow: added delay, ms"), optional=True),
             "probability": _fd(
-                _nonneg, _jany("probability (see isapf/protocol.py)"), optional=True
+                _nonneg, _jany("drop: probability of dropping a message"), optional=True
             ),
-            "step": _fd(_int, _jany("step (see isapf/protocol.py)"), optional=True),
+            "step": _fd(_int, _jany("lockstep: the first step it applies to"), optional=True),
             "steps": _fd(
                 _opt(_int),
-                _jany("steps (see isapf/protocol.py)"),
+                _jany("lockstep: how many steps it lasts (null: to the end)"),
                 "(lockstep: it lasts steps)",
                 optional=True,
             ),
-            "lockstep": _fd(_bool, _jany("lockstep (see isapf/protocol.py)"), optional=True),
+            "lockstep": _fd(
+                _bool, _jany("counted in steps (lockstep) rather than seconds"), optional=True
+            ),
             "seed": _fd(
                 _int,
-                _jany("seed (see isapf/protocol.py)"),
+                _jany("seed of a drop's keyed draws"),
                 "(a drop's keyed draws)",
                 optional=True,
             ),
             "end": _fd(
-                _bool, _jany("end (see isapf/protocol.py)"), "(the world ended it)", optional=True
+                _bool, _jany("the world ended this fault"), "(the world ended it)", optional=True
             ),
         },
     ),
