@@ -101,6 +101,7 @@ FLOORS: list[tuple[str, tuple[str, ...]]] = [
             "isapf.sweep_plots",
             "isapf.sweep_run",
             "isapf.sweep",
+            "isapf.errata_studies",
             "isapf.reproduce",
             "isapf.compare",
         ),
