@@ -214,25 +214,7 @@ def run_inprocess(
             w.write_metrics(
                 t, float(res.crb[t]), None if rmse is None else float(rmse[t]), base + t * STEP_NS
             )
-    s = summary.build(
-        scen=scen,
-        opts=opts,
-        engine="inprocess",
-        mode="lockstep",
-        seed=seed,
-        z_is=z_is,
-        steps=res.steps,
-        completed=res.completed,
-        wall_s=wall,
-        agents=agents_summary(scen, res),
-        truth=res.truth,
-        crb=res.crb,
-        rmse=rmse,
-        nodes=[{"role": "inprocess", "id": "engine", "pid": os.getpid()}],
-        faults=faults.applied(res.steps) if faults is not None else [],
-        events=_count_events(res.events),
-        extra={"swarm": swarm},
-    )
+    s = _summary(scen, opts, res, seed, z_is, wall, rmse, faults, {"swarm": swarm})
     summary.write(out / "summary.json", s)
     return s
 
@@ -252,7 +234,28 @@ def _run_unrecorded(
     bar.close()
     wall = time.monotonic() - t0
     (out / "recording.mcap").unlink(missing_ok=True)
-    s = summary.build(
+    extra = {
+        "swarm": swarm,
+        "recording": f"none: more than {FULL_RECORD_MAX_AGENTS} agents in process",
+    }
+    s = _summary(scen, opts, res, seed, z_is, wall, None, faults, extra)
+    summary.write(out / "summary.json", s)
+    return s
+
+
+def _summary(
+    scen: Scenario,
+    opts: Options,
+    res: engine.MissionResult,
+    seed: int,
+    z_is: float,
+    wall: float,
+    rmse: np.ndarray | None,
+    faults: Any,
+    extra: dict[str, Any],
+) -> dict[str, Any]:
+    """An in-process run's summary.json (recorded or not)."""
+    return summary.build(
         scen=scen,
         opts=opts,
         engine="inprocess",
@@ -265,17 +268,12 @@ def _run_unrecorded(
         agents=agents_summary(scen, res),
         truth=res.truth,
         crb=res.crb,
-        rmse=None,
+        rmse=rmse,
         nodes=[{"role": "inprocess", "id": "engine", "pid": os.getpid()}],
-        faults=faults.applied() if faults is not None else [],
+        faults=faults.applied(res.steps) if faults is not None else [],
         events=_count_events(res.events),
-        extra={
-            "swarm": swarm,
-            "recording": f"none: more than {FULL_RECORD_MAX_AGENTS} agents in process",
-        },
+        extra=extra,
     )
-    summary.write(out / "summary.json", s)
-    return s
 
 
 def _count_events(events: list[dict[str, Any]] | None) -> dict[str, int]:
