@@ -19,6 +19,10 @@ DEFAULT_LEASE_MS: int = BY_NAME["lease_ms"].default
 ENV_PREFIX = "ISAPF_"
 
 
+#: How a client or a linked router reconnects: from 0.1 s, doubling, at most every 1 s.
+_RETRY = json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2})
+
+
 def env(name: str, default: str | None = None) -> str | None:
     """A setting from the environment (ISAPF_<NAME>), for compose deployments."""
     return os.environ.get(ENV_PREFIX + name.upper(), default)
@@ -65,7 +69,7 @@ def client_config(
     c.insert_json5("connect/exit_on_failure", "false")
     c.insert_json5(
         "connect/retry",
-        json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}),
+        _RETRY,
     )
     if listen:
         c.insert_json5("listen/endpoints", json.dumps(listen))
@@ -117,7 +121,7 @@ def router_config(
         c.insert_json5("connect/exit_on_failure", "true")
         c.insert_json5(
             "connect/retry",
-            json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}),
+            _RETRY,
         )
     _transport(c, lease_ms)
     return c
