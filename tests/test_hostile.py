@@ -20,7 +20,9 @@ import argparse
 import contextlib
 import json
 import math
+import os
 import random
+import signal
 import subprocess
 import sys
 import threading
@@ -329,12 +331,17 @@ def hostile_main(argv: list[str] | None = None) -> int:
     lock = threading.Lock()
 
     def on_obs(sample: zenoh.Sample) -> None:
-        """The run id, from the world's observations (the first one: later ones may be ours)."""
+        """The run id, from the world's observations: the first that decodes with a run id.
+
+        None of our junk decodes with one, and we forge only once we know it, so until then
+        every such obs is the world's (at whatever step we joined: waiting for step 0 raced
+        with the peer's own start-up and left it forging nothing).
+        """
         try:
             m = decode(sample.payload.to_bytes(), "obs")
         except Exception:
             return  # our own junk, or something else's
-        if m.get("run") and seen["run"] is None and m["step"] == 0:
+        if m.get("run") and seen["run"] is None:
             with lock:
                 seen["run"] = m["run"]
 
@@ -342,6 +349,14 @@ def hostile_main(argv: list[str] | None = None) -> int:
         with lock:
             seen["step"] = max(seen["step"], step)
 
+    def on_term(signum: int, frame: Any) -> None:
+        """The final counts, then out at once: the test stops us with SIGTERM, and a
+        Zenoh session closed from a signal handler need not return."""
+        if args.stats:
+            Path(args.stats).write_text(json.dumps(stats))
+        os._exit(0)
+
+    signal.signal(signal.SIGTERM, on_term)
     deadline = time.monotonic() + args.seconds
     with connect_session(client_config([args.connect]), [args.connect], 60.0) as s:
         sub = s.declare_subscriber(f"{pre}/agent/*/obs", on_obs)
@@ -357,8 +372,8 @@ def hostile_main(argv: list[str] | None = None) -> int:
                 if i % 3 == 0:
                     for topic in topics[:: max(1, len(topics) // 6)]:
                         s.put(f"{pre}/{topic}", rnd.choice(junk))
-                if i % 40 == 0:
-                    s.put(f"{pre}/{rnd.choice(topics)}", huge[(i // 40) % len(huge)])
+                if i % 10 == 0:  # often enough that a loaded machine's short run still gets some
+                    s.put(f"{pre}/{rnd.choice(topics)}", huge[(i // 10) % len(huge)])
                     stats["huge"] += 1
                 if i % 5 == 0:  # the world's step, asked (our own forgeries carry steps too)
                     for r in s.get(f"{pre}/ctl/status", timeout=0.5):
