@@ -601,17 +601,36 @@ def step(
     k = int(cfg.own[0])
     a_pos = obs.a_pos[0].tolist()
     a_heard = obs.a_heard[0].tolist()
-    n_heard = [bool(h) and j != k for j, h in enumerate(obs.n_heard[0].tolist())]
-    n_pos = [xy if h else [0.0, 0.0] for xy, h in zip(obs.n_pos[0].tolist(), n_heard, strict=True)]
-    n_info = [
-        v if h else [0.0, 0.0, 0.0] for v, h in zip(obs.n_info[0].tolist(), n_heard, strict=True)
-    ]
-
-    r_pos, r_heard = n_pos, n_heard  # repulsion: every heard neighbour and anchor
-    a_all, a_all_heard = a_pos, a_heard
+    # repulsion: every heard neighbour and anchor. Its sums run left to right, so leaving out
+    # the unheard slots (each adds an exact zero) gives the same bits at O(links), not O(N)
+    heard_a = np.flatnonzero(obs.a_heard[0])
+    a_all = obs.a_pos[0][heard_a].tolist()
+    a_all_heard = [True] * len(a_all)
+    if cfg.bounded:
+        # the local network takes only heard neighbours (`_local`): only they are listed,
+        # in slot order, so its tie-break by slot is unchanged
+        nh = obs.n_heard[0].copy()
+        nh[k] = False
+        idx = np.flatnonzero(nh)
+        n_heard = [True] * idx.size
+        n_pos = obs.n_pos[0][idx].tolist()
+        n_info = obs.n_info[0][idx].tolist()
+        n_var = obs.n_var[0][idx].tolist()
+        n_rss = obs.n_rss[0][idx].tolist()
+    else:
+        n_heard = [bool(h) and j != k for j, h in enumerate(obs.n_heard[0].tolist())]
+        n_pos = [
+            xy if h else [0.0, 0.0] for xy, h in zip(obs.n_pos[0].tolist(), n_heard, strict=True)
+        ]
+        n_info = [
+            v if h else [0.0, 0.0, 0.0]
+            for v, h in zip(obs.n_info[0].tolist(), n_heard, strict=True)
+        ]
+        n_var = obs.n_var[0].tolist()
+        n_rss = obs.n_rss[0].tolist()
+    r_pos = [xy for xy, h in zip(n_pos, n_heard, strict=True) if h]
+    r_heard = [True] * len(r_pos)
     a_rss = obs.a_rss[0].tolist()
-    n_var = obs.n_var[0].tolist()
-    n_rss = obs.n_rss[0].tolist()
     lcfg, lk = cfg, k
     if cfg.bounded:
         a_pos, a_rss, a_heard, n_pos, n_var, n_info, n_rss, n_heard = _local(

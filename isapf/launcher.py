@@ -188,11 +188,15 @@ class Launcher(RunProgress):
         interrupted = False
         error: str | None = None
         old_term = signal.getsignal(signal.SIGTERM)
+        old_int = signal.getsignal(signal.SIGINT)
 
         def on_term(_sig: int, _frm: Any) -> None:
             raise KeyboardInterrupt
 
         signal.signal(signal.SIGTERM, on_term)
+        # Ctrl-C stops the swarm even when started from a script's background job (a shell
+        # starts those with SIGINT ignored, and Python then leaves it ignored)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         try:
             self.procs.start_spawner()  # it imports the node code while the router starts
             self.start_router()
@@ -216,6 +220,7 @@ class Launcher(RunProgress):
             self._graceful_stop()
         finally:
             signal.signal(signal.SIGTERM, old_term)
+            signal.signal(signal.SIGINT, old_int)
             if self._progress is not None:
                 last = self.recorder.last_truth if self.recorder is not None else None
                 if last is not None:  # the bar ends where the mission did (it is throttled)
