@@ -172,7 +172,10 @@ def _eval(
     # fewer than 8 terms: numpy's pairwise sum is a running sum from 0.0. The loop body is
     # _eval_lists' on purpose: accumulating in place, not in lists, halved the whole step
     s_cost = s_nxx = s_nxy = s_nyy = s_c = s_cxx = s_cxy = s_cyy = s_gx = s_gy = 0.0
+    skip = _isfinite(px) and _isfinite(py)  # a masked reference's terms: exact zeros
     for rxi, ryi, di, wi in zip(rx, ry, d, w, strict=True):
+        if skip and wi == 0.0:
+            continue  # (adding a signed zero to a running sum from 0.0 changes no bit)
         dx = px - rxi
         dy = py - ryi
         rho = _sqrt(dx * dx + dy * dy)
@@ -213,8 +216,14 @@ def _eval_lists(
     pw: float,
 ) -> tuple[float, float, float, float, float, float]:
     """_eval's terms kept in lists, for numpy's 8-way pairwise sums."""
-    t_cost, t_nxx, t_nxy, t_nyy, t_c, t_cxx, t_cxy, t_cyy, t_gx, t_gy = ([] for _ in range(10))
+    rows: list[tuple[float, ...]] = []
+    skip = _isfinite(px) and _isfinite(py)
     for rxi, ryi, di, wi in zip(rx, ry, d, w, strict=True):
+        if skip and wi == 0.0:
+            # a masked reference (padding, unheard): every term is a signed zero, and a +0.0
+            # in its place changes no nonzero pairwise sum (numpy's grouping is kept)
+            rows.append(_ZEROS10)
+            continue
         dx = px - rxi
         dy = py - ryi
         rho = _sqrt(dx * dx + dy * dy)
@@ -223,29 +232,30 @@ def _eval_lists(
         uy = dy * inv
         res = di - rho
         wr = wi * res
-        t_cost.append(wr * res)
         wux = wi * ux
         wuy = wi * uy
-        t_nxx.append(wux * ux)
-        t_nxy.append(wux * uy)
-        t_nyy.append(wuy * uy)
         c = wr * inv
         cux = c * ux
         cuy = c * uy
-        t_c.append(c)
-        t_cxx.append(cux * ux)
-        t_cxy.append(cux * uy)
-        t_cyy.append(cuy * uy)
-        t_gx.append(wr * ux)
-        t_gy.append(wr * uy)
-    return _eval_tail(
-        px,
-        py,
-        qx,
-        qy,
-        pw,
-        *(_psum(t) for t in (t_cost, t_nxx, t_nxy, t_nyy, t_c, t_cxx, t_cxy, t_cyy, t_gx, t_gy)),
-    )
+        rows.append(
+            (
+                wr * res,
+                wux * ux,
+                wux * uy,
+                wuy * uy,
+                c,
+                cux * ux,
+                cux * uy,
+                cuy * uy,
+                wr * ux,
+                wr * uy,
+            )
+        )
+    # one sequence per term (cost, N, C, gradient), each summed as numpy does
+    return _eval_tail(px, py, qx, qy, pw, *(_psum(t) for t in zip(*rows, strict=True)))
+
+
+_ZEROS10 = (0.0,) * 10
 
 
 def _eval_tail(
@@ -390,7 +400,10 @@ def _wls(
 
     # covariance from inverse-variance information at the solution
     j00, j01, j10, j11 = [], [], [], []
+    skip = _isfinite(px) and _isfinite(py)
     for x, y, wi in zip(rx, ry, w_iv, strict=True):
+        if skip and wi == 0.0:
+            continue  # a masked reference adds signed zeros to these left-to-right sums
         dx = px - x
         dy = py - y
         rho = _max(_sqrt(dx * dx + dy * dy), 1e-9)
@@ -502,7 +515,12 @@ def _is_gradient(
                 dx = pos[i][0] - pos[j][0]
                 dy = pos[i][1] - pos[j][1]
                 gg[i][j] = dx * dx + dy * dy <= r2
-    # Fisher blocks (fisher.fim_blocks): own[i] = sum over anchors + sum over agents + extra
+    # Fisher blocks (fisher.fim_blocks): own[i] = sum over anchors + sum over agents + extra.
+    # With a prior, F + prior * I adds +0.0 off the diagonal (turning -0.0 into +0.0): done
+    # here entry by entry, so the matrix is built once
+    prior = o.prior_info
+    zero = prior * 0.0 if prior != 0.0 else -0.0
+    off_zero = -0.0 + zero
     F = [[0.0] * (2 * na) for _ in range(2 * na)]
     for i in range(na):
         sxx: list[float] = []
@@ -511,6 +529,8 @@ def _is_gradient(
         syy: list[float] = []
         for b, (bx, by) in enumerate(a_pos):
             h = i == k and a_heard[b]
+            if not h:
+                continue  # c = 0: exact +0.0 terms of left-to-right sums, left out
             rx, ry = (pos[i][0] - bx, pos[i][1] - by) if h else (1.0, 0.0)
             d2 = _max(rx * rx + ry * ry, MIN_D2)
             c = gamma * (1.0 if h else 0.0) / (d2 * d2)
@@ -524,6 +544,13 @@ def _is_gradient(
         gyy: list[float] = []
         for j in range(na):
             h = gg[i][j]
+            if not h:
+                # no link: c = 0 and every block entry is +0.0 (left out of the
+                # left-to-right sums below); the off-diagonal is -0.0, or +0.0 once the
+                # prior's +0.0 is added (`zero` below)
+                if j != i:
+                    F[i][j] = F[i][na + j] = F[na + i][j] = F[na + i][na + j] = off_zero
+                continue
             rx, ry = (pos[i][0] - pos[j][0], pos[i][1] - pos[j][1]) if h else (1.0, 0.0)
             d2 = _max(rx * rx + ry * ry, MIN_D2)
             c = gamma * (1.0 if h else 0.0) / (d2 * d2)
@@ -533,23 +560,30 @@ def _is_gradient(
             gyx.append(myx)
             gyy.append(myy)
             if j != i:
-                F[i][j], F[i][na + j], F[na + i][j], F[na + i][na + j] = -mxx, -mxy, -myx, -myy
+                F[i][j] = -mxx + zero
+                F[i][na + j] = -mxy + zero
+                F[na + i][j] = -myx + zero
+                F[na + i][na + j] = -myy + zero
         inf = n_info[i]
         F[i][i] = _ssum(sxx) + _ssum(gxx) + inf[0]
-        F[i][na + i] = _ssum(sxy) + _ssum(gxy) + inf[1]
-        F[na + i][i] = _ssum(syx) + _ssum(gyx) + inf[1]
+        F[i][na + i] = _ssum(sxy) + _ssum(gxy) + inf[1] + zero
+        F[na + i][i] = _ssum(syx) + _ssum(gyx) + inf[1] + zero
         F[na + i][na + i] = _ssum(syy) + _ssum(gyy) + inf[2]
-    prior = o.prior_info
     if prior != 0.0:
-        zero = prior * 0.0
-        F = [
-            [v + (prior if r == c else zero) for c, v in enumerate(row)] for r, row in enumerate(F)
-        ]
-    Finv = fisher.inv_spd(np.array(F)).tolist()
+        for r in range(2 * na):
+            F[r][r] += prior
+    Finv_a = fisher.inv_spd(np.array(F))
+    Finv = Finv_a.tolist()
     X, Y = Finv[:na], Finv[na:]
     oh = [1.0 if j == k else 0.0 for j in range(na)]
-    xk = [_ssum([X[j][c] * oh[j] for j in range(na)]) for c in range(2 * na)]
-    yk = [_ssum([Y[j][c] * oh[j] for j in range(na)]) for c in range(2 * na)]
+    finite = bool(np.isfinite(Finv_a).all())
+    if finite:
+        # the one-hot sums below, left to right from 0.0 over finite entries: row k + 0.0
+        xk = [v + 0.0 for v in X[k]]
+        yk = [v + 0.0 for v in Y[k]]
+    else:
+        xk = [_ssum([X[j][c] * oh[j] for j in range(na)]) for c in range(2 * na)]
+        yk = [_ssum([Y[j][c] * oh[j] for j in range(na)]) for c in range(2 * na)]
     px = _psum([pos[j][0] * oh[j] for j in range(na)])
     py = _psum([pos[j][1] * oh[j] for j in range(na)])
     ma = [1.0 if a_heard[b] else 0.0 for b in range(len(a_pos))]
@@ -559,7 +593,18 @@ def _is_gradient(
     gx_ = [px - q[0] if m > 0 else 1.0 for q, m in zip(pos, mg, strict=True)]
     gy_ = [py - q[1] if m > 0 else 0.0 for q, m in zip(pos, mg, strict=True)]
     nb = len(a_pos)
-    if o.objective == "network":
+    if o.objective == "network" and finite:
+        # numpy's own pairwise sums along contiguous rows, as `brain` computes them
+        xka, yka = np.array(xk), np.array(yk)
+        Xa, Ya = Finv_a[:na], Finv_a[na:]
+        dX, dY = xka - Xa, yka - Ya
+        axx = [float(np.add.reduce(xka * xka))] * nb
+        axy = [float(np.add.reduce(xka * yka))] * nb
+        ayy = [float(np.add.reduce(yka * yka))] * nb
+        bxx = np.add.reduce(dX * dX, axis=-1).tolist()
+        bxy = np.add.reduce(dX * dY, axis=-1).tolist()
+        byy = np.add.reduce(dY * dY, axis=-1).tolist()
+    elif o.objective == "network":
         axx = [_psum([v * v for v in xk])] * nb
         axy = [_psum([v * w for v, w in zip(xk, yk, strict=True)])] * nb
         ayy = [_psum([w * w for w in yk])] * nb
@@ -716,6 +761,11 @@ def step(
     gamma = p.gamma
     ixx, ixy, iyy = [], [], []
     for (x, y), h in zip(a_pos, a_heard, strict=True):
+        if not h:  # c = gamma * 0 / 1 = +0.0: each term is +0.0
+            ixx.append(0.0)
+            ixy.append(0.0)
+            iyy.append(0.0)
+            continue
         rx, ry = (ex - x, ey - y) if h else (1.0, 0.0)
         d2 = rx * rx + ry * ry
         c = gamma * (1.0 if h else 0.0) / (d2 * d2)
