@@ -13,7 +13,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from isapf import channel, controller, fisher, tracking
+from isapf import channel, controller, fisher, neighbourhood, tracking
 from isapf.estimators import Estimate, wls_single
 from isapf.observation import Obs
 from isapf.params import Options, Params
@@ -41,7 +41,7 @@ class AgentConfig:
     @property
     def bounded(self) -> bool:
         """Whether K bounds the local network (else the paper's full network)."""
-        return 0 < self.neighbours < self.n_agents - 1
+        return neighbourhood.bounded(self.neighbours, self.n_agents)
 
 
 @dataclass(frozen=True)

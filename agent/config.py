@@ -20,10 +20,8 @@ def agent_config(
     k = opts.neighbours
     na = len(scen.agents)
     slots = 0
-    if 0 < k < na - 1:
-        nb = len(scen.anchors)
-        slots = neighbourhood.anchor_slots(scen.anchor_positions(), scen.params)
-        slots = slots if slots < nb else 0
+    if neighbourhood.bounded(k, na):
+        slots = neighbourhood.local_anchor_slots(scen.anchor_positions(), scen.params)
     return AgentConfig(
         params=scen.params,
         options=opts,

@@ -23,6 +23,19 @@ def hearing_range(p: Params) -> float:
     return p.sens_range * 10.0 ** (p.sigma_db * Z_MAX / (10.0 * p.n_p)) * (1.0 + 1e-9)
 
 
+def bounded(k: int, n_agents: int) -> bool:
+    """Whether K neighbours bound an agent's local network (else the paper's full network)."""
+    return 0 < k < n_agents - 1
+
+
+def local_anchor_slots(anchors: np.ndarray, p: Params) -> int:
+    """A bounded local network's anchor width: `anchor_slots`, or 0 (all anchors, the
+    dense arrays) when that is every anchor anyway."""
+    nb = np.asarray(anchors).reshape(-1, 2).shape[0]
+    slots = anchor_slots(anchors, p)
+    return slots if slots < nb else 0
+
+
 def anchor_slots(anchors: np.ndarray, p: Params) -> int:
     """How many anchors one agent can hear at most, wherever it is: the largest number of
     anchors in a disc of radius r = `hearing_range`.

@@ -222,6 +222,52 @@ def test_link_lists_give_the_dense_paths_bits(name: str, k: int) -> None:
         assert np.array_equal(x.crb, y.crb)
 
 
+@pytest.mark.parametrize(("name", "dense_anchors"), [("field-36", False), ("swarm-16", True)])
+def test_link_lists_cut_the_links_a_fault_cuts(name: str, dense_anchors: bool) -> None:
+    """The world process observes on link lists with its faults' (and presence's) cuts:
+    each agent hears exactly the links, with the RSS, that the dense arrays give."""
+    from isapf.observation import LinkFaults
+    from world import brain as wb
+    from world import links as wl
+
+    scen = scenario.load(name)
+    na, nb = len(scen.agents), len(scen.anchors)
+    rnd = np.random.default_rng(7)
+    truth = (scen.starts() + rnd.normal(0.0, 2.0, (na, 2)))[None]
+    cfg = wb.WorldConfig.for_scenario(scen, np.array([4], dtype=np.uint64))
+    bea = wb.Beacons(
+        scen.anchor_positions()[None], truth.copy(), np.full((1, na), 0.1), np.zeros((1, na, 3))
+    )
+    gg = rnd.random((1, na, na)) < 0.3
+    gg = gg | gg.transpose(0, 2, 1)
+    cuts = LinkFaults(aa_cut=rnd.random((1, na, nb)) < 0.3, gg_cut=gg)
+    for t, f in ((3, None), (4, cuts)):
+        d = wb.observe(cfg, t, truth, bea, with_truth=False, faults=f)
+        lo = wl.observe_links(
+            cfg, t, truth, bea, with_truth=False, dense_anchors=dense_anchors, faults=f
+        )
+        assert lo.n_slot is not None
+        for i in range(na):
+            got = {
+                int(j): r for j, r, h in zip(lo.n_slot[0, i], lo.n_rss[0, i], lo.n_heard[0, i]) if h
+            }
+            want = {int(j): r for j, r in enumerate(d.n_rss[0, i]) if d.n_heard[0, i, j]}
+            assert got == want
+            if dense_anchors:
+                assert np.array_equal(lo.a_heard[0, i], d.a_heard[0, i])
+            else:
+                assert lo.a_slot is not None
+                got_a = {
+                    int(j): r
+                    for j, r, h in zip(lo.a_slot[0, i], lo.a_rss[0, i], lo.a_heard[0, i])
+                    if h
+                }
+                want_a = {int(j): r for j, r in enumerate(d.a_rss[0, i]) if d.a_heard[0, i, j]}
+                assert got_a == want_a
+        if f is not None:  # the cuts did cut something that was heard
+            assert (wb.observe(cfg, t, truth, bea, with_truth=False).n_heard & gg).any()
+
+
 @pytest.mark.parametrize("n", [70, 150])
 def test_strips_crb_equals_the_dense_crb(n: int) -> None:
     from isapf import fisher

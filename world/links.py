@@ -12,7 +12,7 @@ import numpy as np
 
 from isapf import channel, rng
 from isapf.neighbourhood import cross_within, hearing_range
-from isapf.observation import Obs
+from isapf.observation import LinkFaults, Obs
 from world.brain import Beacons, WorldConfig
 
 
@@ -31,8 +31,10 @@ def observe_links(
     *,
     with_truth: bool,
     dense_anchors: bool,
+    faults: LinkFaults | None = None,
 ) -> Obs:
-    """Every agent's observation at step t as link lists (`Obs.n_slot`, `Obs.a_slot`)."""
+    """Every agent's observation at step t as link lists (`Obs.n_slot`, `Obs.a_slot`);
+    `faults` cuts links as `world.brain.measure` does (its masks, read at the links)."""
     p = cfg.params
     r = hearing_range(p)
     sens = channel.sensitivity(p)
@@ -72,6 +74,13 @@ def observe_links(
     n_heard = (n_slot >= 0) & (n_rss >= sens)
     safe = np.maximum(n_slot, 0)
     bi = np.arange(B)[:, None, None]
+    ii = np.arange(na)[None, :, None]
+    if faults is not None and faults.gg_cut is not None:
+        gg = np.broadcast_to(faults.gg_cut, (B, na, na))
+        n_heard = n_heard & ~gg[bi, ii, safe]
+    aa = None
+    if faults is not None and faults.aa_cut is not None:
+        aa = np.broadcast_to(faults.aa_cut, (B, na, cfg.anchors.shape[0]))
     live = (n_slot >= 0)[..., None]
     n_pos = np.where(live, beacons.agent_pos[bi, safe], 0.0)
     n_var = np.where(n_slot >= 0, beacons.agent_var[bi, safe], 0.0)
@@ -84,11 +93,14 @@ def observe_links(
         a_rss_d = channel.sample(np.maximum(da, 1e-3), rng.normal(s, rng.RSS, t, k1, k2), p)
         nb = cfg.anchors.shape[0]
         a_pos = np.broadcast_to(beacons.anchor_pos[..., None, :, :], (B, na, nb, 2))
+        a_heard_d = a_rss_d >= sens
+        if aa is not None:
+            a_heard_d = a_heard_d & ~aa
         return Obs(
             step=t,
             a_pos=a_pos,
             a_rss=a_rss_d,
-            a_heard=a_rss_d >= sens,
+            a_heard=a_heard_d,
             n_pos=n_pos,
             n_var=n_var,
             n_info=n_info,
@@ -106,6 +118,8 @@ def observe_links(
         a_slot[b, rows, pos] = cols
         a_rss[b, rows, pos] = rss
     a_heard = (a_slot >= 0) & (a_rss >= sens)
+    if aa is not None:
+        a_heard = a_heard & ~aa[bi, ii, np.maximum(a_slot, 0)]
     a_pos = np.where((a_slot >= 0)[..., None], beacons.anchor_pos[bi, np.maximum(a_slot, 0)], 0.0)
     return Obs(
         step=t,

@@ -33,6 +33,9 @@ class ObsLists:
     g_var: list[float]
     g_info: list[list[float]]
     true_pos: list[list[float]] | None
+    #: link lists (`world.links`): row k's transmitters by slot; None: the dense arrays'
+    n_slot: list[list[int]] | None = None
+    a_slot: list[list[int]] | None = None
 
     @classmethod
     def of(cls, obs: Any, beacons: brain.Beacons, scen: Scenario) -> ObsLists:
@@ -48,6 +51,8 @@ class ObsLists:
             g_var=beacons.agent_var[0].tolist(),
             g_info=beacons.agent_info[0].tolist(),
             true_pos=None if obs.true_pos is None else obs.true_pos[0].tolist(),
+            n_slot=None if obs.n_slot is None else obs.n_slot[0].tolist(),
+            a_slot=None if obs.a_slot is None else obs.a_slot[0].tolist(),
         )
 
 
@@ -89,25 +94,30 @@ def config_message(
 
 
 def obs_message(L: ObsLists, k: int, t: int, run_id: str) -> dict[str, Any]:
-    """Agent k's `obs` message: every link it hears, with the transmitter's beacon."""
+    """Agent k's `obs` message: every link it hears, with the transmitter's beacon (anchors,
+    then agents, each in index order: link lists hold their rows sorted by index)."""
     links: list[dict[str, Any]] = []
-    for j, heard in enumerate(L.a_heard[k]):
+    a_tx = L.a_slot[k] if L.a_slot is not None else range(len(L.a_heard[k]))
+    for m, heard in enumerate(L.a_heard[k]):
         if heard:
+            j = a_tx[m]
             links.append(
                 {
                     "tx": L.anchor_ids[j],
                     "kind": "anchor",
-                    "rss": L.a_rss[k][j],
+                    "rss": L.a_rss[k][m],
                     "pos": L.a_pos[j],
                 }
             )
-    for j, heard in enumerate(L.n_heard[k]):
+    n_tx = L.n_slot[k] if L.n_slot is not None else range(len(L.n_heard[k]))
+    for m, heard in enumerate(L.n_heard[k]):
         if heard:
+            j = n_tx[m]
             links.append(
                 {
                     "tx": L.agent_ids[j],
                     "kind": "agent",
-                    "rss": L.n_rss[k][j],
+                    "rss": L.n_rss[k][m],
                     "pos": L.g_pos[j],
                     "var": L.g_var[j],
                     "info": L.g_info[j],

@@ -9,9 +9,10 @@ from typing import Any
 
 import numpy as np
 
+from isapf import neighbourhood
 from isapf.observation import LinkFaults, Obs
 from isapf.protocol import encode
-from world import brain, mission
+from world import brain, links, mission
 from world.messages import ObsLists, beacons_of, obs_message, truth_message
 from world.result import note_reached
 
@@ -25,7 +26,16 @@ class WorldSteps:
         self.w = w
         self.period = 1.0 / w.wopts.rate if w.wopts.mode == "realtime" else None
         self.next_tick = time.monotonic()
-        self.rss_next = (0, brain.rss_noise(w.wcfg, 0))  # (step, its RSS noise)
+        # K-bounded agents: observe on link lists (work growing with the links; the same
+        # messages, so the same bits), else the dense arrays with their noise drawn ahead
+        na = len(w.scen.agents)
+        self.links = neighbourhood.bounded(w.opts.neighbours, na) and w.opts.estimator != "joint"
+        self.dense_anchors = (
+            neighbourhood.local_anchor_slots(w.scen.anchor_positions(), w.scen.params) == 0
+            if self.links
+            else True
+        )
+        self.rss_next = (0, None if self.links else brain.rss_noise(w.wcfg, 0))
         self.motion: np.ndarray | None = None
         self.beacons: brain.Beacons | None = None
         self.lists: ObsLists | None = None
@@ -72,6 +82,16 @@ class WorldSteps:
     def observe(self, t: int, truth: np.ndarray, cuts: LinkFaults | None) -> Obs:
         w = self.w
         assert self.beacons is not None
+        if self.links:
+            return links.observe_links(
+                w.wcfg,
+                t,
+                truth,
+                self.beacons,
+                with_truth=w.opts.positions == "true",
+                dense_anchors=self.dense_anchors,
+                faults=cuts,
+            )
         return brain.observe(
             w.wcfg,
             t,
@@ -115,7 +135,8 @@ class WorldSteps:
         w.truth_pub.put(self.truth_msg)
         # keyed draws of this step's motion and the next step's RSS, also while they compute
         self.motion = brain.transition_noise(w.wcfg, t)
-        self.rss_next = (t + 1, brain.rss_noise(w.wcfg, t + 1))
+        if not self.links:
+            self.rss_next = (t + 1, brain.rss_noise(w.wcfg, t + 1))
 
     def collect(self, t: int, truth: np.ndarray) -> mission.Moves:
         w = self.w
