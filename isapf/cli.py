@@ -49,6 +49,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             out=out,
             rmse_samples=args.rmse_samples,
             faults=_inprocess_faults(scen, faults),
+            crb_every=args.crb_every,
         )
     else:
         options.check_processes(opts)
@@ -83,6 +84,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             faults_file=args.faults,
             progress=not args.quiet,
             rmse_samples=args.rmse_samples,
+            crb_every=args.crb_every,
             log_level=args.log_level,
             max_steps=args.max_steps,
             timeout=args.timeout,

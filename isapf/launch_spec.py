@@ -33,6 +33,7 @@ class LaunchSpec:
     faults_file: str | None = None
     progress: bool = True
     rmse_samples: int = 100
+    crb_every: int = BY_NAME["crb_every"].default
     log_level: str = BY_NAME["log_level"].default_for("run")
     max_steps: int | None = None
     timeout: float | None = None
@@ -52,6 +53,7 @@ class LaunchSpec:
             "max_steps": self.max_steps,
             "join_timeout": self.join_timeout,
             "step_timeout": self.step_timeout,
+            "crb_every": self.crb_every,
             "lease_ms": self.lease_ms,
             "faults": self.faults_file,
             "log_level": self.log_level,

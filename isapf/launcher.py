@@ -256,6 +256,7 @@ class Launcher(RunProgress):
                         "startup_s": self.startup_s,
                         "spawner_pid": self.procs.spawner_pid,
                         "secured": self.secured(),
+                        "crb_every": s.crb_every,
                     },
                 )
                 if s.progress:

@@ -106,6 +106,7 @@ def cmd_world(args: argparse.Namespace) -> int:
         mode=args.mode,
         rate=args.rate,
         step_timeout=args.step_timeout,
+        crb_every=args.crb_every,
         join_timeout=args.join_timeout,
         start_paused=args.paused,
         max_steps=args.max_steps,

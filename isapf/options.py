@@ -414,6 +414,17 @@ RUN: tuple[Opt, ...] = (
         hi=1_000_000,
     ),
     Opt(
+        "crb_every",
+        int,
+        1,
+        "compute the network CRB (the summary's crb series, mean and minimum) at every k-th "
+        "step only, the steps between holding the last value: at hundreds of agents it is "
+        "the world's largest cost per step; the summary's crb_every says which",
+        _RUN_WORLD,
+        lo=1,
+        hi=1_000_000,
+    ),
+    Opt(
         "faults",
         str,
         None,

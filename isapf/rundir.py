@@ -177,11 +177,13 @@ def run_inprocess(
     rmse_samples: int = 100,
     swarm: str = "inprocess",
     faults: Any = None,
+    crb_every: int = 1,
 ) -> dict[str, Any]:
     """`isapf run --engine inprocess`: one mission, its recording and summary (the CLI adds
     the plots: `isapf.plots.make_plots`).
 
-    `faults` (a lockstep FaultPlan) is applied as the world process would apply it.
+    `faults` (a lockstep FaultPlan) is applied as the world process would apply it;
+    `crb_every`: the network CRB at every k-th step only (`--crb-every`).
     """
     from isapf.record import RecordWriter
 
@@ -189,10 +191,19 @@ def run_inprocess(
     out.mkdir(parents=True, exist_ok=True)
     if len(scen.agents) > FULL_RECORD_MAX_AGENTS:
         return _run_unrecorded(
-            scen, opts, seed=seed, z_is=z_is, out=out, swarm=swarm, faults=faults
+            scen,
+            opts,
+            seed=seed,
+            z_is=z_is,
+            out=out,
+            swarm=swarm,
+            faults=faults,
+            crb_every=crb_every,
         )
     t0 = time.monotonic()
-    res = engine.simulate(scen, opts, [seed], [z_is], record=True, faults=faults)[0]
+    res = engine.simulate(
+        scen, opts, [seed], [z_is], record=True, faults=faults, crb_every=crb_every
+    )[0]
     wall = time.monotonic() - t0
     bp, bv = beacons_used(scen, res)
     rmse = (
@@ -214,13 +225,22 @@ def run_inprocess(
             w.write_metrics(
                 t, float(res.crb[t]), None if rmse is None else float(rmse[t]), base + t * STEP_NS
             )
-    s = _summary(scen, opts, res, seed, z_is, wall, rmse, faults, {"swarm": swarm})
+    extra = {"swarm": swarm, "crb_every": crb_every}
+    s = _summary(scen, opts, res, seed, z_is, wall, rmse, faults, extra)
     summary.write(out / "summary.json", s)
     return s
 
 
 def _run_unrecorded(
-    scen: Scenario, opts: Options, *, seed: int, z_is: float, out: Path, swarm: str, faults: Any
+    scen: Scenario,
+    opts: Options,
+    *,
+    seed: int,
+    z_is: float,
+    out: Path,
+    swarm: str,
+    faults: Any,
+    crb_every: int = 1,
 ) -> dict[str, Any]:
     """A large in-process run: the mission and its summary.json, no recording (no RMSE,
     which needs the recorded beacons; no plots, which read the recording)."""
@@ -229,7 +249,13 @@ def _run_unrecorded(
     t0 = time.monotonic()
     bar = tqdm(total=scen.params.max_steps + 1, desc=scen.name, unit="step", leave=False)
     res = engine.simulate(
-        scen, opts, [seed], [z_is], faults=faults, on_observe=lambda obs, st: bar.update(1)
+        scen,
+        opts,
+        [seed],
+        [z_is],
+        faults=faults,
+        on_observe=lambda obs, st: bar.update(1),
+        crb_every=crb_every,
     )[0]
     bar.close()
     wall = time.monotonic() - t0
@@ -237,6 +263,7 @@ def _run_unrecorded(
     extra = {
         "swarm": swarm,
         "recording": f"none: more than {FULL_RECORD_MAX_AGENTS} agents in process",
+        "crb_every": crb_every,
     }
     s = _summary(scen, opts, res, seed, z_is, wall, None, faults, extra)
     summary.write(out / "summary.json", s)

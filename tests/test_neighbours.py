@@ -7,6 +7,7 @@ keeps the engines' contracts: the scalar brain's bits, batch independence, deter
 from __future__ import annotations
 
 import math
+import subprocess
 from dataclasses import replace
 
 import numpy as np
@@ -189,11 +190,12 @@ def test_anchor_slots_bounds_what_one_agent_hears() -> None:
 
 @pytest.mark.slow
 def test_processes_equal_inprocess_on_field_16_with_k_4(tmp_path) -> None:
-    """A real swarm: 16 agent and 9 anchor processes, K = 4 from the scenario's [params]."""
+    """A real swarm: 16 agent and 9 anchor processes, K = 4 from the scenario's [params];
+    the CRB every 7th step (`--crb-every`) in both engines, the same series."""
     from swarm_util import run_cli, summary, swarm_name
 
     common = ["field-16", "--zis", "0.3", "--seed", "2", "--max-steps", "120"]
-    common += ["--no-plots", "--rmse-samples", "0", "--quiet"]
+    common += ["--no-plots", "--rmse-samples", "0", "--quiet", "--crb-every", "7"]
     run_cli(["run", *common, "--engine", "inprocess", "--out", str(tmp_path / "in")])
     run_cli(["run", *common, "--swarm", swarm_name("k4"), "--out", str(tmp_path / "proc")])
     a, b = summary(tmp_path / "in"), summary(tmp_path / "proc")
@@ -202,6 +204,9 @@ def test_processes_equal_inprocess_on_field_16_with_k_4(tmp_path) -> None:
     assert b["steps"] == a["steps"]
     assert b["truth_digest"] == a["truth_digest"]
     assert b["events"].get("missed_step", 0) == 0
+    assert a["crb_every"] == b["crb_every"] == 7
+    assert a["crb_mean"] == pytest.approx(b["crb_mean"], rel=1e-12)
+    assert a["crb_min"] == pytest.approx(b["crb_min"], rel=1e-12)
 
 
 # -- the world's work on links -------------------------------------------------------------------
@@ -279,6 +284,15 @@ def test_strips_crb_equals_the_dense_crb(n: int) -> None:
     dense = fisher.crb(x, s.anchor_positions(), gamma=p.gamma, sens_range=p.sens_range)
     strips = fisher.crb_strips(x, s.anchor_positions(), p.gamma, p.sens_range)
     assert strips == pytest.approx(dense, rel=1e-9)
+
+
+def test_crb_every_flag_is_checked() -> None:
+    from swarm_util import ISAPF
+
+    p = subprocess.run(
+        [*ISAPF, "run", "field-16", "--crb-every", "0"], capture_output=True, text=True, timeout=60
+    )
+    assert p.returncode == 2 and "--crb-every" in p.stderr
 
 
 def test_crb_every_k_holds_the_last_value() -> None:

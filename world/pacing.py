@@ -126,7 +126,9 @@ class WorldSteps:
         """Off the agents' path: they are computing now."""
         w = self.w
         assert self.beacons is not None
-        self.crb = crb = float(brain.true_crb(w.wcfg, truth)[0])
+        if t % w.wopts.crb_every == 0:  # (else the last value holds: --crb-every)
+            self.crb = float(brain.true_crb(w.wcfg, truth)[0])
+        crb = self.crb
         w.record.truth.append(truth[0].copy())
         w.record.crb.append(crb)
         w.record.beacon_pos.append(self.beacons.agent_pos[0].copy())

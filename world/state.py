@@ -49,6 +49,8 @@ class WorldOptions:
     join_timeout: float = BY_NAME["join_timeout"].default
     start_paused: bool = False
     max_steps: int | None = None
+    #: the network CRB at every k-th step only (the steps between hold the last value)
+    crb_every: int = BY_NAME["crb_every"].default
     #: who executes process/router faults: "launcher" (isapf run) or "" (nobody: they are
     #: recorded as not applied)
     fault_executor: str = ""
@@ -56,7 +58,7 @@ class WorldOptions:
 
     def __post_init__(self) -> None:
         """Each value in the table's range (a realtime world divides by its rate)."""
-        for name in ("mode", "rate", "step_timeout", "join_timeout", "max_steps"):
+        for name in ("mode", "rate", "step_timeout", "join_timeout", "max_steps", "crb_every"):
             check(BY_NAME[name], getattr(self, name), f"world option {name}")
 
 
