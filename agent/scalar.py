@@ -16,6 +16,7 @@ joint estimator, the paper's gradient construction, many references) go to `brai
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import replace
 from typing import Any
 
@@ -34,7 +35,7 @@ _isfinite = math.isfinite
 _sqrt = math.sqrt
 
 
-def _psum(a: list[float]) -> float:
+def _psum(a: Sequence[float]) -> float:
     """numpy's pairwise sum of a contiguous array (`np.add.reduce(x, axis=-1)`)."""
     n = len(a)
     if n < 8:
