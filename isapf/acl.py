@@ -75,7 +75,7 @@ def _rules_of(n: Node, p: str, control: bool) -> list[tuple[list[str], str, list
     if n.role in ("recorder", "observer"):
         reads = [f"{p}/ctl/status", f"{p}/world/config", f"{p}/world/result"]
         if n.role == "recorder":  # the launcher: stops the run, acknowledges process faults
-            queries = [*reads, f"{p}/ctl/stop", f"{p}/ctl/fault_ack"]
+            queries = [*reads, f"{p}/ctl/stop", f"{p}/ctl/fault_ack/launcher"]
         else:
             queries = [*reads, f"{p}/ctl/*"] if control else reads
         return [
@@ -91,8 +91,8 @@ def _rules_of(n: Node, p: str, control: bool) -> list[tuple[list[str], str, list
     own_in = [f"{p}/fault/{r}/{i}"]
     puts = [f"{p}/hello/{r}/{i}"]
     # fault_ack: a lockstep node-side fault (delay, drop, slow, partition) is acknowledged by
-    # its node before the world sends the fault's step (world/fault_exec.py)
-    queries = [f"{p}/world/config", f"{p}/ctl/fault_check", f"{p}/ctl/fault_ack"]
+    # its node before the world sends the fault's step (world/fault_exec.py), on its own key
+    queries = [f"{p}/world/config", f"{p}/ctl/fault_check", f"{p}/ctl/fault_ack/{i}"]
     if r == "agent":
         own_in += [f"{p}/agent/{i}/obs", f"{p}/agent/{i}/mission"]
         puts.append(f"{p}/agent/{i}/report")

@@ -137,7 +137,8 @@ class FaultExecutor:
         body = json.dumps({"id": fid, "ok": ok, "error": err}).encode()
         for _ in range(20):
             with contextlib.suppress(Exception):
-                if list(sess.get(self.l.keys.ctl("fault_ack"), payload=body, timeout=1.0)):
+                key = self.l.keys.fault_ack("launcher")
+                if list(sess.get(key, payload=body, timeout=1.0)):
                     return
             time.sleep(0.1)
 

@@ -257,7 +257,8 @@ class NodeFaults:
             if session is None:
                 return
             with contextlib.suppress(Exception):
-                if list(session.get(self.keys.ctl("fault_ack"), payload=body, timeout=1.0)):
+                key = self.keys.fault_ack(self.node_id)
+                if list(session.get(key, payload=body, timeout=1.0)):
                     return
             if self.stop.wait(0.1):
                 return

@@ -676,7 +676,14 @@ _OTHER_ROWS = (
         "ctl/<verb>",
         "queryable",
         "`isapf ctl` → world",
-        "status, pause, resume, stop, waypoints, fault, fault_ack (JSON bodies)",
+        "status, pause, resume, stop, waypoints, fault, fault_check (JSON bodies)",
+    ),
+    (
+        "ctl/fault_ack/<id>",
+        "queryable",
+        "a fault's executor → world",
+        "`id`, `ok`, `error`: node `<id>` (or `launcher`) has applied its fault; taken only "
+        "from the fault's executor",
     ),
 )
 
@@ -1020,6 +1027,11 @@ class Keys:
 
     def ctl(self, verb: str) -> str:
         return f"{self.prefix}/ctl/{verb}"
+
+    def fault_ack(self, executor: str) -> str:
+        """Where `executor` (a node's id, or "launcher") acknowledges the faults it applies:
+        one key each, so that a secured router lets a node acknowledge only its own."""
+        return f"{self.prefix}/ctl/fault_ack/{executor}"
 
     @property
     def all(self) -> str:

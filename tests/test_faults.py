@@ -632,3 +632,35 @@ def test_realtime_kill_holds_the_robot_and_runtime_faults(tmp_path: Path):
     tr = r.rec.truth[lost["step"] + 1 :, k]
     assert np.all(tr == tr[0])
     assert r.s["steps_per_s"] == pytest.approx(rate, rel=0.3)
+
+
+def test_a_fault_is_acknowledged_only_by_its_executor():
+    """ctl/fault_ack/<sender>: a node acknowledges its own node-side faults, the launcher the
+    process faults; anything else is refused (and, secured, the router lets each node query
+    only its own key: tests/test_secure.py)."""
+    from isapf.fault_parse import parse_plan
+    from isapf.faults import FaultPlan
+    from isapf.scenario import load
+    from world.control import Control
+
+    scen = load(SCEN)
+    faults = parse_plan(
+        [
+            {"id": "d", "kind": "drop", "node": "agent2", "probability": 0.5, "step": 5},
+            {"id": "k", "kind": "kill", "node": "agent1", "step": 9, "duration": 3},
+        ],
+        scen,
+        where="test",
+    )
+    c = Control(list(scen.agent_ids), "lockstep", FaultPlan(scen, faults), lambda: 0, dict)
+    for sender, fid in (("agent1", "d"), ("launcher", "d"), ("agent1", "k"), ("agent2", "k")):
+        with pytest.raises(PermissionError, match=fid):
+            c.ack(sender, {"id": fid, "ok": True})
+    assert c.take_ack("d") is None and c.take_ack("k") is None
+    assert c.ack("agent2", {"id": "d", "ok": True}) == {"ok": True}
+    assert c.ack("launcher", {"id": "k", "ok": True}) == {"ok": True}
+    assert c.take_ack("d") == {"id": "d", "ok": True} and c.take_ack("k") is not None
+    with pytest.raises(ValueError, match="no fault"):
+        c.ack("agent2", {"id": "nope"})
+    with pytest.raises(ValueError, match="ctl/fault_ack/"):
+        c.handle("fault_ack", {"id": "d"})

@@ -74,6 +74,15 @@ def test_observer_queries_only_status_without_control(tmp_path: Path):
         for k in r["key_exprs"]
     ]
     assert "isapf/default/ctl/status" in queries and "isapf/default/ctl/*" not in queries
+    # a fault is acknowledged on the executor's own key: agent1 may query only its own
+    mine = [
+        k
+        for r in acl["rules"]
+        if r["id"].startswith("agent-agent1.") and "query" in r["messages"]
+        for k in r["key_exprs"]
+    ]
+    assert "isapf/default/ctl/fault_ack/agent1" in mine
+    assert not [k for k in mine if "fault_ack" in k and not k.endswith("/agent1")]
 
 
 def test_secrets_bad_input_exits_2(tmp_path: Path):
@@ -214,6 +223,14 @@ class Snoop:
                 replies = list(self.forger.get(self.keys.ctl("stop"), timeout=1.0))
                 assert not [r for r in replies if r.ok is not None], "ctl stop answered"
                 self.forged += 1
+                # ... and agent2's or the launcher's fault acknowledgement: not agent1's keys
+                for who in ("agent2", "launcher"):
+                    body = json.dumps({"id": "f1", "ok": True}).encode()
+                    replies = list(
+                        self.forger.get(self.keys.fault_ack(who), payload=body, timeout=1.0)
+                    )
+                    assert not replies, f"fault_ack/{who} answered agent1"
+                    self.forged += 1
 
     def close(self) -> None:
         self.stop.set()

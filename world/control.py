@@ -68,12 +68,7 @@ class Control:
             fd = f.to_dict() if f else None
             return {"ok": True, "started": started, "ended": ended, "fault": fd}
         if verb == "fault_ack":
-            fid = body.get("id")
-            if not isinstance(fid, str):
-                raise ValueError("id: expected the fault id")
-            with self.lock:
-                self._acks[fid] = body
-            return {"ok": True}
+            raise ValueError("fault_ack: acknowledge on ctl/fault_ack/<node id> (or /launcher)")
         if verb == "start":
             self._enqueue("start", {})
             return {"ok": True}
@@ -111,6 +106,22 @@ class Control:
         with self.lock:
             cmds, self._commands = self._commands, []
         return cmds
+
+    def ack(self, sender: str, body: dict[str, Any]) -> dict[str, Any]:
+        """An executor's acknowledgement of a fault, on its own key (`Keys.fault_ack`): taken
+        only from the fault's executor (its node, or the launcher), else PermissionError."""
+        fid = body.get("id")
+        if not isinstance(fid, str):
+            raise ValueError("id: expected the fault id")
+        f = next((g for g in self.faults.faults if g.id == fid), None)
+        if f is None:
+            raise ValueError(f"id: no fault {fid!r} in the plan")
+        owner = f.node if f.executor == "node" else "launcher"
+        if sender != owner:
+            raise PermissionError(f"fault {fid!r} is acknowledged by {owner!r}, not {sender!r}")
+        with self.lock:
+            self._acks[fid] = body
+        return {"ok": True}
 
     def take_ack(self, fid: str) -> dict[str, Any] | None:
         """An executor's acknowledgement of fault `fid`, if it came."""

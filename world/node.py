@@ -160,6 +160,7 @@ class WorldNode(NodeShell):
         self.alive_subscriber(f"{k.prefix}/alive/**", on_alive)
         self.queryable(f"{k.prefix}/world/config", self._on_config)
         self.queryable(f"{k.prefix}/ctl/*", self._on_ctl)
+        self.queryable(k.fault_ack("*"), self._on_fault_ack)
         self.obs_pub = {a: self.publisher(k.obs(a)) for a in self.agents}
         self.truth_pub = self.publisher(k.truth)
 
@@ -202,6 +203,24 @@ class WorldNode(NodeShell):
             reply = self.control.handle(verb, body)
             query.reply(query.key_expr, json.dumps(reply).encode())
         except Exception as e:
+            with contextlib.suppress(Exception):
+                query.reply_err(json.dumps({"ok": False, "error": str(e)}).encode())
+
+    def _on_fault_ack(self, query: zenoh.Query) -> None:
+        """A fault's acknowledgement, from the key of the node (or launcher) that sends it; one
+        for another's fault is counted (malformed: wrong_sender) and refused."""
+        key = str(query.key_expr)
+        sender = key.rsplit("/", 1)[-1]
+        try:
+            raw = query.payload.to_bytes() if query.payload is not None else b""
+            body = json.loads(raw.decode()) if raw else {}
+            if not isinstance(body, dict):
+                raise ValueError("body must be a JSON object")
+            reply = self.control.ack(sender, body)
+            query.reply(query.key_expr, json.dumps(reply).encode())
+        except Exception as e:
+            if isinstance(e, PermissionError):
+                self.rejects.add(BadMessage("wrong_sender", str(e)), key)
             with contextlib.suppress(Exception):
                 query.reply_err(json.dumps({"ok": False, "error": str(e)}).encode())
 
