@@ -380,3 +380,56 @@ def test_two_runs_give_the_same_digest(name: str, tmp_path: Path):
     assert a.digest == b.digest
     assert a.s["faults"][0]["out_steps"] == b.s["faults"][0]["out_steps"]
     assert a.s["events"].get("missed_step", 0) == b.s["events"].get("missed_step", 0)
+
+
+@pytest.mark.slow
+def test_a_node_that_never_comes_back_is_recorded_and_the_mission_goes_on(tmp_path: Path):
+    """agent2 SIGSTOPped by the plan and then SIGKILLed from outside (restart never): at the
+    fault's end step the world holds for it, a bounded time (--join-timeout), then records
+    `node_not_back` and runs on without it; agent1 completes its mission."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    import psutil
+    from swarm_util import ISAPF, descendants_of_env, kill_tree
+
+    plan = tmp_path / "gone.toml"
+    plan.write_text(
+        '[[faults]]\nid = "gone"\nkind = "stop"\nnode = "agent2"\nstep = 150\nduration = 1500\n'
+    )
+    out = tmp_path / "run"
+    argv = [*ISAPF, "run", "collaborative", "--zis", "0.4", "--seed", "1", "--faults", str(plan)]
+    argv += [*QUIET, "--join-timeout", "15", "--swarm", swarm_name("gone"), "--out", str(out)]
+    log = open(tmp_path / "run.log", "w")  # noqa: SIM115
+    proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        killed = None
+        deadline = time.monotonic() + 120
+        while killed is None and proc.poll() is None and time.monotonic() < deadline:
+            for pid in descendants_of_env(proc.pid):
+                try:
+                    p = psutil.Process(pid)
+                    if p.name() == "agent2" and p.status() == psutil.STATUS_STOPPED:
+                        os.kill(pid, signal.SIGKILL)
+                        killed = pid
+                        break
+                except psutil.Error:
+                    continue
+            time.sleep(0.02)
+        assert killed is not None, (
+            "agent2 was never seen stopped: " + ((tmp_path / "run.log").read_text()[-2000:])
+        )
+        proc.wait(240)
+    finally:
+        if proc.poll() is None:
+            kill_tree(proc.pid)
+        log.close()
+    r = Run(out)
+    gone = r.events("node_not_back", "agent2")
+    assert len(gone) == 1 and gone[0]["step"] == 1650, r.events("node_not_back")
+    assert not r.events("node_recovered", "agent2")
+    assert r.s["agents"]["agent1"]["completed"] and not r.s["agents"]["agent2"]["completed"]
+    # it went on after the hold: steps past the fault's end
+    assert r.s["steps"] > 1650
