@@ -192,11 +192,26 @@ def _r(v: float) -> float:
     return round(float(v), 4)
 
 
-def _pose(x: float, y: float, z: float = 0.0) -> dict[str, Any]:
+def _pose(x: float, y: float, z: float = 0.0, yaw: float = 0.0) -> dict[str, Any]:
+    """A position and a rotation by `yaw` (rad) about z (a quaternion)."""
     return {
         "position": {"x": _r(x), "y": _r(y), "z": z},
-        "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+        "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2.0), "w": math.cos(yaw / 2.0)},
     }
+
+
+def ellipse_axes(cov: Any) -> tuple[float, float, float] | None:
+    """The 1-sigma ellipse of a 2x2 covariance [xx, xy, yy]: semi-axes (major, minor) in m and
+    the major axis's angle (rad); None if it is not a finite covariance."""
+    try:
+        xx, xy, yy = (float(c) for c in cov)
+    except (TypeError, ValueError):
+        return None
+    if not all(math.isfinite(c) for c in (xx, xy, yy)) or xx < 0 or yy < 0:
+        return None
+    mid, half = 0.5 * (xx + yy), math.hypot(0.5 * (xx - yy), xy)
+    l1, l2 = mid + half, max(mid - half, 0.0)
+    return math.sqrt(l1), math.sqrt(l2), 0.5 * math.atan2(2.0 * xy, xx - yy)
 
 
 def _stamp(ns: int) -> dict[str, int]:
@@ -411,15 +426,25 @@ class Scene:
         rgb = self._agent_color(aid)
         sd = math.sqrt(var) if math.isfinite(var) and var > 0 else 0.0
         d = min(max(2.0 * sd, 0.05), 50.0)
+        # `--filter ekf` reports its covariance: its 1-sigma ellipse; else a disc of radius
+        # sqrt(var), the RMS error (the estimate reports only the covariance's trace)
+        ax = ellipse_axes(msg["track"].get("cov")) if isinstance(msg.get("track"), dict) else None
+        dx, dy, yaw = (d, d, 0.0)
+        if ax is not None:
+            dx, dy, yaw = (
+                min(max(2.0 * ax[0], 0.05), 50.0),
+                min(max(2.0 * ax[1], 0.05), 50.0),
+                ax[2],
+            )
         spheres = [
             {
                 "pose": _pose(x, y, 0.15),
                 "size": {"x": 0.3, "y": 0.3, "z": 0.3},
                 "color": _color(rgb, 0.6),
             },
-            {  # a flat disc of radius sqrt(var): the 1-sigma RMS error of the estimate
-                "pose": _pose(x, y, 0.01),
-                "size": {"x": d, "y": d, "z": 0.02},
+            {  # a flat ellipse (or disc): the estimate's uncertainty
+                "pose": _pose(x, y, 0.01, yaw),
+                "size": {"x": dx, "y": dy, "z": 0.02},
                 "color": _color(rgb, 0.2),
             },
         ]

@@ -618,3 +618,35 @@ def test_meta_with_odd_values_and_bad_compression(tmp_path):
     rr = record.read_run(tmp_path / "y.mcap")
     assert rr.meta == {"out": str(tmp_path), "zis": 0.3, "n": 2, "bad": None}
     assert rr.complete and rr.steps == -1 and rr.truth.shape == (0, 0, 2)
+
+
+@pytest.mark.parametrize("theta", [0.0, 0.3, -1.1, 1.5707963267948966])
+def test_the_filters_covariance_is_drawn_as_its_one_sigma_ellipse(theta: float):
+    """A report with `track.cov` (`--filter ekf`) draws the covariance's 1-sigma ellipse
+    (axes and rotation); one without it, the disc of radius sqrt(var)."""
+    import math
+
+    from isapf.scene import Scene, ellipse_axes
+
+    c, s = math.cos(theta), math.sin(theta)
+    R = np.array([[c, -s], [s, c]])
+    cov = R @ np.diag([4.0, 0.25]) @ R.T
+    a, b, yaw = ellipse_axes([cov[0, 0], cov[0, 1], cov[1, 1]])  # type: ignore[misc]
+    assert (a, b) == pytest.approx((2.0, 0.5))
+    u = np.array([math.cos(yaw), math.sin(yaw)])  # the major axis, up to its sign
+    assert abs(u @ R[:, 0]) == pytest.approx(1.0)
+    back = a * a * np.outer(u, u) + b * b * np.outer([-u[1], u[0]], [-u[1], u[0]])
+    assert back == pytest.approx(cov)
+    assert ellipse_axes([float("nan"), 0.0, 1.0]) is None and ellipse_axes("x") is None
+
+    sc = Scene(scenario.load("collaborative").to_dict(), path_every=25, max_points=250)
+    rep = {"id": "agent1", "est": [1.0, 2.0], "var": 4.25}
+    track = {"cov": [cov[0, 0], cov[0, 1], cov[1, 1]], "cusum": 0.0}
+    for msg, size in ((rep, (2 * math.sqrt(4.25),) * 2), ({**rep, "track": track}, (4.0, 1.0))):
+        upd = sc.from_report(msg, 0)
+        assert upd is not None
+        ell = upd["entities"][0]["spheres"][1]
+        assert (ell["size"]["x"], ell["size"]["y"]) == pytest.approx(size)
+        q = ell["pose"]["orientation"]
+        got = 2.0 * math.atan2(q["z"], q["w"]) if "track" in msg else 0.0
+        assert got == pytest.approx(yaw if "track" in msg else 0.0)

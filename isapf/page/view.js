@@ -261,14 +261,18 @@ function draw() {
       if (t) { g.fillStyle = "#333"; g.font = `${12 * dpr}px sans-serif`; g.fillText(t.text, x, y - h - 2); }
     });
   }
-  // estimates with their disc of radius sqrt(var), then the true positions
+  // estimates with their uncertainty (the filter's 1-sigma ellipse, or a disc of radius
+  // sqrt(var)), then the true positions
   for (const e of ents.filter((e) => /^agent\/.+\/estimate$/.test(e.id))) {
     const [dot, disc] = e.spheres;
     if (disc) {
+      const q = disc.pose.orientation || { z: 0, w: 1 };
+      const yaw = 2 * Math.atan2(q.z || 0, q.w === undefined ? 1 : q.w);
       g.fillStyle = rgba(disc.color, 0.18);
       g.beginPath();
+      // the canvas's y points down: a rotation by yaw in the world is -yaw on the page
       g.ellipse(X(disc.pose.position.x), Y(disc.pose.position.y), Math.max(1, (sc * disc.size.x) / 2),
-        Math.max(1, (sc * disc.size.y) / 2), 0, 0, 2 * Math.PI);
+        Math.max(1, (sc * disc.size.y) / 2), -yaw, 0, 2 * Math.PI);
       g.fill();
     }
     if (dot) {
