@@ -357,13 +357,18 @@ def test_the_page_draws_the_agents_and_the_step_advances(tmp_path: Path):
             st: dict = {}
             while time.monotonic() < deadline:
                 st = page_state()
-                if st and cond(st):
-                    return st
+                try:
+                    if st and cond(st):
+                        return st
+                except (KeyError, TypeError):  # a field not set yet (null): not yet
+                    pass
                 time.sleep(0.5)
             raise AssertionError(f"page state {st}")
 
-        first = wait_for(lambda s: s.get("step", -1) > 0 and s.get("drawn") == 2)
-        later = wait_for(lambda s: s["step"] > first["step"] + 20)
+        # (before the page's first frame its data attributes are unset: +undefined is NaN,
+        # which comes back as null)
+        first = wait_for(lambda s: (s.get("step") or 0) > 0 and s.get("drawn") == 2)
+        later = wait_for(lambda s: (s.get("step") or 0) > first["step"] + 20)
         assert later["rows"] == 2 and later["pause"]
         browser.evaluate("document.getElementById('pause').click()")
         wait_for(lambda s: s["state"] == "paused", 30)
