@@ -132,6 +132,10 @@ def test_ctrl_c_stops_everything_and_keeps_the_record(tmp_path: Path):
             "0.9",
             "--seed",
             "2",
+            # z_is 0.9 never completes: a mission of 50,000 steps outlasts the test's
+            # ctl round trips however loaded the machine (2,000 steps did not once)
+            "--max-steps",
+            "50000",
             "--no-plots",
             "--rmse-samples",
             "0",
