@@ -318,3 +318,35 @@ def test_a_large_inprocess_run_writes_its_summary_without_a_recording(tmp_path) 
     assert (tmp_path / "summary.json").exists() and not (tmp_path / "recording.mcap").exists()
     r = engine.simulate(scen, Options(neighbours=4), [1], [0.3])[0]
     assert s["truth_digest"] == r.truth_digest
+
+
+@pytest.mark.slow
+def test_a_bounded_swarm_with_faults_gives_the_inprocess_digest(tmp_path) -> None:
+    """The world process on link lists with a fault plan's cuts (a link cut, a silent anchor)
+    and a process fault (presence): the in-process engine, which emulates the same plan on
+    the dense arrays, gives the same truth digest and the same fault steps."""
+    from swarm_util import run_cli, summary, swarm_name
+
+    plan = tmp_path / "plan.toml"
+    plan.write_text(
+        '[[faults]]\nid = "cut"\nkind = "link_cut"\nbetween = ["agent00000", "agent00001"]\n'
+        "step = 10\nduration = 50\n\n"
+        '[[faults]]\nid = "quiet"\nkind = "anchor_silence"\nnode = "anchor00000"\n'
+        "step = 20\nduration = 50\n\n"
+        '[[faults]]\nid = "hang"\nkind = "stop"\nnode = "agent00005"\nstep = 30\nduration = 20\n'
+    )
+    common = ["field-16", "--zis", "0.3", "--seed", "2", "--max-steps", "120", "--faults"]
+    common += [str(plan), "--no-plots", "--rmse-samples", "0", "--quiet"]
+    run_cli(["run", *common, "--engine", "inprocess", "--out", str(tmp_path / "in")])
+    run_cli(["run", *common, "--swarm", swarm_name("kf"), "--out", str(tmp_path / "proc")])
+    a, b = summary(tmp_path / "in"), summary(tmp_path / "proc")
+    assert b["engine"] == "processes" and a["options"]["neighbours"] == 4
+    assert b["truth_digest"] == a["truth_digest"]
+    steps = {f["id"]: (f["started_step"], f["ended_step"]) for f in b["faults"]}
+    assert steps == {f["id"]: (f["started_step"], f["ended_step"]) for f in a["faults"]}
+    assert steps == {"cut": (10, 60), "quiet": (20, 70), "hang": (30, 50)}
+    assert b["events"].get("missed_step", 0) == 0
+    # ... and the plan did change the mission (else the cuts would be untested)
+    clean = common[: common.index("--faults")] + common[common.index("--faults") + 2 :]
+    run_cli(["run", *clean, "--engine", "inprocess", "--out", str(tmp_path / "clean")])
+    assert summary(tmp_path / "clean")["truth_digest"] != a["truth_digest"]
