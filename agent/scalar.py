@@ -594,28 +594,16 @@ def _is_gradient(
     gx_ = [px - q[0] if m > 0 else 1.0 for q, m in zip(pos, mg, strict=True)]
     gy_ = [py - q[1] if m > 0 else 0.0 for q, m in zip(pos, mg, strict=True)]
     nb = len(a_pos)
-    if o.objective == "network" and finite:
+    if o.objective == "network":
         # numpy's own pairwise sums along contiguous rows, as `brain` computes them
         xka, yka = np.array(xk), np.array(yk)
-        Xa, Ya = Finv_a[:na], Finv_a[na:]
-        dX, dY = xka - Xa, yka - Ya
+        dX, dY = xka - Finv_a[:na], yka - Finv_a[na:]
         axx = [float(np.add.reduce(xka * xka))] * nb
         axy = [float(np.add.reduce(xka * yka))] * nb
         ayy = [float(np.add.reduce(yka * yka))] * nb
         bxx = np.add.reduce(dX * dX, axis=-1).tolist()
         bxy = np.add.reduce(dX * dY, axis=-1).tolist()
         byy = np.add.reduce(dY * dY, axis=-1).tolist()
-    elif o.objective == "network":
-        axx = [_psum([v * v for v in xk])] * nb
-        axy = [_psum([v * w for v, w in zip(xk, yk, strict=True)])] * nb
-        ayy = [_psum([w * w for w in yk])] * nb
-        bxx, bxy, byy = [], [], []
-        for j in range(na):
-            ddx = [v - w for v, w in zip(xk, X[j], strict=True)]
-            ddy = [v - w for v, w in zip(yk, Y[j], strict=True)]
-            bxx.append(_psum([v * v for v in ddx]))
-            bxy.append(_psum([v * w for v, w in zip(ddx, ddy, strict=True)]))
-            byy.append(_psum([w * w for w in ddy]))
     else:  # own
         xa, xb, ya, yb = xk[:na], xk[na:], yk[:na], yk[na:]
         kxx, kxy, kyx, kyy = (_psum([v[j] * oh[j] for j in range(na)]) for v in (xa, xb, ya, yb))
