@@ -192,16 +192,19 @@ class WorldNode(NodeShell):
 
     def _on_ctl(self, query: zenoh.Query) -> None:
         verb = str(query.key_expr).rsplit("/", 1)[-1]
+        self._answer(query, lambda body: self.control.handle(verb, body))
+
+    def _answer(self, query: zenoh.Query, handle: Any) -> None:
+        """A control query's JSON body (an object, or none) handed to `handle`; its answer, or
+        the error, as the reply (a bad query must never take the world down)."""
         try:
             body: dict[str, Any] = {}
-            if query.payload is not None:
-                raw = query.payload.to_bytes()
-                if raw:
-                    body = json.loads(raw.decode())
-                    if not isinstance(body, dict):
-                        raise ValueError("body must be a JSON object")
-            reply = self.control.handle(verb, body)
-            query.reply(query.key_expr, json.dumps(reply).encode())
+            raw = query.payload.to_bytes() if query.payload is not None else b""
+            if raw:
+                body = json.loads(raw.decode())
+                if not isinstance(body, dict):
+                    raise ValueError("body must be a JSON object")
+            query.reply(query.key_expr, json.dumps(handle(body)).encode())
         except Exception as e:
             with contextlib.suppress(Exception):
                 query.reply_err(json.dumps({"ok": False, "error": str(e)}).encode())
@@ -211,18 +214,15 @@ class WorldNode(NodeShell):
         for another's fault is counted (malformed: wrong_sender) and refused."""
         key = str(query.key_expr)
         sender = key.rsplit("/", 1)[-1]
-        try:
-            raw = query.payload.to_bytes() if query.payload is not None else b""
-            body = json.loads(raw.decode()) if raw else {}
-            if not isinstance(body, dict):
-                raise ValueError("body must be a JSON object")
-            reply = self.control.ack(sender, body)
-            query.reply(query.key_expr, json.dumps(reply).encode())
-        except Exception as e:
-            if isinstance(e, PermissionError):
+
+        def ack(body: dict[str, Any]) -> dict[str, Any]:
+            try:
+                return self.control.ack(sender, body)
+            except PermissionError as e:
                 self.rejects.add(BadMessage("wrong_sender", str(e)), key)
-            with contextlib.suppress(Exception):
-                query.reply_err(json.dumps({"ok": False, "error": str(e)}).encode())
+                raise
+
+        self._answer(query, ack)
 
     def apply_commands(self) -> None:
         self.control.apply(self.events, self.waypoints, self.put, self.keys.prefix)
