@@ -268,13 +268,7 @@ class NodeShell(NodeFaults):
             ):
                 with self._lock:
                     self.session = probe
-                    try:
-                        for kind, spec in self._decls:
-                            self._declare(kind, spec)
-                    finally:
-                        self.partitioned.clear()
-                    if self._announced:
-                        self.put(self.keys.hello(self.role, self.node_id), self.hello_message())
+                    self._rejoin()
                 self.log.warning("partition over: reconnected")
                 return
             with contextlib.suppress(Exception):
@@ -293,13 +287,22 @@ class NodeShell(NodeFaults):
         with self._lock:
             try:
                 self.open()
-                for kind, spec in self._decls:
-                    self._declare(kind, spec)
-            finally:
+            except BaseException:
                 self.partitioned.clear()
-            if self._announced:
-                self.put(self.keys.hello(self.role, self.node_id), self.hello_message())
+                raise
+            self._rejoin()
         self.log.warning("partition over: reconnected")
+
+    def _rejoin(self) -> None:
+        """On a new session (with the lock held): declare everything again, end the
+        partition, and say hello again if the node had."""
+        try:
+            for kind, spec in self._decls:
+                self._declare(kind, spec)
+        finally:
+            self.partitioned.clear()
+        if self._announced:
+            self.put(self.keys.hello(self.role, self.node_id), self.hello_message())
 
     def _close_session(self) -> None:
         for e in reversed(self._live):
