@@ -225,8 +225,7 @@ def run_inprocess(
             w.write_metrics(
                 t, float(res.crb[t]), None if rmse is None else float(rmse[t]), base + t * STEP_NS
             )
-    extra = {"swarm": swarm, "crb_every": crb_every}
-    s = _summary(scen, opts, res, seed, z_is, wall, rmse, faults, extra)
+    s = _summary(scen, opts, res, seed, z_is, wall, rmse, faults, crb_every, {"swarm": swarm})
     summary.write(out / "summary.json", s)
     return s
 
@@ -263,9 +262,8 @@ def _run_unrecorded(
     extra = {
         "swarm": swarm,
         "recording": f"none: more than {FULL_RECORD_MAX_AGENTS} agents in process",
-        "crb_every": crb_every,
     }
-    s = _summary(scen, opts, res, seed, z_is, wall, None, faults, extra)
+    s = _summary(scen, opts, res, seed, z_is, wall, None, faults, crb_every, extra)
     summary.write(out / "summary.json", s)
     return s
 
@@ -279,6 +277,7 @@ def _summary(
     wall: float,
     rmse: np.ndarray | None,
     faults: Any,
+    crb_every: int,
     extra: dict[str, Any],
 ) -> dict[str, Any]:
     """An in-process run's summary.json (recorded or not)."""
@@ -299,7 +298,7 @@ def _summary(
         nodes=[{"role": "inprocess", "id": "engine", "pid": os.getpid()}],
         faults=faults.applied(res.steps) if faults is not None else [],
         events=_count_events(res.events),
-        extra=extra,
+        extra={**extra, "crb_every": crb_every},
     )
 
 
