@@ -425,17 +425,11 @@ class Scene:
             return None
         rgb = self._agent_color(aid)
         sd = math.sqrt(var) if math.isfinite(var) and var > 0 else 0.0
-        d = min(max(2.0 * sd, 0.05), 50.0)
         # `--filter ekf` reports its covariance: its 1-sigma ellipse; else a disc of radius
         # sqrt(var), the RMS error (the estimate reports only the covariance's trace)
         ax = ellipse_axes(msg["track"].get("cov")) if isinstance(msg.get("track"), dict) else None
-        dx, dy, yaw = (d, d, 0.0)
-        if ax is not None:
-            dx, dy, yaw = (
-                min(max(2.0 * ax[0], 0.05), 50.0),
-                min(max(2.0 * ax[1], 0.05), 50.0),
-                ax[2],
-            )
+        a, b, yaw = (sd, sd, 0.0) if ax is None else ax
+        dx, dy = (min(max(2.0 * r, 0.05), 50.0) for r in (a, b))  # diameters, visible, bounded
         spheres = [
             {
                 "pose": _pose(x, y, 0.15),
