@@ -94,3 +94,15 @@ def kill_tree(pid: int) -> None:
     for p in [pid, *kids]:
         with contextlib.suppress(ProcessLookupError):
             os.kill(p, signal.SIGKILL)
+
+
+def agent_messages(out: Path, what: str) -> dict[tuple[str, int], dict[str, Any]]:
+    """A run directory's last recorded `obs` or `report` message of each (agent, step)."""
+    from isapf.record import iter_messages
+
+    found = {}
+    for topic, m, _ in iter_messages(out):
+        parts = topic.split("/")
+        if len(parts) >= 5 and parts[-1] == what and parts[-3] == "agent":
+            found[(parts[-2], int(m["step"]))] = m
+    return found

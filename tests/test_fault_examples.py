@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from swarm_util import run_cli, summary, swarm_name
+from swarm_util import agent_messages, run_cli, summary, swarm_name
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples" / "faults"
@@ -53,14 +53,7 @@ class Run:
         return dict(f)
 
     def messages(self, what: str) -> dict[tuple[str, int], dict[str, Any]]:
-        from isapf.record import iter_messages
-
-        out = {}
-        for topic, m, _ in iter_messages(self.out):
-            parts = topic.split("/")
-            if len(parts) >= 5 and parts[-1] == what and parts[-3] == "agent":
-                out[(parts[-2], int(m["step"]))] = m
-        return out
+        return agent_messages(self.out, what)
 
     def completed(self) -> bool:
         return bool(self.s["completed"]) and all(v["completed"] for v in self.s["agents"].values())

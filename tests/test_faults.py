@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from swarm_util import run_cli, summary, swarm_name
+from swarm_util import agent_messages, run_cli, summary, swarm_name
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples" / "faults"
 SCEN = "collaborative"
@@ -79,14 +79,7 @@ class Run:
 
     def messages(self, what: str) -> dict[tuple[str, int], dict[str, Any]]:
         """The last recorded obs/report message of each (agent, step)."""
-        from isapf.record import iter_messages
-
-        out = {}
-        for topic, m, _ in iter_messages(self.out):
-            parts = topic.split("/")
-            if len(parts) >= 5 and parts[-1] == what and parts[-3] == "agent":
-                out[(parts[-2], int(m["step"]))] = m
-        return out
+        return agent_messages(self.out, what)
 
     def error(self) -> np.ndarray:
         """(T, Na) estimate error against the truth (nan where there is no report)."""
