@@ -50,6 +50,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             rmse_samples=args.rmse_samples,
             faults=_inprocess_faults(scen, faults),
             crb_every=args.crb_every,
+            progress=not args.quiet,
         )
     else:
         options.check_processes(opts)

@@ -154,10 +154,26 @@ def _gauss_newton(
     Freezing is per element, so an element's result never depends on what else is in the
     batch (nor on when the loop stops for the others).
     """
-    rx, ry = ref_pos[..., 0], ref_pos[..., 1]
-    qx, qy = prior_pos[..., 0], prior_pos[..., 1]
-    args = (rx, ry, d_hat, w, qx, qy, prior_w)
-    px, py = p[..., 0], p[..., 1]
+    lead = p.shape[:-1]
+    L = ref_pos.shape[-2]
+    n = int(np.prod(lead))
+
+    def flat(a: np.ndarray, tail: tuple[int, ...]) -> np.ndarray:
+        return np.broadcast_to(a, lead + tail).reshape((n, *tail))
+
+    args = (
+        flat(ref_pos[..., 0], (L,)),
+        flat(ref_pos[..., 1], (L,)),
+        flat(d_hat, (L,)),
+        flat(w, (L,)),
+        flat(prior_pos[..., 0], ()),
+        flat(prior_pos[..., 1], ()),
+        flat(prior_w, ()),
+    )
+    px, py = flat(p[..., 0], ()).copy(), flat(p[..., 1], ()).copy()
+    # the elements still iterating (`rows` of the batch): the others are set aside in
+    # (ox, oy) once they are half the batch, so that the work follows the active ones
+    ox, oy, rows = px.copy(), py.copy(), np.arange(n)
     cost, hxx, hxy, hyy, gx, gy = _eval(px, py, *args)
     active = np.ones(px.shape, dtype=bool)
     for _ in range(iters):
@@ -198,7 +214,15 @@ def _gauss_newton(
         active = active & ~small
         if not active.any():
             break
-    return np.stack([px, py], axis=-1)
+        if 2 * int(np.count_nonzero(active)) <= active.size and active.size >= 64:
+            done = ~active
+            ox[rows[done]], oy[rows[done]] = px[done], py[done]
+            rows, px, py = rows[active], px[active], py[active]
+            args = tuple(a[active] for a in args)
+            cost, hxx, hxy, hyy, gx, gy = (a[active] for a in (cost, hxx, hxy, hyy, gx, gy))
+            active = active[active]
+    ox[rows], oy[rows] = px, py
+    return np.stack([ox, oy], axis=-1).reshape((*lead, 2))
 
 
 def wls_single(

@@ -241,6 +241,7 @@ class Launcher(RunProgress):
                     mode=s.mode,
                     wall_s=wall,
                     rmse_samples=s.rmse_samples,
+                    progress=s.progress and not interrupted,
                     extra_nodes=[
                         {"role": c.role, "id": c.id, "pid": c.pid}
                         for c in self.procs.children.values()

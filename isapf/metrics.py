@@ -7,11 +7,15 @@ their positions, neighbours at the beacons the world handed out at that step).
 
 from __future__ import annotations
 
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+
 import numpy as np
 
-from isapf import channel, fisher, rng
+from isapf import channel, fisher, neighbourhood, rng
 from isapf.estimators import wls_joint, wls_single
-from isapf.params import Options
+from isapf.params import Options, Params
 from isapf.scenario import Scenario
 
 
@@ -24,13 +28,23 @@ def mc_rmse(
     beacon_var: np.ndarray,
     *,
     samples: int = 100,
-    chunk: int = 64,
+    budget: int = 1 << 21,
+    on_steps: Callable[[int], None] | None = None,
 ) -> np.ndarray:
-    """RMSE (T,) in metres; truth/beacon_pos (T, Na, 2), beacon_var (T, Na)."""
+    """RMSE (T,) in metres; truth/beacon_pos (T, Na, 2), beacon_var (T, Na).
+
+    A bounded local network (`neighbours = K`) is estimated as its agents do it
+    (`_mc_rmse_local`); otherwise on the dense arrays, in chunks of steps of at most about
+    `budget` agent-reference elements (each element's estimate is independent of its batch).
+    `on_steps(n)` is told after each n steps done (a progress bar).
+    """
     p = scen.params
     T, na = truth.shape[:2]
     anchors = scen.anchor_positions()
     nb = anchors.shape[0]
+    if neighbourhood.bounded(opts.neighbours, na) and opts.estimator != "joint":
+        return _mc_rmse_local(scen, opts, seed, truth, beacon_pos, beacon_var, samples, on_steps)
+    chunk = max(1, budget // max(1, samples * na * (na + nb)))
     ak, bk = scen.agent_keys(), scen.anchor_keys()
     k1, k2 = rng.pair_keys(ak[:, None], bk[None, :])
     g1, g2 = rng.pair_keys(ak[:, None], ak[None, :])
@@ -95,7 +109,147 @@ def mc_rmse(
             ).pos
         err2 = ((est - tr) ** 2).sum(-1).sum(-1)  # (c, S)
         out[ts] = np.sqrt(err2.mean(axis=1) / na)
+        if on_steps is not None:
+            on_steps(len(ts))
     return out
+
+
+@contextmanager
+def rmse_bar(steps: int, samples: int, *, show: bool) -> Iterator[Callable[[int], None] | None]:
+    """A progress bar on stderr for `mc_rmse` (its `on_steps`), or None when not shown."""
+    if not show:
+        yield None
+        return
+    from tqdm import tqdm
+
+    desc = f"rmse ({samples} samples)"
+    with tqdm(total=steps, desc=desc, unit="step", file=sys.stderr, leave=False) as bar:
+        yield bar.update
+
+
+def _mc_rmse_local(
+    scen: Scenario,
+    opts: Options,
+    seed: int,
+    truth: np.ndarray,
+    beacon_pos: np.ndarray,
+    beacon_var: np.ndarray,
+    samples: int,
+    on_steps: Callable[[int], None] | None = None,
+) -> np.ndarray:
+    """`mc_rmse` of a bounded local network, on link lists: each agent estimates from its
+    heard anchors (in slot order, padded to the local anchor slots) and its K nearest heard
+    neighbours by measured range (ties: the lower id), the columns `agent.brain.
+    local_network` gives it, so that the work grows with the links and K, not with N^2."""
+    p = scen.params
+    T, na = truth.shape[:2]
+    K = opts.neighbours
+    anchors = scen.anchor_positions()
+    nb = anchors.shape[0]
+    A = neighbourhood.local_anchor_slots(anchors, p)
+    r = neighbourhood.hearing_range(p)
+    ak, bk = scen.agent_keys(), scen.anchor_keys()
+    sens = channel.sensitivity(p)
+    ss = np.arange(samples)[:, None, None]
+    out = np.zeros(T)
+    for t in range(T):
+        x = truth[t]
+        bp, bv = beacon_pos[t], beacon_var[t]
+        # anchors: every one (A = 0, the dense columns) or the heard ones first, slot order
+        if A == 0:
+            ia, ja = np.repeat(np.arange(na), nb), np.tile(np.arange(nb), na)
+        else:
+            ia, ja = neighbourhood.cross_within(x, anchors, r)
+        a_idx, a_ok = _padded(ia, ja, na)
+        a_rss = _draws(seed, t, ss, x, anchors, a_idx, a_ok, ak, bk, p)
+        a_heard = a_ok & (a_rss >= sens)
+        a_pos = anchors[a_idx]
+        if A > 0:
+            w = a_idx.shape[-1]
+            if w < A:
+                a_heard = np.concatenate([a_heard, np.zeros((samples, na, A - w), bool)], -1)
+                a_rss = np.concatenate([a_rss, np.zeros((samples, na, A - w))], -1)
+                a_pos = np.concatenate([a_pos, np.zeros((na, A - w, 2))], -2)
+            ao = np.argsort(~a_heard, axis=-1, kind="stable")[..., :A]
+            a_heard = np.take_along_axis(a_heard, ao, axis=-1)
+            a_rss = np.take_along_axis(a_rss, ao, axis=-1)
+            a_pos = np.take_along_axis(
+                np.broadcast_to(a_pos, (samples, *a_pos.shape)), ao[..., None], axis=-2
+            )
+        else:
+            a_pos = np.broadcast_to(a_pos, (samples, *a_pos.shape))
+        # neighbours: the links that can be heard, then the K nearest heard by measured range
+        gi, gj = neighbourhood.cross_within(x, x, r)
+        keep = gi != gj
+        g_idx, g_ok = _padded(gi[keep], gj[keep], na)
+        g_rss = _draws(seed, t, ss, x, x, g_idx, g_ok, ak, ak, p)
+        g_heard = g_ok & (g_rss >= sens)
+        if g_idx.shape[-1] < K:  # fewer candidate columns than K: unheard padding
+            n = K - g_idx.shape[-1]
+            g_idx = np.concatenate([g_idx, np.zeros((na, n), np.int64)], -1)
+            g_heard = np.concatenate([g_heard, np.zeros((samples, na, n), bool)], -1)
+            g_rss = np.concatenate([g_rss, np.zeros((samples, na, n))], -1)
+        d = channel.distance(g_rss, p)
+        usable = g_heard & np.isfinite(d)
+        order = np.argsort(np.where(usable, d, np.inf), axis=-1, kind="stable")[..., :K]
+        h = np.take_along_axis(usable, order, axis=-1)
+        j = np.take_along_axis(np.broadcast_to(g_idx, g_heard.shape), order, axis=-1)
+        zero = np.zeros((samples, na, 1))
+        n_rss = np.concatenate([zero, np.where(h, np.take_along_axis(g_rss, order, -1), 0.0)], -1)
+        n_var = np.concatenate([zero, np.where(h, bv[j], 0.0)], -1)
+        n_pos = np.concatenate(
+            [np.zeros((samples, na, 1, 2)), np.where(h[..., None], bp[j], 0.0)], axis=-2
+        )
+        n_heard = np.concatenate([np.zeros((samples, na, 1), bool), h], -1)
+        est = wls_single(
+            np.concatenate([a_pos, n_pos], axis=-2),
+            np.concatenate([np.zeros(a_rss.shape), n_var], axis=-1),
+            channel.distance(np.concatenate([a_rss, n_rss], axis=-1), p),
+            np.concatenate([a_heard, n_heard], axis=-1),
+            np.broadcast_to(bp, (samples, na, 2)),
+            np.broadcast_to(bv, (samples, na)),
+            p.range_sd_factor,
+            weights=opts.weights,
+            iters=opts.gn_iters,
+        ).pos
+        err2 = ((est - x) ** 2).sum(-1).sum(-1)  # (S,)
+        out[t] = np.sqrt(err2.mean() / na)
+        if on_steps is not None:
+            on_steps(1)
+    return out
+
+
+def _padded(rows: np.ndarray, cols: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs sorted by (row, col) -> (n, width) column indices (0 where padding) and flags."""
+    pos, counts = neighbourhood.row_positions(rows, n)
+    w = max(1, int(counts.max(initial=0)))
+    idx = np.zeros((n, w), dtype=np.int64)
+    ok = np.zeros((n, w), dtype=bool)
+    idx[rows, pos] = cols
+    ok[rows, pos] = True
+    return idx, ok
+
+
+def _draws(
+    seed: int,
+    t: int,
+    ss: np.ndarray,
+    x: np.ndarray,
+    others: np.ndarray,
+    idx: np.ndarray,
+    ok: np.ndarray,
+    keys: np.ndarray,
+    other_keys: np.ndarray,
+    p: Params,
+) -> np.ndarray:
+    """Monte-Carlo RSS (S, n, width) of the links (i, idx[i, c]): the dense path's keyed
+    draws, element by element (padding gets some value, masked by `ok`)."""
+    k1, k2 = rng.pair_keys(keys[:, None], other_keys[idx])
+    rel = x[:, None, :] - others[idx]
+    dist = np.sqrt((rel**2).sum(-1))
+    return channel.sample(
+        np.maximum(dist, 1e-3), rng.normal(seed, rng.MONTE_CARLO, t, ss, k1, k2), p
+    )
 
 
 def is_angles(scen: Scenario, opts: Options, record: dict[str, np.ndarray], truth: np.ndarray):

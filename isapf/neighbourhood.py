@@ -132,6 +132,14 @@ def _cross_sorted(P: np.ndarray, Q: np.ndarray, r: float) -> tuple[np.ndarray, n
     return i[o], j[o]
 
 
+def row_positions(rows: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Entries sorted by row (of n) -> each one's column position within its row, and the
+    rows' widths: how link lists are packed into padded (n, width) arrays."""
+    counts = np.bincount(rows, minlength=n)
+    start = np.cumsum(counts) - counts
+    return np.arange(rows.size) - start[rows], counts
+
+
 def pairs_within(points: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
     """All unordered pairs (i < j) of points at most r apart, sorted by (i, j)."""
     i, j = cross_within(points, points, r)

@@ -50,6 +50,9 @@ from isapf.scenario import from_dict
 
 log = logging.getLogger("isapf.plots")
 
+#: The run's force-field figure (Fig. 2) is drawn for swarms of at most this many agents.
+FIELDS_MAX_AGENTS = 16
+
 
 def plot_run(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Path]:
     """paths.png, crb.png, rmse.png and forces.png of one run (directory or .mcap path)."""
@@ -57,7 +60,14 @@ def plot_run(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Pat
     out = Path(out_dir) if out_dir is not None else rec.path.parent
     made = [plot_paths(rec, out), plot_crb(rec, out), plot_rmse(rec, out), plot_forces(rec, out)]
     scen = (rec.meta or {}).get("scenario")
-    if isinstance(scen, dict):  # the paper's Fig. 2 for this run's scenario and options
+    if isinstance(scen, dict) and len(rec.agent_ids) > FIELDS_MAX_AGENTS:
+        log.info(
+            "force fields not drawn for %d agents (at most %d: the figure needs a Fisher matrix "
+            "over the whole swarm at each of its grid points)",
+            len(rec.agent_ids),
+            FIELDS_MAX_AGENTS,
+        )
+    elif isinstance(scen, dict):  # the paper's Fig. 2 for this run's scenario and options
         try:
             info = _info(rec)
             made.append(

@@ -81,6 +81,16 @@ def _scenario_dict(rec: RunRecord) -> dict[str, Any]:
     return {}
 
 
+#: Above this many agents a run's figures draw the swarm (bands over agents, unlabelled
+#: markers), not each agent (a legend entry, a panel, lettered waypoints per agent).
+MANY_AGENTS = 8
+
+
+def many(n: int) -> bool:
+    """Whether n agents are drawn as a swarm (`MANY_AGENTS`)."""
+    return n > MANY_AGENTS
+
+
 def _agent_color(k: int) -> tuple[float, float, float]:
     return PALETTE[k % len(PALETTE)]
 
@@ -104,7 +114,7 @@ def _draw_map(ax: Any, scen: dict[str, Any], *, waypoints: bool = True) -> None:
     if anchors:
         xy = np.array([a["pos"] for a in anchors], dtype=float)
         ax.scatter(xy[:, 0], xy[:, 1], marker="^", s=110, c="k", zorder=5, label="anchors")
-        for a in anchors:
+        for a in anchors if len(anchors) <= 2 * MANY_AGENTS else ():  # a lattice: no ids
             ax.annotate(
                 str(a["id"]),
                 a["pos"],
@@ -116,6 +126,17 @@ def _draw_map(ax: Any, scen: dict[str, Any], *, waypoints: bool = True) -> None:
     if not waypoints:
         return
     agents = scen.get("agents", []) or []
+    if many(len(agents)):  # a swarm: its starts and waypoints as small unlabelled markers
+        cols = [_agent_color(k) for k in range(len(agents))]
+        st = np.array([a["start"] for a in agents], dtype=float).reshape(-1, 2)
+        ax.scatter(st[:, 0], st[:, 1], marker="s", s=12, c=cols, zorder=6, label="starts")
+        wp = [(w, c) for a, c in zip(agents, cols) for w in a.get("waypoints", [])]
+        if wp:
+            xy = np.array([w for w, _ in wp], dtype=float)
+            edges = [c for _, c in wp]
+            ax.scatter(xy[:, 0], xy[:, 1], marker="o", s=14, facecolor="white",
+                       edgecolors=edges, lw=1, zorder=6, label="waypoints")  # fmt: skip
+        return
     for k, a in enumerate(agents):
         c = _agent_color(k)
         tag = f" ({a['id']})" if len(agents) > 1 else ""

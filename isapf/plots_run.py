@@ -20,6 +20,7 @@ from isapf.plots_base import (
     _save,
     _scenario_dict,
     _title,
+    many,
 )
 from isapf.record import RunRecord, waypoint_label
 
@@ -81,7 +82,7 @@ def _decorate_time(ax: Any, rec: RunRecord, *, letters: bool = True) -> None:
         seen.add(kind)
         ax.axvline(s, color=col, ls=":", lw=1.2, label=mark, zorder=1)
         ax.text(s, 0.9, f" {node}", transform=tr, fontsize=7, color=col, rotation=90, va="top")
-    if letters:
+    if letters and not many(len(rec.agent_ids)):  # a swarm's arrivals would hide the plot
         labelled: set[int] = set()
         for s, k, i in arrivals(rec):
             c = _agent_color(k)
@@ -138,11 +139,15 @@ def plot_paths(rec: RunRecord, out: Path) -> Path:
     fig = _figure(8.5, 6.5)
     ax = fig.add_subplot()
     _draw_map(ax, _scenario_dict(rec))
+    swarm = many(len(rec.agent_ids))
     for k, aid in enumerate(rec.agent_ids):
         c = _agent_color(k)
+        est = None if swarm and k else "estimated (dashed)" if swarm else f"{aid} estimated"
+        true = None if swarm and k else "true (solid)" if swarm else f"{aid} true"
         ax.plot(rec.est[:, k, 0], rec.est[:, k, 1], ls="--", lw=0.7, color=c, alpha=0.7,
-                label=f"{aid} estimated")  # fmt: skip
-        ax.plot(rec.truth[:, k, 0], rec.truth[:, k, 1], lw=1.8, color=c, label=f"{aid} true")
+                label=est)  # fmt: skip
+        ax.plot(rec.truth[:, k, 0], rec.truth[:, k, 1], lw=1.0 if swarm else 1.8, color=c,
+                label=true)  # fmt: skip
     _map_axes(ax)
     _legend(fig, ax, loc="outside right upper", fontsize=8)
     ax.set_title(_title(info, "paths"), fontsize=10)
@@ -173,7 +178,9 @@ def plot_rmse(rec: RunRecord, out: Path) -> Path:
     steps = np.arange(rec.T)
     rmse, label = run_rmse(rec)
     err = np.sqrt(((rec.truth - rec.est) ** 2).sum(axis=-1))
-    if len(rec.agent_ids) > 1:
+    if many(len(rec.agent_ids)):
+        _band(ax, steps, err, "tab:blue", f"|p - p_hat| of the {len(rec.agent_ids)} agents")
+    elif len(rec.agent_ids) > 1:
         for k, aid in enumerate(rec.agent_ids):
             ax.plot(steps, err[:, k], lw=0.6, alpha=0.6, color=_agent_color(k),
                     label=f"{aid} |p - p_hat|")  # fmt: skip
@@ -184,9 +191,38 @@ def plot_rmse(rec: RunRecord, out: Path) -> Path:
     return _save(fig, out / "rmse.png")
 
 
+def _band(ax: Any, steps: np.ndarray, v: np.ndarray, color: Any, label: str) -> None:
+    """The median over agents (columns of v) and its 10-90 % band (NaN = not recorded)."""
+    import warnings
+
+    with warnings.catch_warnings():  # a step no agent recorded is a gap, not a warning
+        warnings.simplefilter("ignore", RuntimeWarning)
+        lo, mid, hi = np.nanpercentile(v, [10, 50, 90], axis=1)
+    ax.fill_between(steps, lo, hi, color=color, alpha=0.2, lw=0, label=f"{label}: 10-90 %")
+    ax.plot(steps, mid, color=color, lw=1.0, label=f"{label}: median")
+
+
 def plot_forces(rec: RunRecord, out: Path) -> Path:
-    """forces.png: |f_a|, |f_r|, |f_is| along the mission, one panel per agent."""
+    """forces.png: |f_a|, |f_r|, |f_is| along the mission, one panel per agent (a swarm: one
+    panel, each force's median over the agents and its 10-90 % band)."""
     info = _info(rec)
+    if many(len(rec.agent_ids)):
+        fig = _figure(8, 4.5)
+        ax = fig.add_subplot()
+        steps = np.arange(rec.T)
+        for key, arr, name in (
+            ("a", rec.f_a, "attractive |f_a|"),
+            ("r", rec.f_r, "repulsive |f_r|"),
+            ("is", rec.f_is, "information-seeking |f_is|"),
+        ):
+            _band(ax, steps, np.hypot(arr[..., 0], arr[..., 1]), FORCE_COLORS[key], name)
+        _decorate_time(ax, rec)
+        ax.set_xlabel("step")
+        ax.set_ylabel("force magnitude")
+        ax.grid(True, alpha=0.3)
+        _legend(ax, ax, loc="upper right", fontsize=8)
+        ax.set_title(_title(info, f"IS-APF forces over {len(rec.agent_ids)} agents"), fontsize=10)
+        return _save(fig, out / "forces.png")
     na = max(len(rec.agent_ids), 1)
     fig = _figure(8, 2.6 * na + 0.8)
     axes = fig.subplots(na, 1, sharex=True, squeeze=False)[:, 0]

@@ -191,8 +191,10 @@ def finish_run(
     extra_nodes: list[dict[str, Any]] | None = None,
     rmse_samples: int = 100,
     extra: dict[str, Any] | None = None,
+    progress: bool = False,
 ) -> dict[str, Any]:
-    """The summary from the world's result; a partial one if the world died."""
+    """The summary from the world's result; a partial one if the world died. `progress`:
+    a bar on stderr while the Monte-Carlo RMSE is computed (tens of seconds at 100 agents)."""
 
     res = rec.result
     na = len(scen.agents)
@@ -203,7 +205,10 @@ def finish_run(
         bv = np.array(res["beacon_var"], dtype=np.float64).reshape(-1, na)
         rmse = None
         if rmse_samples > 0 and len(truth):
-            rmse = metrics.mc_rmse(scen, opts, seed, truth, bp, bv, samples=rmse_samples)
+            with metrics.rmse_bar(len(truth), rmse_samples, show=progress) as tick:
+                rmse = metrics.mc_rmse(
+                    scen, opts, seed, truth, bp, bv, samples=rmse_samples, on_steps=tick
+                )
         rec.write_metrics(crb, rmse)
         nodes = list(res["nodes"])
         agents = res["agents"]

@@ -178,6 +178,7 @@ def run_inprocess(
     swarm: str = "inprocess",
     faults: Any = None,
     crb_every: int = 1,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """`isapf run --engine inprocess`: one mission, its recording and summary (the CLI adds
     the plots: `isapf.plots.make_plots`).
@@ -206,11 +207,12 @@ def run_inprocess(
     )[0]
     wall = time.monotonic() - t0
     bp, bv = beacons_used(scen, res)
-    rmse = (
-        metrics.mc_rmse(scen, opts, seed, res.truth, bp, bv, samples=rmse_samples)
-        if rmse_samples > 0
-        else None
-    )
+    rmse = None
+    if rmse_samples > 0:
+        with metrics.rmse_bar(len(res.truth), rmse_samples, show=progress) as tick:
+            rmse = metrics.mc_rmse(
+                scen, opts, seed, res.truth, bp, bv, samples=rmse_samples, on_steps=tick
+            )
     base = time.time_ns()
     with RecordWriter(
         out / "recording.mcap",

@@ -282,3 +282,22 @@ def test_plots_of_an_empty_recording_warn_nothing(tmp_path):
         made = plots.plot_run(tmp_path)
         made.append(plots.plot_compare([tmp_path], tmp_path / "c.png", what="crb"))
     assert all(p.stat().st_size > 1000 for p in made)
+
+
+def test_a_swarms_run_plots_are_drawn_as_a_swarm(tmp_path, caplog):
+    """Above MANY_AGENTS agents: one force panel of bands (not a panel per agent), no
+    per-agent legend; above FIELDS_MAX_AGENTS no force-field figure, and a log says why."""
+    d, _, _ = make_run(tmp_path / "f", "field-25", 0.3, steps=20)
+    with caplog.at_level("INFO", logger="isapf.plots"):
+        made = plots.plot_run(d)
+    assert [p.name for p in made] == ["paths.png", "crb.png", "rmse.png", "forces.png"]
+    assert "force fields not drawn for 25 agents" in caplog.text
+    for p in made:
+        _png_ok(p)
+    w, h = plots.png_size(d / "forces.png")
+    assert h < w  # one panel, not 25 stacked
+    # a small swarm keeps a panel per agent
+    d2, _, _ = make_run(tmp_path / "s", "swarm-4", 0.3, steps=20)
+    plots.plot_run(d2)
+    w2, h2 = plots.png_size(d2 / "forces.png")
+    assert h2 > w2

@@ -11,16 +11,9 @@ from __future__ import annotations
 import numpy as np
 
 from isapf import channel, rng
-from isapf.neighbourhood import cross_within, hearing_range
+from isapf.neighbourhood import cross_within, hearing_range, row_positions
 from isapf.observation import LinkFaults, Obs
 from world.brain import Beacons, WorldConfig
-
-
-def _rows(rows: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Entries sorted by row -> each one's column position within its row, and row widths."""
-    counts = np.bincount(rows, minlength=n)
-    start = np.cumsum(counts) - counts
-    return np.arange(rows.size) - start[rows], counts
 
 
 def observe_links(
@@ -53,7 +46,7 @@ def observe_links(
         rg = x[rows] - x[cols]
         dg = np.sqrt(rg[:, 0] ** 2 + rg[:, 1] ** 2)
         rss = channel.sample(np.maximum(dg, 1e-3), z, p)
-        pos, counts = _rows(rows, na)
+        pos, counts = row_positions(rows, na)
         a = None
         if not dense_anchors:
             ia, ja = cross_within(x, cfg.anchors, r)
@@ -62,7 +55,7 @@ def observe_links(
             ra = x[ia] - cfg.anchors[ja]
             da = np.sqrt(ra[:, 0] ** 2 + ra[:, 1] ** 2)
             a_rss = channel.sample(np.maximum(da, 1e-3), za, p)
-            pa, ca = _rows(ia, na)
+            pa, ca = row_positions(ia, na)
             a = (pa, ca, (ia, ja, a_rss))
         per_b.append(((pos, counts, rows, cols, rss), a))
     M = max(1, max(int(e[0][1].max(initial=0)) for e in per_b))
