@@ -158,19 +158,19 @@ def _gauss_newton(
     L = ref_pos.shape[-2]
     n = int(np.prod(lead))
 
-    def flat(a: np.ndarray, tail: tuple[int, ...]) -> np.ndarray:
+    def rows_of(a: np.ndarray, tail: tuple[int, ...]) -> np.ndarray:
         return np.broadcast_to(a, lead + tail).reshape((n, *tail))
 
     args = (
-        flat(ref_pos[..., 0], (L,)),
-        flat(ref_pos[..., 1], (L,)),
-        flat(d_hat, (L,)),
-        flat(w, (L,)),
-        flat(prior_pos[..., 0], ()),
-        flat(prior_pos[..., 1], ()),
-        flat(prior_w, ()),
+        rows_of(ref_pos[..., 0], (L,)),
+        rows_of(ref_pos[..., 1], (L,)),
+        rows_of(d_hat, (L,)),
+        rows_of(w, (L,)),
+        rows_of(prior_pos[..., 0], ()),
+        rows_of(prior_pos[..., 1], ()),
+        rows_of(prior_w, ()),
     )
-    px, py = flat(p[..., 0], ()).copy(), flat(p[..., 1], ()).copy()
+    px, py = rows_of(p[..., 0], ()).copy(), rows_of(p[..., 1], ()).copy()
     # the elements still iterating (`rows` of the batch): the others are set aside in
     # (ox, oy) once they are half the batch, so that the work follows the active ones
     ox, oy, rows = px.copy(), py.copy(), np.arange(n)
