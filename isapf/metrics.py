@@ -123,7 +123,10 @@ def rmse_bar(steps: int, samples: int, *, show: bool) -> Iterator[Callable[[int]
     from tqdm import tqdm
 
     desc = f"rmse ({samples} samples)"
-    with tqdm(total=steps, desc=desc, unit="step", file=sys.stderr, leave=False) as bar:
+    every = 0.2 if sys.stderr.isatty() else 10.0  # a log gets a line every 10 s, not 5 a second
+    with tqdm(
+        total=steps, desc=desc, unit="step", file=sys.stderr, leave=False, mininterval=every
+    ) as bar:
         yield bar.update
 
 
