@@ -198,13 +198,17 @@ def _gauss_newton(
         worse = worse & ~flat
         step = 1.0
         while worse.any() and step > 1e-6:
-            # halve the step of each element whose cost went up, until it goes down
+            # halve the step of each element whose cost went up, until it goes down (only
+            # those are evaluated: an element's result does not depend on the others)
             step *= 0.5
-            tx, ty = px + step * sx, py + step * sy
-            trial = _eval(tx, ty, *args)
-            nx, ny = np.where(worse, tx, nx), np.where(worse, ty, ny)
-            new = tuple(np.where(worse, a, b) for a, b in zip(trial, new))
-            worse = worse & ~(trial[0] <= cost)
+            wi = np.flatnonzero(worse)
+            tx, ty = px[wi] + step * sx[wi], py[wi] + step * sy[wi]
+            trial = _eval(tx, ty, *(a[wi] for a in args))
+            nx[wi], ny[wi] = tx, ty
+            for a, b in zip(new, trial):
+                a[wi] = b
+            worse = np.zeros_like(worse)
+            worse[wi] = ~(trial[0] <= cost[wi])
         if worse.any():  # no decrease along the step: keep p and stop iterating it
             nx, ny = np.where(worse, px, nx), np.where(worse, py, ny)
             new = tuple(np.where(worse, a, b) for a, b in zip((cost, hxx, hxy, hyy, gx, gy), new))
