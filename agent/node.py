@@ -160,6 +160,7 @@ class AgentNode(NodeShell):
     ) -> None:
         super().__init__(node_id, swarm, connect, **kw)
         self.inbox = Inbox()
+        self.wake_on_stop(self.inbox.wake)
         self.join_timeout = join_timeout
         self.steps = 0
         self._last_report: bytes | None = None

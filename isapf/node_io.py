@@ -27,15 +27,27 @@ class Inbox:
     def callback(self, sample: zenoh.Sample) -> None:
         self.q.put((str(sample.key_expr), sample.payload.to_bytes()))
 
+    def wake(self) -> None:
+        """Make a waiting `get` return (None) now: a signal handler calls it after setting
+        the node's stop. CPython 3.11's SimpleQueue.get(timeout) blocks for ever when a
+        signal handler outlasts its deadline (tests/test_node_stop.py), so the timeout alone
+        does not bring a stopping main loop round; `put` is safe in a signal handler."""
+        self.q.put(_WAKE)
+
     def get(self, timeout: float | None) -> tuple[str, bytes] | None:
         try:
-            return (
+            item = (
                 self.q.get(timeout=timeout)
                 if timeout is None or timeout > 0
                 else (self.q.get_nowait())
             )
         except queue.Empty:
             return None
+        return None if item is _WAKE else item
+
+
+#: What `Inbox.wake` puts (compared by identity: no message is this object).
+_WAKE: tuple[str, bytes] = ("", b"")
 
 
 class Pub:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import faulthandler
 import logging
 import os
 import signal
@@ -41,6 +42,10 @@ from isapf.zconfig import (
 )
 
 log = logging.getLogger("isapf.zenoh")
+
+#: Seconds after SIGINT/SIGTERM after which a node that has not exited dumps its threads'
+#: stacks to its log (below the launcher's 5 s before SIGKILL).
+STUCK_DUMP_S = 3.0
 
 __all__ = [
     "DEFAULT_LEASE_MS",
@@ -105,6 +110,7 @@ class NodeShell(NodeFaults):
         self.keys = Keys(swarm)
         self.connect = connect
         self.stop = threading.Event()
+        self._wakers: list[Callable[[], None]] = []
         self._cfg = client_config(
             connect, lease_ms=lease_ms, user=user, password=password, config_file=config_file
         )
@@ -129,10 +135,19 @@ class NodeShell(NodeFaults):
         self.incarnation = int(time.time() * 1000) % (1 << 31)
 
     # -- lifecycle ------------------------------------------------------------------------
+    def wake_on_stop(self, wake: Callable[[], None]) -> None:
+        """Call `wake` (e.g. `Inbox.wake`) from the signal handler, after setting `stop`."""
+        self._wakers.append(wake)
+
     def install_signals(self) -> None:
         def handler(signum: int, _frame: Any) -> None:
             self.log.info("signal %s: stopping", signal.Signals(signum).name)
             self.stop.set()
+            for wake in self._wakers:  # e.g. the inbox its main loop may be waiting on
+                wake()
+            # a node still here after STUCK_DUMP_S says where each of its threads is, in
+            # its log (the launcher kills it at its own deadline, a few seconds on)
+            faulthandler.dump_traceback_later(STUCK_DUMP_S, exit=False)
 
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)

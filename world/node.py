@@ -67,6 +67,7 @@ class WorldNode(NodeShell):
         self.faults.seed = int(seed)
         self.faults.set_realtime(wopts.mode == "realtime")
         self.inbox = Inbox()
+        self.wake_on_stop(self.inbox.wake)
         self.t = 0
         self._state = "waiting"
         self.events = EventLog(
