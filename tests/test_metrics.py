@@ -127,3 +127,19 @@ def test_progress_is_told_every_step() -> None:
         told: list[int] = []
         metrics.mc_rmse(scen, opts, 1, truth, bp, bv, samples=3, on_steps=told.append)
         assert sum(told) == len(truth)
+
+
+def test_bounded_rmse_memory_grows_with_the_links_not_n_squared() -> None:
+    """field-256's RMSE for one step: the link-list path's peak memory is a small part of the
+    all-pairs path's (here ~1/17: its arrays are (samples, N, links), not (samples, N, N))."""
+    import tracemalloc
+
+    opts = Options(neighbours=4)
+    scen, truth, bp, bv = _mission("field-256", opts, 1)
+    peaks = []
+    for o in (opts, Options()):  # the bounded network, then the paper's full one
+        tracemalloc.start()
+        metrics.mc_rmse(scen, o, 1, truth[:1], bp[:1], bv[:1], samples=10)
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+    assert 8 * peaks[0] < peaks[1], peaks
