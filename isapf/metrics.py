@@ -7,6 +7,7 @@ their positions, neighbours at the beacons the world handed out at that step).
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -17,6 +18,10 @@ from isapf import channel, fisher, neighbourhood, rng
 from isapf.estimators import wls_joint, wls_single
 from isapf.params import Options, Params
 from isapf.scenario import Scenario
+
+#: Below this many estimates (steps x samples x agents) the RMSE is computed in this process;
+#: above, its steps are shared among worker processes (the mission is over: its cores are free).
+PARALLEL_MIN = 2_000_000
 
 
 def mc_rmse(
@@ -30,20 +35,76 @@ def mc_rmse(
     samples: int = 100,
     budget: int = 1 << 21,
     on_steps: Callable[[int], None] | None = None,
+    jobs: int | None = None,
 ) -> np.ndarray:
     """RMSE (T,) in metres; truth/beacon_pos (T, Na, 2), beacon_var (T, Na).
 
     A bounded local network (`neighbours = K`) is estimated as its agents do it
     (`_mc_rmse_local`); otherwise on the dense arrays, in chunks of steps of at most about
     `budget` agent-reference elements (each element's estimate is independent of its batch).
-    `on_steps(n)` is told after each n steps done (a progress bar).
+    `on_steps(n)` is told after each n steps done (a progress bar). `jobs`: worker processes
+    (spawned, never forked: Zenoh may be loaded) sharing the steps; None = every core when
+    there are at least `PARALLEL_MIN` estimates. Each step's draws are keyed by its index,
+    so the result does not depend on how the steps are shared.
     """
+    T, na = truth.shape[:2]
+    if jobs is None:
+        jobs = min(os.cpu_count() or 1, 4) if T * samples * na >= PARALLEL_MIN else 1
+    args = (scen, opts, seed, truth, beacon_pos, beacon_var, samples, budget)
+    if jobs <= 1 or T < 2:
+        return _mc_rmse_steps(*args, on_steps, 0)
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    out = np.zeros(T)
+    parts = [p for p in np.array_split(np.arange(T), min(T, 8 * jobs)) if p.size]
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+        futs = {
+            pool.submit(
+                _mc_rmse_steps,
+                scen,
+                opts,
+                seed,
+                truth[ix[0] : ix[-1] + 1],
+                beacon_pos[ix[0] : ix[-1] + 1],
+                beacon_var[ix[0] : ix[-1] + 1],
+                samples,
+                budget,
+                None,
+                int(ix[0]),
+            ): ix
+            for ix in parts
+        }
+        for f in as_completed(futs):
+            ix = futs[f]
+            out[ix] = f.result()
+            if on_steps is not None:
+                on_steps(len(ix))
+    return out
+
+
+def _mc_rmse_steps(
+    scen: Scenario,
+    opts: Options,
+    seed: int,
+    truth: np.ndarray,
+    beacon_pos: np.ndarray,
+    beacon_var: np.ndarray,
+    samples: int,
+    budget: int,
+    on_steps: Callable[[int], None] | None,
+    first: int,
+) -> np.ndarray:
+    """`mc_rmse` in this process of the steps first, first + 1, ... (truth[0] is step first)."""
     p = scen.params
     T, na = truth.shape[:2]
     anchors = scen.anchor_positions()
     nb = anchors.shape[0]
     if neighbourhood.bounded(opts.neighbours, na) and opts.estimator != "joint":
-        return _mc_rmse_local(scen, opts, seed, truth, beacon_pos, beacon_var, samples, on_steps)
+        return _mc_rmse_local(
+            scen, opts, seed, truth, beacon_pos, beacon_var, samples, on_steps, first
+        )
     chunk = max(1, budget // max(1, samples * na * (na + nb)))
     ak, bk = scen.agent_keys(), scen.anchor_keys()
     k1, k2 = rng.pair_keys(ak[:, None], bk[None, :])
@@ -55,7 +116,7 @@ def mc_rmse(
     for t0 in range(0, T, chunk):
         ts = np.arange(t0, min(T, t0 + chunk))
         tr = truth[ts][:, None]  # (c, 1, Na, 2)
-        tt = ts[:, None, None, None]
+        tt = (first + ts)[:, None, None, None]
         ss = s_idx[None, :, None, None]
         da = np.sqrt(((tr[..., :, None, :] - anchors) ** 2).sum(-1))  # (c,1,Na,Nb)
         a_rss = channel.sample(
@@ -139,6 +200,7 @@ def _mc_rmse_local(
     beacon_var: np.ndarray,
     samples: int,
     on_steps: Callable[[int], None] | None = None,
+    first: int = 0,
 ) -> np.ndarray:
     """`mc_rmse` of a bounded local network, on link lists: each agent estimates from its
     heard anchors (in slot order, padded to the local anchor slots) and its K nearest heard
@@ -164,7 +226,7 @@ def _mc_rmse_local(
         else:
             ia, ja = neighbourhood.cross_within(x, anchors, r)
         a_idx, a_ok = _padded(ia, ja, na)
-        a_rss = _draws(seed, t, ss, x, anchors, a_idx, a_ok, ak, bk, p)
+        a_rss = _draws(seed, first + t, ss, x, anchors, a_idx, a_ok, ak, bk, p)
         a_heard = a_ok & (a_rss >= sens)
         a_pos = anchors[a_idx]
         if A > 0:
@@ -185,7 +247,7 @@ def _mc_rmse_local(
         gi, gj = neighbourhood.cross_within(x, x, r)
         keep = gi != gj
         g_idx, g_ok = _padded(gi[keep], gj[keep], na)
-        g_rss = _draws(seed, t, ss, x, x, g_idx, g_ok, ak, ak, p)
+        g_rss = _draws(seed, first + t, ss, x, x, g_idx, g_ok, ak, ak, p)
         g_heard = g_ok & (g_rss >= sens)
         if g_idx.shape[-1] < K:  # fewer candidate columns than K: unheard padding
             n = K - g_idx.shape[-1]

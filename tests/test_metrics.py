@@ -143,3 +143,16 @@ def test_bounded_rmse_memory_grows_with_the_links_not_n_squared() -> None:
         peaks.append(tracemalloc.get_traced_memory()[1])
         tracemalloc.stop()
     assert 8 * peaks[0] < peaks[1], peaks
+
+
+@pytest.mark.parametrize(("name", "k"), [("field-16", 4), ("swarm-8", 0)])
+def test_rmse_shared_among_workers_is_the_same(name: str, k: int) -> None:
+    """Steps shared among spawned workers: the same bits as in this process, every step
+    told to the progress callback once."""
+    opts = Options(neighbours=k)
+    scen, truth, bp, bv = _mission(name, opts, 9)
+    one = metrics.mc_rmse(scen, opts, 4, truth, bp, bv, samples=6, jobs=1)
+    told: list[int] = []
+    two = metrics.mc_rmse(scen, opts, 4, truth, bp, bv, samples=6, jobs=2, on_steps=told.append)
+    np.testing.assert_array_equal(one, two)
+    assert sum(told) == len(truth)
