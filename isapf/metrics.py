@@ -7,6 +7,7 @@ their positions, neighbours at the beacons the world handed out at that step).
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 from collections.abc import Callable, Iterator
@@ -18,6 +19,8 @@ from isapf import channel, fisher, neighbourhood, rng
 from isapf.estimators import wls_joint, wls_single
 from isapf.params import Options, Params
 from isapf.scenario import Scenario
+
+log = logging.getLogger("isapf.metrics")
 
 #: Below this many estimates (steps x samples x agents) the RMSE is computed in this process;
 #: above, its steps are shared among worker processes (the mission is over: its cores are free).
@@ -49,13 +52,42 @@ def mc_rmse(
     """
     T, na = truth.shape[:2]
     if jobs is None:
-        jobs = min(os.cpu_count() or 1, 4) if T * samples * na >= PARALLEL_MIN else 1
+        jobs = min(_cores(), 4) if T * samples * na >= PARALLEL_MIN else 1
     args = (scen, opts, seed, truth, beacon_pos, beacon_var, samples, budget)
     if jobs <= 1 or T < 2:
         return _mc_rmse_steps(*args, on_steps, 0)
+    try:
+        return _mc_rmse_shared(*args, on_steps, jobs)
+    except Exception as e:  # no workers here (a sandbox, a broken pool): in this process
+        log.warning("rmse workers failed (%s): computing in this process", e)
+        return _mc_rmse_steps(*args, on_steps, 0)
+
+
+def _cores() -> int:
+    """The cores this process may run on (its affinity mask, a container's limit)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        return os.cpu_count() or 1
+
+
+def _mc_rmse_shared(
+    scen: Scenario,
+    opts: Options,
+    seed: int,
+    truth: np.ndarray,
+    beacon_pos: np.ndarray,
+    beacon_var: np.ndarray,
+    samples: int,
+    budget: int,
+    on_steps: Callable[[int], None] | None,
+    jobs: int,
+) -> np.ndarray:
+    """`mc_rmse`'s steps in shares, on `jobs` spawned worker processes."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
+    T = truth.shape[0]
     out = np.zeros(T)
     parts = [p for p in np.array_split(np.arange(T), min(T, 8 * jobs)) if p.size]
     ctx = multiprocessing.get_context("spawn")

@@ -156,3 +156,19 @@ def test_rmse_shared_among_workers_is_the_same(name: str, k: int) -> None:
     two = metrics.mc_rmse(scen, opts, 4, truth, bp, bv, samples=6, jobs=2, on_steps=told.append)
     np.testing.assert_array_equal(one, two)
     assert sum(told) == len(truth)
+
+
+def test_rmse_falls_back_to_this_process_when_workers_fail(monkeypatch, caplog) -> None:
+    """A pool that cannot start costs the run nothing: the same RMSE, and a warning."""
+
+    def broken(*a, **k):
+        raise OSError("no processes here")
+
+    opts = Options(neighbours=4)
+    scen, truth, bp, bv = _mission("field-16", opts, 5)
+    one = metrics.mc_rmse(scen, opts, 4, truth, bp, bv, samples=3, jobs=1)
+    monkeypatch.setattr(metrics, "_mc_rmse_shared", broken)
+    with caplog.at_level("WARNING", logger="isapf.metrics"):
+        two = metrics.mc_rmse(scen, opts, 4, truth, bp, bv, samples=3, jobs=2)
+    np.testing.assert_array_equal(one, two)
+    assert "rmse workers failed" in caplog.text
