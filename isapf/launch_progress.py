@@ -4,11 +4,17 @@ the step bar, the swarm's events, and the closing step-rate line."""
 from __future__ import annotations
 
 import sys
+import threading
 import time
 from typing import Any
 
 from isapf.launch_faults import FaultExecutor
 from isapf.launch_spec import LaunchSpec
+
+#: A group of events is shown once another kind or step comes, or this long (s) after its
+#: first event when a truth message comes (events and truth arrive on different threads).
+EVENT_GROUP_S = 0.5
+_EVENT_LOCK = threading.Lock()
 
 
 class RunProgress:
@@ -26,10 +32,19 @@ class RunProgress:
     _started_at: float | None
     _join_shown: tuple[float, int]
     _bar_interval: float
+    #: events of one step and kind waiting to be shown together: (line's head, nodes, since)
+    _event_group: tuple[str, list[str], float] | None
 
     # -- progress ----------------------------------------------------------------------------
     def _on_message(self, key: str, m: dict[str, Any]) -> None:
         t = m["type"]
+        if t == "truth":
+            # (truth and events reach this on two threads: the group waits a moment for the
+            # rest of its step's events, which are sent together)
+            with _EVENT_LOCK:
+                g = self._event_group
+                if g is not None and time.monotonic() - g[2] > EVENT_GROUP_S:
+                    self._show_group()
         if t == "hello" and m["role"] in ("agent", "anchor"):
             self._joined.add((m["role"], m["id"]))
         if t == "event":
@@ -61,11 +76,32 @@ class RunProgress:
         ):
             d = m.get("detail") or {}
             what = f" ({d['kind']} {d.get('id', '')})" if m["kind"].startswith("fault") else ""
-            msg = f"isapf: step {m['step']}: {m['kind']}{what} {m.get('node', '')}".rstrip()
-            if self._progress is not None:
-                self._progress.write(msg, file=sys.stderr)
-            else:
-                print(msg, file=sys.stderr)
+            head = f"isapf: step {m['step']}: {m['kind']}{what}"
+            with _EVENT_LOCK:
+                group = self._event_group
+                if group is None or group[0] != head:
+                    self._show_group()
+                    self._event_group = group = (head, [], time.monotonic())
+                if m.get("node"):
+                    group[1].append(str(m["node"]))
+
+    def flush_events(self) -> None:
+        """Show the pending group of events: one line per step and kind, naming at most six
+        nodes (a swarm that misses a tick would otherwise print a line per agent)."""
+        with _EVENT_LOCK:
+            self._show_group()
+
+    def _show_group(self) -> None:
+        group, self._event_group = self._event_group, None
+        if group is None:
+            return
+        head, nodes, _ = group
+        more = f" +{len(nodes) - 6} more" if len(nodes) > 6 else ""
+        msg = f"{head} {', '.join(nodes[:6])}{more}".rstrip()
+        if self._progress is not None:
+            self._progress.write(msg, file=sys.stderr)
+        else:
+            print(msg, file=sys.stderr)
 
     def _say(self, msg: str) -> None:
         if self._progress is not None:

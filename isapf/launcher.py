@@ -61,6 +61,7 @@ class Launcher(RunProgress):
         self._joined: set[tuple[str, str]] = set()  # (role, id) that said hello
         self._started_at: float | None = None  # the world's `started` event (monotonic)
         self._join_shown = (0.0, -1)  # when, and at how many, join progress was last shown
+        self._event_group: tuple[str, list[str], float] | None = None
         self.startup_s: float | None = None
         # redraw a few times a second on a terminal, every 10 s in a log file
         self._bar_interval = 0.2 if sys.stderr.isatty() else 10.0
@@ -221,6 +222,7 @@ class Launcher(RunProgress):
         finally:
             signal.signal(signal.SIGTERM, old_term)
             signal.signal(signal.SIGINT, old_int)
+            self.flush_events()
             if self._progress is not None:
                 last = self.recorder.last_truth if self.recorder is not None else None
                 if last is not None:  # the bar ends where the mission did (it is throttled)

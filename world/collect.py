@@ -66,14 +66,18 @@ class Collector:
         period: float | None,
         next_tick: float,
         republish: Callable[[set[str]], None] | None = None,
+        *,
+        handshake: bool = False,
     ) -> dict[str, dict[str, Any]]:
         """Reports for step t: lockstep waits for every expected agent (or the deadline);
-        realtime takes what arrived before the next tick. If the router goes away during a
-        lockstep step, the step is held and its observations are sent again afterwards."""
+        realtime takes what arrived before the next tick, except at its `handshake` (its
+        first step), which waits as lockstep does, up to the step deadline: the tick clock
+        starts once the swarm has answered. If the router goes away during a lockstep step,
+        the step is held and its observations are sent again afterwards."""
         got: dict[str, dict[str, Any]] = {}
         resend_at: float | None = None
         waited = False
-        if period is None:
+        if period is None or handshake:
             deadline = time.monotonic() + self.wopts.step_timeout
         else:
             deadline = next_tick + period
@@ -100,7 +104,7 @@ class Collector:
             # an agent that died while we waited is no longer expected (unless what looked
             # like its death was the router going away: checked above on the next turn)
             expected = {a for a in expected if self.agents[a].alive}
-            if period is None and expected and expected <= got.keys():
+            if (period is None or handshake) and expected and expected <= got.keys():
                 break
             if now >= deadline and period is None:
                 # what came meanwhile first (a world that is itself short of CPU is late to

@@ -26,6 +26,9 @@ class WorldSteps:
         self.w = w
         self.period = 1.0 / w.wopts.rate if w.wopts.mode == "realtime" else None
         self.next_tick = time.monotonic()
+        #: realtime's first step waits for the swarm (its first messages set up the routes,
+        #: a burst of work for router and nodes); the tick clock starts when it is answered
+        self.handshake = self.period is not None
         # K-bounded agents: observe on link lists (work growing with the links; the same
         # messages, so the same bits), else the dense arrays with their noise drawn ahead
         na = len(w.scen.agents)
@@ -162,9 +165,14 @@ class WorldSteps:
 
         na = len(w.agents)
         if expected or len(planned) < na:
-            reports = w.collector.collect(t, expected, self.period, self.next_tick, republish)
+            reports = w.collector.collect(
+                t, expected, self.period, self.next_tick, republish, handshake=self.handshake
+            )
         else:
             reports = {}  # every agent is out, lost or due back by the plan: nobody to wait for
+        if self.handshake and self.period is not None:
+            self.handshake = False
+            self.next_tick = time.monotonic() - self.period  # `advance` makes it now
         reports = {a: r for a, r in reports.items() if a not in out and a not in dropped}
         if back:
             w.holds.hold_agents(reports, republish, w.drain, w.should_stop)
