@@ -207,6 +207,31 @@ def _mc_rmse_steps(
     return out
 
 
+def mission_rmse(
+    scen: Scenario,
+    opts: Options,
+    seed: int,
+    truth: np.ndarray,
+    beacon_pos: np.ndarray,
+    beacon_var: np.ndarray,
+    *,
+    samples: int,
+    progress: bool,
+) -> np.ndarray | None:
+    """A run summary's RMSE, with its bar: None when `samples` is 0, there is no step, or
+    Ctrl-C stops it (the mission is over; its summary and plots are still written)."""
+    if samples <= 0 or len(truth) == 0:
+        return None
+    try:
+        with rmse_bar(len(truth), samples, show=progress) as tick:
+            return mc_rmse(
+                scen, opts, seed, truth, beacon_pos, beacon_var, samples=samples, on_steps=tick
+            )
+    except KeyboardInterrupt:
+        log.warning("the RMSE was interrupted: the summary has none (--rmse-samples 0 skips it)")
+        return None
+
+
 @contextmanager
 def rmse_bar(steps: int, samples: int, *, show: bool) -> Iterator[Callable[[int], None] | None]:
     """A progress bar on stderr for `mc_rmse` (its `on_steps`), or None when not shown."""

@@ -203,12 +203,9 @@ def finish_run(
         crb = np.array(res["crb"], dtype=np.float64)
         bp = np.array(res["beacon_pos"], dtype=np.float64).reshape(-1, na, 2)
         bv = np.array(res["beacon_var"], dtype=np.float64).reshape(-1, na)
-        rmse = None
-        if rmse_samples > 0 and len(truth):
-            with metrics.rmse_bar(len(truth), rmse_samples, show=progress) as tick:
-                rmse = metrics.mc_rmse(
-                    scen, opts, seed, truth, bp, bv, samples=rmse_samples, on_steps=tick
-                )
+        rmse = metrics.mission_rmse(
+            scen, opts, seed, truth, bp, bv, samples=rmse_samples, progress=progress
+        )
         rec.write_metrics(crb, rmse)
         nodes = list(res["nodes"])
         agents = res["agents"]

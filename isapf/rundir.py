@@ -207,12 +207,9 @@ def run_inprocess(
     )[0]
     wall = time.monotonic() - t0
     bp, bv = beacons_used(scen, res)
-    rmse = None
-    if rmse_samples > 0:
-        with metrics.rmse_bar(len(res.truth), rmse_samples, show=progress) as tick:
-            rmse = metrics.mc_rmse(
-                scen, opts, seed, res.truth, bp, bv, samples=rmse_samples, on_steps=tick
-            )
+    rmse = metrics.mission_rmse(
+        scen, opts, seed, res.truth, bp, bv, samples=rmse_samples, progress=progress
+    )
     base = time.time_ns()
     with RecordWriter(
         out / "recording.mcap",

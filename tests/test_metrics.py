@@ -172,3 +172,23 @@ def test_rmse_falls_back_to_this_process_when_workers_fail(monkeypatch, caplog) 
         two = metrics.mc_rmse(scen, opts, 4, truth, bp, bv, samples=3, jobs=2)
     np.testing.assert_array_equal(one, two)
     assert "rmse workers failed" in caplog.text
+
+
+def test_ctrl_c_in_the_rmse_skips_it_and_keeps_the_summary(tmp_path, monkeypatch) -> None:
+    """The mission is over when the RMSE runs: Ctrl-C then costs the RMSE, not the run."""
+    import json
+
+    from isapf import rundir
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(metrics, "mc_rmse", interrupted)
+    scen = scenario.load("collaborative").with_params(max_steps=20)
+    try:
+        s = rundir.run_inprocess(scen, Options(), seed=1, z_is=0.4, out=tmp_path, rmse_samples=5)
+    except KeyboardInterrupt:
+        pytest.fail("Ctrl-C in the RMSE reached the caller: no summary")
+    on_disk = json.loads((tmp_path / "summary.json").read_text())
+    assert s["rmse_mean"] is None and on_disk["rmse_mean"] is None
+    assert on_disk["truth_digest"] == s["truth_digest"]
