@@ -12,6 +12,7 @@ import os
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -25,6 +26,33 @@ log = logging.getLogger("isapf.metrics")
 #: Below this many estimates (steps x samples x agents) the RMSE is computed in this process;
 #: above, its steps are shared among worker processes (the mission is over: its cores are free).
 PARALLEL_MIN = 2_000_000
+
+
+@dataclass(frozen=True)
+class _Steps:
+    """What `mc_rmse` estimates: steps first, first + 1, ... of a mission (truth[0] is step
+    first: the index its draws are keyed by)."""
+
+    scen: Scenario
+    opts: Options
+    seed: int
+    truth: np.ndarray  # (T, Na, 2)
+    beacon_pos: np.ndarray  # (T, Na, 2)
+    beacon_var: np.ndarray  # (T, Na)
+    samples: int
+    budget: int
+    first: int = 0
+
+    def part(self, lo: int, hi: int) -> _Steps:
+        """Steps lo..hi-1 of these (indices into truth), keyed as they are here."""
+        sl = slice(lo, hi)
+        return replace(
+            self,
+            truth=self.truth[sl],
+            beacon_pos=self.beacon_pos[sl],
+            beacon_var=self.beacon_var[sl],
+            first=self.first + lo,
+        )
 
 
 def mc_rmse(
@@ -53,14 +81,14 @@ def mc_rmse(
     T, na = truth.shape[:2]
     if jobs is None:
         jobs = min(_cores(), 4) if T * samples * na >= PARALLEL_MIN else 1
-    args = (scen, opts, seed, truth, beacon_pos, beacon_var, samples, budget)
+    job = _Steps(scen, opts, seed, truth, beacon_pos, beacon_var, samples, budget)
     if jobs <= 1 or T < 2:
-        return _mc_rmse_steps(*args, on_steps, 0)
+        return _mc_rmse_steps(job, on_steps)
     try:
-        return _mc_rmse_shared(*args, on_steps, jobs)
+        return _mc_rmse_shared(job, on_steps, jobs)
     except Exception as e:  # no workers here (a sandbox, a broken pool): in this process
         log.warning("rmse workers failed (%s): computing in this process", e)
-        return _mc_rmse_steps(*args, on_steps, 0)
+        return _mc_rmse_steps(job, on_steps)
 
 
 def _cores() -> int:
@@ -71,41 +99,18 @@ def _cores() -> int:
         return os.cpu_count() or 1
 
 
-def _mc_rmse_shared(
-    scen: Scenario,
-    opts: Options,
-    seed: int,
-    truth: np.ndarray,
-    beacon_pos: np.ndarray,
-    beacon_var: np.ndarray,
-    samples: int,
-    budget: int,
-    on_steps: Callable[[int], None] | None,
-    jobs: int,
-) -> np.ndarray:
+def _mc_rmse_shared(job: _Steps, on_steps: Callable[[int], None] | None, jobs: int) -> np.ndarray:
     """`mc_rmse`'s steps in shares, on `jobs` spawned worker processes."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    T = truth.shape[0]
+    T = job.truth.shape[0]
     out = np.zeros(T)
     parts = [p for p in np.array_split(np.arange(T), min(T, 8 * jobs)) if p.size]
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
         futs = {
-            pool.submit(
-                _mc_rmse_steps,
-                scen,
-                opts,
-                seed,
-                truth[ix[0] : ix[-1] + 1],
-                beacon_pos[ix[0] : ix[-1] + 1],
-                beacon_var[ix[0] : ix[-1] + 1],
-                samples,
-                budget,
-                None,
-                int(ix[0]),
-            ): ix
+            pool.submit(_mc_rmse_steps, job.part(int(ix[0]), int(ix[-1]) + 1), None): ix
             for ix in parts
         }
         for f in as_completed(futs):
@@ -116,28 +121,17 @@ def _mc_rmse_shared(
     return out
 
 
-def _mc_rmse_steps(
-    scen: Scenario,
-    opts: Options,
-    seed: int,
-    truth: np.ndarray,
-    beacon_pos: np.ndarray,
-    beacon_var: np.ndarray,
-    samples: int,
-    budget: int,
-    on_steps: Callable[[int], None] | None,
-    first: int,
-) -> np.ndarray:
-    """`mc_rmse` in this process of the steps first, first + 1, ... (truth[0] is step first)."""
+def _mc_rmse_steps(job: _Steps, on_steps: Callable[[int], None] | None) -> np.ndarray:
+    """`mc_rmse` of `job`'s steps in this process."""
+    scen, opts, seed, samples = job.scen, job.opts, job.seed, job.samples
+    truth, beacon_pos, beacon_var, first = job.truth, job.beacon_pos, job.beacon_var, job.first
     p = scen.params
     T, na = truth.shape[:2]
     anchors = scen.anchor_positions()
     nb = anchors.shape[0]
     if neighbourhood.bounded(opts.neighbours, na) and opts.estimator != "joint":
-        return _mc_rmse_local(
-            scen, opts, seed, truth, beacon_pos, beacon_var, samples, on_steps, first
-        )
-    chunk = max(1, budget // max(1, samples * na * (na + nb)))
+        return _mc_rmse_local(job, on_steps)
+    chunk = max(1, job.budget // max(1, samples * na * (na + nb)))
     ak, bk = scen.agent_keys(), scen.anchor_keys()
     k1, k2 = rng.pair_keys(ak[:, None], bk[None, :])
     g1, g2 = rng.pair_keys(ak[:, None], ak[None, :])
@@ -248,21 +242,13 @@ def rmse_bar(steps: int, samples: int, *, show: bool) -> Iterator[Callable[[int]
         yield bar.update
 
 
-def _mc_rmse_local(
-    scen: Scenario,
-    opts: Options,
-    seed: int,
-    truth: np.ndarray,
-    beacon_pos: np.ndarray,
-    beacon_var: np.ndarray,
-    samples: int,
-    on_steps: Callable[[int], None] | None = None,
-    first: int = 0,
-) -> np.ndarray:
+def _mc_rmse_local(job: _Steps, on_steps: Callable[[int], None] | None) -> np.ndarray:
     """`mc_rmse` of a bounded local network, on link lists: each agent estimates from its
     heard anchors (in slot order, padded to the local anchor slots) and its K nearest heard
     neighbours by measured range (ties: the lower id), the columns `agent.brain.
     local_network` gives it, so that the work grows with the links and K, not with N^2."""
+    scen, opts, seed, samples = job.scen, job.opts, job.seed, job.samples
+    truth, beacon_pos, beacon_var, first = job.truth, job.beacon_pos, job.beacon_var, job.first
     p = scen.params
     T, na = truth.shape[:2]
     K = opts.neighbours
