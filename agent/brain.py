@@ -179,8 +179,7 @@ def local_network(cfg: AgentConfig, obs: Obs) -> tuple[AgentConfig, Obs, np.ndar
         obs = _pad_columns(obs, K - m)
     d = channel.distance(obs.n_rss, cfg.params)
     usable = obs.n_heard & np.isfinite(d)
-    order = np.argsort(np.where(usable, d, np.inf), axis=-1, kind="stable")[..., :K]
-    h = np.take_along_axis(usable, order, axis=-1)
+    order, h = neighbourhood.nearest(d, usable, K)
     lead = h.shape[:-1]
 
     def pick(a: np.ndarray) -> np.ndarray:
@@ -200,7 +199,7 @@ def local_network(cfg: AgentConfig, obs: Obs) -> tuple[AgentConfig, Obs, np.ndar
             a_pos = np.concatenate([a_pos, np.zeros((*a_pos.shape[:-2], n, 2))], axis=-2)
             a_rss = np.concatenate([a_rss, np.zeros((*a_rss.shape[:-1], n))], axis=-1)
             a_heard = np.concatenate([a_heard, np.zeros((*a_heard.shape[:-1], n), bool)], -1)
-        ao = np.argsort(~a_heard, axis=-1, kind="stable")[..., :A]  # heard first, slot order
+        ao = neighbourhood.heard_first(a_heard, A)
         ah = np.take_along_axis(a_heard, ao, axis=-1)
         a_pos = np.where(ah[..., None], np.take_along_axis(a_pos, ao[..., None], axis=-2), 0.0)
         a_rss = np.where(ah, np.take_along_axis(a_rss, ao, axis=-1), 0.0)

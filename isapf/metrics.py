@@ -278,7 +278,7 @@ def _mc_rmse_local(job: _Steps, on_steps: Callable[[int], None] | None) -> np.nd
                 a_heard = np.concatenate([a_heard, np.zeros((samples, na, A - w), bool)], -1)
                 a_rss = np.concatenate([a_rss, np.zeros((samples, na, A - w))], -1)
                 a_pos = np.concatenate([a_pos, np.zeros((na, A - w, 2))], -2)
-            ao = np.argsort(~a_heard, axis=-1, kind="stable")[..., :A]
+            ao = neighbourhood.heard_first(a_heard, A)
             a_heard = np.take_along_axis(a_heard, ao, axis=-1)
             a_rss = np.take_along_axis(a_rss, ao, axis=-1)
             a_pos = np.take_along_axis(
@@ -299,8 +299,7 @@ def _mc_rmse_local(job: _Steps, on_steps: Callable[[int], None] | None) -> np.nd
             g_rss = np.concatenate([g_rss, np.zeros((samples, na, n))], -1)
         d = channel.distance(g_rss, p)
         usable = g_heard & np.isfinite(d)
-        order = np.argsort(np.where(usable, d, np.inf), axis=-1, kind="stable")[..., :K]
-        h = np.take_along_axis(usable, order, axis=-1)
+        order, h = neighbourhood.nearest(d, usable, K)
         j = np.take_along_axis(np.broadcast_to(g_idx, g_heard.shape), order, axis=-1)
         zero = np.zeros((samples, na, 1))
         n_rss = np.concatenate([zero, np.where(h, np.take_along_axis(g_rss, order, -1), 0.0)], -1)

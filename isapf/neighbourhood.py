@@ -36,6 +36,19 @@ def local_anchor_slots(anchors: np.ndarray, p: Params) -> int:
     return slots if slots < nb else 0
 
 
+def nearest(d: np.ndarray, usable: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """A bounded agent's choice of neighbours: the k usable columns of least measured range
+    d (ties: the lower column), then padding. Returns their column indices (..., k) and
+    whether each is a real one (False: padding)."""
+    order = np.argsort(np.where(usable, d, np.inf), axis=-1, kind="stable")[..., :k]
+    return order, np.take_along_axis(usable, order, axis=-1)
+
+
+def heard_first(heard: np.ndarray, n: int) -> np.ndarray:
+    """A bounded agent's anchor columns: the heard ones first, in slot order, cut to n."""
+    return np.argsort(~heard, axis=-1, kind="stable")[..., :n]
+
+
 def anchor_slots(anchors: np.ndarray, p: Params) -> int:
     """How many anchors one agent can hear at most, wherever it is: the largest number of
     anchors in a disc of radius r = `hearing_range`.
