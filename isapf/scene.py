@@ -194,10 +194,21 @@ def _r(v: float) -> float:
 
 def _pose(x: float, y: float, z: float = 0.0, yaw: float = 0.0) -> dict[str, Any]:
     """A position and a rotation by `yaw` (rad) about z (a quaternion)."""
+    return _pose_r(_r(x), _r(y), z, yaw)
+
+
+def _pose_r(rx: float, ry: float, z: float = 0.0, yaw: float = 0.0) -> dict[str, Any]:
+    """`_pose` of coordinates already rounded (`_r`): one rounding for several primitives."""
+    if yaw == 0.0 and math.copysign(1.0, yaw) > 0.0:  # (a -0.0 keeps its sin, -0.0)
+        return {"position": {"x": rx, "y": ry, "z": z}, "orientation": dict(_NO_TURN)}
     return {
-        "position": {"x": _r(x), "y": _r(y), "z": z},
+        "position": {"x": rx, "y": ry, "z": z},
         "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2.0), "w": math.cos(yaw / 2.0)},
     }
+
+
+#: The quaternion of no rotation (sin 0, cos 0), copied into each pose.
+_NO_TURN = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
 
 
 def ellipse_axes(cov: Any) -> tuple[float, float, float] | None:
@@ -236,8 +247,15 @@ def _entity(eid: str, ns: int, **prims: list[dict[str, Any]]) -> dict[str, Any]:
 def _text(
     x: float, y: float, text: str, rgb: tuple[float, float, float], size: float = 14.0
 ) -> dict[str, Any]:
+    return _text_r(_r(x), _r(y), text, rgb, size)
+
+
+def _text_r(
+    rx: float, ry: float, text: str, rgb: tuple[float, float, float], size: float = 14.0
+) -> dict[str, Any]:
+    """`_text` at coordinates already rounded."""
     return {
-        "pose": _pose(x, y, 0.6),
+        "pose": _pose_r(rx, ry, 0.6),
         "billboard": True,
         "font_size": size,
         "scale_invariant": True,
@@ -256,6 +274,10 @@ def waypoint_label(i: int) -> str:
     return s
 
 
+#: Link ends `Scene._link_point` keeps (a few steps' worth at 1,000 agents; then it starts over).
+_POINTS_KEPT = 65536
+
+
 class Scene:
     """Builds SceneUpdate messages from truth and report messages (state: paths so far)."""
 
@@ -268,6 +290,7 @@ class Scene:
             self._agent_color(str(a.get("id")))
         self.paths: dict[str, list[tuple[int, float, float]]] = {}
         self.last_refresh: int | None = None
+        self._points: dict[tuple[float, float], dict[str, float]] = {}  # (_link_point)
 
     def _agent_color(self, aid: str) -> tuple[float, float, float]:
         if aid not in self.colors:
@@ -360,14 +383,14 @@ class Scene:
             path = self.paths.setdefault(aid, [])
             if not path or path[-1][0] < step:
                 path.append((step, x, y))
+            rx, ry = _r(x), _r(y)
             sphere = {
-                "pose": _pose(x, y, 0.25),
+                "pose": _pose_r(rx, ry, 0.25),
                 "size": {"x": 0.5, "y": 0.5, "z": 0.5},
                 "color": _color(rgb),
             }
-            ents.append(
-                _entity(f"agent/{aid}/truth", ns, spheres=[sphere], texts=[_text(x, y, aid, rgb)])
-            )
+            text = _text_r(rx, ry, aid, rgb)
+            ents.append(_entity(f"agent/{aid}/truth", ns, spheres=[sphere], texts=[text]))
             if refresh:
                 ents.append(self._path_entity(aid, ns))
         if refresh:
@@ -393,13 +416,13 @@ class Scene:
         else:
             return None
         rgb = self._agent_color(aid)
+        own = self._link_point(x, y)
         lines = []
         for kind, rgba in (("anchor", _color((0.5, 0.5, 0.5), 0.5)), ("agent", _color(rgb, 0.8))):
             pts = []
             for k, tx_x, tx_y in tx:
                 if k == kind and math.isfinite(tx_x) and math.isfinite(tx_y):
-                    pts += [{"x": _r(x), "y": _r(y), "z": 0.05}]
-                    pts += [{"x": _r(tx_x), "y": _r(tx_y), "z": 0.05}]
+                    pts += [own, self._link_point(tx_x, tx_y)]
             lines.append(
                 {
                     "type": 2,  # LINE_LIST: one segment per link
@@ -413,6 +436,17 @@ class Scene:
                 }
             )
         return {"deletions": [], "entities": [_entity(f"agent/{aid}/links", ns, lines=lines)]}
+
+    def _link_point(self, x: float, y: float) -> dict[str, float]:
+        """A link's end in the scene, rounded once: an anchor is in every obs that hears it,
+        an agent's beacon in each of its neighbours' (the same dict, the same JSON)."""
+        pts = self._points
+        pt = pts.get((x, y))
+        if pt is None:
+            if len(pts) >= _POINTS_KEPT:
+                pts.clear()
+            pt = pts[(x, y)] = {"x": _r(x), "y": _r(y), "z": 0.05}
+        return pt
 
     def from_report(self, msg: dict[str, Any], ns: int) -> dict[str, Any] | None:
         try:
@@ -430,14 +464,15 @@ class Scene:
         ax = ellipse_axes(msg["track"].get("cov")) if isinstance(msg.get("track"), dict) else None
         a, b, yaw = (sd, sd, 0.0) if ax is None else ax
         dx, dy = (min(max(2.0 * r, 0.05), 50.0) for r in (a, b))  # diameters, visible, bounded
+        rx, ry = _r(x), _r(y)
         spheres = [
             {
-                "pose": _pose(x, y, 0.15),
+                "pose": _pose_r(rx, ry, 0.15),
                 "size": {"x": 0.3, "y": 0.3, "z": 0.3},
                 "color": _color(rgb, 0.6),
             },
             {  # a flat ellipse (or disc): the estimate's uncertainty
-                "pose": _pose(x, y, 0.01, yaw),
+                "pose": _pose_r(rx, ry, 0.01, yaw),
                 "size": {"x": dx, "y": dy, "z": 0.02},
                 "color": _color(rgb, 0.2),
             },

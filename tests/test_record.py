@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -528,6 +529,49 @@ def test_scene_path_is_bounded():
         sizes.append(len(line["points"]))
     assert max(sizes) <= 101
     assert line["points"][-1]["x"] == pytest.approx(199.9)  # always ends at the last point
+
+
+def test_scene_links_round_each_end_once_and_stay_bounded(monkeypatch):
+    """An obs message's link lines: every end rounded to 0.1 mm as `_r` does (the rounding is
+    kept per point: anchors repeat in every obs), the agent's own end first in each segment;
+    the kept points start over at their bound."""
+    from isapf import scene as scene_mod
+
+    monkeypatch.setattr(scene_mod, "_POINTS_KEPT", 8)
+    sc = scene_mod.Scene(None, path_every=1, max_points=10)
+    rng = np.random.default_rng(3)
+    for step in range(40):
+        own = rng.uniform(-50, 50, 2).tolist()
+        links = [
+            {"kind": "anchor", "tx": "A1", "pos": [1.23456789, -2.00004999], "rss": -50.0},
+            {"kind": "agent", "tx": "b", "pos": rng.uniform(-50, 50, 2).tolist(), "rss": -60.0},
+            {"kind": "anchor", "tx": "A2", "pos": [float("nan"), 0.0], "rss": -50.0},
+        ]
+        upd = sc.from_obs({"id": "a", "step": step, "links": links, "true_pos": own}, step)
+        anchors, agents = upd["entities"][0]["lines"]
+        assert [(p["x"], p["y"], p["z"]) for p in anchors["points"]] == [
+            (round(own[0], 4), round(own[1], 4), 0.05),
+            (1.2346, -2.0, 0.05),
+        ]  # (the NaN anchor draws no line)
+        b = links[1]["pos"]
+        assert [(p["x"], p["y"]) for p in agents["points"]] == [
+            (round(own[0], 4), round(own[1], 4)),
+            (round(b[0], 4), round(b[1], 4)),
+        ]
+        assert len(sc._points) <= 8
+
+
+def test_scene_pose_keeps_a_negative_zero_yaw():
+    from isapf import scene as scene_mod
+
+    for x, y in ((1.00004, -3.00006), (0.0, -0.0)):
+        for yaw in (0.0, -0.0, 0.5):
+            want = {
+                "position": {"x": round(x, 4), "y": round(y, 4), "z": 0.2},
+                "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)},
+            }
+            got = scene_mod._pose(x, y, 0.2, yaw)
+            assert json.dumps(got) == json.dumps(want)
 
 
 def test_waypoint_labels():
