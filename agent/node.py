@@ -85,6 +85,103 @@ def obs_from_message(
     )
 
 
+def lists_from_message(
+    msg: dict[str, Any],
+    anchor_slot: dict[str, int],
+    agent_slot: dict[str, int],
+    own: int,
+    bounded: bool,
+    rejects: Rejects | None = None,
+) -> scalar.Lists:
+    """An `obs` message -> the scalar step's lists: `scalar.lists_of_obs` of
+    `obs_from_message`'s arrays, without the arrays in between (a dozen numpy calls a step,
+    which cost an agent process more than the brain's arithmetic; tests/test_scalar.py
+    checks the two are equal)."""
+    nb = len(anchor_slot)
+    a_pos: list[list[float]] = [_ZERO2] * nb
+    a_rss = [0.0] * nb
+    a_heard = [False] * nb
+    heard: dict[int, dict[str, Any]] = {}  # neighbour slot -> its link (a repeat: the last)
+    for link in msg["links"]:
+        if link["kind"] == "anchor":
+            j = anchor_slot.get(link["tx"])
+            if j is None:
+                if rejects is not None:
+                    rejects.add(BadMessage("unknown_sender", f"anchor {link['tx']!r}"))
+                continue
+            x, y = link["pos"]
+            a_pos[j] = [float(x), float(y)]
+            a_rss[j] = float(link["rss"])
+            a_heard[j] = True
+        else:
+            j = agent_slot.get(link["tx"])
+            if j is None:
+                if rejects is not None:
+                    rejects.add(BadMessage("unknown_sender", f"agent {link['tx']!r}"))
+                continue
+            heard[j] = link
+    if bounded:
+        slots = sorted(j for j in heard if j != own)
+        links = [heard[j] for j in slots]
+        n_heard = [True] * len(links)
+        n_pos = [[float(v) for v in ln["pos"]] for ln in links]
+        n_var = [float(ln.get("var", 0.0)) for ln in links]
+        n_info = [[float(v) for v in ln.get("info", _ZERO3)] for ln in links]
+        n_rss = [float(ln["rss"]) for ln in links]
+    else:
+        na = len(agent_slot)
+        n_heard = [j in heard and j != own for j in range(na)]
+        n_pos, n_info, n_var, n_rss = [_ZERO2] * na, [_ZERO3] * na, [0.0] * na, [0.0] * na
+        for j, ln in heard.items():
+            n_var[j] = float(ln.get("var", 0.0))
+            n_rss[j] = float(ln["rss"])
+            if n_heard[j]:
+                n_pos[j] = [float(v) for v in ln["pos"]]
+                n_info[j] = [float(v) for v in ln.get("info", _ZERO3)]
+    tp = msg.get("true_pos")
+    return scalar.Lists(
+        msg["step"],
+        a_pos,
+        a_rss,
+        a_heard,
+        n_pos,
+        n_var,
+        n_info,
+        n_rss,
+        n_heard,
+        None if tp is None else [float(tp[0]), float(tp[1])],
+    )
+
+
+#: An unheard slot's position and information (shared: the step never changes a slot's list).
+_ZERO2 = [0.0, 0.0]
+_ZERO3 = [0.0, 0.0, 0.0]
+
+
+def report_from_out(agent_id: str, out: scalar.Out, run: str) -> dict[str, Any]:
+    """`report_message` of the scalar step's results (the same message, key for key)."""
+    return {
+        "type": "report",
+        "id": agent_id,
+        "step": int(out.step),
+        "est": [out.ex, out.ey],
+        "var": float(out.var),
+        "u": [out.ux, out.uy],
+        "wp": int(out.wp),
+        "done": bool(out.done),
+        "done_step": int(out.done_step),
+        "beacon": {
+            "pos": [out.ex + out.ux, out.ey + out.uy],
+            "var": float(out.beacon_var),
+            "info": list(out.info),
+        },
+        "forces": {"a": list(out.f_a), "r": list(out.f_r), "is": list(out.f_is)},
+        "refs": int(out.n_refs),
+        "determined": bool(out.determined),
+        "run": run,
+    }
+
+
 def _v(a: np.ndarray) -> list[float]:
     return [float(x) for x in a]
 
@@ -207,6 +304,10 @@ class AgentNode(NodeShell):
         else:
             self.state = brain.initial_state(self.cfg, scen.starts()[self.k][None])
             self.last_step = -1
+        # the scalar step on lists straight from the messages, where it covers the options
+        # (else `scalar.step`, which may defer to the batched brain, on the brain's arrays)
+        fast = scalar.supports_config(self.cfg, len(scen.anchors))
+        self.mem: scalar.Mem | None = scalar.Mem.of(self.state) if fast else None
 
     def run(self) -> int:
         assert self.session is not None
@@ -325,10 +426,18 @@ class AgentNode(NodeShell):
         slow = self.net.slow_s(m["step"]) if self.net.running else 0.0
         if slow > 0.0:  # the `slow` fault: this step's computing takes longer
             self.stop.wait(slow)
-        obs = obs_from_message(m, self.scen, self.anchor_slot, self.agent_slot, self.rejects)
-        self.state, rep = scalar.step(self.cfg, self.state, obs)
+        if self.mem is not None:
+            lists = lists_from_message(
+                m, self.anchor_slot, self.agent_slot, self.k, self.cfg.bounded, self.rejects
+            )
+            out = scalar.advance(self.cfg, self.mem, lists)
+            self.mem = out.mem()
+            msg = report_from_out(self.node_id, out, self.run_id)
+        else:
+            obs = obs_from_message(m, self.scen, self.anchor_slot, self.agent_slot, self.rejects)
+            self.state, rep = scalar.step(self.cfg, self.state, obs)
+            msg = report_message(self.node_id, rep, self.state, self.run_id)
         self.last_step = m["step"]
-        msg = report_message(self.node_id, rep, self.state, self.run_id)
         dropped = self.rejects.field(self.incarnation)
         if dropped is not None:  # the world adds them up (summary.json: malformed_by_node)
             msg["malformed"] = dropped
@@ -344,6 +453,8 @@ class AgentNode(NodeShell):
         self.scen = _with_waypoints(self.scen, self.node_id, wps)
         w = np.array(wps, dtype=np.float64)[None]
         self.cfg = replace(self.cfg, waypoints=w, n_wp=np.array([len(wps)]))
+        if self.mem is not None:
+            self.mem = replace(self.mem, wp=0, done=False, done_step=-1)
         st = self.state
         self.state = replace(
             st,

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -82,26 +82,34 @@ def _max(x: float, lo: float) -> float:
 
 def supports(cfg: brain.AgentConfig, obs: brain.Obs) -> bool:
     """Whether `step` computes this configuration (else it defers to `brain.step`)."""
+    return (
+        obs.est_override is None
+        and obs.n_slot is None
+        and supports_config(cfg, obs.a_rss.shape[-1])
+    )
+
+
+def supports_config(cfg: brain.AgentConfig, n_anchors: int) -> bool:
+    """`supports` for every observation an `obs` message makes (no override, no slot map):
+    what an agent process decides once, when it is configured."""
     o = cfg.options
     return (
         cfg.own.shape == (1,)
-        and obs.est_override is None
         and o.gradient == "exact"
         and o.objective in ("network", "own")
         and o.weights in ("inverse-variance", "paper")
         and o.filter == "none"
         and not o.adapt_is
         and o.goal_confidence == 0.0
-        and obs.n_slot is None
-        and _widths(cfg, obs) <= MAX_REFS
+        and _widths(cfg, n_anchors) <= MAX_REFS
     )
 
 
-def _widths(cfg: brain.AgentConfig, obs: brain.Obs) -> int:
+def _widths(cfg: brain.AgentConfig, n_anchors: int) -> int:
     """References the estimate runs over: anchors and agents, or the local network's."""
     if not cfg.bounded:
-        return obs.a_rss.shape[-1] + cfg.n_agents
-    return (cfg.anchor_slots or obs.a_rss.shape[-1]) + cfg.neighbours + 1
+        return n_anchors + cfg.n_agents
+    return (cfg.anchor_slots or n_anchors) + cfg.neighbours + 1
 
 
 def _local(
@@ -625,24 +633,79 @@ def _arr(*v: float) -> np.ndarray:
     return np.array([v], dtype=np.float64)
 
 
-def step(
-    cfg: brain.AgentConfig, state: brain.AgentState, obs: brain.Obs
-) -> tuple[brain.AgentState, brain.Report]:
-    """`brain.step` for one agent (leading shape (1,)), in Python floats where that is exact."""
-    if not supports(cfg, obs):
-        return brain.step(cfg, state, obs)
-    p, o = cfg.params, cfg.options
+@dataclass(slots=True)
+class Lists:
+    """One observation as the scalar step reads it: every anchor slot (unheard: zeros); the
+    neighbours of a bounded agent only heard ones, in slot order, itself left out; of an
+    unbounded agent every slot (itself and the unheard: positions and information zero)."""
+
+    step: Any
+    a_pos: list[list[float]]
+    a_rss: list[float]
+    a_heard: list[bool]
+    n_pos: list[list[float]]
+    n_var: list[float]
+    n_info: list[list[float]]
+    n_rss: list[float]
+    n_heard: list[bool]
+    true_pos: list[float] | None
+
+
+@dataclass(slots=True)
+class Mem:
+    """What the step carries to the next one (the parts of `brain.AgentState` it reads)."""
+
+    beacon_x: float
+    beacon_y: float
+    beacon_var: float
+    wp: int
+    done: bool
+    done_step: int
+
+    @classmethod
+    def of(cls, state: brain.AgentState) -> Mem:
+        bx, by = state.beacon_pos[0].tolist()
+        return cls(
+            bx,
+            by,
+            float(state.beacon_var[0]),
+            int(state.wp[0]),
+            bool(state.done[0]),
+            int(state.done_step[0]),
+        )
+
+
+@dataclass(slots=True)
+class Out:
+    """A step's results in Python numbers (`brain.Report` and the new state, unbatched)."""
+
+    step: Any
+    ex: float
+    ey: float
+    var: float
+    ux: float
+    uy: float
+    wp: int
+    done: bool
+    done_step: int
+    f_a: tuple[float, float]
+    f_r: tuple[float, float]
+    f_is: tuple[float, float]
+    beacon_var: float
+    info: tuple[float, float, float]
+    determined: bool
+    n_refs: int
+
+    def mem(self) -> Mem:
+        """What the next step reads: the beacon is the estimate plus the command."""
+        bx, by = self.ex + self.ux, self.ey + self.uy
+        return Mem(bx, by, self.beacon_var, self.wp, self.done, self.done_step)
+
+
+def lists_of_obs(cfg: brain.AgentConfig, obs: brain.Obs) -> Lists:
+    """A `brain.Obs` (leading shape (1,)) as the step's lists."""
     k = int(cfg.own[0])
-    a_pos = obs.a_pos[0].tolist()
-    a_heard = obs.a_heard[0].tolist()
-    # repulsion: every heard neighbour and anchor. Its sums run left to right, so leaving out
-    # the unheard slots (each adds an exact zero) gives the same bits at O(links), not O(N)
-    heard_a = np.flatnonzero(obs.a_heard[0])
-    a_all = obs.a_pos[0][heard_a].tolist()
-    a_all_heard = [True] * len(a_all)
     if cfg.bounded:
-        # the local network takes only heard neighbours (`_local`): only they are listed,
-        # in slot order, so its tie-break by slot is unchanged
         nh = obs.n_heard[0].copy()
         nh[k] = False
         idx = np.flatnonzero(nh)
@@ -662,22 +725,133 @@ def step(
         ]
         n_var = obs.n_var[0].tolist()
         n_rss = obs.n_rss[0].tolist()
+    tp = None if obs.true_pos is None else obs.true_pos[0].tolist()
+    return Lists(
+        obs.step,
+        obs.a_pos[0].tolist(),
+        obs.a_rss[0].tolist(),
+        obs.a_heard[0].tolist(),
+        n_pos,
+        n_var,
+        n_info,
+        n_rss,
+        n_heard,
+        tp,
+    )
+
+
+def step(
+    cfg: brain.AgentConfig, state: brain.AgentState, obs: brain.Obs
+) -> tuple[brain.AgentState, brain.Report]:
+    """`brain.step` for one agent (leading shape (1,)), in Python floats where that is exact."""
+    if not supports(cfg, obs):
+        return brain.step(cfg, state, obs)
+    out = advance(cfg, Mem.of(state), lists_of_obs(cfg, obs))
+    return state_of(out), report_of(out)
+
+
+def state_of(out: Out) -> brain.AgentState:
+    """The new `brain.AgentState` (leading shape (1,)) of a step's results."""
+    return brain.AgentState(
+        est=_arr(out.ex, out.ey),
+        var=_arr(out.var)[0],
+        wp=np.array([out.wp], dtype=np.int64),
+        done=np.array([out.done]),
+        beacon_pos=_arr(out.ex + out.ux, out.ey + out.uy),
+        beacon_var=_arr(out.beacon_var)[0],
+        done_step=np.array([out.done_step], dtype=np.int64),
+    )
+
+
+def report_of(out: Out) -> brain.Report:
+    """The `brain.Report` (leading shape (1,)) of a step's results."""
+    return brain.Report(
+        step=out.step,
+        est=_arr(out.ex, out.ey),
+        var=_arr(out.var)[0],
+        u=_arr(out.ux, out.uy),
+        wp=np.array([out.wp], dtype=np.int64),
+        done=np.array([out.done]),
+        f_a=_arr(*out.f_a),
+        f_r=_arr(*out.f_r),
+        f_is=_arr(*out.f_is),
+        beacon_pos=_arr(out.ex + out.ux, out.ey + out.uy),
+        beacon_var=_arr(out.beacon_var)[0],
+        info=_arr(*out.info),
+        determined=np.array([out.determined]),
+        n_refs=np.array([out.n_refs], dtype=np.int64),
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class _Consts:
+    """A config's numbers the step reads, in Python numbers: made once per config (its numpy
+    reads and, bounded, a dataclass `replace` every step cost more than their arithmetic)."""
+
+    own: int
+    local_cfg: brain.AgentConfig  # the bounded agent's local network (itself slot 0), or cfg
+    waypoints: list[list[float]]
+    n_wp: int
+    z_is: float
+    obstacles: list[list[float]]
+    radii: list[float]
+
+
+def _consts(cfg: brain.AgentConfig) -> _Consts:
+    hit = _CONSTS.get(id(cfg))
+    if hit is not None and hit[0] is cfg:
+        return hit[1]
+    lcfg = (
+        replace(cfg, own=np.zeros_like(cfg.own), n_agents=cfg.neighbours + 1, neighbours=0)
+        if cfg.bounded
+        else cfg
+    )
+    c = _Consts(
+        int(cfg.own[0]),
+        lcfg,
+        cfg.waypoints[0].tolist(),
+        int(cfg.n_wp[0]),
+        float(cfg.z_is[0]),
+        cfg.obstacles.tolist(),
+        cfg.radii.tolist(),
+    )
+    if len(_CONSTS) >= 8:
+        _CONSTS.clear()
+    _CONSTS[id(cfg)] = (cfg, c)  # (cfg kept: its id is not reused while it is here)
+    return c
+
+
+_CONSTS: dict[int, tuple[brain.AgentConfig, _Consts]] = {}
+
+
+def advance(cfg: brain.AgentConfig, mem: Mem, obs: Lists) -> Out:
+    """One step of a configuration `supports` covers, on the step's lists."""
+    p, o = cfg.params, cfg.options
+    cc = _consts(cfg)
+    k = cc.own
+    a_pos, a_heard, a_rss = obs.a_pos, obs.a_heard, obs.a_rss
+    # repulsion: every heard neighbour and anchor. Its sums run left to right, so leaving out
+    # the unheard slots (each adds an exact zero) gives the same bits at O(links), not O(N)
+    a_all = [xy for xy, h in zip(a_pos, a_heard, strict=True) if h]
+    a_all_heard = [True] * len(a_all)
+    n_pos, n_var, n_info, n_rss, n_heard = obs.n_pos, obs.n_var, obs.n_info, obs.n_rss, obs.n_heard
     r_pos = [xy for xy, h in zip(n_pos, n_heard, strict=True) if h]
     r_heard = [True] * len(r_pos)
-    a_rss = obs.a_rss[0].tolist()
     lcfg, lk = cfg, k
     if cfg.bounded:
+        # the local network takes only heard neighbours (`_local`): only they are listed,
+        # in slot order, so its tie-break by slot is unchanged
         a_pos, a_rss, a_heard, n_pos, n_var, n_info, n_rss, n_heard = _local(
             cfg, a_pos, a_rss, a_heard, n_pos, n_var, n_info, n_rss, n_heard
         )
-        lcfg = replace(cfg, own=np.zeros_like(cfg.own), n_agents=cfg.neighbours + 1, neighbours=0)
+        lcfg = cc.local_cfg
         lk = 0
 
     n_refs = sum(a_heard) + sum(n_heard)
     if o.positions == "true":
         if obs.true_pos is None:
             raise ValueError("positions=true needs the true position in the observation")
-        ex, ey = obs.true_pos[0].tolist()
+        ex, ey = obs.true_pos
         var, determined = 0.0, True
     else:
         refs = a_pos + n_pos
@@ -687,22 +861,22 @@ def step(
             [0.0] * len(a_pos) + n_var,
             a_rss + n_rss,
             a_heard + n_heard,
-            tuple(state.beacon_pos[0].tolist()),  # type: ignore[arg-type]
-            float(state.beacon_var[0]),
+            (mem.beacon_x, mem.beacon_y),
+            mem.beacon_var,
             cfg,
         )
 
     # waypoints
-    wps = cfg.waypoints[0].tolist()
-    n_wp = int(cfg.n_wp[0])
-    wp = int(state.wp[0])
-    was_done = bool(state.done[0])
+    wps = cc.waypoints
+    n_wp = cc.n_wp
+    wp = mem.wp
+    was_done = mem.done
     gx, gy = wps[min(wp, len(wps) - 1)]
     dist = _sqrt(_sq(gx - ex) + _sq(gy - ey))
     reached = not was_done and dist <= p.goal_thres
     wp += reached
     done = was_done or wp >= n_wp
-    done_step = int(obs.step) if done and not was_done else int(state.done_step[0])
+    done_step = int(obs.step) if done and not was_done else mem.done_step
     if reached:
         gx, gy = wps[min(wp, len(wps) - 1)]
         dist = _sqrt(_sq(gx - ex) + _sq(gy - ey))
@@ -717,8 +891,8 @@ def step(
     r1 = _repulsive(ex, ey, [q[0] for q in r_pos], [q[1] for q in r_pos], r_heard, z_r, eta)
     r2 = _repulsive(ex, ey, [q[0] for q in a_all], [q[1] for q in a_all], a_all_heard, z_r, eta)
     frx, fry = r1[0] + r2[0], r1[1] + r2[1]
-    if cfg.obstacles.shape[0]:
-        ob = cfg.obstacles.tolist()
+    if cc.obstacles:
+        ob = cc.obstacles
         r3 = _repulsive(
             ex,
             ey,
@@ -727,10 +901,10 @@ def step(
             [True] * len(ob),
             z_r,
             eta,
-            cfg.radii.tolist(),
+            cc.radii,
         )
         frx, fry = frx + r3[0], fry + r3[1]
-    z_is = float(cfg.z_is[0])
+    z_is = cc.z_is
     if o.fade_is:
         z_is = z_is * min(1.0, dist / o.d_star)
     fix = fiy = 0.0
@@ -762,32 +936,21 @@ def step(
         ixy.append(c * rx * ry)
         iyy.append(c * ry * ry)
 
-    est = _arr(ex, ey)
-    var_a = _arr(var)[0]
-    beacon_pos = _arr(ex + ux_, ey + uy_)
-    new = brain.AgentState(
-        est=est,
-        var=var_a,
-        wp=np.array([wp], dtype=np.int64),
-        done=np.array([done]),
-        beacon_pos=beacon_pos,
-        beacon_var=_arr(beacon_var)[0],
-        done_step=np.array([done_step], dtype=np.int64),
+    return Out(
+        obs.step,
+        ex,
+        ey,
+        var,
+        ux_,
+        uy_,
+        wp,
+        done,
+        done_step,
+        (fax, fay),
+        (frx, fry),
+        (fix, fiy),
+        beacon_var,
+        (_psum(ixx), _psum(ixy), _psum(iyy)),
+        determined,
+        n_refs,
     )
-    rep = brain.Report(
-        step=obs.step,
-        est=est,
-        var=new.var,
-        u=_arr(ux_, uy_),
-        wp=new.wp,
-        done=new.done,
-        f_a=_arr(fax, fay),
-        f_r=_arr(frx, fry),
-        f_is=_arr(fix, fiy),
-        beacon_pos=beacon_pos,
-        beacon_var=new.beacon_var,
-        info=_arr(_psum(ixx), _psum(ixy), _psum(iyy)),
-        determined=np.array([determined]),
-        n_refs=np.array([n_refs], dtype=np.int64),
-    )
-    return new, rep

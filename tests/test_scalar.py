@@ -241,3 +241,80 @@ def test_unsupported_configurations_use_the_brain() -> None:
         n_heard=np.zeros((1, cfg.n_agents), bool),
     )
     assert not scalar.supports(cfg, o)
+
+
+# -- the agent process's path: lists straight from the `obs` message ---------------------------
+
+
+def _message_of(obs: brain.Obs, k: int, draw: Any) -> dict[str, Any]:
+    """An `obs` message that hears what `obs` hears (in a drawn order), with a drawn repeat of a
+    link (the last one counts), an unknown sender, the agent's own id, and integer values."""
+    ids = [f"n{j}" for j in range(obs.n_rss.shape[-1])]
+    links: list[dict[str, Any]] = []
+    for j in np.flatnonzero(obs.a_heard[0]):
+        rss = float(obs.a_rss[0, j])
+        links.append({"kind": "anchor", "tx": f"a{j}", "pos": obs.a_pos[0, j].tolist(), "rss": rss})
+    for j in np.flatnonzero(obs.n_heard[0]):
+        links.append(
+            {
+                "kind": "agent",
+                "tx": ids[j],
+                "pos": obs.n_pos[0, j].tolist(),
+                "rss": float(obs.n_rss[0, j]),
+                "var": float(obs.n_var[0, j]),
+                "info": obs.n_info[0, j].tolist(),
+            }
+        )
+    if links and draw(st.booleans()):  # integers where the wire allows them
+        links[0] = {**links[0], "rss": -60, "pos": [3, links[0]["pos"][1]]}
+    if links and draw(st.booleans()):  # a repeat of a link, with other values
+        first = links[draw(st.integers(0, len(links) - 1))]
+        links.append({**first, "rss": first["rss"] - 1.5, "pos": [0.25, -0.5]})
+    if draw(st.booleans()):
+        links.append({"kind": "agent", "tx": "ghost", "pos": [1.0, 2.0], "rss": -50.0})
+    if draw(st.booleans()):  # its own beacon (not a neighbour), without var and info
+        links.append({"kind": "agent", "tx": ids[k], "pos": [0.5, 0.5], "rss": -40.0})
+    order = draw(st.permutations(range(len(links))))
+    msg: dict[str, Any] = {"type": "obs", "id": ids[k], "step": int(obs.step)}
+    msg["links"] = [links[i] for i in order]
+    if obs.true_pos is not None:
+        msg["true_pos"] = obs.true_pos[0].tolist()
+    return msg
+
+
+def _same_lists(a: scalar.Lists, b: scalar.Lists) -> None:
+    """Field for field, value for value: repr tells -0.0 from 0.0, 3 from 3.0, True from 1."""
+    for f in scalar.Lists.__slots__:
+        assert repr(getattr(a, f)) == repr(getattr(b, f)), (f, getattr(a, f), getattr(b, f))
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(situations(), st.data())
+def test_lists_from_the_message_are_the_arrays_lists(sit: Any, data: Any) -> None:
+    """The agent process's fast path (agent.node.lists_from_message, scalar.advance,
+    report_from_out) gives the report message the array path gives, byte for byte, and the
+    same dropped-message counts."""
+    from types import SimpleNamespace
+
+    from agent.node import lists_from_message, obs_from_message, report_from_out, report_message
+    from isapf.protocol import Rejects, encode
+
+    cfg, state, obs = sit
+    k = int(cfg.own[0])
+    nb, na = obs.a_rss.shape[-1], obs.n_rss.shape[-1]
+    msg = _message_of(obs, k, data.draw)
+    anchor_slot = {f"a{j}": j for j in range(nb)}
+    agent_slot = {f"n{j}": j for j in range(na)}
+    shape = SimpleNamespace(anchors=[None] * nb, agents=[None] * na)  # (only its sizes are read)
+    r1, r2 = Rejects(), Rejects()
+    via_arrays = obs_from_message(msg, shape, anchor_slot, agent_slot, r1)  # type: ignore[arg-type]
+    lists = lists_from_message(msg, anchor_slot, agent_slot, k, cfg.bounded, r2)
+    assert r1.counts == r2.counts
+    _same_lists(scalar.lists_of_obs(cfg, via_arrays), lists)
+    if not scalar.supports_config(cfg, nb):
+        return
+    assert scalar.supports(cfg, via_arrays)
+    s1, rep = scalar.step(cfg, state, via_arrays)
+    out = scalar.advance(cfg, scalar.Mem.of(state), lists)
+    assert encode(report_message("me", rep, s1, "run")) == encode(report_from_out("me", out, "run"))
+    assert repr(out.mem()) == repr(scalar.Mem.of(s1))
