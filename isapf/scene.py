@@ -289,6 +289,8 @@ class Scene:
         for a in self.scenario.get("agents", []) or []:
             self._agent_color(str(a.get("id")))
         self.paths: dict[str, list[tuple[int, float, float]]] = {}
+        #: each path (the list in `paths`) and its points as drawn (rounded once: `_path_points`)
+        self._drawn: dict[str, tuple[list[Any], list[dict[str, float]]]] = {}
         self.last_refresh: int | None = None
         self._points: dict[tuple[float, float], dict[str, float]] = {}  # (_link_point)
 
@@ -343,8 +345,19 @@ class Scene:
             out.append(_entity("obstacles", ns, cylinders=cyl))
         return out
 
-    def _path_entity(self, aid: str, ns: int) -> dict[str, Any]:
+    def _path_points(self, aid: str) -> list[dict[str, float]]:
+        """The path's points, rounded as the scene draws them: each once, as it comes (a path
+        is redrawn whole every `path_every` steps); rebuilt if `paths` was replaced."""
         pts = self.paths.get(aid, [])
+        of, drawn = self._drawn.get(aid, (None, []))
+        if of is not pts or len(drawn) > len(pts):
+            drawn = []
+            self._drawn[aid] = (pts, drawn)
+        drawn.extend({"x": _r(x), "y": _r(y), "z": 0.0} for _, x, y in pts[len(drawn) :])
+        return drawn
+
+    def _path_entity(self, aid: str, ns: int) -> dict[str, Any]:
+        pts = self._path_points(aid)
         stride = max(1, math.ceil(len(pts) / self.max_points))
         sel = pts[::stride]
         if pts and sel[-1] is not pts[-1]:
@@ -354,7 +367,7 @@ class Scene:
             "pose": _pose(0.0, 0.0),
             "thickness": 2.0,
             "scale_invariant": True,
-            "points": [{"x": _r(x), "y": _r(y), "z": 0.0} for _, x, y in sel],
+            "points": sel,
             "color": _color(self._agent_color(aid), 0.9),
             "colors": [],
             "indices": [],
