@@ -224,6 +224,90 @@ def _eval_lists(
     qy: float,
     pw: float,
 ) -> tuple[float, float, float, float, float, float]:
+    """_eval from 8 to 15 terms: numpy's pairwise sum there combines the first 8 terms
+    (its 8 accumulators, `_psum`) and adds the rest one by one, so only the first 8 rows
+    are kept; from 16 terms on, `_eval_rows`."""
+    if len(rx) >= 16:
+        return _eval_rows(px, py, rx, ry, d, w, qx, qy, pw)
+    skip = _isfinite(px) and _isfinite(py)
+    rows: list[tuple[float, ...]] = []
+    refs = zip(rx, ry, d, w, strict=True)
+    for rxi, ryi, di, wi in refs:  # (the loop body is `_eval`'s, inlined: it is the hot path)
+        if skip and wi == 0.0:
+            rows.append(_ZEROS10)
+        else:
+            dx = px - rxi
+            dy = py - ryi
+            rho = _sqrt(dx * dx + dy * dy)
+            inv = 1.0 / _max(rho, 1e-9)
+            ux = dx * inv
+            uy = dy * inv
+            res = di - rho
+            wr = wi * res
+            wux = wi * ux
+            wuy = wi * uy
+            c = wr * inv
+            cux = c * ux
+            cuy = c * uy
+            t = (wr * res, wux * ux, wux * uy, wuy * uy, c, cux * ux, cux * uy, cuy * uy, wr * ux, wr * uy)  # fmt: skip  # noqa: E501
+            rows.append(t)
+        if len(rows) == 8:
+            break
+    s_cost, s_nxx, s_nxy, s_nyy, s_c, s_cxx, s_cxy, s_cyy, s_gx, s_gy = [
+        ((a + b) + (c + e)) + ((f + g) + (h + k)) for a, b, c, e, f, g, h, k in zip(*rows)
+    ]
+    for rxi, ryi, di, wi in refs:
+        if skip and wi == 0.0:  # a masked reference: the +0.0 of its row (`_eval_rows`)
+            s_cost += 0.0
+            s_nxx += 0.0
+            s_nxy += 0.0
+            s_nyy += 0.0
+            s_c += 0.0
+            s_cxx += 0.0
+            s_cxy += 0.0
+            s_cyy += 0.0
+            s_gx += 0.0
+            s_gy += 0.0
+            continue
+        dx = px - rxi
+        dy = py - ryi
+        rho = _sqrt(dx * dx + dy * dy)
+        inv = 1.0 / _max(rho, 1e-9)
+        ux = dx * inv
+        uy = dy * inv
+        res = di - rho
+        wr = wi * res
+        s_cost += wr * res
+        wux = wi * ux
+        wuy = wi * uy
+        s_nxx += wux * ux
+        s_nxy += wux * uy
+        s_nyy += wuy * uy
+        c = wr * inv
+        cux = c * ux
+        cuy = c * uy
+        s_c += c
+        s_cxx += cux * ux
+        s_cxy += cux * uy
+        s_cyy += cuy * uy
+        s_gx += wr * ux
+        s_gy += wr * uy
+    return _eval_tail(
+        px, py, qx, qy, pw, s_cost, s_nxx, s_nxy, s_nyy, s_c, s_cxx, s_cxy, s_cyy, s_gx, s_gy
+    )
+
+
+def _eval_rows(
+    px: float,
+    py: float,
+    rx: list[float],
+    ry: list[float],
+    d: list[float],
+    w: list[float],
+    qx: float,
+    qy: float,
+    pw: float,
+) -> tuple[float, float, float, float, float, float]:
     """_eval's terms kept in lists, for numpy's 8-way pairwise sums."""
     rows: list[tuple[float, ...]] = []
     skip = _isfinite(px) and _isfinite(py)

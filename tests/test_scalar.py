@@ -318,3 +318,34 @@ def test_lists_from_the_message_are_the_arrays_lists(sit: Any, data: Any) -> Non
     out = scalar.advance(cfg, scalar.Mem.of(state), lists)
     assert encode(report_message("me", rep, s1, "run")) == encode(report_from_out("me", out, "run"))
     assert repr(out.mem()) == repr(scalar.Mem.of(s1))
+
+
+special = st.sampled_from([0.0, -0.0, 1e-300, -1e-300, 1e-9, float("nan"), float("inf")])
+value = st.floats(-60.0, 60.0) | special
+weight = st.sampled_from([0.0, -0.0, 1e-300]) | st.floats(0.0, 5.0)
+
+
+@settings(max_examples=2000, deadline=None)
+@given(
+    st.integers(8, 15).flatmap(
+        lambda n: st.tuples(
+            value,
+            value,
+            st.lists(value, min_size=n, max_size=n),
+            st.lists(value, min_size=n, max_size=n),
+            st.lists(st.floats(0.0, 60.0) | special, min_size=n, max_size=n),
+            st.lists(
+                st.sampled_from([0.0, -0.0, 1e-300]) | st.floats(0.0, 5.0), min_size=n, max_size=n
+            ),
+            value,
+            value,
+            st.sampled_from([0.0, 1.0, 1e4]),
+        )
+    )
+)
+def test_eval_from_8_to_15_terms_streams_the_rest(args: tuple[Any, ...]) -> None:
+    """From 8 to 15 terms `_eval_lists` keeps only the first 8 rows and adds the rest as it
+    goes: the bits of summing every row as numpy does (`_eval_rows`), NaN, inf and -0.0 too."""
+    a = np.array(scalar._eval_lists(*args))
+    b = np.array(scalar._eval_rows(*args))
+    assert a.tobytes() == b.tobytes()
