@@ -28,6 +28,12 @@ log = logging.getLogger("isapf.recorder")
 #: The world's result carries the whole ground truth: allow it to be large.
 RESULT_MAX = 256 << 20
 
+#: Samples the subscription's Zenoh channel holds while this process's Python is busy (a
+#: garbage collection, the writer holding the GIL): Zenoh's network thread keeps reading our
+#: link meanwhile, so the router does not wait on us (with a Python callback it did, and held
+#: up every node's traffic: realtime ticks missed by all agents at once). ~40 steps at field-100.
+CHANNEL_SAMPLES = 8192
+
 
 class Recorder:
     """Writes every valid message under the swarm's prefix to an MCAP file."""
@@ -64,7 +70,13 @@ class Recorder:
         self._closed = False
 
     def start(self) -> Recorder:
-        self._sub = self.session.declare_subscriber(self.keys.all, self._cb)
+        self._sub = self.session.declare_subscriber(
+            self.keys.all, zenoh.handlers.FifoChannel(CHANNEL_SAMPLES)
+        )
+        self._pump = threading.Thread(
+            target=self._pump_loop, args=(self._sub,), name="recorder-pump", daemon=True
+        )
+        self._pump.start()
         self._thread.start()
         threading.Thread(target=self._urgent_loop, name="recorder-events", daemon=True).start()
         return self
@@ -85,6 +97,14 @@ class Recorder:
                 self.on_message(key, m)
             except Exception as e:
                 log.debug("on_message: %s", e)
+
+    def _pump_loop(self, sub: Any) -> None:
+        """Samples from the subscription's channel to `_cb`, until it is undeclared."""
+        try:
+            for sample in sub:
+                self._cb(sample)
+        except Exception as e:  # (a closing session)
+            log.debug("recorder channel: %s", e)
 
     def _cb(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -153,6 +173,7 @@ class Recorder:
             except Exception as e:
                 log.debug("undeclare: %s", e)
             self._sub = None
+            self._pump.join(timeout=5)  # what the channel still held reaches the queue first
         self.q.put(None)
         # a backlog drains at the writer's pace: wait while it makes progress
         left = self.q.qsize()

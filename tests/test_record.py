@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import queue
 import signal
 import subprocess
 import sys
@@ -628,10 +629,21 @@ def test_recorder_metrics_take_the_time_of_their_truth(tmp_path):
 
     from isapf.recorder import Recorder
 
+    class Subscriber:  # a subscription with a channel handler: iterable until undeclared
+        def __init__(self) -> None:
+            self.q: queue.SimpleQueue[Any] = queue.SimpleQueue()
+
+        def __iter__(self):
+            while (sample := self.q.get()) is not None:
+                yield sample
+
+        def undeclare(self) -> None:
+            self.q.put(None)
+
     class Session:  # what Recorder uses of a zenoh.Session
-        def declare_subscriber(self, key, callback):
-            self.callback = callback
-            return SimpleNamespace(undeclare=lambda: None)
+        def declare_subscriber(self, key, handler):
+            self.sub = Subscriber()
+            return self.sub
 
     keys = protocol.Keys("m")
     session = Session()
@@ -639,7 +651,7 @@ def test_recorder_metrics_take_the_time_of_their_truth(tmp_path):
     for s in range(4):
         truth = {"type": "truth", "step": s, "ids": ["a"], "pos": [[s, 0.0]], "crb": 1.0}
         payload = SimpleNamespace(to_bytes=lambda m=truth: protocol.encode(m))
-        session.callback(SimpleNamespace(key_expr=keys.truth, payload=payload))
+        session.sub.q.put(SimpleNamespace(key_expr=keys.truth, payload=payload))
         time.sleep(0.002)  # distinct log times
     rec.stop_listening()
     rec.write_metrics(np.ones(4), np.full(4, 0.5))
