@@ -9,6 +9,7 @@ the router dies. Children also die with the launcher (PR_SET_PDEATHSIG), so none
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import os
 import signal
@@ -281,8 +282,16 @@ class Launcher(RunProgress):
         """Until the world's result arrives; returns an error text if the run failed."""
         s = self.spec
         rec = self.recorder
+        frozen = False
         while not rec.result_event.wait(0.1):
             self._join_progress(t0)
+            if not frozen and self._started_at is not None:
+                # the mission runs: what start-up made (modules, the scenario, the swarm's
+                # records) leaves the collections. A full pass over it took 30-80 ms every
+                # few seconds, holding the recorder, whose session then held up the router
+                # (realtime ticks missed by every agent at once)
+                gc.freeze()
+                frozen = True
             if rec.result_hint.is_set():  # a result was published: ask the world for it
                 rec.result_hint.clear()
                 if rec.fetch_result(timeout=1.0) is not None:

@@ -7,6 +7,7 @@ the launcher's side of it, `isapf.spawner`, on the engines' floor.
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import os
 import select
@@ -82,6 +83,10 @@ def serve() -> int:
     import isapf.cli
     import isapf.nodes_cli  # noqa: F401
 
+    # what was imported is every fork's: out of their garbage collections (a full one walked
+    # all of it, cold, in each of 136 processes) and so out of their copy-on-write pages
+    gc.collect()
+    gc.freeze()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the launcher decides when we stop
     out_fd = os.dup(1)
     os.dup2(2, 1)  # anything printed by mistake goes to the log, not into the answers

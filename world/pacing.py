@@ -4,6 +4,7 @@ pauses, stops and faults between steps."""
 
 from __future__ import annotations
 
+import gc
 import time
 from typing import Any
 
@@ -205,6 +206,10 @@ class WorldSteps:
 def run_mission(w: Any) -> None:
     """Steps until every agent is done, max_steps, or a stop (`w`: the world node)."""
     truth = w.scen.starts()[None].copy()
+    # what start-up made stays: out of the collections, whose full passes (tens of ms once
+    # the heap is large) would stall a step; only what the mission adds is walked
+    gc.collect()
+    gc.freeze()
     w.loop_t0 = time.monotonic()
     w.faults.set_realtime(w.wopts.mode == "realtime")  # fault times: from the start
     steps = WorldSteps(w)  # the tick clock starts here, after the plan's clock
