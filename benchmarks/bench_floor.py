@@ -9,7 +9,12 @@ over the mission loop, sampled from /proc (psutil) every `--period` s. The null 
 what this machine allows whatever the brains cost: the floor of the transport, the node shells
 and the world.
 
+`--baseline TREE` runs another checkout (a git worktree of an older commit, with its own
+.venv) in each round as well, so that a change's ratio comes from the same minutes.
+
     .venv/bin/python benchmarks/bench_floor.py [--scenario field-100] [--steps 400] [--rounds 3]
+    git worktree add /tmp/base a1c81f5 && (cd /tmp/base && make venv)
+    .venv/bin/python benchmarks/bench_floor.py --baseline /tmp/base --no-null
 """
 
 from __future__ import annotations
@@ -76,18 +81,22 @@ def _at(s: list[tuple[float, float]], t: float) -> float:
     return s[-1][1]
 
 
-def run_once(scenario: str, steps: int, null: bool, period: float) -> dict[str, Any]:
-    """One lockstep run; its rate and CPU per step by role over the mission loop."""
+def run_once(
+    scenario: str, steps: int, null: bool, period: float, tree: Path = ROOT
+) -> dict[str, Any]:
+    """One lockstep run (of the checkout `tree`, with its .venv); its rate and CPU per step by
+    role over the mission loop."""
     env = dict(os.environ)
     if null:
         env["ISAPF_NULL_BRAIN"] = "1"
         env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(FLOOR_DIR), env.get("PYTHONPATH")]))
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "run"
-        argv = [PY, "-m", "isapf.cli", "run", scenario, "--max-steps", str(steps), "--out",
+        py = PY if tree == ROOT else str(tree / ".venv" / "bin" / "python")
+        argv = [py, "-m", "isapf.cli", "run", scenario, "--max-steps", str(steps), "--out",
                 str(out), "--no-plots", "--quiet", "--rmse-samples", "0"]  # fmt: skip
         pipe = subprocess.PIPE
-        p = subprocess.Popen(argv, env=env, stdout=pipe, stderr=pipe, text=True)
+        p = subprocess.Popen(argv, env=env, cwd=tree, stdout=pipe, stderr=pipe, text=True)
         sampler = CpuSampler(p.pid, period)
         sampler.start()
         _, err = p.communicate(timeout=3600)
@@ -108,7 +117,8 @@ def run_once(scenario: str, steps: int, null: bool, period: float) -> dict[str, 
     n = max(s["steps"], 1)
     ms = {r: 1e3 * c / n for r, c in cpu.items()}
     return {
-        "brain": "null" if null else "real",
+        "brain": "null" if null else "real" if tree == ROOT else "baseline",
+        "tree": str(tree),
         "steps": s["steps"],
         "steps_per_s": s["steps_per_s"],
         "missed_steps": s["events"].get("missed_step", 0),
@@ -125,8 +135,10 @@ def markdown(res: dict[str, Any]) -> str:
         "/ launcher | total | agent CPU per agent step |",
         "|---|---|---|---|---|---|",
     ]
-    for b in ("real", "null"):
+    for b in ("real", "null", "baseline"):
         runs = [r for r in res["runs"] if r["brain"] == b]
+        if not runs:
+            continue
         rates = [r["steps_per_s"] for r in runs]
         med = {k: statistics.median(r["cpu_ms_per_step"][k] for r in runs) for k in ROLES}
         tot = statistics.median(r["cpu_ms_per_step_total"] for r in runs)
@@ -145,6 +157,13 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=3, help="rounds of (real, null)")
     ap.add_argument("--period", type=float, default=0.5, help="CPU sampling period, s")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "floor.json"))
+    ap.add_argument(
+        "--baseline",
+        type=Path,
+        help="another checkout (with its own .venv) to run in each round too, e.g. a git "
+        "worktree of an older commit: the ratio against it comes from the same minutes",
+    )
+    ap.add_argument("--no-null", action="store_true", help="leave out the null-brain runs")
     a = ap.parse_args()
     res: dict[str, Any] = {
         "scenario": a.scenario,
@@ -153,13 +172,17 @@ def main() -> int:
         "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
         "runs": [],
     }
+    plan = [(False, ROOT)] + ([] if a.no_null else [(True, ROOT)])
+    if a.baseline is not None:
+        plan.append((False, a.baseline.resolve()))
+        res["baseline"] = str(a.baseline.resolve())
     for i in range(a.rounds):
-        for null in (False, True):
-            r = run_once(a.scenario, a.steps, null, a.period)
+        for null, tree in plan:
+            r = run_once(a.scenario, a.steps, null, a.period, tree)
             res["runs"].append(r)
             c = r["cpu_ms_per_step"]
             print(
-                f"round {i + 1}/{a.rounds} {r['brain']:4s}: {r['steps_per_s']:5.1f} steps/s, "
+                f"round {i + 1}/{a.rounds} {r['brain']:8s}: {r['steps_per_s']:5.1f} steps/s, "
                 f"{r['missed_steps']} missed, CPU {r['cpu_ms_per_step_total']:.0f} ms a step "
                 f"({', '.join(f'{k} {v:.1f}' for k, v in c.items())})",
                 flush=True,
