@@ -178,13 +178,46 @@ def _eval(
     """estimators._eval for one element."""
     if len(rx) >= 8:
         return _eval_lists(px, py, rx, ry, d, w, qx, qy, pw)
-    # fewer than 8 terms: numpy's pairwise sum is a running sum from 0.0. The loop body is
-    # _eval_lists' on purpose: accumulating in place, not in lists, halved the whole step
-    s_cost = s_nxx = s_nxy = s_nyy = s_c = s_cxx = s_cxy = s_cyy = s_gx = s_gy = 0.0
+    # fewer than 8 terms: numpy's pairwise sum is a running sum from 0.0
     skip = _isfinite(px) and _isfinite(py)  # a masked reference's terms: exact zeros
-    for rxi, ryi, di, wi in zip(rx, ry, d, w, strict=True):
+    z = 0.0
+    sums = _running(px, py, zip(rx, ry, d, w, strict=True), skip, z, z, z, z, z, z, z, z, z, z)
+    return _eval_tail(px, py, qx, qy, pw, *sums)
+
+
+def _running(
+    px: float,
+    py: float,
+    refs: Any,
+    skip: bool,
+    s_cost: float,
+    s_nxx: float,
+    s_nxy: float,
+    s_nyy: float,
+    s_c: float,
+    s_cxx: float,
+    s_cxy: float,
+    s_cyy: float,
+    s_gx: float,
+    s_gy: float,
+) -> tuple[float, ...]:
+    """The ten sums of `_eval` (cost, N, C, gradient) run on over `refs`, one term at a time.
+    A masked reference adds the +0.0 of its row in `_eval_rows` (from a running sum that
+    started at +0.0 that changes no bit: such a sum is never -0.0). Accumulating in place,
+    not in lists, halved the whole step."""
+    for rxi, ryi, di, wi in refs:
         if skip and wi == 0.0:
-            continue  # (adding a signed zero to a running sum from 0.0 changes no bit)
+            s_cost += 0.0
+            s_nxx += 0.0
+            s_nxy += 0.0
+            s_nyy += 0.0
+            s_c += 0.0
+            s_cxx += 0.0
+            s_cxy += 0.0
+            s_cyy += 0.0
+            s_gx += 0.0
+            s_gy += 0.0
+            continue
         dx = px - rxi
         dy = py - ryi
         rho = _sqrt(dx * dx + dy * dy)
@@ -208,9 +241,7 @@ def _eval(
         s_cyy += cuy * uy
         s_gx += wr * ux
         s_gy += wr * uy
-    return _eval_tail(
-        px, py, qx, qy, pw, s_cost, s_nxx, s_nxy, s_nyy, s_c, s_cxx, s_cxy, s_cyy, s_gx, s_gy
-    )
+    return s_cost, s_nxx, s_nxy, s_nyy, s_c, s_cxx, s_cxy, s_cyy, s_gx, s_gy
 
 
 def _eval_lists(
@@ -253,48 +284,8 @@ def _eval_lists(
             rows.append(t)
         if len(rows) == 8:
             break
-    s_cost, s_nxx, s_nxy, s_nyy, s_c, s_cxx, s_cxy, s_cyy, s_gx, s_gy = [
-        ((a + b) + (c + e)) + ((f + g) + (h + k)) for a, b, c, e, f, g, h, k in zip(*rows)
-    ]
-    for rxi, ryi, di, wi in refs:
-        if skip and wi == 0.0:  # a masked reference: the +0.0 of its row (`_eval_rows`)
-            s_cost += 0.0
-            s_nxx += 0.0
-            s_nxy += 0.0
-            s_nyy += 0.0
-            s_c += 0.0
-            s_cxx += 0.0
-            s_cxy += 0.0
-            s_cyy += 0.0
-            s_gx += 0.0
-            s_gy += 0.0
-            continue
-        dx = px - rxi
-        dy = py - ryi
-        rho = _sqrt(dx * dx + dy * dy)
-        inv = 1.0 / _max(rho, 1e-9)
-        ux = dx * inv
-        uy = dy * inv
-        res = di - rho
-        wr = wi * res
-        s_cost += wr * res
-        wux = wi * ux
-        wuy = wi * uy
-        s_nxx += wux * ux
-        s_nxy += wux * uy
-        s_nyy += wuy * uy
-        c = wr * inv
-        cux = c * ux
-        cuy = c * uy
-        s_c += c
-        s_cxx += cux * ux
-        s_cxy += cux * uy
-        s_cyy += cuy * uy
-        s_gx += wr * ux
-        s_gy += wr * uy
-    return _eval_tail(
-        px, py, qx, qy, pw, s_cost, s_nxx, s_nxy, s_nyy, s_c, s_cxx, s_cxy, s_cyy, s_gx, s_gy
-    )
+    first = [((a + b) + (c + e)) + ((f + g) + (h + k)) for a, b, c, e, f, g, h, k in zip(*rows)]
+    return _eval_tail(px, py, qx, qy, pw, *_running(px, py, refs, skip, *first))
 
 
 def _eval_rows(
