@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -30,6 +31,25 @@ from isapf.zsession import Inbox, NodeShell
 
 #: how long an agent waits for the world's configuration (the table's join timeout)
 JOIN_TIMEOUT: float = BY_NAME["join_timeout"].default
+
+
+def _slotted(
+    links: list[dict[str, Any]],
+    anchor_slot: dict[str, int],
+    agent_slot: dict[str, int],
+    rejects: Rejects | None,
+) -> Iterator[tuple[bool, int, dict[str, Any]]]:
+    """(is an anchor, its slot, the link) of each link from a known sender; the others are
+    counted as `unknown_sender` and left out."""
+    for link in links:
+        anchor = link["kind"] == "anchor"
+        j = (anchor_slot if anchor else agent_slot).get(link["tx"])
+        if j is None:
+            if rejects is not None:
+                kind = "anchor" if anchor else "agent"
+                rejects.add(BadMessage("unknown_sender", f"{kind} {link['tx']!r}"))
+            continue
+        yield anchor, j, link
 
 
 def obs_from_message(
@@ -49,22 +69,12 @@ def obs_from_message(
     n_info = np.zeros((1, na, 3))
     n_rss = np.zeros((1, na))
     n_heard = np.zeros((1, na), dtype=bool)
-    for link in msg["links"]:
-        if link["kind"] == "anchor":
-            j = anchor_slot.get(link["tx"])
-            if j is None:
-                if rejects is not None:
-                    rejects.add(BadMessage("unknown_sender", f"anchor {link['tx']!r}"))
-                continue
+    for anchor, j, link in _slotted(msg["links"], anchor_slot, agent_slot, rejects):
+        if anchor:
             a_pos[0, j] = link["pos"]
             a_rss[0, j] = link["rss"]
             a_heard[0, j] = True
         else:
-            j = agent_slot.get(link["tx"])
-            if j is None:
-                if rejects is not None:
-                    rejects.add(BadMessage("unknown_sender", f"agent {link['tx']!r}"))
-                continue
             n_pos[0, j] = link["pos"]
             n_var[0, j] = link.get("var", 0.0)
             n_info[0, j] = link.get("info", (0.0, 0.0, 0.0))
@@ -102,23 +112,13 @@ def lists_from_message(
     a_rss = [0.0] * nb
     a_heard = [False] * nb
     heard: dict[int, dict[str, Any]] = {}  # neighbour slot -> its link (a repeat: the last)
-    for link in msg["links"]:
-        if link["kind"] == "anchor":
-            j = anchor_slot.get(link["tx"])
-            if j is None:
-                if rejects is not None:
-                    rejects.add(BadMessage("unknown_sender", f"anchor {link['tx']!r}"))
-                continue
+    for anchor, j, link in _slotted(msg["links"], anchor_slot, agent_slot, rejects):
+        if anchor:
             x, y = link["pos"]
             a_pos[j] = [float(x), float(y)]
             a_rss[j] = float(link["rss"])
             a_heard[j] = True
         else:
-            j = agent_slot.get(link["tx"])
-            if j is None:
-                if rejects is not None:
-                    rejects.add(BadMessage("unknown_sender", f"agent {link['tx']!r}"))
-                continue
             heard[j] = link
     if bounded:
         slots = sorted(j for j in heard if j != own)

@@ -16,8 +16,9 @@ joint estimator, the paper's gradient construction, many references) go to `brai
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
+from itertools import islice
 from typing import Any
 
 import numpy as np
@@ -261,52 +262,19 @@ def _eval_lists(
     if len(rx) >= 16:
         return _eval_rows(px, py, rx, ry, d, w, qx, qy, pw)
     skip = _isfinite(px) and _isfinite(py)
-    rows: list[tuple[float, ...]] = []
     refs = zip(rx, ry, d, w, strict=True)
-    for rxi, ryi, di, wi in refs:  # (the loop body is `_eval`'s, inlined: it is the hot path)
-        if skip and wi == 0.0:
-            rows.append(_ZEROS10)
-        else:
-            dx = px - rxi
-            dy = py - ryi
-            rho = _sqrt(dx * dx + dy * dy)
-            inv = 1.0 / _max(rho, 1e-9)
-            ux = dx * inv
-            uy = dy * inv
-            res = di - rho
-            wr = wi * res
-            wux = wi * ux
-            wuy = wi * uy
-            c = wr * inv
-            cux = c * ux
-            cuy = c * uy
-            t = (wr * res, wux * ux, wux * uy, wuy * uy, c, cux * ux, cux * uy, cuy * uy, wr * ux, wr * uy)  # fmt: skip  # noqa: E501
-            rows.append(t)
-        if len(rows) == 8:
-            break
+    rows = list(islice(_rows(px, py, refs, skip), 8))  # (takes 8 references from `refs`)
     first = [((a + b) + (c + e)) + ((f + g) + (h + k)) for a, b, c, e, f, g, h, k in zip(*rows)]
     return _eval_tail(px, py, qx, qy, pw, *_running(px, py, refs, skip, *first))
 
 
-def _eval_rows(
-    px: float,
-    py: float,
-    rx: list[float],
-    ry: list[float],
-    d: list[float],
-    w: list[float],
-    qx: float,
-    qy: float,
-    pw: float,
-) -> tuple[float, float, float, float, float, float]:
-    """_eval's terms kept in lists, for numpy's 8-way pairwise sums."""
-    rows: list[tuple[float, ...]] = []
-    skip = _isfinite(px) and _isfinite(py)
-    for rxi, ryi, di, wi in zip(rx, ry, d, w, strict=True):
+def _rows(px: float, py: float, refs: Any, skip: bool) -> Iterator[tuple[float, ...]]:
+    """Each reference's ten terms of `_eval`'s sums, in order; a masked reference (padding,
+    unheard) gives +0.0 terms: its own are signed zeros, and a +0.0 in their place changes no
+    nonzero pairwise sum (numpy's grouping is kept)."""
+    for rxi, ryi, di, wi in refs:
         if skip and wi == 0.0:
-            # a masked reference (padding, unheard): every term is a signed zero, and a +0.0
-            # in its place changes no nonzero pairwise sum (numpy's grouping is kept)
-            rows.append(_ZEROS10)
+            yield _ZEROS10
             continue
         dx = px - rxi
         dy = py - ryi
@@ -321,20 +289,23 @@ def _eval_rows(
         c = wr * inv
         cux = c * ux
         cuy = c * uy
-        rows.append(
-            (
-                wr * res,
-                wux * ux,
-                wux * uy,
-                wuy * uy,
-                c,
-                cux * ux,
-                cux * uy,
-                cuy * uy,
-                wr * ux,
-                wr * uy,
-            )
-        )
+        yield (wr * res, wux * ux, wux * uy, wuy * uy, c, cux * ux, cux * uy, cuy * uy, wr * ux, wr * uy)  # fmt: skip  # noqa: E501
+
+
+def _eval_rows(
+    px: float,
+    py: float,
+    rx: list[float],
+    ry: list[float],
+    d: list[float],
+    w: list[float],
+    qx: float,
+    qy: float,
+    pw: float,
+) -> tuple[float, float, float, float, float, float]:
+    """_eval's terms kept in lists, for numpy's 8-way pairwise sums."""
+    skip = _isfinite(px) and _isfinite(py)
+    rows = list(_rows(px, py, zip(rx, ry, d, w, strict=True), skip))
     # one sequence per term (cost, N, C, gradient), each summed as numpy does
     return _eval_tail(px, py, qx, qy, pw, *(_psum(t) for t in zip(*rows, strict=True)))
 
