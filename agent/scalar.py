@@ -16,9 +16,8 @@ joint estimator, the paper's gradient construction, many references) go to `brai
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from itertools import islice
 from typing import Any
 
 import numpy as np
@@ -179,35 +178,88 @@ def _eval(
     """estimators._eval for one element."""
     if len(rx) >= 8:
         return _eval_lists(px, py, rx, ry, d, w, qx, qy, pw)
-    # fewer than 8 terms: numpy's pairwise sum is a running sum from 0.0
+    # fewer than 8 terms: numpy's pairwise sum is a running sum from 0.0. The loop body is
+    # _eval_lists' on purpose: accumulating in place, not in lists, halved the whole step
+    s_cost = s_nxx = s_nxy = s_nyy = s_c = s_cxx = s_cxy = s_cyy = s_gx = s_gy = 0.0
     skip = _isfinite(px) and _isfinite(py)  # a masked reference's terms: exact zeros
-    z = 0.0
-    sums = _running(px, py, zip(rx, ry, d, w, strict=True), skip, z, z, z, z, z, z, z, z, z, z)
-    return _eval_tail(px, py, qx, qy, pw, *sums)
+    for rxi, ryi, di, wi in zip(rx, ry, d, w, strict=True):
+        if skip and wi == 0.0:
+            continue  # (adding a signed zero to a running sum from 0.0 changes no bit)
+        dx = px - rxi
+        dy = py - ryi
+        rho = _sqrt(dx * dx + dy * dy)
+        inv = 1.0 / _max(rho, 1e-9)
+        ux = dx * inv
+        uy = dy * inv
+        res = di - rho
+        wr = wi * res
+        s_cost += wr * res
+        wux = wi * ux
+        wuy = wi * uy
+        s_nxx += wux * ux
+        s_nxy += wux * uy
+        s_nyy += wuy * uy
+        c = wr * inv
+        cux = c * ux
+        cuy = c * uy
+        s_c += c
+        s_cxx += cux * ux
+        s_cxy += cux * uy
+        s_cyy += cuy * uy
+        s_gx += wr * ux
+        s_gy += wr * uy
+    return _eval_tail(
+        px, py, qx, qy, pw, s_cost, s_nxx, s_nxy, s_nyy, s_c, s_cxx, s_cxy, s_cyy, s_gx, s_gy
+    )
 
 
-def _running(
+def _eval_lists(
     px: float,
     py: float,
-    refs: Any,
-    skip: bool,
-    s_cost: float,
-    s_nxx: float,
-    s_nxy: float,
-    s_nyy: float,
-    s_c: float,
-    s_cxx: float,
-    s_cxy: float,
-    s_cyy: float,
-    s_gx: float,
-    s_gy: float,
-) -> tuple[float, ...]:
-    """The ten sums of `_eval` (cost, N, C, gradient) run on over `refs`, one term at a time.
-    A masked reference adds the +0.0 of its row in `_eval_rows` (from a running sum that
-    started at +0.0 that changes no bit: such a sum is never -0.0). Accumulating in place,
-    not in lists, halved the whole step."""
-    for rxi, ryi, di, wi in refs:
+    rx: list[float],
+    ry: list[float],
+    d: list[float],
+    w: list[float],
+    qx: float,
+    qy: float,
+    pw: float,
+) -> tuple[float, float, float, float, float, float]:
+    """_eval from 8 to 15 terms: numpy's pairwise sum there combines the first 8 terms
+    (its 8 accumulators, `_psum`) and adds the rest one by one, so only the first 8 rows
+    are kept; from 16 terms on, `_eval_rows`. The terms' arithmetic is written out here as
+    in `_eval` and `_eval_rows` on purpose: a shared generator and a shared running-sum
+    function cost this, the agent's hottest path, 5-10 % (measured), for no change in bits."""
+    if len(rx) >= 16:
+        return _eval_rows(px, py, rx, ry, d, w, qx, qy, pw)
+    skip = _isfinite(px) and _isfinite(py)
+    rows: list[tuple[float, ...]] = []
+    refs = zip(rx, ry, d, w, strict=True)
+    for rxi, ryi, di, wi in refs:  # (the loop body is `_eval`'s, inlined: it is the hot path)
         if skip and wi == 0.0:
+            rows.append(_ZEROS10)
+        else:
+            dx = px - rxi
+            dy = py - ryi
+            rho = _sqrt(dx * dx + dy * dy)
+            inv = 1.0 / _max(rho, 1e-9)
+            ux = dx * inv
+            uy = dy * inv
+            res = di - rho
+            wr = wi * res
+            wux = wi * ux
+            wuy = wi * uy
+            c = wr * inv
+            cux = c * ux
+            cuy = c * uy
+            t = (wr * res, wux * ux, wux * uy, wuy * uy, c, cux * ux, cux * uy, cuy * uy, wr * ux, wr * uy)  # fmt: skip  # noqa: E501
+            rows.append(t)
+        if len(rows) == 8:
+            break
+    s_cost, s_nxx, s_nxy, s_nyy, s_c, s_cxx, s_cxy, s_cyy, s_gx, s_gy = [
+        ((a + b) + (c + e)) + ((f + g) + (h + k)) for a, b, c, e, f, g, h, k in zip(*rows)
+    ]
+    for rxi, ryi, di, wi in refs:
+        if skip and wi == 0.0:  # a masked reference: the +0.0 of its row (`_eval_rows`)
             s_cost += 0.0
             s_nxx += 0.0
             s_nxy += 0.0
@@ -242,54 +294,9 @@ def _running(
         s_cyy += cuy * uy
         s_gx += wr * ux
         s_gy += wr * uy
-    return s_cost, s_nxx, s_nxy, s_nyy, s_c, s_cxx, s_cxy, s_cyy, s_gx, s_gy
-
-
-def _eval_lists(
-    px: float,
-    py: float,
-    rx: list[float],
-    ry: list[float],
-    d: list[float],
-    w: list[float],
-    qx: float,
-    qy: float,
-    pw: float,
-) -> tuple[float, float, float, float, float, float]:
-    """_eval from 8 to 15 terms: numpy's pairwise sum there combines the first 8 terms
-    (its 8 accumulators, `_psum`) and adds the rest one by one, so only the first 8 rows
-    are kept; from 16 terms on, `_eval_rows`."""
-    if len(rx) >= 16:
-        return _eval_rows(px, py, rx, ry, d, w, qx, qy, pw)
-    skip = _isfinite(px) and _isfinite(py)
-    refs = zip(rx, ry, d, w, strict=True)
-    rows = list(islice(_rows(px, py, refs, skip), 8))  # (takes 8 references from `refs`)
-    first = [((a + b) + (c + e)) + ((f + g) + (h + k)) for a, b, c, e, f, g, h, k in zip(*rows)]
-    return _eval_tail(px, py, qx, qy, pw, *_running(px, py, refs, skip, *first))
-
-
-def _rows(px: float, py: float, refs: Any, skip: bool) -> Iterator[tuple[float, ...]]:
-    """Each reference's ten terms of `_eval`'s sums, in order; a masked reference (padding,
-    unheard) gives +0.0 terms: its own are signed zeros, and a +0.0 in their place changes no
-    nonzero pairwise sum (numpy's grouping is kept)."""
-    for rxi, ryi, di, wi in refs:
-        if skip and wi == 0.0:
-            yield _ZEROS10
-            continue
-        dx = px - rxi
-        dy = py - ryi
-        rho = _sqrt(dx * dx + dy * dy)
-        inv = 1.0 / _max(rho, 1e-9)
-        ux = dx * inv
-        uy = dy * inv
-        res = di - rho
-        wr = wi * res
-        wux = wi * ux
-        wuy = wi * uy
-        c = wr * inv
-        cux = c * ux
-        cuy = c * uy
-        yield (wr * res, wux * ux, wux * uy, wuy * uy, c, cux * ux, cux * uy, cuy * uy, wr * ux, wr * uy)  # fmt: skip  # noqa: E501
+    return _eval_tail(
+        px, py, qx, qy, pw, s_cost, s_nxx, s_nxy, s_nyy, s_c, s_cxx, s_cxy, s_cyy, s_gx, s_gy
+    )
 
 
 def _eval_rows(
@@ -304,8 +311,41 @@ def _eval_rows(
     pw: float,
 ) -> tuple[float, float, float, float, float, float]:
     """_eval's terms kept in lists, for numpy's 8-way pairwise sums."""
+    rows: list[tuple[float, ...]] = []
     skip = _isfinite(px) and _isfinite(py)
-    rows = list(_rows(px, py, zip(rx, ry, d, w, strict=True), skip))
+    for rxi, ryi, di, wi in zip(rx, ry, d, w, strict=True):
+        if skip and wi == 0.0:
+            # a masked reference (padding, unheard): every term is a signed zero, and a +0.0
+            # in its place changes no nonzero pairwise sum (numpy's grouping is kept)
+            rows.append(_ZEROS10)
+            continue
+        dx = px - rxi
+        dy = py - ryi
+        rho = _sqrt(dx * dx + dy * dy)
+        inv = 1.0 / _max(rho, 1e-9)
+        ux = dx * inv
+        uy = dy * inv
+        res = di - rho
+        wr = wi * res
+        wux = wi * ux
+        wuy = wi * uy
+        c = wr * inv
+        cux = c * ux
+        cuy = c * uy
+        rows.append(
+            (
+                wr * res,
+                wux * ux,
+                wux * uy,
+                wuy * uy,
+                c,
+                cux * ux,
+                cux * uy,
+                cuy * uy,
+                wr * ux,
+                wr * uy,
+            )
+        )
     # one sequence per term (cost, N, C, gradient), each summed as numpy does
     return _eval_tail(px, py, qx, qy, pw, *(_psum(t) for t in zip(*rows, strict=True)))
 
