@@ -199,16 +199,10 @@ def _pose(x: float, y: float, z: float = 0.0, yaw: float = 0.0) -> dict[str, Any
 
 def _pose_r(rx: float, ry: float, z: float = 0.0, yaw: float = 0.0) -> dict[str, Any]:
     """`_pose` of coordinates already rounded (`_r`): one rounding for several primitives."""
-    if yaw == 0.0 and math.copysign(1.0, yaw) > 0.0:  # (a -0.0 keeps its sin, -0.0)
-        return {"position": {"x": rx, "y": ry, "z": z}, "orientation": dict(_NO_TURN)}
     return {
         "position": {"x": rx, "y": ry, "z": z},
         "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2.0), "w": math.cos(yaw / 2.0)},
     }
-
-
-#: The quaternion of no rotation (sin 0, cos 0), copied into each pose.
-_NO_TURN = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
 
 
 def ellipse_axes(cov: Any) -> tuple[float, float, float] | None:
