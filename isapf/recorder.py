@@ -1,7 +1,8 @@
 """Record a swarm's traffic to MCAP as it happens, and turn the world's result into a summary.
 
-Subscribes to `isapf/<swarm>/**`; a callback only queues samples, a writer thread decodes
-(validates) and writes them. Messages that fail validation are counted, not recorded.
+Subscribes to `isapf/<swarm>/**` through a Zenoh channel; a pump thread only queues its
+samples, a writer thread decodes (validates) and writes them. Messages that fail validation
+are counted, not recorded.
 """
 
 from __future__ import annotations
