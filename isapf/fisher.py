@@ -472,26 +472,29 @@ def crb_strips(
     local = np.empty(na, dtype=np.int64)
     local[order] = np.arange(na) - start[strip[order]]
     S = len(ns)
-    D = [np.zeros((2 * n, 2 * n)) for n in ns]
-    C = [np.zeros((2 * ns[s], 2 * ns[s + 1])) for s in range(S - 1)]
-    for a in range(na):  # own blocks
-        s, k = strip[a], 2 * local[a]
-        D[s][k : k + 2, k : k + 2] = own[a]
+    # every strip's D_s (2n_s x 2n_s) and C_s (2n_s x 2n_{s+1}), C-ordered, in one flat buffer
+    # each: the fills are one assignment and one add.at, each entry summed in link order as
+    # per-strip add.at calls sum it (the own blocks and the link blocks never overlap)
+    n2 = 2 * ns
+    offD = np.concatenate([[0], np.cumsum(n2 * n2)])
+    offC = np.concatenate([[0], np.cumsum(n2[:-1] * n2[1:])])
+    u = np.arange(2)[:, None]
+    v = np.arange(2)[None, :]
+    k = 2 * local[:, None, None]
+    bufD = np.zeros(offD[-1])
+    bufD[offD[strip, None, None] + (k + u) * n2[strip, None, None] + k + v] = own
+    bufC = np.zeros(offC[-1])
     sa, sb = strip[ig], strip[jg]
-    for s in range(S):
-        m = (sa == s) & (sb == s)
-        if m.any():
-            ka, kb = 2 * local[ig[m]], 2 * local[jg[m]]
-            for u in range(2):
-                for v in range(2):
-                    np.add.at(D[s], (ka + u, kb + v), -Mg[m][:, u, v])
-        if s + 1 < S:
-            m = (sa == s) & (sb == s + 1)
-            if m.any():
-                ka, kb = 2 * local[ig[m]], 2 * local[jg[m]]
-                for u in range(2):
-                    for v in range(2):
-                        np.add.at(C[s], (ka + u, kb + v), -Mg[m][:, u, v])
+    ka, kb = 2 * local[ig, None, None], 2 * local[jg, None, None]
+    m = sa == sb
+    s_ = sa[m, None, None]
+    np.add.at(bufD, (offD[s_] + (ka[m] + u) * n2[s_] + kb[m] + v).ravel(), -Mg[m].ravel())
+    m = sb == sa + 1
+    s_ = sa[m, None, None]
+    np.add.at(bufC, (offC[s_] + (ka[m] + u) * n2[s_ + 1] + kb[m] + v).ravel(), -Mg[m].ravel())
+    D = [bufD[offD[s] : offD[s + 1]].reshape(n2[s], n2[s]) for s in range(S)]
+    # C_s as arrays of their own, as before: the products see the very same operands
+    C = [bufC[offC[s] : offC[s + 1]].reshape(n2[s], n2[s + 1]).copy() for s in range(S - 1)]
     # forward: Schur complements; backward: the inverse's diagonal blocks
     Sinv: list[np.ndarray] = []
     Sc = D[0]
