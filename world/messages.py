@@ -3,13 +3,18 @@ transmitters' beacons) and the `truth`; and the beacons as the brain takes them.
 
 from __future__ import annotations
 
+import functools
+import struct
 from dataclasses import dataclass
+from itertools import compress
 from typing import Any
 
+import msgpack
 import numpy as np
 
 from isapf.faults import FaultPlan
 from isapf.params import Options
+from isapf.protocol import VERSION
 from isapf.scenario import Scenario
 from world import brain
 from world.presence import Presence
@@ -133,6 +138,68 @@ def obs_message(L: ObsLists, k: int, t: int, run_id: str) -> dict[str, Any]:
     if L.true_pos is not None:
         msg["true_pos"] = L.true_pos[k]
     return msg
+
+
+_F64 = struct.Struct(">d").pack
+
+
+def _packed(*values: Any) -> bytes:
+    """The msgpack of each value, one after the other."""
+    return b"".join(msgpack.packb(v) for v in values)
+
+
+@functools.lru_cache(maxsize=1 << 14)
+def _link_head(tx: str, kind: str) -> bytes:
+    """A link map up to its rss value's 8 bytes: the map header, tx, kind, "rss" and 0xcb
+    (the same for every step: cached)."""
+    size = 4 if kind == "anchor" else 6
+    return msgpack.Packer().pack_map_header(size) + _packed("tx", tx, "kind", kind, "rss") + b"\xcb"
+
+
+_POS, _VAR, _INFO, _TRUE_POS = map(msgpack.packb, ("pos", "var", "info", "true_pos"))
+
+
+class ObsBytes:
+    """Step t's `obs` payloads, byte for byte `encode(obs_message(L, k, t, run_id))`, from
+    msgpack pieces packed once a step: each transmitter's link map but its rss (an anchor's
+    {tx, kind, rss, pos}, an agent's {tx, kind, rss, pos, var, info}), joined around each
+    receiver's rss (a float: 0xcb and its 8 big-endian bytes). Building the dicts and packing
+    them were a notable part of the world's step. One thread's: it keeps a msgpack Packer
+    (packb's, use_bin_type=True, made once rather than a call)."""
+
+    def __init__(self, L: ObsLists, t: int, run_id: str) -> None:
+        self.L = L
+        self.packer = packer = msgpack.Packer()
+        pk = packer.pack
+        self.a_pre = [_link_head(i, "anchor") for i in L.anchor_ids]
+        self.a_suf = [_POS + pk(p) for p in L.a_pos]
+        self.g_pre = [_link_head(i, "agent") for i in L.agent_ids]
+        self.g_suf = [
+            _POS + pk(p) + _VAR + pk(v) + _INFO + pk(f)
+            for p, v, f in zip(L.g_pos, L.g_var, L.g_info)
+        ]
+        keys = 6 if L.true_pos is None else 7
+        self.head = packer.pack_map_header(keys) + _packed("v", VERSION, "type", "obs", "id")
+        self.step = _packed("step", t, "links")
+        self.run = _packed("run", run_id)
+
+    def __call__(self, k: int) -> bytes:
+        """Agent k's payload (links in `obs_message`'s order: anchors, then agents)."""
+        L, packer = self.L, self.packer
+        out = [self.head, packer.pack(L.agent_ids[k]), self.step, b""]
+        a_tx = L.a_slot[k] if L.a_slot is not None else range(len(L.a_heard[k]))
+        pre, suf = self.a_pre, self.a_suf
+        for j, r in compress(zip(a_tx, L.a_rss[k]), L.a_heard[k]):
+            out += (pre[j], _F64(r), suf[j])
+        n_tx = L.n_slot[k] if L.n_slot is not None else range(len(L.n_heard[k]))
+        pre, suf = self.g_pre, self.g_suf
+        for j, r in compress(zip(n_tx, L.n_rss[k]), L.n_heard[k]):
+            out += (pre[j], _F64(r), suf[j])
+        out[3] = packer.pack_array_header((len(out) - 4) // 3)
+        out.append(self.run)
+        if L.true_pos is not None:
+            out += (_TRUE_POS, packer.pack(L.true_pos[k]))
+        return b"".join(out)
 
 
 def truth_message(
