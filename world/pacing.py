@@ -14,7 +14,7 @@ from isapf import neighbourhood
 from isapf.observation import LinkFaults, Obs
 from isapf.protocol import encode
 from world import brain, links, mission
-from world.messages import ObsLists, beacons_of, obs_message, truth_message
+from world.messages import ObsBytes, ObsLists, beacons_of, truth_message
 from world.result import note_reached
 
 
@@ -42,7 +42,7 @@ class WorldSteps:
         self.rss_next = (0, None if self.links else brain.rss_noise(w.wcfg, 0))
         self.motion: np.ndarray | None = None
         self.beacons: brain.Beacons | None = None
-        self.lists: ObsLists | None = None
+        self.obs_bytes: ObsBytes | None = None
         self.expected: set[str] = set()
         self.out: set[str] = set()
         self.back: Any = ()
@@ -109,7 +109,7 @@ class WorldSteps:
     def send(self, t: int, obs: Obs) -> None:
         w = self.w
         assert self.beacons is not None
-        self.lists = lists = ObsLists.of(obs, self.beacons, w.scen)
+        self.obs_bytes = obs_bytes = ObsBytes(ObsLists.of(obs, self.beacons, w.scen), t, w.run_id)
         self.expected = set()
         # lockstep faults: the plan says who is out, whose report is lost, who is due back
         self.out, self.back, self.dropped = out, back, dropped = (
@@ -121,7 +121,7 @@ class WorldSteps:
             if s.id in out:
                 continue  # no observation, not waited for
             if (s.alive and s.joined) or s.id in back:
-                w.obs_pub[s.id].put(encode(obs_message(lists, s.index, t, w.run_id)))
+                w.obs_pub[s.id].put(obs_bytes(s.index))
                 s.resend = False
                 if s.responsive and s.id not in back and s.id not in dropped:
                     self.expected.add(s.id)
@@ -155,14 +155,13 @@ class WorldSteps:
             expected = {
                 s.id for s in w.agents.values() if s.alive and s.joined and s.id not in planned
             }
-        lists, m = self.lists, self.truth_msg
-        assert lists is not None
+        obs_bytes, m = self.obs_bytes, self.truth_msg
+        assert obs_bytes is not None
 
         def republish(ids: set[str]) -> None:
             w.truth_pub.put(m)  # the recording may have missed it too
             for aid in sorted(ids):
-                k = w.agents[aid].index
-                w.obs_pub[aid].put(encode(obs_message(lists, k, t, w.run_id)))
+                w.obs_pub[aid].put(obs_bytes(w.agents[aid].index))
 
         na = len(w.agents)
         if expected or len(planned) < na:
