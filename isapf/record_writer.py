@@ -66,6 +66,68 @@ def _compression(name: str) -> CompressionType:
     return table[name]
 
 
+#: Entities in one scene message at most (one update larger than this is written whole, alone).
+#: 128: a 100-agent step's links (100 obs), estimates (100 reports) or true positions (one
+#: truth) fit in one message each, while at 1,000 agents the pending batch, what a kill loses
+#: of it, and the message Foxglove decodes at once stay ~200 KB of JSON (~1.6 KB per link
+#: entity); at ~100 entities a message's fixed cost (~5 us) is already under 1 % of what its
+#: entities cost to build and encode (~20 us each).
+SCENE_BATCH_MAX = 128
+
+
+class _SceneBatch:
+    """Consecutive SceneUpdates derived from one kind of message, pending as one update.
+
+    The recording writes them as one `foxglove.SceneUpdate`: per message, the writer's and the
+    mcap library's overhead was most of the scene's cost (a 100-agent step made ~200 scene
+    messages). `add` keeps what Foxglove shows exact: an entity id at most once per batch
+    (replace-by-id), an update with deletions only as a batch's first (Foxglove applies a
+    message's deletions before its entities). The batch holds each update's entities and
+    deletions as JSON already (`dumps`), not the dicts: dicts kept alive would be traversed
+    by every garbage collection meanwhile (3x the collections: more than the messages saved).
+    """
+
+    def __init__(self) -> None:
+        self.kind = ""
+        self.deletions: list[bytes] = []  # the insides of JSON arrays, one per update
+        self.entities: list[bytes] = []
+        self.ids: set[Any] = set()  # the entities' ids; empty: nothing pending
+        self.ns = 0  # the log time of the last update merged
+        self.since = 0.0  # time.monotonic() when the first one was
+
+    def add(self, kind: str, upd: dict[str, Any], ns: int) -> bool:
+        """Merge `upd` (with entities, of a `kind` message) into the batch; False (nothing
+        merged) if the batch must be written first."""
+        ents, dels = upd["entities"], upd["deletions"]
+        ids = [e["id"] for e in ents]
+        pending = self.ids
+        if not pending:
+            self.kind, self.since = kind, time.monotonic()
+        elif (
+            kind != self.kind
+            or len(pending) + len(ids) > SCENE_BATCH_MAX
+            or dels
+            or not pending.isdisjoint(ids)
+        ):
+            return False
+        if dels:
+            self.deletions.append(dumps(dels)[1:-1])
+        self.entities.append(dumps(ents)[1:-1])
+        pending.update(ids)
+        self.ns = ns
+        return True
+
+    def take(self) -> tuple[bytes, int]:
+        """The merged SceneUpdate's JSON (what `dumps` makes of it) and its log time; the batch
+        is empty again."""
+        data = b'{"deletions":[%s],"entities":[%s]}' % (
+            b",".join(self.deletions),
+            b",".join(self.entities),
+        )
+        self.deletions, self.entities, self.ids = [], [], set()
+        return data, self.ns
+
+
 class RecordWriter:
     """An MCAP recording of one run: thread-safe, a context manager, readable after a kill."""
 
@@ -109,6 +171,7 @@ class RecordWriter:
             if scene
             else None
         )
+        self._batch = _SceneBatch()
         w = self._writer
         w.start(profile="", library=f"isapf/{__version__}")
         w.add_metadata(META_NAME, {str(k): dumps(v).decode() for k, v in self.meta.items()})
@@ -173,9 +236,30 @@ class RecordWriter:
             self._file.flush()
             self._last_flush = now
 
+    def _add_scene(self, kind: str, upd: dict[str, Any], ns: int) -> None:
+        """Merge a SceneUpdate into the pending batch, writing the batch first if it cannot
+        take it, and after if it is full."""
+        b = self._batch
+        if not b.add(kind, upd, ns):
+            self._write_scene()
+            b.add(kind, upd, ns)
+        if len(b.ids) >= SCENE_BATCH_MAX:
+            self._write_scene()
+
+    def _write_scene(self) -> None:
+        """Write the pending scene batch (if any) as one message."""
+        if self._batch.ids:
+            data, ns = self._batch.take()
+            self._add(SCENE_TOPIC, "scene", data, ns)
+
     # -- public API ---------------------------------------------------------------------
     def write(self, topic: str, msg: dict[str, Any], log_time_ns: int) -> None:
-        """Record one protocol message (a decoded dict with "type"); derive the scene from it."""
+        """Record one protocol message (a decoded dict with "type"); derive the scene from it.
+
+        The scene is written in batches (`_SceneBatch`): a batch is written when a message of
+        another kind makes scene, when it is full, at `flush`/`close`, and once it is older
+        than `flush_interval_s` (looked at with each message, like the chunk's flushing), so
+        that a kill loses at most that one pending batch more than the chunk in progress."""
         kind = str(msg.get("type", ""))
         ns = max(int(log_time_ns), 0)
         data = dumps(msg)
@@ -192,7 +276,9 @@ class RecordWriter:
             if self._scene is not None and kind in ("truth", "report", "obs"):
                 upd = self._scene.update(kind, msg, ns)
                 if upd is not None and upd["entities"]:
-                    self._add(SCENE_TOPIC, "scene", dumps(upd), ns)
+                    self._add_scene(kind, upd, ns)
+            if self._batch.ids and time.monotonic() - self._batch.since >= self._flush_interval:
+                self._write_scene()
 
     def metrics_topic(self) -> str:
         """isapf/<swarm>/world/metrics (swarm from the constructor, meta or the topics seen)."""
@@ -216,9 +302,11 @@ class RecordWriter:
             self._add(self.metrics_topic(), "metrics", data, max(int(log_time_ns), 0))
 
     def flush(self) -> None:
-        """Finish the chunk in progress and hand everything to the OS."""
+        """Write the pending scene batch, finish the chunk in progress and hand everything to
+        the OS."""
         with self._lock:
             if not self._closed:
+                self._write_scene()
                 self._writer.flush()
                 self._file.flush()
                 self._last_flush = time.monotonic()
@@ -230,6 +318,7 @@ class RecordWriter:
                 return
             self._closed = True
             try:
+                self._write_scene()
                 self._writer.finish()
                 self._file.flush()
             finally:

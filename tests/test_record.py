@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from isapf import engine, protocol, record, scenario
+from isapf import engine, protocol, record, record_writer, scenario
 from isapf.params import Options
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -519,6 +519,152 @@ def test_scene_updates_follow_foxglove_structure(tmp_path, collab):
         )["entities"][0]
     assert anchors["id"] == "anchors" and len(anchors["cubes"]) == len(scen.anchors)
     assert [t["text"] for t in anchors["texts"]] == scen.anchor_ids
+
+
+def _field_messages(n: int, steps: int, interleave: bool, seed: int = 0):
+    """(topic, message, log_time_ns) of an n-agent run shaped like a field run's: per step an
+    obs per agent (~12 links: anchors and neighbours), the truth, a report per agent. In step
+    order (obs, truth, reports) or, `interleave`, each step's obs and reports in alternating
+    runs, the truth among them, as the recorder receives them from a swarm of processes."""
+    rng = np.random.default_rng(seed)
+    keys = protocol.Keys("f")
+    ids = [f"agent{k}" for k in range(n)]
+    anchors = [[float(x), float(y)] for x, y in rng.uniform(0, 100, (8, 2))]
+    pos = rng.uniform(0, 100, (n, 2))
+    out = []
+    for t in range(steps):
+        base = 1_000_000_000 * (t + 1)
+        pos = pos + rng.normal(0, 0.3, (n, 2))
+        obs, reports = [], []
+        for k, aid in enumerate(ids):
+            links = [
+                {"tx": f"anchor{j}", "kind": "anchor", "rss": -60.0, "pos": anchors[j]}
+                for j in rng.choice(8, 4, replace=False)
+            ]
+            links += [
+                {
+                    "tx": ids[j],
+                    "kind": "agent",
+                    "rss": -70.0,
+                    "pos": pos[j].tolist(),
+                    "var": 0.5,
+                    "info": [1.0, 0.0, 1.0],
+                }
+                for j in rng.choice(n, 8, replace=False)
+                if j != k
+            ]
+            obs.append(
+                (
+                    keys.obs(aid),
+                    {
+                        "type": "obs",
+                        "id": aid,
+                        "step": t,
+                        "links": links,
+                        "true_pos": pos[k].tolist(),
+                    },
+                )
+            )
+            est = (pos[k] + rng.normal(0, 0.5, 2)).tolist()
+            rep = {"type": "report", "id": aid, "step": t, "est": est, "var": 0.4}
+            if k % 3 == 0:
+                rep["track"] = {"cov": [0.3, 0.05, 0.2], "cusum": 0.0}
+            reports.append((keys.report(aid), rep))
+        truth = (keys.truth, {"type": "truth", "step": t, "ids": ids, "pos": pos.tolist()})
+        if interleave:  # runs of 1-39 obs, then of reports, ... (as in a field-100 recording)
+            step = []
+            while obs or reports:
+                for q in (obs, reports):
+                    cut = int(rng.integers(1, 40))
+                    step += q[:cut]
+                    del q[:cut]
+            step.insert(int(rng.integers(len(step) // 2, len(step))), truth)
+        else:
+            step = [*obs, truth, *reports]
+        out += [(topic, msg, base + 1000 * i) for i, (topic, msg) in enumerate(step)]
+    return out
+
+
+def _scene_states(updates, times):
+    """Foxglove's scene (entity id -> entity; a message's deletions first, then its entities
+    replace theirs by id) as of each of `times` and after the last of `updates`, which are
+    (log_time_ns, SceneUpdate) in file order, played in log-time order."""
+    scene: dict[str, Any] = {}
+    states = []
+    todo = sorted(times)
+    for ns, upd in sorted(updates, key=lambda u: u[0]):  # stable: file order at a tie
+        while todo and todo[0] < ns:
+            states.append(dict(scene))
+            todo.pop(0)
+        for d in upd["deletions"]:
+            scene = {} if d["type"] == 1 else {k: v for k, v in scene.items() if k != d["id"]}
+        scene.update((e["id"], e) for e in upd["entities"])
+    states += [dict(scene) for _ in todo]
+    return [*states, scene]
+
+
+@pytest.mark.parametrize("interleave", [False, True])
+def test_scene_batches_show_what_one_update_per_message_shows(tmp_path, interleave):
+    """The recording merges consecutive scene updates into one SceneUpdate: as Foxglove plays
+    it (replace by id), the scene at each step's truth and at the end is the one that the
+    updates message by message make; no SceneUpdate holds an id twice; a 100-agent step
+    makes 3 scene messages in step order (a few more with obs and reports interleaved)."""
+    n, steps = 100, 12  # two refreshes of paths and statics (path_every=10)
+    msgs = _field_messages(n, steps, interleave)
+    scen = {"anchors": [{"id": "a", "pos": [0.0, 0.0]}]}
+    meta = {"scenario": scen}
+    with record.RecordWriter(tmp_path / "r.mcap", meta=meta, swarm="f", path_every=10) as w:
+        for topic, msg, ns in msgs:
+            w.write(topic, msg, ns)
+    batched = [(ns, m) for t, m, ns in record.iter_messages(w.path) if t == record.SCENE_TOPIC]
+    ref = record._Scene(scen, path_every=10, max_points=250)
+    single = [(ns, u) for _, m, ns in msgs if (u := ref.update(m["type"], m, ns))]
+    truth_ns = [ns for _, m, ns in msgs if m["type"] == "truth"]
+    got, want = _scene_states(batched, truth_ns), _scene_states(single, truth_ns)
+    assert len(got) == steps + 1 and all(len(s) >= 2 * n for s in want[1:])
+    for s, (a, b) in enumerate(zip(got, want)):
+        assert a == b, f"the scene differs at step {s}"
+    for _, m in batched:
+        assert len({e["id"] for e in m["entities"]}) == len(m["entities"])
+    assert sum(len(m["entities"]) for _, m in batched) == sum(len(u["entities"]) for _, u in single)
+    cap = record_writer.SCENE_BATCH_MAX  # an update larger than that is a message by itself
+    big = [u["entities"] for _, u in single if len(u["entities"]) > cap]
+    assert [m["entities"] for _, m in batched if len(m["entities"]) > cap] == big
+    assert len(big) == 2  # the refreshes: 100 true positions, 100 paths, the anchors
+    per_step = len(batched) / steps
+    assert per_step == 3 if not interleave else per_step < 25, per_step
+
+
+def test_scene_batches_are_written_by_size_flush_and_age(tmp_path):
+    """A scene batch is written when full (SCENE_BATCH_MAX entities), before an entity whose
+    id it holds, at `flush()` (so a kill then loses none of it), and once older than
+    `flush_interval_s` (0: every update alone)."""
+    cap = record_writer.SCENE_BATCH_MAX
+    msgs = [m for m in _field_messages(cap + 10, 1, False) if m[1]["type"] == "obs"]
+
+    def scene_sizes(path):
+        return [len(m["entities"]) for t, m, _ in record.iter_messages(path) if t == "scene"]
+
+    with record.RecordWriter(tmp_path / "a.mcap", meta={}, swarm="f") as w:
+        for topic, msg, ns in msgs:
+            w.write(topic, msg, ns)
+        assert scene_sizes(w.path) == [cap]  # full: written (the rest pending)
+        w.flush()
+        assert scene_sizes(w.path) == [cap, 10]  # on disk, no footer yet
+    with record.RecordWriter(tmp_path / "b.mcap", meta={}, swarm="f", flush_interval_s=0) as w:
+        for topic, msg, ns in msgs:
+            w.write(topic, msg, ns)
+    assert scene_sizes(w.path) == [1] * len(msgs)
+    with record.RecordWriter(tmp_path / "c.mcap", meta={}, swarm="f") as w:
+        for topic, msg, ns in msgs[:3] + msgs[1:2] + msgs[3:4]:  # agent1's obs twice
+            w.write(topic, msg, ns)
+        for s in range(3):  # truth after truth (a recorder that hears nothing else)
+            w.write(
+                "isapf/f/world/truth",
+                {"type": "truth", "step": s, "ids": ["a"], "pos": [[s, 0]]},
+                s,
+            )
+    assert scene_sizes(w.path) == [3, 2, 2, 1, 1]  # step 0: its truth and path
 
 
 def test_scene_path_is_bounded():
