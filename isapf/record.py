@@ -15,22 +15,26 @@ translucent disc of radius sqrt(var)) with every report, radio links (line lists
 agent to each transmitter it heard) with every obs message; anchors (cubes), lettered waypoints,
 obstacles (cylinders) and each agent's true path (a line strip decimated to at most
 `max_path_points` points, so the file stays O(steps)) are re-sent every `path_every` truth
-steps, so that after a seek in Foxglove they are back within that many steps. Plot panel:
+steps, so that after a seek in Foxglove they are back within that many steps. The recording
+writes the updates of consecutive messages of one kind (a step's obs, its truth, its reports)
+as one SceneUpdate of at most 128 entities, each id once, at the last one's log time (a
+100-agent step: 3 scene messages, not 201); `isapf view` sends one per message. Plot panel:
 `"isapf/<swarm>/world/metrics".crb` and `.rmse`, or `"isapf/<swarm>/world/truth".crb`.
 
 Crash safety: messages go into small chunks (`chunk_size`, 64 KiB uncompressed by default),
 and each finished chunk is flushed to the operating system at once (and at least every
 `flush_interval_s`), so a process killed with SIGKILL leaves a file whose only loss is the
-chunk in progress; the file then has no summary or footer. Of the `mcap` library's readers,
-`mcap.reader.make_reader` on a seekable file gives a `SeekingReader`, which starts from the
-footer and summary and raises on such a file (`InvalidMagic`, `RecordLengthLimitExceeded` or
-another `McapError`, depending on where the cut fell). The `NonSeekingReader` (what
-`make_reader` returns for a pipe, or `mcap.reader.NonSeekingReader(f)`, best with
-`iter_messages(log_time_order=False)`) and `mcap.stream_reader.StreamReader` read from the
-start and yield every complete record before raising `EndOfFile` (or `struct.error`) at the
-cut: they tolerate truncation if the caller catches that. `read_run` and `iter_messages`
-use a `StreamReader` that yields whole chunks, decode each under its CRC, and stop quietly at
-the first incomplete record, so a truncated recording reads as far as it was written.
+chunk in progress and the scene's pending batch; the file then has no summary or footer. Of
+the `mcap` library's readers, `mcap.reader.make_reader` on a seekable file gives a
+`SeekingReader`, which starts from the footer and summary and raises on such a file
+(`InvalidMagic`, `RecordLengthLimitExceeded` or another `McapError`, depending on where the
+cut fell). The `NonSeekingReader` (what `make_reader` returns for a pipe, or
+`mcap.reader.NonSeekingReader(f)`, best with `iter_messages(log_time_order=False)`) and
+`mcap.stream_reader.StreamReader` read from the start and yield every complete record
+before raising `EndOfFile` (or `struct.error`) at the cut: they tolerate truncation if the
+caller catches that. `read_run` and `iter_messages` use a `StreamReader` that yields whole
+chunks, decode each under its CRC, and stop quietly at the first incomplete record, so a
+truncated recording reads as far as it was written.
 
 Size (measured): a 1,500-step, 2-agent collaborative run is 2.0 MB with truth, reports,
 metrics and scene (1.1 MB of it protocol messages), 2.6 MB when the agents' obs messages are
