@@ -18,7 +18,8 @@ obstacles (cylinders) and each agent's true path (a line strip decimated to at m
 steps, so that after a seek in Foxglove they are back within that many steps. The recording
 writes the updates of consecutive messages of one kind (a step's obs, its truth, its reports)
 as one SceneUpdate of at most 128 entities, each id once, at the last one's log time (a
-100-agent step: 3 scene messages, not 201); `isapf view` sends one per message. Plot panel:
+100-agent step: 3 scene messages in step order, ~12 as a real swarm's obs and reports
+interleave, not 201); `isapf view` sends one per message. Plot panel:
 `"isapf/<swarm>/world/metrics".crb` and `.rmse`, or `"isapf/<swarm>/world/truth".crb`.
 
 Crash safety: messages go into small chunks (`chunk_size`, 64 KiB uncompressed by default),
