@@ -123,4 +123,11 @@ def test_crb_strips_is_the_dense_trace(cloud):
     if np.unique(np.vstack([P, B]), axis=0).shape[0] < P.shape[0] + B.shape[0]:
         return  # coincident nodes: the 1 mm clamp makes F too ill-conditioned to compare
     dense = fisher.crb(P, B, gamma=GAMMA, sens_range=sens)
-    assert fisher.crb_strips(P, B, GAMMA, sens) == pytest.approx(dense, rel=1e-7)
+    # round-off grows with F's condition (agents heard by nobody hold only the prior):
+    # measured up to ~60 eps cond(F) on random clouds; 1e-7 where F is well conditioned
+    aa, gg = fisher.link_masks(P[None], B, sens)
+    F = fisher.regularised(
+        fisher.assemble(fisher.fim_blocks(P[None], B, aa, gg, GAMMA)), PRIOR_INFO
+    )
+    rel = max(1e-7, 1e3 * np.finfo(float).eps * np.linalg.cond(F[0]))
+    assert fisher.crb_strips(P, B, GAMMA, sens) == pytest.approx(dense, rel=rel)
