@@ -311,7 +311,7 @@ class AgentNode(NodeShell):
 
     def run(self) -> int:
         assert self.session is not None
-        self.obs = self.channel(self.keys.obs(self.node_id))
+        self.subscribe(self.keys.obs(self.node_id), self._on_obs)
         self.subscribe(f"{self.keys.prefix}/agent/{self.node_id}/mission", self.inbox.callback)
         cfg = self.fetch_config(self.join_timeout)
         if cfg is None:
@@ -327,25 +327,16 @@ class AgentNode(NodeShell):
         self.announce()
         self.log.info("agent %s (slot %d) ready", self.node_id, self.k)
         while not self.stop.is_set():
-            sample = self.obs.recv(self.stop)
-            if sample is None:
+            item = self.inbox.get(0.2)
+            if item is None:
                 continue
-            if self._holding is None:
-                self._holding = time.monotonic()
-            # a mission first (the observations after it follow its waypoints); then only
-            # the newest observation: older ones are stale (e.g. after a SIGSTOP)
+            # keep only the newest observation: older ones are stale (e.g. after a SIGSTOP)
             newest: dict[str, Any] | None = None
-            item = self.inbox.get(0)
             while item is not None:
                 newest = self._take(item, newest)
                 item = self.inbox.get(0)
-            while sample is not None:
-                newest = self._take((str(sample.key_expr), sample.payload.to_bytes()), newest)
-                sample = self.obs.try_recv()
             if newest is not None:
                 self._step(newest)
-            else:
-                self._holding = None
         return 0
 
     def _take(self, item: tuple[str, bytes], newest: dict[str, Any] | None):
@@ -378,6 +369,11 @@ class AgentNode(NodeShell):
                 return newest
             return m
         return newest
+
+    def _on_obs(self, sample: Any) -> None:
+        if self._holding is None:
+            self._holding = time.monotonic()
+        self.inbox.callback(sample)
 
     def _busy_loop(self) -> None:
         """Say `busy` every `busy_s` while an observation waits for its answer (a slow step:
@@ -448,8 +444,8 @@ class AgentNode(NodeShell):
         self._last_report = encode(msg)
         self.report_pub.put(self._last_report, step=self.last_step)
         self.steps += 1
-        # answered: idle (a newer observation that came meanwhile is taken at once)
-        self._holding = None
+        # answered: idle, unless a newer observation came meanwhile (taken next turn)
+        self._holding = None if self.inbox.q.empty() else time.monotonic()
 
     def _new_waypoints(self, wps: list[list[float]]) -> None:
         from dataclasses import replace

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import contextlib
 import queue
-import threading
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -49,73 +48,6 @@ class Inbox:
 
 #: What `Inbox.wake` puts (compared by identity: no message is this object).
 _WAKE: tuple[str, bytes] = ("", b"")
-
-
-class _Woken(Exception):
-    """Raised by `Channel.wake` (from the signal handler) into a `recv` waiting in Zenoh."""
-
-
-class Channel:
-    """A subscription that the node's main thread reads itself: Zenoh's network thread
-    puts each sample in a ring (the newest `size` kept), and `recv` takes it there. A
-    callback would run on a thread of its own and hand the sample on through a queue: one
-    thread switch and one GIL hand-over more per message, in every agent at every step
-    (BENCHMARKS.md, field-100). A ring, not a FIFO: a full FIFO would hold up Zenoh's
-    network thread, and the oldest samples are stale ones anyway.
-
-    Declared through the node shell like a `Pub` (again on the new session after a
-    partition). Zenoh's `recv` runs the node's signal handlers while it waits; `wake`,
-    called from the handler, ends the wait."""
-
-    def __init__(self, key: str, size: int = 256) -> None:
-        self.key, self.size = key, size
-        self.sub: zenoh.Subscriber[zenoh.Handler[zenoh.Sample]] | None = None
-        self._waiting = False
-
-    def declare(self, session: zenoh.Session) -> None:
-        self.sub = session.declare_subscriber(self.key, zenoh.handlers.RingChannel(self.size))
-
-    def undeclare(self) -> None:
-        sub, self.sub = self.sub, None
-        if sub is not None:  # (refused while the main thread waits in it: the session's
-            with contextlib.suppress(Exception):  # close then ends that wait)
-                sub.undeclare()
-
-    def recv(self, stop: threading.Event) -> zenoh.Sample | None:
-        """The next sample, waiting for it; None once `stop` is set, or while there is no
-        session (partitioned) or it is closing (after a short wait: the caller loops)."""
-        sub = self.sub
-        if sub is None:
-            stop.wait(0.05)
-            return None
-        try:
-            self._waiting = True
-            if stop.is_set():  # (set before the wait began: `wake` did not see it)
-                return None
-            return sub.recv()
-        except _Woken:
-            return None
-        except zenoh.ZError:  # its session was closed (a partition, the end)
-            stop.wait(0.05)
-            return None
-        finally:
-            self._waiting = False
-
-    def try_recv(self) -> zenoh.Sample | None:
-        """A sample already received, or None (no wait)."""
-        sub = self.sub
-        if sub is None:
-            return None
-        try:
-            return sub.try_recv()
-        except zenoh.ZError:
-            return None
-
-    def wake(self) -> None:
-        """End a `recv` waiting now (the signal handler runs on the main thread, inside
-        Zenoh's wait: the exception ends it). Registered last: it may raise."""
-        if self._waiting:
-            raise _Woken
 
 
 class Pub:

@@ -24,7 +24,7 @@ import zenoh
 
 from isapf import __version__
 from isapf.node_faults import NetFault, NetFaults, NodeFaults, fault_confirmed
-from isapf.node_io import Channel, Inbox, Pub
+from isapf.node_io import Inbox, Pub
 from isapf.protocol import BadMessage, Keys, Rejects, decode, encode
 from isapf.zconfig import (
     DEFAULT_LEASE_MS,
@@ -143,11 +143,11 @@ class NodeShell(NodeFaults):
         def handler(signum: int, _frame: Any) -> None:
             self.log.info("signal %s: stopping", signal.Signals(signum).name)
             self.stop.set()
+            for wake in self._wakers:  # e.g. the inbox its main loop may be waiting on
+                wake()
             # a node still here after STUCK_DUMP_S says where each of its threads is, in
             # its log (the launcher kills it at its own deadline, a few seconds on)
             faulthandler.dump_traceback_later(STUCK_DUMP_S, exit=False)
-            for wake in self._wakers:  # what its main loop may be waiting on (the inbox;
-                wake()  # a Channel, last, raises to end a wait inside Zenoh)
 
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)
@@ -176,7 +176,7 @@ class NodeShell(NodeFaults):
         e: Any
         if kind == "sub":
             e = s.declare_subscriber(spec[0], spec[1])
-        elif kind in ("pub", "channel"):
+        elif kind == "pub":
             spec.declare(s)
             e = spec
         elif kind == "queryable":
@@ -211,12 +211,6 @@ class NodeShell(NodeFaults):
 
     def publisher(self, key: str) -> Pub:
         return self._record("pub", Pub(self, key))
-
-    def channel(self, key: str, size: int = 256) -> Channel:
-        """A subscription the main loop reads (`Channel.recv`); its wake is registered."""
-        ch = self._record("channel", Channel(key, size))
-        self.wake_on_stop(ch.wake)
-        return ch
 
     def fetch_config(self, timeout_s: float) -> dict[str, Any] | None:
         """Ask the world for the run's configuration (retrying until it answers, `timeout_s`
