@@ -100,7 +100,9 @@ def config_message(
 
 def obs_message(L: ObsLists, k: int, t: int, run_id: str) -> dict[str, Any]:
     """Agent k's `obs` message: every link it hears, with the transmitter's beacon (anchors,
-    then agents, each in index order: link lists hold their rows sorted by index)."""
+    then agents, each in index order: link lists hold their rows sorted by index). The world
+    sends `ObsBytes`' packing of it; this is the message's readable definition, which
+    tests/test_world_messages.py holds `ObsBytes` to, byte for byte."""
     links: list[dict[str, Any]] = []
     a_tx = L.a_slot[k] if L.a_slot is not None else range(len(L.a_heard[k]))
     for m, heard in enumerate(L.a_heard[k]):
