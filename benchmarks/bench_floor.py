@@ -10,11 +10,15 @@ what this machine allows whatever the brains cost: the floor of the transport, t
 and the world.
 
 `--baseline TREE` runs another checkout (a git worktree of an older commit, with its own
-.venv) in each round as well, so that a change's ratio comes from the same minutes.
+.venv) in each round as well, so that a change's ratio comes from the same minutes;
+`--baseline-args` gives its runs flags of their own (`--baseline . --baseline-args
+"--cpu-policy normal"`: this checkout against itself with one option changed).
 
     .venv/bin/python benchmarks/bench_floor.py [--scenario field-100] [--steps 400] [--rounds 3]
     git worktree add /tmp/base a1c81f5 && (cd /tmp/base && make venv)
     .venv/bin/python benchmarks/bench_floor.py --baseline /tmp/base --no-null
+    .venv/bin/python benchmarks/bench_floor.py --no-null --baseline . \
+        --baseline-args "--cpu-policy normal"
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import argparse
 import itertools
 import json
 import os
+import shlex
 import statistics
 import subprocess
 import sys
@@ -82,10 +87,16 @@ def _at(s: list[tuple[float, float]], t: float) -> float:
 
 
 def run_once(
-    scenario: str, steps: int, null: bool, period: float, tree: Path = ROOT
+    scenario: str,
+    steps: int,
+    null: bool,
+    period: float,
+    tree: Path = ROOT,
+    extra: tuple[str, ...] = (),
+    label: str | None = None,
 ) -> dict[str, Any]:
-    """One lockstep run (of the checkout `tree`, with its .venv); its rate and CPU per step by
-    role over the mission loop."""
+    """One lockstep run (of the checkout `tree`, with its .venv, and `extra` flags); its rate
+    and CPU per step by role over the mission loop."""
     env = dict(os.environ)
     if null:
         env["ISAPF_NULL_BRAIN"] = "1"
@@ -94,7 +105,7 @@ def run_once(
         out = Path(d) / "run"
         py = PY if tree == ROOT else str(tree / ".venv" / "bin" / "python")
         argv = [py, "-m", "isapf.cli", "run", scenario, "--max-steps", str(steps), "--out",
-                str(out), "--no-plots", "--quiet", "--rmse-samples", "0"]  # fmt: skip
+                str(out), "--no-plots", "--quiet", "--rmse-samples", "0", *extra]  # fmt: skip
         pipe = subprocess.PIPE
         p = subprocess.Popen(argv, env=env, cwd=tree, stdout=pipe, stderr=pipe, text=True)
         sampler = CpuSampler(p.pid, period)
@@ -117,8 +128,9 @@ def run_once(
     n = max(s["steps"], 1)
     ms = {r: 1e3 * c / n for r, c in cpu.items()}
     return {
-        "brain": "null" if null else "real" if tree == ROOT else "baseline",
+        "brain": label or ("null" if null else "real" if tree == ROOT else "baseline"),
         "tree": str(tree),
+        "args": list(extra),
         "steps": s["steps"],
         "steps_per_s": s["steps_per_s"],
         "missed_steps": s["events"].get("missed_step", 0),
@@ -163,6 +175,11 @@ def main() -> int:
         help="another checkout (with its own .venv) to run in each round too, e.g. a git "
         "worktree of an older commit: the ratio against it comes from the same minutes",
     )
+    ap.add_argument(
+        "--baseline-args",
+        default="",
+        help='flags for the baseline\'s runs only, e.g. "--cpu-policy normal"',
+    )
     ap.add_argument("--no-null", action="store_true", help="leave out the null-brain runs")
     a = ap.parse_args()
     res: dict[str, Any] = {
@@ -172,13 +189,17 @@ def main() -> int:
         "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
         "runs": [],
     }
-    plan = [(False, ROOT)] + ([] if a.no_null else [(True, ROOT)])
+    plan: list[tuple[bool, Path, tuple[str, ...], str | None]] = [(False, ROOT, (), None)]
+    if not a.no_null:
+        plan.append((True, ROOT, (), None))
     if a.baseline is not None:
-        plan.append((False, a.baseline.resolve()))
+        extra = tuple(shlex.split(a.baseline_args))
+        plan.append((False, a.baseline.resolve(), extra, "baseline"))
         res["baseline"] = str(a.baseline.resolve())
+        res["baseline_args"] = list(extra)
     for i in range(a.rounds):
-        for null, tree in plan:
-            r = run_once(a.scenario, a.steps, null, a.period, tree)
+        for null, tree, extra, label in plan:
+            r = run_once(a.scenario, a.steps, null, a.period, tree, extra, label)
             res["runs"].append(r)
             c = r["cpu_ms_per_step"]
             print(

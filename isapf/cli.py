@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 from isapf import options
 from isapf.cmdline import EXIT_RUNTIME, HelpFormatter, UsageError, load_scenario, run_parser
+from isapf.cpupolicy import cpu_policy_of
 from isapf.protocol import swarm_name
 
 if TYPE_CHECKING:
@@ -87,6 +88,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             rmse_samples=args.rmse_samples,
             crb_every=args.crb_every,
             log_level=args.log_level,
+            cpu_policy=args.cpu_policy,
             max_steps=args.max_steps,
             timeout=args.timeout,
             restart=args.restart,
@@ -95,7 +97,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             tls=args.tls,
         )
         try:
-            s = Launcher(spec).run()
+            with cpu_policy_of(args.cpu_policy):  # the launcher's recorder threads too
+                s = Launcher(spec).run()
         except LaunchError as e:
             print(f"isapf run: {e}", file=sys.stderr)
             print(f"isapf run: what was recorded is in {out}", file=sys.stderr)

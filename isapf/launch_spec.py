@@ -35,6 +35,7 @@ class LaunchSpec:
     rmse_samples: int = 100
     crb_every: int = BY_NAME["crb_every"].default
     log_level: str = BY_NAME["log_level"].default_for("run")
+    cpu_policy: str = BY_NAME["cpu_policy"].default_for("run")
     max_steps: int | None = None
     timeout: float | None = None
     restart: str = "never"
@@ -57,4 +58,5 @@ class LaunchSpec:
             "lease_ms": self.lease_ms,
             "faults": self.faults_file,
             "log_level": self.log_level,
+            "cpu_policy": self.cpu_policy,
         }

@@ -17,6 +17,7 @@ from typing import Any
 
 from isapf import options
 from isapf.cmdline import HelpFormatter, UsageError, load_scenario, run_parser
+from isapf.cpupolicy import set_cpu_policy
 from isapf.zsession import add_connection_args, connect_list, env, setup_logging
 
 
@@ -25,6 +26,8 @@ def _start(args: argparse.Namespace, role: str, node_id: str, scen: Any = None) 
     else the default), set up its log and say there what it runs with."""
     values = options.resolve(args, role, scen)
     setup_logging(args.log_level, role, node_id)
+    if "cpu_policy" in values:  # before the node starts its threads: they inherit it
+        set_cpu_policy(values["cpu_policy"])
     logging.getLogger(f"isapf.{role}").info("options in effect %s", options.in_effect(values))
 
 

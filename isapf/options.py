@@ -36,6 +36,7 @@ FILTERS = ("none", "ekf")
 NEIGHBOUR_INFO = ("reported", "current")
 MODES = ("lockstep", "realtime")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+POLICIES = ("batch", "normal")  # --cpu-policy (isapf/cpupolicy.py)
 
 #: Commands that take the method's options.
 METHOD_COMMANDS = frozenset({"run", "world", "sweep"})
@@ -432,6 +433,18 @@ RUN: tuple[Opt, ...] = (
         _RUN_WORLD,
         optional=True,
         none_help="none",
+    ),
+    Opt(
+        "cpu_policy",
+        str,
+        "normal",
+        "CPU scheduling policy of the processes: batch (Linux SCHED_BATCH: the same CPU "
+        "share, but a woken process waits for the running one's time slice instead of "
+        "preempting it, so a swarm of many processes on few cores switches less; "
+        "BENCHMARKS.md) or normal; `isapf run` gives its value to every process it starts",
+        frozenset({"run", "router", "world", "agent", "anchor"}),
+        choices=POLICIES,
+        defaults=(("run", "batch"),),
     ),
     Opt(
         "log_level",

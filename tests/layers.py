@@ -22,6 +22,7 @@ FLOORS: list[tuple[str, tuple[str, ...]]] = [
             "isapf",
             "isapf.params",
             "isapf.options",
+            "isapf.cpupolicy",
             "isapf.rng",
             "isapf.channel",
             "isapf.fisher",
