@@ -6,8 +6,8 @@
 # The run directory (recording.mcap, summary.json, plots) appears in
 # ./runs/compose beside this file (ISAPF_RUNS).
 # Compose-time variables: ISAPF_SEED, ISAPF_ZIS, ISAPF_MODE, ISAPF_LEASE_MS,
-# ISAPF_LOG_LEVEL, ISAPF_SWARM, ISAPF_RUNS, ISAPF_HOST_PORT, ISAPF_IMAGE, ISAPF_UID,
-# ISAPF_GID (containers/README.md).
+# ISAPF_CPU_POLICY, ISAPF_LOG_LEVEL, ISAPF_SWARM, ISAPF_RUNS, ISAPF_HOST_PORT,
+# ISAPF_IMAGE, ISAPF_UID, ISAPF_GID (containers/README.md).
 services:
   router:
     build:
@@ -19,6 +19,7 @@ services:
       ISAPF_LISTEN: "tcp/0.0.0.0:7447"
       ISAPF_SWARM: "${ISAPF_SWARM:-compose}"
       ISAPF_LEASE_MS: "${ISAPF_LEASE_MS:-2500}"
+      ISAPF_CPU_POLICY: "${ISAPF_CPU_POLICY:-batch}"
       ISAPF_LOG_LEVEL: "${ISAPF_LOG_LEVEL:-INFO}"
     ports: ["${ISAPF_HOST_PORT:-127.0.0.1:7447}:7447"]
     networks: [isapf]
@@ -37,6 +38,7 @@ services:
       ISAPF_CONNECT: "tcp/router:7447"
       ISAPF_SWARM: "${ISAPF_SWARM:-compose}"
       ISAPF_LEASE_MS: "${ISAPF_LEASE_MS:-2500}"
+      ISAPF_CPU_POLICY: "${ISAPF_CPU_POLICY:-batch}"
       ISAPF_LOG_LEVEL: "${ISAPF_LOG_LEVEL:-INFO}"
     user: "${ISAPF_UID:-0}:${ISAPF_GID:-0}"
     volumes: ["${ISAPF_RUNS:-./runs/compose}:/runs"]
@@ -52,6 +54,7 @@ services:
       ISAPF_CONNECT: "tcp/router:7447"
       ISAPF_SWARM: "${ISAPF_SWARM:-compose}"
       ISAPF_LEASE_MS: "${ISAPF_LEASE_MS:-2500}"
+      ISAPF_CPU_POLICY: "${ISAPF_CPU_POLICY:-batch}"
       ISAPF_LOG_LEVEL: "${ISAPF_LOG_LEVEL:-INFO}"
       ISAPF_JOIN_TIMEOUT: "240"
     depends_on: [router]
@@ -66,6 +69,7 @@ services:
       ISAPF_CONNECT: "tcp/router:7447"
       ISAPF_SWARM: "${ISAPF_SWARM:-compose}"
       ISAPF_LEASE_MS: "${ISAPF_LEASE_MS:-2500}"
+      ISAPF_CPU_POLICY: "${ISAPF_CPU_POLICY:-batch}"
       ISAPF_LOG_LEVEL: "${ISAPF_LOG_LEVEL:-INFO}"
       ISAPF_JOIN_TIMEOUT: "240"
     depends_on: [router]
@@ -80,6 +84,7 @@ services:
       ISAPF_CONNECT: "tcp/router:7447"
       ISAPF_SWARM: "${ISAPF_SWARM:-compose}"
       ISAPF_LEASE_MS: "${ISAPF_LEASE_MS:-2500}"
+      ISAPF_CPU_POLICY: "${ISAPF_CPU_POLICY:-batch}"
       ISAPF_LOG_LEVEL: "${ISAPF_LOG_LEVEL:-INFO}"
       ISAPF_JOIN_TIMEOUT: "240"
     depends_on: [router]
@@ -94,6 +99,7 @@ services:
       ISAPF_CONNECT: "tcp/router:7447"
       ISAPF_SWARM: "${ISAPF_SWARM:-compose}"
       ISAPF_LEASE_MS: "${ISAPF_LEASE_MS:-2500}"
+      ISAPF_CPU_POLICY: "${ISAPF_CPU_POLICY:-batch}"
       ISAPF_LOG_LEVEL: "${ISAPF_LOG_LEVEL:-INFO}"
       ISAPF_JOIN_TIMEOUT: "240"
     depends_on: [router]
@@ -108,6 +114,7 @@ services:
       ISAPF_CONNECT: "tcp/router:7447"
       ISAPF_SWARM: "${ISAPF_SWARM:-compose}"
       ISAPF_LEASE_MS: "${ISAPF_LEASE_MS:-2500}"
+      ISAPF_CPU_POLICY: "${ISAPF_CPU_POLICY:-batch}"
       ISAPF_LOG_LEVEL: "${ISAPF_LOG_LEVEL:-INFO}"
       ISAPF_JOIN_TIMEOUT: "240"
     depends_on: [router]
@@ -122,6 +129,7 @@ services:
       ISAPF_CONNECT: "tcp/router:7447"
       ISAPF_SWARM: "${ISAPF_SWARM:-compose}"
       ISAPF_LEASE_MS: "${ISAPF_LEASE_MS:-2500}"
+      ISAPF_CPU_POLICY: "${ISAPF_CPU_POLICY:-batch}"
       ISAPF_LOG_LEVEL: "${ISAPF_LOG_LEVEL:-INFO}"
       ISAPF_JOIN_TIMEOUT: "240"
     depends_on: [router]
@@ -136,6 +144,7 @@ services:
       ISAPF_CONNECT: "tcp/router:7447"
       ISAPF_SWARM: "${ISAPF_SWARM:-compose}"
       ISAPF_LEASE_MS: "${ISAPF_LEASE_MS:-2500}"
+      ISAPF_CPU_POLICY: "${ISAPF_CPU_POLICY:-batch}"
       ISAPF_LOG_LEVEL: "${ISAPF_LOG_LEVEL:-INFO}"
       ISAPF_JOIN_TIMEOUT: "240"
     depends_on: [router]

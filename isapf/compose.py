@@ -107,6 +107,7 @@ def compose_dict(
     lease_ms: int = _OPT["lease_ms"].default,
     log_level: str = _OPT["log_level"].default,
     join_timeout: float = _OPT["join_timeout"].default,
+    cpu_policy: str = _OPT["cpu_policy"].default_for("compose"),
     world_args: Sequence[str] = (),
     build: bool = True,
     secure: bool = False,
@@ -123,7 +124,7 @@ def compose_dict(
     ${ISAPF_SECRETS:-./secrets}: each container sees only its own file; `tls`: mutual TLS.
     """
     values = {"seed": seed, "z_is": zis, "mode": mode, "lease_ms": lease_ms}
-    values |= {"log_level": log_level, "join_timeout": join_timeout}
+    values |= {"log_level": log_level, "join_timeout": join_timeout, "cpu_policy": cpu_policy}
     for k, v in values.items():  # a UsageError (a ValueError) names the value
         values[k] = options.check(_OPT[k], v, k)
     if isinstance(scenario, Scenario):
@@ -225,7 +226,7 @@ def compose_yaml(scenario: str | Scenario, **kw: Any) -> str:
     changed = {
         o.name: table[o.name]
         for o in options.rows("compose")
-        if o.name in table and table[o.name] != o.default
+        if o.name in table and table[o.name] != o.default_for("compose")
     }
     flags = [*options.argv_for("compose", changed)]
     flags += ["--secure"] if kw.get("secure") else []
@@ -330,8 +331,9 @@ def compose_parser(p: argparse.ArgumentParser) -> None:
         default=[],
         help="extra `isapf world` flag (repeatable), e.g. --world-arg=--max-steps=300",
     )
-    # --seed, --zis, --mode, --lease-ms, --log-level, --join-timeout: the defaults of the
-    # file's compose variables (the world's join timeout; anchors and agents wait twice as long)
+    # --seed, --zis, --mode, --lease-ms, --log-level, --cpu-policy, --join-timeout: the defaults
+    # of the file's compose variables (the world's join timeout; anchors and agents wait twice
+    # as long)
     options.add_args(p, "compose")
     p.set_defaults(func=cmd_compose)
 
@@ -351,6 +353,7 @@ def cmd_compose(args: argparse.Namespace) -> int:
             lease_ms=args.lease_ms,
             log_level=args.log_level,
             join_timeout=args.join_timeout,
+            cpu_policy=args.cpu_policy,
             world_args=args.world_arg,
             build=not args.no_build,
             secure=args.secure,

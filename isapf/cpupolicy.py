@@ -7,8 +7,8 @@ observations to 100 agents on 2 cores, each agent woken by its message would oth
 interrupt the router as it forwards the rest, and each report would interrupt an agent to
 wake the router, the world and the recorder: under batch they run one after another, with
 fewer switches and warmer caches (BENCHMARKS.md, "SCHED_BATCH"). `isapf run` runs its
-router, world, agents, anchors and its own recorder so; a node started on its own
-(`isapf agent`, a compose service) keeps the normal policy unless asked.
+router, world, agents, anchors and its own recorder so, and an `isapf compose` file its
+services; a node started on its own (`isapf agent`) keeps the normal policy unless asked.
 """
 
 from __future__ import annotations

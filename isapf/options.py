@@ -441,10 +441,12 @@ RUN: tuple[Opt, ...] = (
         "CPU scheduling policy of the processes: batch (Linux SCHED_BATCH: the same CPU "
         "share, but a woken process waits for the running one's time slice instead of "
         "preempting it, so a swarm of many processes on few cores switches less; "
-        "BENCHMARKS.md) or normal; `isapf run` gives its value to every process it starts",
-        frozenset({"run", "router", "world", "agent", "anchor"}),
+        "BENCHMARKS.md) or normal; `isapf run` gives its value to every process it starts, "
+        "`isapf compose` to every service",
+        frozenset({"run", "router", "world", "agent", "anchor", "compose"}),
         choices=POLICIES,
-        defaults=(("run", "batch"),),
+        compose="every",
+        defaults=(("run", "batch"), ("compose", "batch")),
     ),
     Opt(
         "log_level",

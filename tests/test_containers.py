@@ -167,7 +167,10 @@ def test_compose_deployment_with_podman(image: str, tmp_path: Path):
         assert containers[f"{project}_{service}_1"].startswith(host), (role, nid, host)
     assert len(containers) == len(expected) + 1  # and the router
     for c in containers:
-        assert (runs / "logs" / f"{c.removeprefix(project + '_')}.log").is_file()
+        log = (runs / "logs" / f"{c.removeprefix(project + '_')}.log").read_text()
+        # the compose file's ISAPF_CPU_POLICY (batch) reached the node and took in its container
+        assert '"cpu_policy": "batch"' in log, (c, log[-2000:])
+        assert "cpu policy batch: refused" not in log, (c, log[-2000:])
     # healthy shutdown: the world ended by itself, every other node on SIGTERM (not SIGKILL)
     ended = dict(ln.split() for ln in (runs / "exit-codes.txt").read_text().splitlines())
     assert ended == dict.fromkeys(containers, "0"), ended
