@@ -438,11 +438,11 @@ RUN: tuple[Opt, ...] = (
         "cpu_policy",
         str,
         "normal",
-        "CPU scheduling policy of the processes: batch (Linux SCHED_BATCH: the same CPU "
-        "share, but a woken process waits for the running one's time slice instead of "
-        "preempting it, so a swarm of many processes on few cores switches less; "
-        "BENCHMARKS.md) or normal; `isapf run` gives its value to every process it starts, "
-        "`isapf compose` to every service",
+        "CPU scheduling policy of the processes (the processes engine): batch (Linux "
+        "SCHED_BATCH: the same CPU share, but a woken process waits for the running one's "
+        "time slice instead of preempting it, so a swarm of many processes on few cores "
+        "switches less; BENCHMARKS.md) or normal; `isapf run` gives its value to every "
+        "process it starts, `isapf compose` to every service",
         frozenset({"run", "router", "world", "agent", "anchor", "compose"}),
         choices=POLICIES,
         compose="every",
