@@ -44,12 +44,13 @@ def set_cpu_policy(policy: str) -> bool:
     return True
 
 
-def cpu_policy() -> str:
-    """The calling thread's policy by this module's names ("other": neither)."""
+def cpu_policy(tid: int = 0) -> str:
+    """Thread `tid`'s policy (0: the calling thread's) by this module's names ("other":
+    neither)."""
     getter = getattr(os, "sched_getscheduler", None)
     if getter is None:
         return "normal"
-    code = getter(0)
+    code = getter(tid)
     return "batch" if code == os.SCHED_BATCH else "normal" if code == os.SCHED_OTHER else "other"
 
 

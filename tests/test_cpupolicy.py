@@ -20,8 +20,6 @@ pytestmark = pytest.mark.skipif(
     not hasattr(os, "sched_setscheduler"), reason="Linux scheduling policies"
 )
 
-NAMES = {os.SCHED_BATCH: "batch", os.SCHED_OTHER: "normal"} if hasattr(os, "SCHED_BATCH") else {}
-
 
 def _in_thread(fn):  # type: ignore[no-untyped-def]
     """Run `fn` on a fresh thread (a policy is per thread: the test's own stays as it is)."""
@@ -74,10 +72,10 @@ def _policies(root: psutil.Process) -> dict[str, set[str]]:
             continue
         for tid in tids:
             try:
-                pol = os.sched_getscheduler(tid)
+                pol = cpu_policy(tid)
             except OSError:
                 continue  # a thread that just ended
-            out.setdefault(name, set()).add(NAMES.get(pol, str(pol)))
+            out.setdefault(name, set()).add(pol)
     return out
 
 
@@ -93,13 +91,13 @@ def test_every_process_of_a_run_runs_under_the_policy(tmp_path: Path, policy: st
     try:
         root = psutil.Process(p.pid)
         seen: dict[str, set[str]] = {}
-        launcher: set[str | None] = set()
+        launcher: set[str] = set()
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and p.poll() is None:
             if {"agent1", "A1", "A3"} <= set(_policies(root)):
                 time.sleep(0.5)  # every node has joined and started its threads
                 seen = _policies(root)
-                launcher = {NAMES.get(os.sched_getscheduler(t.id)) for t in root.threads()}
+                launcher = {cpu_policy(t.id) for t in root.threads()}
                 break
             time.sleep(0.1)
         stdout, _ = p.communicate(timeout=120)
