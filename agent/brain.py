@@ -13,7 +13,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from isapf import channel, controller, fisher, neighbourhood, tracking
+from isapf import channel, controller, detmath, fisher, neighbourhood, tracking
 from isapf.estimators import Estimate, wls_single
 from isapf.observation import Obs
 from isapf.params import Options, Params
@@ -154,7 +154,7 @@ def is_gradient(cfg: AgentConfig, est: np.ndarray, obs: Obs, onehot: np.ndarray)
     extra[..., 1, 1] = info[..., 2]
     Fb = fisher.fim_blocks(positions, obs.a_pos, aa, gg, p.gamma, extra)
     F = fisher.regularised(fisher.assemble(Fb), cfg.options.prior_info)
-    Finv = fisher.inv_spd(F)
+    Finv = detmath.inv_spd(F)
     if cfg.options.gradient == "exact":
         return fisher.gradient_exact_own(
             positions, obs.a_pos, aa, gg, Finv, p.gamma, cfg.own, cfg.options.objective

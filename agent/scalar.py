@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from agent import brain
-from isapf import channel, fisher
+from isapf import channel, detmath
 from isapf.controller import MIN_DISTANCE
 from isapf.estimators import _DET_TOL, _ROUNDOFF_STEP, _STEP_TOL
 from isapf.fisher import MIN_D2
@@ -667,7 +667,7 @@ def _is_gradient(
     if prior != 0.0:
         for r in range(2 * na):
             F[r][r] += prior
-    Finv_a = fisher.inv_spd(np.array(F))
+    Finv_a = detmath.inv_spd(np.array(F))
     Finv = Finv_a.tolist()
     X, Y = Finv[:na], Finv[na:]
     oh = [1.0 if j == k else 0.0 for j in range(na)]

@@ -6,17 +6,18 @@ from __future__ import annotations
 
 import numpy as np
 
+from isapf import detmath
 from isapf.params import Params
 
 
 def rss(d: np.ndarray | float, p: Params) -> np.ndarray:
     """Noise-free RSS in dB at distance d: P0 - 10 n_p log10(d / d0) (Eq. 1, errata 1)."""
-    return p.P0 - 10.0 * p.n_p * np.log10(np.asarray(d, dtype=np.float64) / p.d0)
+    return p.P0 - 10.0 * p.n_p * detmath.log10(np.asarray(d, dtype=np.float64) / p.d0)
 
 
 def distance(P: np.ndarray | float, p: Params) -> np.ndarray:
     """Range from an RSS sample: d0 * 10^((P0 - P) / (10 n_p)) (Eq. 2)."""
-    return p.d0 * np.power(10.0, (p.P0 - np.asarray(P, dtype=np.float64)) / (10.0 * p.n_p))
+    return p.d0 * detmath.exp10((p.P0 - np.asarray(P, dtype=np.float64)) / (10.0 * p.n_p))
 
 
 def sensitivity(p: Params) -> float:

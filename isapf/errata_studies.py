@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from isapf import engine, fisher, pool, scenario
+from isapf import detmath, engine, fisher, pool, scenario
 from isapf.params import GRADIENTS, PRIOR_INFO, Options
 from isapf.scenario import Scenario
 
@@ -118,7 +118,7 @@ def _batched_gradients(
     """Gradients (n, Na, 2) of the CRB for each mode, for geometries A (n, Na, 2), B (n, Nb, 2)."""
     aa, gg = fisher.link_masks(A, B, sens)
     F = fisher.regularised(fisher.assemble(fisher.fim_blocks(A, B, aa, gg, gamma)), PRIOR_INFO)
-    Finv = fisher.inv_spd(F)
+    Finv = detmath.inv_spd(F)
     return {m: fisher.gradient(A, B, aa, gg, Finv, gamma, m, objective) for m in GRADIENTS}
 
 

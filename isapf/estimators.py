@@ -17,7 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from isapf.fisher import assemble, inv_spd
+from isapf.detmath import inv_spd, solve_spd
+from isapf.fisher import assemble
 
 #: Relative determinant below which a linear start is treated as degenerate (collinear refs).
 _DET_TOL = 1e-9
@@ -359,7 +360,7 @@ def wls_joint(
         N = assemble(Nb) + 1e-12 * np.eye(2 * na)
         rhs = np.concatenate([g[..., 0], g[..., 1]], axis=-1)
         try:
-            delta = np.linalg.solve(N, rhs[..., None])[..., 0]
+            delta = solve_spd(N, rhs)
         except np.linalg.LinAlgError:
             break
         delta = np.stack([delta[..., :na], delta[..., na:]], axis=-1)
@@ -381,7 +382,7 @@ def wls_joint(
     w_aa = range_weights(d_aa, np.zeros_like(d_aa), S) * m_aa
     w_gg = range_weights(d_gg, np.zeros_like(d_gg), S) * m_gg
     _, Nb, _ = system(P)
-    Ninv = np.linalg.inv(assemble(Nb) + 1e-9 * np.eye(2 * na))
+    Ninv = inv_spd(assemble(Nb) + 1e-9 * np.eye(2 * na))
     var = Ninv[..., idx, idx] + Ninv[..., idx + na, idx + na]
     finite = np.all(np.isfinite(P), axis=-1) & np.isfinite(var)
     P = np.where(finite[..., None], P, prior_pos)

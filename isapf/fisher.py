@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from isapf.detmath import inv_spd, matmul
 from isapf.neighbourhood import cross_within
 from isapf.params import PRIOR_INFO, Params
 
@@ -91,20 +92,6 @@ def split(F: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.moveaxis(G, (-4, -3, -2, -1), (-2, -4, -1, -3)))
 
 
-def inv_spd(F: np.ndarray) -> np.ndarray:
-    """Inverse of a batch of symmetric positive-definite matrices (closed form for 2x2)."""
-    if F.shape[-1] == 2:
-        a, b, c, d = F[..., 0, 0], F[..., 0, 1], F[..., 1, 0], F[..., 1, 1]
-        det = a * d - b * c
-        out = np.empty_like(F)
-        out[..., 0, 0] = d / det
-        out[..., 0, 1] = -b / det
-        out[..., 1, 0] = -c / det
-        out[..., 1, 1] = a / det
-        return out
-    return np.linalg.inv(F)
-
-
 def regularised(F: np.ndarray, prior_info: float) -> np.ndarray:
     """F + prior_info * I: finite for any geometry (errata 3), never a pseudo-inverse."""
     if prior_info == 0.0:
@@ -163,9 +150,9 @@ def gradient_exact(
         G = split(Finv)  # (..., Na, Na, 2, 2)
         idx = np.arange(na)
         Gkk = G[..., idx, idx, :, :]  # (..., Na, 2, 2)
-        Ba = (Gkk @ Gkk)[..., :, None, :, :]
+        Ba = matmul(Gkk, Gkk)[..., :, None, :, :]
         D = Gkk[..., :, None, :, :] - np.swapaxes(G, -3, -4)  # D[m, j] = G_mm - G_jm
-        Bg = D @ np.swapaxes(D, -1, -2)
+        Bg = matmul(D, np.swapaxes(D, -1, -2))
     else:
         raise ValueError(f"objective={objective!r}: expected network or own")
     ga = _gradient_terms(ra, d2a, ma, Ba, gamma).sum(axis=-2)
@@ -326,14 +313,14 @@ def gradient_paper(
     na = agents.shape[-2]
     idx = np.arange(na)
     if objective == "own":
-        Cx = -(Finv @ Fdx @ Finv)
-        Cy = -(Finv @ Fdy @ Finv)
+        Cx = -matmul(matmul(Finv, Fdx), Finv)
+        Cy = -matmul(matmul(Finv, Fdy), Finv)
         cx = Cx[..., idx, idx] + Cx[..., idx + na, idx + na]
         cy = Cy[..., idx, idx] + Cy[..., idx + na, idx + na]
         return np.stack([cx, cy], axis=-1)
     if objective != "network":
         raise ValueError(f"objective={objective!r}: expected network or own")
-    F2 = Finv @ Finv
+    F2 = matmul(Finv, Finv)
     # tr(F^-2 R_k D) = sum over the two rows {k, k+Na} of (D F^-2)[r, r]
     Px = np.add.reduce(Fdx * np.swapaxes(F2, -1, -2), axis=-1)  # (..., 2Na): row-wise dot
     Py = np.add.reduce(Fdy * np.swapaxes(F2, -1, -2), axis=-1)

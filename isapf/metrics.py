@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from isapf import channel, fisher, neighbourhood, rng
+from isapf import channel, detmath, fisher, neighbourhood, rng
 from isapf.estimators import wls_joint, wls_single
 from isapf.params import Options, Params
 from isapf.scenario import Scenario
@@ -370,7 +370,7 @@ def is_angles(scen: Scenario, opts: Options, record: dict[str, np.ndarray], trut
         aa = record["a_heard"][t]
         gg = record["n_heard"][t] & record["n_heard"][t].T
         Fb = fisher.fim_blocks(truth[t], anchors, aa, gg, p.gamma)
-        Finv = fisher.inv_spd(fisher.regularised(fisher.assemble(Fb), opts.prior_info))
+        Finv = detmath.inv_spd(fisher.regularised(fisher.assemble(Fb), opts.prior_info))
         g = fisher.gradient(truth[t], anchors, aa, gg, Finv, p.gamma, "exact", "network")
         for k in range(len(scen.agents)):
             f = record["f_is"][t, k]

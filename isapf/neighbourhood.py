@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from isapf import detmath
 from isapf.params import Params
 
 #: Above every |z| that `isapf.rng.normal` can return: Box-Muller's radius is at most
@@ -20,7 +21,7 @@ Z_MAX = 8.6
 
 def hearing_range(p: Params) -> float:
     """No link longer than this (m) is ever heard: d <= sens_range 10^(sigma Z_MAX / 10 n_p)."""
-    return p.sens_range * 10.0 ** (p.sigma_db * Z_MAX / (10.0 * p.n_p)) * (1.0 + 1e-9)
+    return p.sens_range * float(detmath.exp10(p.sigma_db * Z_MAX / (10.0 * p.n_p))) * (1.0 + 1e-9)
 
 
 def bounded(k: int, n_agents: int) -> bool:

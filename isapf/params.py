@@ -7,10 +7,10 @@ Plain frozen dataclasses: a scenario carries its `Params`; a run carries its `Op
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
+from isapf.detmath import LN10
 from isapf.options import (
     ATTRACTIONS,
     ESTIMATORS,
@@ -57,12 +57,13 @@ class Params:
     @property
     def gamma(self) -> float:
         """gamma = ((10 n_p) / (sigma_dB ln 10))^2 (errata 2)."""
-        return ((10.0 * self.n_p) / (self.sigma_db * math.log(10.0))) ** 2
+        g = (10.0 * self.n_p) / (self.sigma_db * LN10)
+        return g * g
 
     @property
     def range_sd_factor(self) -> float:
         """S: the log-normal range std is about S * d (errata 9)."""
-        return self.sigma_db * math.log(10.0) / (10.0 * self.n_p)
+        return self.sigma_db * LN10 / (10.0 * self.n_p)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

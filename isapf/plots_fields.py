@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from agent import brain as agent_brain
-from isapf import controller, fisher
+from isapf import controller, detmath, fisher
 from isapf.options import Options
 from isapf.plots_base import (
     FORCE_COLORS,
@@ -94,7 +94,7 @@ def force_grid(
     F = fisher.regularised(
         fisher.assemble(fisher.fim_blocks(A, anchors, aa, gg, p.gamma)), o.prior_info
     )
-    Finv = fisher.inv_spd(F)
+    Finv = detmath.inv_spd(F)
 
     def grad() -> np.ndarray:
         return fisher.gradient(A, anchors, aa, gg, Finv, p.gamma, o.gradient, o.objective)[:, k]

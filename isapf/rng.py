@@ -13,6 +13,8 @@ import hashlib
 
 import numpy as np
 
+from isapf import detmath
+
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
@@ -86,7 +88,7 @@ def normal(seed: int | np.ndarray, stream: int, *keys: np.ndarray | int) -> np.n
     with np.errstate(over="ignore"):
         u1 = _unit(_mix(h ^ _C1))
         u2 = _unit(_mix(h ^ _C2))
-    return np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
+    return np.sqrt(-2.0 * detmath.log(u1)) * detmath.cos2pi(u2)
 
 
 def drop(seed: int, probability: float, step: int, node: str, message: int) -> bool:

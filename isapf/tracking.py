@@ -15,9 +15,9 @@ Pure and batched over any leading dimensions, like the brain.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
+
+from isapf import detmath
 
 
 def _inv2(A: np.ndarray) -> np.ndarray:
@@ -83,7 +83,7 @@ def map_update(
     d_hat = np.where(mask, d_hat, 1.0)
     ref_pos = np.where(mask[..., None], ref_pos, 0.0)
     w = mask / (S * S + 0.5 * np.where(mask, ref_var, 0.0) / (d_hat * d_hat))
-    ln_d = np.log(d_hat)
+    ln_d = detmath.log(d_hat)
     Lam = _inv2(P_pred)
     lxx, lxy, lyy = Lam[..., 0, 0], Lam[..., 0, 1], Lam[..., 1, 1]
     rx, ry = ref_pos[..., 0], ref_pos[..., 1]
@@ -94,7 +94,7 @@ def map_update(
         dx = px[..., None] - rx
         dy = py[..., None] - ry
         rho2 = np.maximum(dx * dx + dy * dy, 1e-18)
-        r = ln_d - 0.5 * np.log(rho2)
+        r = ln_d - 0.5 * detmath.log(rho2)
         jx = dx / rho2  # d ln rho / dp
         jy = dy / rho2
         ex = px - qx
@@ -157,7 +157,7 @@ def confidence_radius(cov: np.ndarray, confidence: float) -> np.ndarray:
     a, b, d = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
     half = 0.5 * (a + d)
     lam = half + np.sqrt(np.maximum(0.25 * (a - d) ** 2 + b * b, 0.0))
-    return np.sqrt(np.maximum(lam, 0.0) * (-2.0 * math.log1p(-confidence)))
+    return np.sqrt(np.maximum(lam, 0.0) * (-2.0 * float(detmath.log(1.0 - confidence))))
 
 
 def nees(err: np.ndarray, cov: np.ndarray) -> np.ndarray:

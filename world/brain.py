@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from isapf import channel, controller, fisher, rng
+from isapf import channel, controller, detmath, fisher, rng
 from isapf.observation import LinkFaults, Obs
 from isapf.params import Options, Params
 from isapf.scenario import Scenario
@@ -172,4 +172,4 @@ def true_crb(cfg: WorldConfig, truth: np.ndarray) -> np.ndarray:
         fisher.assemble(fisher.fim_blocks(truth, cfg.anchors, aa, gg, cfg.params.gamma)),
         cfg.prior_info,
     )
-    return np.sqrt(fisher.trace(fisher.inv_spd(F)) / truth.shape[-2])
+    return np.sqrt(fisher.trace(detmath.inv_spd(F)) / truth.shape[-2])
