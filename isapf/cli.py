@@ -17,6 +17,7 @@ from isapf import options
 from isapf.cmdline import EXIT_RUNTIME, HelpFormatter, UsageError, load_scenario, run_parser
 from isapf.cpupolicy import cpu_policy_of
 from isapf.protocol import swarm_name
+from isapf.provenance import platform_tag
 
 if TYPE_CHECKING:
     from isapf.faults import Fault, FaultPlan
@@ -148,7 +149,8 @@ def _print_run(s: dict[str, Any], out: Path) -> None:
         f"{'completed' if s['completed'] else 'NOT completed'} in {s['steps']} steps "
         f"({s['wall_s']:.1f} s); {crb}"
         + (f"; rmse mean {rm:.3f} m" if rm is not None else "")
-        + f"\n  {agents}\n  truth_digest {s['truth_digest']}\n  -> {out}/"
+        + f"\n  {agents}\n  truth_digest {s['truth_digest']}"
+        + f"\n  platform {platform_tag(s.get('provenance'))}\n  -> {out}/"
     )
 
 

@@ -13,6 +13,7 @@ import numpy as np
 from isapf import __version__
 from isapf.digest import truth_digest
 from isapf.params import Options
+from isapf.provenance import provenance
 from isapf.scenario import Scenario
 
 
@@ -76,6 +77,7 @@ def build(
         "params": scen.params.to_dict(),
         "reconstruction": scen.reconstruction,
         "version": __version__,
+        "provenance": provenance(wall_s),
     }
     if extra:
         s.update(extra)
