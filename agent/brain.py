@@ -80,7 +80,7 @@ class Report:
 def initial_state(cfg: AgentConfig, start: np.ndarray) -> AgentState:
     """At step 0 an agent knows where it was put: its start, with the motion-noise variance."""
     shape = start.shape[:-1]
-    v0 = np.full(shape, 2.0 * cfg.params.sigma_tr**2)
+    v0 = np.full(shape, 2.0 * (cfg.params.sigma_tr * cfg.params.sigma_tr))
     cov = cus = None
     if cfg.options.filter == "ekf":
         cov = np.broadcast_to(0.5 * v0[..., None, None] * np.eye(2), (*shape, 2, 2)).copy()
@@ -139,7 +139,7 @@ def is_gradient(cfg: AgentConfig, est: np.ndarray, obs: Obs, onehot: np.ndarray)
     positions = np.where(onehot[..., None], est[..., None, :], obs.n_pos)
     aa = onehot[..., :, None] & obs.a_heard[..., None, :]
     dj = positions[..., :, None, :] - positions[..., None, :, :]
-    near = (dj[..., 0] ** 2 + dj[..., 1] ** 2) <= p.sens_range**2
+    near = (dj[..., 0] ** 2 + dj[..., 1] ** 2) <= p.sens_range * p.sens_range
     eye = np.eye(cfg.n_agents, dtype=bool)
     gg = (
         (onehot[..., :, None] & nh[..., None, :])
@@ -368,7 +368,7 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
     f_a, f_r, f_is = (np.where(moving[..., None], f, 0.0) for f in (f_a, f_r, f_is))
     u = controller.command(f_a + f_r + f_is, p.mu, o.u_max)
 
-    beacon_var = np.where(moving, var + 2.0 * p.sigma_tr**2, var)
+    beacon_var = np.where(moving, var + 2.0 * (p.sigma_tr * p.sigma_tr), var)
     info = anchor_information(est, obs.a_pos, obs.a_heard, p.gamma)
     new = AgentState(
         est=est,

@@ -413,11 +413,11 @@ def _newton(
         if not (ok and _isfinite(sx) and _isfinite(sy)):
             sx = sy = 0.0
         d2 = sx * sx + sy * sy
-        small = d2 < _STEP_TOL**2 * (1.0 + px * px + py * py)
+        small = d2 < (_STEP_TOL * _STEP_TOL) * (1.0 + px * px + py * py)
         nx, ny = px + sx, py + sy
         new = _eval(nx, ny, *args)
         worse = not small and not (new[0] <= cost)
-        if worse and d2 < _ROUNDOFF_STEP**2:
+        if worse and d2 < _ROUNDOFF_STEP * _ROUNDOFF_STEP:
             small, worse = True, False
         step = 1.0
         while worse and step > 1e-6:
@@ -597,7 +597,7 @@ def _is_gradient(
     gamma = p.gamma
     na = cfg.n_agents
     pos = [[ex, ey] if j == k else n_pos[j] for j in range(na)]
-    r2 = p.sens_range**2
+    r2 = p.sens_range * p.sens_range
     # links: own anchors; own <-> heard neighbours; heard neighbours among themselves
     gg = [[False] * na for _ in range(na)]
     for i in range(na):
@@ -1004,7 +1004,7 @@ def advance(cfg: brain.AgentConfig, mem: Mem, obs: Lists) -> Out:
         n = _sqrt(ux_ * ux_ + uy_ * uy_)
         scale = o.u_max / (n if n > 0 else 1.0) if n > o.u_max else 1.0
         ux_, uy_ = ux_ * scale, uy_ * scale
-    beacon_var = var + 2.0 * p.sigma_tr**2 if not done else var
+    beacon_var = var + 2.0 * (p.sigma_tr * p.sigma_tr) if not done else var
 
     # own anchor information at the estimate (brain.anchor_information)
     gamma = p.gamma

@@ -189,12 +189,12 @@ def _gauss_newton(
         # converged elements take their (tiny) step without a cost test: at the optimum the
         # cost cannot go down any more and round-off would send them into halving
         d2 = sx * sx + sy * sy
-        small = d2 < _STEP_TOL**2 * (1.0 + px * px + py * py)
+        small = d2 < (_STEP_TOL * _STEP_TOL) * (1.0 + px * px + py * py)
         nx, ny = px + sx, py + sy
         new = _eval(nx, ny, *args)
         worse = active & ~small & ~(new[0] <= cost)
         # a sub-micron step whose cost went up is round-off at the optimum: converged
-        flat = worse & (d2 < _ROUNDOFF_STEP**2)
+        flat = worse & (d2 < _ROUNDOFF_STEP * _ROUNDOFF_STEP)
         small = small | flat
         worse = worse & ~flat
         step = 1.0

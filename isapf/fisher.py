@@ -266,10 +266,10 @@ def _paper_derivatives(
         dx, dy = r[..., 0], r[..., 1]
         d6 = d2 * d2 * d2
         g = gamma * m / d6
-        xx_x = g * (2.0 * dx * d2 - cubic * dx**3)
+        xx_x = g * (2.0 * dx * d2 - cubic * (dx * dx * dx))
         xy_x = g * (dy * (d2 - 4.0 * dx**2))
         yy_x = g * (-4.0 * dx * dy**2)
-        yy_y = g * (2.0 * dy * d2 - cubic * dy**3)
+        yy_y = g * (2.0 * dy * d2 - cubic * (dy * dy * dy))
         xy_y = g * (dx * (d2 - 4.0 * dy**2))
         xx_y = g * (-4.0 * dy * dx**2)
         return xx_x, xy_x, yy_x, xx_y, xy_y, yy_y

@@ -234,7 +234,7 @@ def beacons_of(
     info = np.zeros((1, na, 3))
     fresh = np.zeros(na, dtype=bool)
     starts = scen.starts()
-    v0 = 2.0 * scen.params.sigma_tr**2
+    v0 = 2.0 * (scen.params.sigma_tr * scen.params.sigma_tr)
     for s in presence.agents.values():
         r = s.report
         if r is None:
