@@ -63,6 +63,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise UsageError(str(e)) from None
         if args.tls and not args.secure:
             raise UsageError("--tls: needs --secure")
+        if args.control and args.view is None:
+            raise UsageError("--control: needs --view")
         if args.secure and args.connect:
             raise UsageError(
                 "--secure: secures the embedded router; to join a router of your own, "
@@ -93,6 +95,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             timeout=args.timeout,
             restart=args.restart,
             view=args.view,
+            view_control=args.control,
             secure=args.secure,
             tls=args.tls,
         )
@@ -194,7 +197,7 @@ def add_run(sub: Any) -> None:
     from isapf import view_cli
 
     view_cli.add_view_flag(
-        p, "also serve the run live (an `isapf view` process beside it, with --control)"
+        p, "also serve the run live (an `isapf view` process beside it)", control=True
     )
     options.add_args(p, "run")
     p.set_defaults(func=cmd_run)

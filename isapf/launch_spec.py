@@ -40,6 +40,7 @@ class LaunchSpec:
     timeout: float | None = None
     restart: str = "never"
     view: int | None = None  # serve the run live on this port (`isapf view` beside it)
+    view_control: bool = False  # ... with pause/resume/stop (`--control`)
     secure: bool = False
     tls: bool = False
 

@@ -168,17 +168,23 @@ class Launcher(RunProgress):
 
     def start_view(self, common: list[str], port: int) -> None:
         """`isapf run --view PORT`: an observer process beside the run (it may die: the run
-        goes on without it)."""
-        from isapf.view_cli import page_port_for, view_argv
+        goes on without it); read-only unless --control; secured, behind the run's token
+        (secrets/view-token) and, with --tls, over wss/https with the run's certificate."""
+        from isapf import view_cli as vc
 
-        argv = [sys.executable, "-m", "isapf.cli", "view", *common, *view_argv(port)]
+        token_file = tls = None
+        if self.secrets is not None:
+            token_file = vc.write_token(self.secrets.dir)
+            if self.spec.tls:
+                tls = vc.view_tls_files(self.secrets.client("observer"))
+        extra = vc.view_argv(port, control=self.spec.view_control, token_file=token_file, tls=tls)
+        argv = [sys.executable, "-m", "isapf.cli", "view", *common, *extra]
         self.procs.start("view", "view", argv)
-        page = page_port_for(port, None)
-        print(
-            f"isapf: view: Foxglove ws://127.0.0.1:{port}, page http://127.0.0.1:{page}/",
-            file=sys.stderr,
-            flush=True,
-        )
+        tok = vc.read_token(token_file) if token_file is not None else None
+        ws = vc.page_url("127.0.0.1", port, tok, tls is not None).replace("http", "ws", 1)
+        page = vc.page_url("127.0.0.1", vc.page_port_for(port, None), tok, tls is not None)
+        ro = "" if self.spec.view_control else " (read-only; --control for pause/resume/stop)"
+        print(f"isapf: view: Foxglove {ws}, page {page}{ro}", file=sys.stderr, flush=True)
 
     # -- running ---------------------------------------------------------------------------
     def run(self) -> dict[str, Any]:

@@ -16,6 +16,89 @@ from isapf.zsession import add_connection_args, connect_list, env, setup_logging
 
 #: Foxglove's usual WebSocket port; the page is served on the next one.
 DEFAULT_PORT = 8765
+#: The Foxglove/Lichtblick layout shipped with the view (package data).
+LAYOUT = "foxglove-layout.json"
+#: The environment variable that may carry the view's token (never argv).
+TOKEN_ENV = "ISAPF_VIEW_TOKEN"
+
+
+def layout_path() -> str:
+    """Where the installed Foxglove/Lichtblick layout file is (a 3-D panel on `scene`, plots
+    of the CRB and the RMSE, the events)."""
+    from importlib import resources
+
+    return str(resources.files("isapf") / "page" / LAYOUT)
+
+
+def new_token() -> str:
+    """A fresh random token for the view (192 bits, URL-safe)."""
+    import secrets
+
+    return secrets.token_urlsafe(24)
+
+
+def write_token(directory: Path) -> Path:
+    """A fresh token in `directory`/view-token, owner-only (a secured run's secrets/)."""
+    import os
+
+    path = Path(directory) / "view-token"
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(new_token() + "\n")
+    os.chmod(path, 0o600)
+    return path
+
+
+def read_token(path: str | Path) -> str:
+    """A token file's token (its first line); a missing, unreadable or empty file is bad input."""
+    from isapf.cmdline import UsageError
+
+    try:
+        tok = Path(path).read_text().strip().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise UsageError(f"--token-file {path}: {e}") from None
+    if not tok or not tok[0].strip() or any(c.isspace() for c in tok[0].strip()):
+        raise UsageError(f"--token-file {path}: expected one token on the first line")
+    return tok[0].strip()
+
+
+def view_tls_files(client_config: str | Path) -> tuple[Path, Path]:
+    """The certificate and key the view serves wss/https with in a `--secure --tls` run: the
+    run's own, from the view's login (its client config file, where `isapf secrets` put them
+    inline), as PEM files beside it (owner-only); a `view-cert.pem`/`view-key.pem` already
+    there (a certificate made for serving) is used as it is."""
+    import base64
+    import os
+
+    d = Path(client_config).parent
+    cert, key = d / "view-cert.pem", d / "view-key.pem"
+    if cert.exists() and key.exists():
+        return cert, key
+    tls = json.loads(Path(client_config).read_text())["transport"]["link"]["tls"]
+    for path, field in ((cert, "connect_certificate_base64"), (key, "connect_private_key_base64")):
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "wb") as f:
+            f.write(base64.b64decode(tls[field]))
+    return cert, key
+
+
+def _read_tls(cert: str | None, key: str | None) -> tuple[bytes, bytes] | None:
+    from isapf.cmdline import UsageError
+
+    if cert is None and key is None:
+        return None
+    if cert is None or key is None:
+        raise UsageError("--tls-cert and --tls-key go together")
+    out = []
+    for flag, path in (("--tls-cert", cert), ("--tls-key", key)):
+        try:
+            data = Path(path).read_bytes()
+        except OSError as e:
+            raise UsageError(f"{flag} {path}: {e}") from None
+        if b"-----BEGIN" not in data:
+            raise UsageError(f"{flag} {path}: not a PEM file")
+        out.append(data)
+    return out[0], out[1]
 
 
 def page_port_for(port: int, page_port: int | None) -> int:
@@ -51,10 +134,18 @@ def serve(
     recording: Path | None = None,
     speed: float = 1.0,
     stop: threading.Event | None = None,
+    token: str | None = None,
+    tls: tuple[bytes, bytes] | None = None,
 ) -> int:
-    """Serve a swarm (`connect`) or a recording (`recording`) until `stop` (or a signal)."""
+    """Serve a swarm (`connect`) or a recording (`recording`) until `stop` (or a signal).
+
+    With `token`, the page and the WebSocket refuse a request without it; with `tls` (PEM
+    certificate and key), both are served over TLS (https, wss)."""
+    import ssl
+
     from isapf.cmdline import UsageError
-    from isapf.viewer import SUBPROTOCOL, FoxgloveServer, LiveState, Mailbox, Pump, SwarmFeed
+    from isapf.viewer import SUBPROTOCOLS, FoxgloveServer, LiveState, Mailbox, Pump, SwarmFeed
+    from isapf.view_ws import server_ssl_context
 
     if not 0.1 <= max_rate <= 1000:
         raise UsageError(f"--max-rate {max_rate:g}: expected 0.1 .. 1000 rounds per second")
@@ -79,14 +170,22 @@ def serve(
                 if isinstance(scen, dict) and "agents" in scen:
                     state.set_scenario(scen)
     try:
+        page_ssl = server_ssl_context(*tls) if tls is not None else None
+    except (ssl.SSLError, OSError) as e:
+        if session is not None:
+            session.close()
+        raise UsageError(f"--tls-cert/--tls-key: {e}") from None
+    try:
         fx = FoxgloveServer(
             host=host,
             port=port,
             name=f"isapf {swarm}",
             ctl=feed.ctl if feed is not None else None,
             control=control and feed is not None,
+            token=token,
+            tls=tls,
         )
-    except RuntimeError as e:  # the SDK's error for a port in use
+    except (RuntimeError, OSError) as e:  # a port in use
         if session is not None:
             session.close()
         raise UsageError(f"--port {port}: {e}") from None
@@ -100,21 +199,26 @@ def serve(
 
         cfg = {
             "ws_port": fx.port,
-            "subprotocol": SUBPROTOCOL,
+            "subprotocols": list(SUBPROTOCOLS),
+            "tls": tls is not None,
+            "token": token,
             "swarm": swarm,
             "control": bool(control and feed is not None),
             "source": "recording" if recording is not None else "swarm",
         }
+        kw: dict[str, Any] = {"token": token, "ssl_context": page_ssl}
         try:
-            pages = PageServer(host, page_port_for(port, page_port), cfg).start()
+            pages = PageServer(host, page_port_for(port, page_port), cfg, **kw).start()
         except OSError as e:
             if page_port is not None:
                 fx.stop()
                 raise UsageError(f"--page-port {page_port}: {e}") from None
-            pages = PageServer(host, 0, cfg).start()  # PORT + 1 is taken: any free one
-    where = f"page http://{host}:{pages.port}/" if pages is not None else "no page"
+            pages = PageServer(host, 0, cfg, **kw).start()  # PORT + 1 is taken: any free one
+    where = f"page {page_url(host, pages.port, token, tls is not None)}" if pages else "no page"
+    ro = "" if control and feed is not None else ", read-only"
     print(
-        f"isapf view: swarm {swarm}: Foxglove ws://{host}:{fx.port} ({SUBPROTOCOL}), {where}",
+        f"isapf view: swarm {swarm}: Foxglove {fx.url(host)} ({' or '.join(SUBPROTOCOLS)}"
+        f"{ro}), {where}\nisapf view: Foxglove/Lichtblick layout: {layout_path()}",
         file=sys.stderr,
         flush=True,
     )
@@ -154,6 +258,29 @@ def serve(
     return 0
 
 
+def page_url(host: str, port: int, token: str | None, tls: bool) -> str:
+    """The page's URL, with the token when there is one."""
+    from urllib.parse import quote
+
+    tok = f"?token={quote(token)}" if token else ""
+    return f"{'https' if tls else 'http'}://{host}:{port}/{tok}"
+
+
+def view_token(args: argparse.Namespace) -> str | None:
+    """The view's token: --token-file's, else $ISAPF_VIEW_TOKEN, else a fresh one when the
+    view logs in (a secured swarm: its page and WebSocket are not left open), else none."""
+    import os
+
+    if getattr(args, "token_file", None):
+        return read_token(args.token_file)
+    env_tok = os.environ.get(TOKEN_ENV, "").strip()
+    if env_tok:
+        return env_tok
+    if getattr(args, "zenoh_config", None) or getattr(args, "user", None):
+        return new_token()
+    return None
+
+
 def _stop_on_signals() -> threading.Event:
     stop = threading.Event()
 
@@ -190,6 +317,8 @@ def cmd_view(args: argparse.Namespace) -> int:
         },
         join_timeout=args.join_timeout,
         stop=_stop_on_signals(),
+        token=view_token(args),
+        tls=_read_tls(args.tls_cert, args.tls_key),
     )
 
 
@@ -214,6 +343,20 @@ def add_serving_args(p: argparse.ArgumentParser) -> None:
         help="publishing rounds per second; in between, only the newest message of each "
         "topic is kept (older ones are dropped, never queued)",
     )
+    g.add_argument(
+        "--token-file",
+        metavar="FILE",
+        help="the token the page and the WebSocket ask for (?token=... in their URLs): the "
+        f"first line of FILE (a secured run's secrets/view-token), else ${TOKEN_ENV}; a view "
+        "that logs in (--zenoh-config, --user) makes a fresh one; otherwise none",
+    )
+    g.add_argument(
+        "--tls-cert",
+        metavar="PEM",
+        help="serve wss:// and https:// with this certificate (with --tls-key); "
+        "`isapf run --secure --tls --view` uses the run's own",
+    )
+    g.add_argument("--tls-key", metavar="PEM", help="the private key of --tls-cert (PKCS#8 PEM)")
 
 
 def add_parser(sub: Any) -> None:
@@ -224,10 +367,13 @@ def add_parser(sub: Any) -> None:
         "view",
         help="watch a running swarm live (Foxglove WebSocket and a page of its own)",
         description="An observer node: joins a swarm read-only and serves the Foxglove "
-        "WebSocket protocol (subprotocol foxglove.sdk.v1) with the recording's topics, schemas "
-        "and 3-D scene, and a page of its own on the next port. Open Foxglove, 'Open "
-        "connection', ws://HOST:PORT; or the page in a browser. It drops frames rather than "
-        "queue them: a slow or vanished viewer costs the swarm nothing.",
+        "WebSocket protocol (subprotocol foxglove.sdk.v1 or foxglove.websocket.v1, so "
+        "Foxglove, Lichtblick and older Foxglove Studio connect) with the recording's topics, "
+        "schemas and 3-D scene, and a page of its own on the next port. Open Foxglove or "
+        "Lichtblick, 'Open connection', the ws:// URL it prints, and import the layout file it "
+        "names; or the page in a browser. Read-only unless --control. It drops frames rather "
+        "than queue them: a slow or vanished viewer costs the swarm nothing (SECURITY.md, "
+        "'The view').",
         formatter_class=HelpFormatter,
     )
     p.add_argument(
@@ -262,7 +408,8 @@ def add_parser(sub: Any) -> None:
 # -- the --view flags of run and replay --------------------------------------------------------
 
 
-def add_view_flag(p: argparse.ArgumentParser, what: str) -> None:
+def add_view_flag(p: argparse.ArgumentParser, what: str, *, control: bool = False) -> None:
+    """`--view [PORT]` (and with `control`, the run's `--control` for its view)."""
     p.add_argument(
         "--view",
         type=_port,
@@ -272,6 +419,13 @@ def add_view_flag(p: argparse.ArgumentParser, what: str) -> None:
         help=f"{what}: Foxglove WebSocket on PORT (default {DEFAULT_PORT} "
         "when given without one), the page on PORT + 1 (isapf view --help)",
     )
+    if control:
+        p.add_argument(
+            "--control",
+            action="store_true",
+            help="with --view: the view offers pause/resume/stop (Foxglove services, page "
+            "buttons); without it the view is read-only, secured or not (SECURITY.md)",
+        )
 
 
 def replay_view(args: argparse.Namespace) -> int:
@@ -295,9 +449,23 @@ def replay_view(args: argparse.Namespace) -> int:
         recording=mcap,
         speed=args.speed,
         stop=_stop_on_signals(),
+        token=view_token(args),
+        tls=_read_tls(args.tls_cert, args.tls_key),
     )
 
 
-def view_argv(port: int, *, control: bool = True) -> list[str]:
-    """The launcher's extra flags for its view child (`isapf run --view PORT`)."""
-    return ["--port", str(port), *(["--control"] if control else [])]
+def view_argv(
+    port: int,
+    *,
+    control: bool = False,
+    token_file: Path | None = None,
+    tls: tuple[Path, Path] | None = None,
+) -> list[str]:
+    """The launcher's extra flags for its view child (`isapf run --view PORT`): read-only
+    unless `control`; a secured run's token file and, with --tls, its certificate."""
+    argv = ["--port", str(port), *(["--control"] if control else [])]
+    if token_file is not None:
+        argv += ["--token-file", str(token_file)]
+    if tls is not None:
+        argv += ["--tls-cert", str(tls[0]), "--tls-key", str(tls[1])]
+    return argv

@@ -25,8 +25,12 @@ from isapf.protocol import MAX_PAYLOAD, BadMessage, Rejects, decode, encode
 
 log = logging.getLogger("isapf.view")
 
-#: The WebSocket subprotocol of the Foxglove SDK's server.
-SUBPROTOCOL = "foxglove.sdk.v1"
+#: The WebSocket subprotocols the view accepts (isapf/view_ws.py): the SDK's, and the spec's.
+SUBPROTOCOLS = ("foxglove.sdk.v1", "foxglove.websocket.v1")
+SUBPROTOCOL = SUBPROTOCOLS[0]
+#: Swarm-independent copies of the metrics and the events (only sent to a client that
+#: subscribed to them), so that one Foxglove layout file fits every run (isapf/page/).
+METRICS_ALIAS, EVENTS_ALIAS = "metrics", "events"
 #: Control verbs the view offers as Foxglove services (with --control), and the read-only one.
 CONTROL_VERBS = ("pause", "resume", "stop")
 #: Events kept between two publishing rounds; older ones are dropped (and counted).
@@ -147,7 +151,10 @@ class LiveState:
             return []
         want = wants or (lambda _t, _k: True)
         self.counts[kind] += 1
-        out = [Output(key, kind, dumps(m), ns)] if want(key, kind) else []
+        data = dumps(m)
+        out = [Output(key, kind, data, ns)] if want(key, kind) else []
+        if kind == "event" and want(EVENTS_ALIAS, kind):
+            out.append(Output(EVENTS_ALIAS, kind, data, ns))
         scene = want(SCENE_TOPIC, "scene")
         upd = self._scene.update(kind, m, ns) if scene or kind == "truth" else None
         if scene and upd is not None and upd["entities"]:
@@ -159,10 +166,16 @@ class LiveState:
                 del self._truths[s]
         elif kind == "report":
             self._reports[str(m["id"])] = m
-        if kind in ("truth", "report") and want(self.metrics_topic, "metrics"):
+        if kind in ("truth", "report") and (
+            want(self.metrics_topic, "metrics") | want(METRICS_ALIAS, "metrics")
+        ):
             met = self._metrics(ns)
             if met is not None:
-                out.append(Output(self.metrics_topic, "metrics", dumps(met), ns))
+                mdata = dumps(met)
+                if want(self.metrics_topic, "metrics"):
+                    out.append(Output(self.metrics_topic, "metrics", mdata, ns))
+                if want(METRICS_ALIAS, "metrics"):
+                    out.append(Output(METRICS_ALIAS, "metrics", mdata, ns))
         return out
 
     def _metrics(self, ns: int) -> dict[str, Any] | None:
@@ -187,7 +200,11 @@ class LiveState:
 
 class FoxgloveServer:
     """The Foxglove SDK's WebSocket server, with a channel per topic made on first use, and
-    the control plane as services (`ctl/status`, and with control `ctl/pause|resume|stop`)."""
+    the control plane as services (`ctl/status`, and with control `ctl/pause|resume|stop`).
+
+    The SDK listens on loopback at a port of its own; clients reach it through the front door
+    (isapf/view_ws.py) on `host:port`, which accepts both subprotocols, checks `token` and
+    serves TLS when given a certificate and key (PEM)."""
 
     def __init__(
         self,
@@ -198,29 +215,54 @@ class FoxgloveServer:
         ctl: Callable[[str], bytes] | None = None,
         control: bool = False,
         backlog: int = 64,
+        token: str | None = None,
+        tls: tuple[bytes, bytes] | None = None,
     ) -> None:
         import foxglove
         from foxglove.websocket import Capability
 
+        from isapf.view_ws import FrontDoor, server_ssl_context
+
         self._fx = foxglove
         self.ctx = foxglove.Context()
         self._channels: dict[str, Any] = {}
+        self.verbs: tuple[str, ...] = ()
         services = []
         if ctl is not None:
-            verbs = ("status", *(CONTROL_VERBS if control else ()))
-            services = [self._service(v, ctl) for v in verbs]
+            self.verbs = ("status", *(CONTROL_VERBS if control else ()))
+            services = [self._service(v, ctl) for v in self.verbs]
         self.server = foxglove.start_server(
             name=name,
-            host=host,
-            port=port,
+            host="127.0.0.1",
+            port=0,
             context=self.ctx,
             capabilities=[Capability.Services] if services else [],
             supported_encodings=["json"],
             services=services or None,
             message_backlog_size=backlog,
         )
-        self.port = int(self.server.port)
+        self.sdk_port = int(self.server.port)
+        self.tls = tls is not None
+        try:
+            self.door = FrontDoor(
+                host,
+                port,
+                self.sdk_port,
+                token=token,
+                ssl_context=server_ssl_context(*tls) if tls is not None else None,
+            )
+        except BaseException:
+            self.server.stop()
+            raise
+        self.port = self.door.port
         self.sent = 0
+
+    def url(self, host: str) -> str:
+        """The endpoint's URL for Foxglove (with the token when there is one)."""
+        from urllib.parse import quote
+
+        tok = f"/?token={quote(self.door.token)}" if self.door.token else ""
+        return f"{'wss' if self.tls else 'ws'}://{host}:{self.port}{tok}"
 
     def _service(self, verb: str, ctl: Callable[[str], bytes]) -> Any:
         from foxglove import MessageSchema, Schema, Service, ServiceSchema
@@ -238,6 +280,8 @@ class FoxgloveServer:
         )
 
         def handler(_request: Any) -> bytes:
+            if verb not in self.verbs:  # never offered: refused, whatever the client sends
+                raise RuntimeError(f"ctl/{verb} is not offered by this view")
             return ctl(verb)
 
         return Service(
@@ -270,6 +314,7 @@ class FoxgloveServer:
         self.sent += 1
 
     def stop(self) -> None:
+        self.door.stop()
         self.server.stop()
 
 

@@ -39,8 +39,10 @@ function rgba(c, a) {
 }
 
 function connect(cfg) {
-  const url = `ws://${location.hostname}:${cfg.ws_port}`;
-  const ws = new WebSocket(url, [cfg.subprotocol]);
+  // the run's token (a secured run): the WebSocket asks for it as the page did
+  const tok = cfg.token ? `/?token=${encodeURIComponent(cfg.token)}` : "";
+  const url = `${cfg.tls ? "wss" : "ws"}://${location.hostname}:${cfg.ws_port}${tok}`;
+  const ws = new WebSocket(url, cfg.subprotocols);
   ws.binaryType = "arraybuffer";
   S.ws = ws;
   ws.onopen = () => { $("conn").textContent = "connected"; $("conn").className = "ok"; };
@@ -334,8 +336,11 @@ setInterval(() => { if (S.dirty) { S.dirty = false; draw(); } }, 100);
 window.addEventListener("resize", () => { S.dirty = true; });
 for (const verb of ["pause", "resume", "stop"]) $(verb).onclick = () => call(verb);
 
-fetch("config.json").then((r) => r.json()).then((cfg) => {
+fetch("config.json").then((r) => {
+  if (!r.ok) throw new Error(`config.json: HTTP ${r.status}`);
+  return r.json();
+}).then((cfg) => {
   $("swarm").textContent = cfg.swarm + (cfg.source === "recording" ? " (recording)" : "");
   if (!cfg.control) $("ctlnote").textContent = "control: read-only view";
   connect(cfg);
-});
+}).catch((e) => { $("conn").textContent = String(e); $("conn").className = "bad"; });
