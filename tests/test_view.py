@@ -1,23 +1,39 @@
 """`isapf view`: the Foxglove WebSocket view of a live swarm, its page, and that a viewer
-costs the swarm nothing (the truth digest of a watched run is the in-process engine's)."""
+costs the swarm nothing (the truth digest of a watched run is the in-process engine's); both
+Foxglove subprotocols (also with Foxglove's own client library, `@foxglove/ws-protocol`);
+a secured run's view: read-only, behind the run's token, over TLS."""
 
 from __future__ import annotations
 
+import base64
+import fcntl
 import json
 import os
 import re
+import shutil
 import signal
+import ssl
 import subprocess
 import sys
 import time
+import urllib.error
+import urllib.request
 from pathlib import Path
 
 import pytest
 from swarm_util import ISAPF, kill_tree, run_cli, summary, swarm_name
-from view_util import Chromium, FoxgloveClient, chromium_binary
+from view_util import (
+    LEGACY_SUBPROTOCOL,
+    SUBPROTOCOL,
+    Chromium,
+    FoxgloveClient,
+    chromium_binary,
+    ws_connect,
+)
+from websockets.exceptions import InvalidStatus
 
 from isapf.protocol import encode
-from isapf.viewer import LiveState, Mailbox
+from isapf.viewer import EVENTS_ALIAS, METRICS_ALIAS, FoxgloveServer, LiveState, Mailbox
 from isapf.zsession import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -74,7 +90,9 @@ def test_live_state_derives_the_recordings_scene_and_metrics():
     ids = {e["id"] for e in json.loads(out[1].data)["entities"]}
     assert {"anchors", "waypoints/a1", "agent/a1/truth", "agent/a1/path"} <= ids
     out = st.handle("isapf/x/agent/a1/report", _report(0), 2)
-    assert [o.topic for o in out] == ["isapf/x/agent/a1/report", "scene", "isapf/x/world/metrics"]
+    topics = [o.topic for o in out]
+    assert topics == ["isapf/x/agent/a1/report", "scene", "isapf/x/world/metrics", "metrics"]
+    assert out[2].data == out[3].data  # the swarm-independent copy, for the layout file
     met = json.loads(out[2].data)
     assert met["step"] == 0 and met["crb"] == 0.5
     assert met["rmse"] == pytest.approx((0.3**2 + 0.4**2) ** 0.5)
@@ -136,6 +154,192 @@ def test_view_bad_flags_exit_2():
     assert p.returncode == 2 and "--max-rate 0" in p.stderr
     p = run_cli(["replay", "/nonexistent/run", "--view", "0"], check=False, timeout=60)
     assert p.returncode == 2 and "/nonexistent/run" in p.stderr
+
+
+# -- the front door: both subprotocols, the token, TLS; the page's token; the layout -----------
+
+
+def _fake_world(verb: str) -> bytes:
+    """What the view's ctl callback returns (the world's reply), for tests without a swarm."""
+    return json.dumps({"ok": True, "verb": verb}).encode()
+
+
+def _refused(url: str, subprotocols: list[str] | None, **kw) -> int:
+    """The HTTP status a WebSocket handshake is refused with."""
+    with pytest.raises(InvalidStatus) as e:
+        ws_connect(url, subprotocols=subprotocols, open_timeout=10, **kw)
+    return e.value.response.status_code
+
+
+def test_the_view_takes_either_foxglove_subprotocol_and_refuses_without_the_token():
+    fx = FoxgloveServer(host="127.0.0.1", port=0, name="t", ctl=_fake_world, token="s3cret")
+    try:
+        url = f"ws://127.0.0.1:{fx.port}/?token=s3cret"
+        assert fx.url("127.0.0.1") == url
+        for offered in ((LEGACY_SUBPROTOCOL,), (SUBPROTOCOL,), (LEGACY_SUBPROTOCOL, SUBPROTOCOL)):
+            c = FoxgloveClient(url, subprotocols=offered, timeout=10)
+            next(c.messages(timeout=1.0), None)  # serverInfo, advertiseServices
+            assert c.ws.subprotocol == (SUBPROTOCOL if SUBPROTOCOL in offered else offered[0])
+            assert c.server_info is not None and c.server_info["name"] == "t"
+            assert set(c.services) == {"ctl/status"}  # no --control: read-only
+            assert c.call("ctl/status", {}) == {"ok": True, "verb": "status"}
+            c.close()
+        assert fx.door.negotiated == {SUBPROTOCOL: 2, LEGACY_SUBPROTOCOL: 1}
+        base = f"ws://127.0.0.1:{fx.port}"
+        assert _refused(f"{base}/", [LEGACY_SUBPROTOCOL]) == 403
+        assert _refused(f"{base}/?token=s3creT", [SUBPROTOCOL]) == 403
+        assert _refused(f"{base}/?token=", [SUBPROTOCOL]) == 403
+        assert _refused(url, None) == 400  # no subprotocol: not a Foxglove client
+        assert _refused(url, ["foxglove.websocket.v2"]) == 400
+        assert fx.door.refused["token"] == 3
+        # the SDK's own server (loopback, behind the door) takes foxglove.sdk.v1 only: what
+        # Lichtblick and older Foxglove Studio met before the door
+        assert _refused(f"ws://127.0.0.1:{fx.sdk_port}", [LEGACY_SUBPROTOCOL]) == 400
+    finally:
+        fx.stop()
+
+
+def test_with_control_the_view_offers_pause_resume_stop_and_only_then():
+    calls: list[str] = []
+
+    def world(verb: str) -> bytes:
+        calls.append(verb)
+        return _fake_world(verb)
+
+    for control, want in ((False, {"ctl/status"}), (True, {f"ctl/{v}" for v in CTL_ALL})):
+        fx = FoxgloveServer(host="127.0.0.1", port=0, name="t", ctl=world, control=control)
+        try:
+            c = FoxgloveClient(fx.url("127.0.0.1"), subprotocols=(LEGACY_SUBPROTOCOL,))
+            next(c.messages(timeout=1.0), None)
+            assert set(c.services) == want
+            if control:
+                assert c.call("ctl/pause", {}) == {"ok": True, "verb": "pause"}
+            c.close()
+        finally:
+            fx.stop()
+    assert calls == ["pause"]
+
+
+CTL_ALL = ("status", "pause", "resume", "stop")
+
+
+def _pki():
+    from isapf.secrets import make_pki
+
+    return make_pki(["observer"], ["localhost", "127.0.0.1"])
+
+
+def test_the_view_serves_wss_and_https_with_the_given_certificate():
+    from isapf.view_ws import server_ssl_context
+    from isapf.viewpage import PageServer
+
+    pki, other = _pki(), _pki()
+    cert, key = pki.certs["observer"]
+    fx = FoxgloveServer(host="127.0.0.1", port=0, name="t", ctl=_fake_world, tls=(cert, key))
+    pages = PageServer(
+        "127.0.0.1", 0, {"swarm": "x"}, token="tk", ssl_context=server_ssl_context(cert, key)
+    ).start()
+    try:
+        trust = ssl.create_default_context(cadata=pki.ca.decode())
+        assert fx.url("127.0.0.1").startswith("wss://")
+        c = FoxgloveClient(fx.url("127.0.0.1"), subprotocols=(LEGACY_SUBPROTOCOL,), ssl=trust)
+        next(c.messages(timeout=1.0), None)
+        assert c.call("ctl/status", {})["ok"]
+        c.close()
+        with pytest.raises(ssl.SSLCertVerificationError):  # another CA's client
+            ws_connect(
+                fx.url("127.0.0.1"),
+                subprotocols=[SUBPROTOCOL],
+                ssl=ssl.create_default_context(cadata=other.ca.decode()),
+            )
+        with pytest.raises(Exception):  # noqa: B017  plain ws:// on a TLS endpoint
+            ws_connect(f"ws://127.0.0.1:{fx.port}", subprotocols=[SUBPROTOCOL], open_timeout=5)
+        url = f"https://127.0.0.1:{pages.port}/?token=tk"
+        with urllib.request.urlopen(url, context=trust, timeout=10) as r:
+            assert r.status == 200 and b"view.js" in r.read()
+    finally:
+        pages.stop()
+        fx.stop()
+
+
+def _get(url: str, cookie: str | None = None) -> tuple[int, bytes, str | None]:
+    """(status, body, Set-Cookie) of a GET."""
+    req = urllib.request.Request(url, headers={"Cookie": cookie} if cookie else {})
+    try:
+        with urllib.request.urlopen(req, timeout=10) as r:
+            return r.status, r.read(), r.headers.get("Set-Cookie")
+    except urllib.error.HTTPError as e:
+        return e.code, e.read(), None
+
+
+def test_the_page_refuses_a_request_without_the_token():
+    from isapf.viewpage import PageServer, page_bytes
+
+    pages = PageServer("127.0.0.1", 0, {"swarm": "x", "token": "t0k"}, token="t0k").start()
+    try:
+        base = f"http://127.0.0.1:{pages.port}"
+        js = page_bytes("view.js")
+        for path in ("/", "/index.html", "/view.js", "/config.json", "/?token=t0K", "/?token="):
+            status, body, _ = _get(base + path)
+            assert status == 403 and js[:200] not in body and b"t0k" not in body, path
+        assert _get(base + "/view.js", cookie=f"{pages.cookie}=wrong")[0] == 403
+        assert pages.refused == 7
+        status, body, set_cookie = _get(base + "/?token=t0k")
+        assert status == 200 and b'<script src="view.js">' in body
+        assert set_cookie is not None and "HttpOnly" in set_cookie and "SameSite=Strict" in set_cookie
+        cookie = set_cookie.split(";", 1)[0]
+        assert _get(base + "/view.js", cookie)[:2] == (200, js)  # the page's own requests
+        status, body, _ = _get(base + "/config.json", cookie)
+        assert status == 200 and json.loads(body)["token"] == "t0k"
+    finally:
+        pages.stop()
+    open_pages = PageServer("127.0.0.1", 0, {"swarm": "x"}).start()  # no token: open
+    try:
+        assert _get(f"http://127.0.0.1:{open_pages.port}/view.js")[0] == 200
+    finally:
+        open_pages.stop()
+
+
+def _mosaic_leaves(node) -> list[str]:
+    if isinstance(node, str):
+        return [node]
+    return _mosaic_leaves(node["first"]) + _mosaic_leaves(node["second"])
+
+
+def test_the_layout_file_shows_what_the_view_serves():
+    """The shipped Foxglove/Lichtblick layout: a 3-D panel on `scene`, plots of the CRB and
+    the RMSE, the events; each message path names a topic the view serves and a field its
+    messages carry (the swarm-independent copies, so one file fits every run)."""
+    from isapf.view_cli import layout_path
+
+    layout = json.loads(Path(layout_path()).read_text())
+    panels = layout["configById"]
+    assert sorted(_mosaic_leaves(layout["layout"])) == sorted(panels)
+    by_kind: dict[str, list[dict]] = {}
+    for pid, cfg in panels.items():
+        by_kind.setdefault(pid.split("!")[0], []).append(cfg)
+    assert set(by_kind) == {"3D", "Plot", "StateTransitions", "RawMessages"}
+    # what the view sends on its topics
+    st = LiveState("x", {"agents": [{"id": "a1", "waypoints": [[5.0, 5.0]]}], "anchors": []})
+    event = encode({"type": "event", "step": 0, "kind": "node_lost", "node": "a1"})
+    sent: dict[str, dict] = {}
+    for key, payload in (
+        ("isapf/x/world/truth", _truth(0)),
+        ("isapf/x/agent/a1/report", _report(0)),
+        ("isapf/x/world/event", event),
+    ):
+        for o in st.handle(key, payload, 1):
+            sent[o.topic] = json.loads(o.data)
+    assert {METRICS_ALIAS, EVENTS_ALIAS, "scene"} <= set(sent)
+    assert [set(c["topics"]) for c in by_kind["3D"]] == [{"scene"}]
+    paths = [p["value"] for c in by_kind["Plot"] + by_kind["StateTransitions"] for p in c["paths"]]
+    assert {"metrics.crb", "metrics.rmse", "events.kind"} <= set(paths)
+    for path in paths:
+        topic, fld = path.split(".", 1)
+        assert fld in sent[topic], path
+    assert [c["topicPath"] for c in by_kind["RawMessages"]] == [EVENTS_ALIAS]
+    p = run_cli(["view", "--help"], timeout=60)
+    assert "Lichtblick" in p.stdout and "foxglove.websocket.v1" in p.stdout
 
 
 # -- real swarms --------------------------------------------------------------------------------

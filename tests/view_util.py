@@ -17,6 +17,7 @@ from typing import Any
 from websockets.sync.client import ClientConnection, connect
 
 SUBPROTOCOL = "foxglove.sdk.v1"
+LEGACY_SUBPROTOCOL = "foxglove.websocket.v1"
 
 
 def ws_connect(url: str, **kw: Any) -> ClientConnection:
@@ -28,11 +29,17 @@ def ws_connect(url: str, **kw: Any) -> ClientConnection:
 class FoxgloveClient:
     """Connects, records advertised channels, subscribes by topic, decodes JSON messages."""
 
-    def __init__(self, url: str, timeout: float = 30.0) -> None:
+    def __init__(
+        self,
+        url: str,
+        timeout: float = 30.0,
+        subprotocols: tuple[str, ...] = (SUBPROTOCOL,),
+        **kw: Any,
+    ) -> None:
         deadline = time.monotonic() + timeout
         while True:
             try:
-                self.ws = ws_connect(url, subprotocols=[SUBPROTOCOL])  # type: ignore[list-item]
+                self.ws = ws_connect(url, subprotocols=list(subprotocols), **kw)
                 break
             except OSError:
                 if time.monotonic() > deadline:
