@@ -144,8 +144,8 @@ def serve(
     import ssl
 
     from isapf.cmdline import UsageError
-    from isapf.viewer import SUBPROTOCOLS, FoxgloveServer, LiveState, Mailbox, Pump, SwarmFeed
     from isapf.view_ws import server_ssl_context
+    from isapf.viewer import SUBPROTOCOLS, FoxgloveServer, LiveState, Mailbox, Pump, SwarmFeed
 
     if not 0.1 <= max_rate <= 1000:
         raise UsageError(f"--max-rate {max_rate:g}: expected 0.1 .. 1000 rounds per second")

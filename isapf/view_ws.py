@@ -102,9 +102,7 @@ class FrontDoor:
         self.port = started.result(timeout=30)  # raises what binding raised (port in use)
 
     # -- the loop's thread ---------------------------------------------------------------------
-    def _run(
-        self, host: str, port: int, ctx: ssl.SSLContext | None, started: Future[int]
-    ) -> None:
+    def _run(self, host: str, port: int, ctx: ssl.SSLContext | None, started: Future[int]) -> None:
         asyncio.set_event_loop(self._loop)
         try:
             self._loop.run_until_complete(self._serve(host, port, ctx, started))

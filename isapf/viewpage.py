@@ -119,7 +119,7 @@ class PageServer:
         def quiet(_request: Any, addr: Any) -> None:  # a failed handshake, a vanished client
             log.debug("page: client %s dropped", addr)
 
-        self.httpd.handle_error = quiet  # type: ignore[method-assign]
+        self.httpd.handle_error = quiet  # type: ignore[method-assign,assignment]
         if ssl_context is not None:
             self.httpd.socket = ssl_context.wrap_socket(
                 self.httpd.socket, server_side=True, do_handshake_on_connect=False

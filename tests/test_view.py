@@ -6,6 +6,7 @@ a secured run's view: read-only, behind the run's token, over TLS."""
 from __future__ import annotations
 
 import base64
+import contextlib
 import fcntl
 import json
 import os
@@ -286,7 +287,8 @@ def test_the_page_refuses_a_request_without_the_token():
         assert pages.refused == 7
         status, body, set_cookie = _get(base + "/?token=t0k")
         assert status == 200 and b'<script src="view.js">' in body
-        assert set_cookie is not None and "HttpOnly" in set_cookie and "SameSite=Strict" in set_cookie
+        assert set_cookie is not None
+        assert "HttpOnly" in set_cookie and "SameSite=Strict" in set_cookie
         cookie = set_cookie.split(";", 1)[0]
         assert _get(base + "/view.js", cookie)[:2] == (200, js)  # the page's own requests
         status, body, _ = _get(base + "/config.json", cookie)
@@ -345,16 +347,26 @@ def test_the_layout_file_shows_what_the_view_serves():
 # -- real swarms --------------------------------------------------------------------------------
 
 
-def _view_line(path: Path, timeout: float = 60.0) -> tuple[int, int]:
-    """The WebSocket and page ports from the view's 'isapf view: ...' line."""
+VIEW_LINE = re.compile(r"Foxglove (wss?://[^:]+:(\d+)\S*) .*page (https?://[^:]+:(\d+)/\S*)")
+
+
+def _view_urls(path: Path, timeout: float = 60.0) -> tuple[str, str]:
+    """The WebSocket and page URLs (with the token, if any) from the view's 'isapf view:'
+    line, or the launcher's 'isapf: view:' line."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if path.exists():
-            m = re.search(r"ws://[^:]+:(\d+) .*page http://[^:]+:(\d+)/", path.read_text())
+            m = VIEW_LINE.search(path.read_text())
             if m:
-                return int(m.group(1)), int(m.group(2))
+                return m.group(1).rstrip(","), m.group(3).rstrip(",")
         time.sleep(0.2)
-    raise AssertionError(f"no 'isapf view' line in {path}")
+    raise AssertionError(f"no view line in {path}")
+
+
+def _view_line(path: Path, timeout: float = 60.0) -> tuple[int, int]:
+    """The WebSocket and page ports from the view's 'isapf view: ...' line."""
+    ws, page = _view_urls(path, timeout)
+    return int(ws.split(":")[2].split("/")[0]), int(page.split(":")[2].split("/")[0])
 
 
 def _start_run(out: Path, *extra: str) -> subprocess.Popen[bytes]:
@@ -373,7 +385,9 @@ def test_foxglove_client_sees_the_runs_agents_and_steps(tmp_path: Path):
     the control plane is offered as services."""
     out = tmp_path / "run"
     port = free_port()
-    run = _start_run(out, "--max-steps", "1500", "--view", str(port), "--swarm", swarm_name("v"))
+    run = _start_run(
+        out, "--max-steps", "1500", "--view", str(port), "--control", "--swarm", swarm_name("v")
+    )
     try:
         ws_port, _ = _view_line(out / "logs" / "view-view.log")
         assert ws_port == port
@@ -514,6 +528,154 @@ def test_replay_view_serves_a_recording(tmp_path: Path):
     assert {"anchors", "agent/agent1/truth", "agent/agent2/estimate"} <= ents
 
 
+@pytest.mark.slow
+def test_a_secured_runs_view_is_read_only_behind_the_token_over_tls(tmp_path: Path):
+    """`isapf run --secure --tls --view PORT` without --control: wss and https with the
+    run's certificate, both behind the token `isapf run` prints (secrets/view-token, 0600);
+    a client with it gets the swarm's messages and `ctl/status` and no stop, pause or resume;
+    without it the WebSocket and the page refuse."""
+    out = tmp_path / "run"
+    port = free_port()
+    run = _start_run(
+        out,
+        *("--secure", "--tls", "--mode", "realtime", "--rate", "20", "--max-steps", "3000"),
+        *("--view", str(port), "--swarm", swarm_name("vs")),
+    )
+    try:
+        ws_url, page_url = _view_urls(out / "launcher.log")  # what `isapf run` printed
+        token_file = out / "secrets" / "view-token"
+        token = token_file.read_text().strip()
+        assert oct(token_file.stat().st_mode & 0o777) == "0o600" and len(token) >= 32
+        assert ws_url == f"wss://127.0.0.1:{port}/?token={token}"
+        assert page_url == f"https://127.0.0.1:{port + 1}/?token={token}"
+        assert "read-only" in (out / "launcher.log").read_text()
+        assert (ws_url, page_url) == _view_urls(out / "logs" / "view-view.log")  # the view's
+        observer = json.loads((out / "secrets" / "observer.json5").read_text())
+        ca = base64.b64decode(observer["transport"]["link"]["tls"]["root_ca_certificate_base64"])
+        trust = ssl.create_default_context(cadata=ca.decode())
+        c = FoxgloveClient(ws_url, subprotocols=(LEGACY_SUBPROTOCOL,), ssl=trust, timeout=60)
+        c.subscribe_topics(lambda t: t.endswith("/world/truth"))
+        steps: set[int] = set()
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and len(steps) < 10 and run.poll() is None:
+            for _, m, _ in c.messages(timeout=2.0):
+                steps.add(m["step"])
+                if len(steps) >= 10:
+                    break
+        assert len(steps) >= 10, "the secured view showed no steps"
+        assert set(c.services) == {"ctl/status"}  # no ctl/stop, ctl/pause, ctl/resume
+        st = c.call("ctl/status", {})
+        assert st["ok"] and set(st["agents"]) == {"agent1", "agent2"}
+        c.close()
+        base = f"wss://127.0.0.1:{port}"
+        assert _refused(f"{base}/", [SUBPROTOCOL], ssl=trust) == 403
+        assert _refused(f"{base}/?token=x{token}", [LEGACY_SUBPROTOCOL], ssl=trust) == 403
+        for url, want in ((page_url.split("?")[0], 403), (page_url, 200)):
+            try:
+                with urllib.request.urlopen(url, context=trust, timeout=10) as r:
+                    status = r.status
+            except urllib.error.HTTPError as e:
+                status = e.code
+            assert status == want, url
+        assert run.poll() is None, "the run ended before the checks: make it longer"
+    finally:
+        _stop_run(run)
+
+
+def _stop_run(run: subprocess.Popen[bytes]) -> None:
+    """Ctrl-C the run (its view and nodes stop with it), then make sure nothing is left."""
+    if run.poll() is None:
+        run.send_signal(signal.SIGINT)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            run.wait(60)
+    kill_tree(run.pid)
+
+
+# -- Foxglove's own client library (npm @foxglove/ws-protocol, with node) -----------------------
+
+NODE_DIR = Path(__file__).resolve().parent / "node"
+
+
+@pytest.fixture(scope="session")
+def foxglove_client_js() -> Path:
+    """tests/node/foxglove_client.mjs with its packages installed (`npm ci` from the lock file,
+    once; skips, saying why, without node or npm or when the registry is unreachable)."""
+    node, npm = shutil.which("node"), shutil.which("npm")
+    if node is None or npm is None:
+        pytest.skip("node and npm are needed for the @foxglove/ws-protocol client test")
+    with open(NODE_DIR / ".install.lock", "w") as lock:  # pytest-xdist workers: one installs
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (NODE_DIR / "node_modules" / "@foxglove" / "ws-protocol").is_dir():
+            try:
+                p = subprocess.run(
+                    [npm, "ci", "--no-audit", "--no-fund", "--prefix", str(NODE_DIR)],
+                    capture_output=True,
+                    text=True,
+                    timeout=300,
+                )
+            except subprocess.TimeoutExpired:
+                pytest.skip("npm ci of tests/node timed out (registry unreachable?)")
+            if p.returncode != 0:
+                why = p.stderr.strip()[-300:]
+                pytest.skip(f"npm ci of tests/node failed (registry unreachable?): {why}")
+    return NODE_DIR / "foxglove_client.mjs"
+
+
+def _node_client(script: Path, url: str, subprotocols: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        ["node", str(script), url, subprotocols, "30"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=script.parent,
+    )
+
+
+@pytest.mark.slow
+def test_foxglove_client_library_connects_with_either_subprotocol(
+    tmp_path: Path, foxglove_client_js: Path
+):
+    """`FoxgloveClient` of @foxglove/ws-protocol 0.8.0 on `isapf run --view`: one offering
+    only foxglove.websocket.v1 (as Lichtblick and older Foxglove Studio do), one only
+    foxglove.sdk.v1; each connects, gets the channels and their messages, and calls
+    ctl/status; the run's view is read-only (no --control)."""
+    out = tmp_path / "run"
+    port = free_port()
+    swarm = swarm_name("vn")
+    run = _start_run(
+        out,
+        *("--mode", "realtime", "--rate", "20", "--max-steps", "3000"),
+        *("--view", str(port), "--swarm", swarm),
+    )
+    results = {}
+    try:
+        ws_url, _ = _view_urls(out / "logs" / "view-view.log")
+        assert ws_url == f"ws://127.0.0.1:{port}"
+        clients = {
+            proto: _node_client(foxglove_client_js, ws_url, proto)
+            for proto in (LEGACY_SUBPROTOCOL, SUBPROTOCOL)
+        }
+        for proto, p in clients.items():
+            stdout, stderr = p.communicate(timeout=150)
+            assert p.returncode == 0, f"{proto}: {stdout} {stderr[-2000:]}"
+            results[proto] = json.loads(stdout.strip().splitlines()[-1])
+        assert run.poll() is None, "the run ended before the clients did: make it longer"
+    finally:
+        _stop_run(run)
+    for proto, r in results.items():
+        assert r["subprotocol"] == proto and r["error"] is None
+        assert r["serverInfo"]["op"] == "serverInfo"
+        assert "services" in r["serverInfo"]["capabilities"]
+        assert r["channels"]["scene"] == "foxglove.SceneUpdate"
+        assert r["channels"][f"isapf/{swarm}/world/truth"] == "isapf.Truth"
+        assert r["channels"][METRICS_ALIAS] == "isapf.Metrics"
+        assert r["messages"] >= 30
+        steps = r["truthSteps"]
+        assert len(steps) >= 3 and steps == sorted(steps) and steps[-1] > steps[0]
+        assert r["services"] == ["ctl/status"]
+        assert r["status"]["ok"] and set(r["status"]["agents"]) == {"agent1", "agent2"}
+
+
 # -- the page in headless Chromium --------------------------------------------------------------
 
 
@@ -537,6 +699,7 @@ def test_the_page_draws_the_agents_and_the_step_advances(tmp_path: Path):
         "900",
         "--view",
         str(port),
+        "--control",
         "--swarm",
         swarm_name("vc"),
     )
