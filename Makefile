@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 SYSDEPS := iptables iproute2 podman podman-compose debootstrap docker-compose chromium
 
-.PHONY: demo test lint typecheck unit slow netns containers sysdeps bench clean venv
+.PHONY: demo test lint typecheck unit slow netns containers sysdeps nodedeps bench clean venv
 
 venv: $(STAMP)
 
@@ -33,6 +33,14 @@ sysdeps:
 	    || echo "warning: could not install$$missing: the tiers that need them will skip"; \
 	else echo "note: not root or no apt: missing$$missing, the netns/containers tiers will skip"; fi
 
+# Foxglove's own client library (npm @foxglove/ws-protocol) for tests/test_view.py, from
+# tests/node/package-lock.json; without npm or the registry those tests skip and say why.
+nodedeps:
+	@if ! command -v npm >/dev/null; then echo "note: no npm: the FoxgloveClient view tests will skip"; \
+	elif [ ! -d tests/node/node_modules/@foxglove/ws-protocol ]; then \
+	  npm ci --prefix tests/node --no-audit --no-fund >/dev/null \
+	    || echo "warning: npm ci in tests/node failed: the FoxgloveClient view tests will skip"; fi
+
 lint: venv
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
@@ -53,7 +61,7 @@ containers: venv sysdeps
 	$(PY) -m pytest -q -m containers --timeout 2400
 
 # (pytest exits 5 when a tier selects no test: not a failure)
-test: lint typecheck sysdeps
+test: lint typecheck sysdeps nodedeps
 	$(PY) -m pytest -q -n 2 -m "not netns and not containers" --timeout 900
 	$(PY) -m pytest -q -m netns --timeout 900 || test $$? -eq 5
 	$(PY) -m pytest -q -m containers --timeout 2400 || test $$? -eq 5
@@ -62,4 +70,4 @@ bench: venv
 	$(PY) benchmarks/run_all.py
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) runs .pytest_cache .mypy_cache .ruff_cache tests/node/node_modules

@@ -681,9 +681,10 @@ def test_foxglove_client_library_connects_with_either_subprotocol(
 
 @pytest.mark.slow
 def test_the_page_draws_the_agents_and_the_step_advances(tmp_path: Path):
-    """Headless Chromium opens the page during a run: both agents drawn, the step advances,
-    pause/resume buttons reach the world. Writes docs/figures/view_page.png when
-    ISAPF_UPDATE_FIGURES=1 (the README's screenshot)."""
+    """Headless Chromium opens the page of a secured run with --control, by the URL with the
+    token that `isapf run` printed: both agents drawn, the step advances, pause/resume
+    buttons reach the world. Writes docs/figures/view_page.png when ISAPF_UPDATE_FIGURES=1
+    (the README's screenshot)."""
     binary = chromium_binary()
     if binary is None:
         pytest.skip("chromium is not installed (make test installs Debian's chromium as root)")
@@ -700,13 +701,15 @@ def test_the_page_draws_the_agents_and_the_step_advances(tmp_path: Path):
         "--view",
         str(port),
         "--control",
+        "--secure",
         "--swarm",
         swarm_name("vc"),
     )
     browser = None
     try:
-        _, page_port = _view_line(out / "logs" / "view-view.log")
-        browser = Chromium(binary, f"http://127.0.0.1:{page_port}/", tmp_path / "profile")
+        _, page_url = _view_urls(out / "launcher.log")
+        assert "?token=" in page_url
+        browser = Chromium(binary, page_url, tmp_path / "profile")
 
         def page_state() -> dict:
             return (
