@@ -65,17 +65,22 @@ def read_token(path: str | Path) -> str:
 def view_tls_files(client_config: str | Path) -> tuple[Path, Path]:
     """The certificate and key the view serves wss/https with in a `--secure --tls` run: the
     run's own, from the view's login (its client config file, where `isapf secrets` put them
-    inline), as PEM files beside it (owner-only); a `view-cert.pem`/`view-key.pem` already
-    there (a certificate made for serving) is used as it is."""
+    inline), as PEM files beside it (owner-only), with the run's CA as `view-ca.pem` for the
+    clients to trust; a `view-cert.pem`/`view-key.pem` already there (a certificate made for
+    serving) is used as it is."""
     import base64
     import os
 
     d = Path(client_config).parent
-    cert, key = d / "view-cert.pem", d / "view-key.pem"
+    cert, key, ca = d / "view-cert.pem", d / "view-key.pem", d / "view-ca.pem"
     if cert.exists() and key.exists():
         return cert, key
     tls = json.loads(Path(client_config).read_text())["transport"]["link"]["tls"]
-    for path, field in ((cert, "connect_certificate_base64"), (key, "connect_private_key_base64")):
+    for path, field in (
+        (cert, "connect_certificate_base64"),
+        (key, "connect_private_key_base64"),
+        (ca, "root_ca_certificate_base64"),
+    ):
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
         with os.fdopen(fd, "wb") as f:
             f.write(base64.b64decode(tls[field]))

@@ -552,7 +552,8 @@ def test_a_secured_runs_view_is_read_only_behind_the_token_over_tls(tmp_path: Pa
         assert (ws_url, page_url) == _view_urls(out / "logs" / "view-view.log")  # the view's
         observer = json.loads((out / "secrets" / "observer.json5").read_text())
         ca = base64.b64decode(observer["transport"]["link"]["tls"]["root_ca_certificate_base64"])
-        trust = ssl.create_default_context(cadata=ca.decode())
+        assert (out / "secrets" / "view-ca.pem").read_bytes() == ca  # the run's CA, for clients
+        trust = ssl.create_default_context(cafile=str(out / "secrets" / "view-ca.pem"))
         c = FoxgloveClient(ws_url, subprotocols=(LEGACY_SUBPROTOCOL,), ssl=trust, timeout=60)
         c.subscribe_topics(lambda t: t.endswith("/world/truth"))
         steps: set[int] = set()
