@@ -82,6 +82,7 @@ FLOORS: list[tuple[str, tuple[str, ...]]] = [
             "isapf.launch_faults",
             "isapf.launch_progress",
             "isapf.launcher",
+            "isapf.view_ws",
             "isapf.viewpage",
             "isapf.viewer",
             "isapf.view_cli",
