@@ -302,6 +302,35 @@ def test_the_page_refuses_a_request_without_the_token():
         open_pages.stop()
 
 
+def test_the_views_token_comes_from_a_file_the_environment_or_its_login(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+):
+    import argparse
+
+    from isapf.cmdline import UsageError
+    from isapf.view_cli import read_token, view_token, write_token
+
+    path = write_token(tmp_path)
+    assert oct(path.stat().st_mode & 0o777) == "0o600"
+    tok = read_token(path)
+    assert len(tok) >= 32 and read_token(write_token(tmp_path)) != tok  # fresh each time
+    ns = argparse.Namespace
+    monkeypatch.delenv("ISAPF_VIEW_TOKEN", raising=False)
+    path.write_text("from-file\n")
+    assert view_token(ns(token_file=str(path), zenoh_config=None, user=None)) == "from-file"
+    assert view_token(ns(token_file=None, zenoh_config=None, user=None)) is None  # unsecured
+    made = view_token(ns(token_file=None, zenoh_config="observer.json5", user=None))
+    assert made and len(made) >= 32  # a view that logs in is never left open
+    monkeypatch.setenv("ISAPF_VIEW_TOKEN", "from-env")
+    assert view_token(ns(token_file=None, zenoh_config="observer.json5", user=None)) == "from-env"
+    for text in ("", "\n", "two words\n"):
+        path.write_text(text)
+        with pytest.raises(UsageError, match="--token-file"):
+            read_token(path)
+    with pytest.raises(UsageError, match="--token-file"):
+        read_token(tmp_path / "missing")
+
+
 def _mosaic_leaves(node) -> list[str]:
     if isinstance(node, str):
         return [node]
@@ -550,6 +579,10 @@ def test_a_secured_runs_view_is_read_only_behind_the_token_over_tls(tmp_path: Pa
         assert page_url == f"https://127.0.0.1:{port + 1}/?token={token}"
         assert "read-only" in (out / "launcher.log").read_text()
         assert (ws_url, page_url) == _view_urls(out / "logs" / "view-view.log")  # the view's
+        view_log = (out / "logs" / "view-view.log").read_text()
+        assert token not in " ".join(_proc_cmdlines(run.pid))  # a file, never argv
+        m = re.search(r"Foxglove/Lichtblick layout: (\S+)", view_log)
+        assert m and Path(m.group(1)).is_file() and m.group(1).endswith("foxglove-layout.json")
         observer = json.loads((out / "secrets" / "observer.json5").read_text())
         ca = base64.b64decode(observer["transport"]["link"]["tls"]["root_ca_certificate_base64"])
         assert (out / "secrets" / "view-ca.pem").read_bytes() == ca  # the run's CA, for clients
@@ -581,6 +614,18 @@ def test_a_secured_runs_view_is_read_only_behind_the_token_over_tls(tmp_path: Pa
         assert run.poll() is None, "the run ended before the checks: make it longer"
     finally:
         _stop_run(run)
+
+
+def _proc_cmdlines(pid: int) -> list[str]:
+    """The command lines of a process and its descendants."""
+    import psutil
+
+    procs = [psutil.Process(pid), *psutil.Process(pid).children(recursive=True)]
+    out = []
+    for p in procs:
+        with contextlib.suppress(psutil.Error):
+            out.append(" ".join(p.cmdline()))
+    return out
 
 
 def _stop_run(run: subprocess.Popen[bytes]) -> None:
