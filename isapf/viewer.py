@@ -151,10 +151,11 @@ class LiveState:
             return []
         want = wants or (lambda _t, _k: True)
         self.counts[kind] += 1
-        data = dumps(m)
-        out = [Output(key, kind, data, ns)] if want(key, kind) else []
+        topics = [key] if want(key, kind) else []
         if kind == "event" and want(EVENTS_ALIAS, kind):
-            out.append(Output(EVENTS_ALIAS, kind, data, ns))
+            topics.append(EVENTS_ALIAS)
+        data = dumps(m) if topics else b""
+        out = [Output(t, kind, data, ns) for t in topics]
         scene = want(SCENE_TOPIC, "scene")
         upd = self._scene.update(kind, m, ns) if scene or kind == "truth" else None
         if scene and upd is not None and upd["entities"]:
@@ -256,6 +257,12 @@ class FoxgloveServer:
             raise
         self.port = self.door.port
         self.sent = 0
+        # the layout file's topics, advertised from the start (the others on first use)
+        from isapf.record_consts import SCENE_TOPIC
+
+        for topic, kind in ((SCENE_TOPIC, "scene"), (METRICS_ALIAS, "metrics")):
+            self._channel(topic, kind)
+        self._channel(EVENTS_ALIAS, "event")
 
     def url(self, host: str) -> str:
         """The endpoint's URL for Foxglove (with the token when there is one)."""
