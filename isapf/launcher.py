@@ -176,7 +176,11 @@ class Launcher(RunProgress):
         if self.secrets is not None:
             token_file = vc.write_token(self.secrets.dir)
             if self.spec.tls:
-                tls = vc.view_tls_files(self.secrets.client("observer"))
+                try:
+                    tls = vc.view_tls_files(self.secrets.client("observer"))
+                except ValueError as e:  # never a plain view in a --tls run
+                    print(f"isapf: view: not started: {e}", file=sys.stderr, flush=True)
+                    return
         extra = vc.view_argv(port, control=self.spec.view_control, token_file=token_file, tls=tls)
         argv = [sys.executable, "-m", "isapf.cli", "view", *common, *extra]
         self.procs.start("view", "view", argv)

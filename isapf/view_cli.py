@@ -76,15 +76,35 @@ def view_tls_files(client_config: str | Path) -> tuple[Path, Path]:
     if cert.exists() and key.exists():
         return cert, key
     tls = json.loads(Path(client_config).read_text())["transport"]["link"]["tls"]
-    for path, field in (
-        (cert, "connect_certificate_base64"),
-        (key, "connect_private_key_base64"),
-        (ca, "root_ca_certificate_base64"),
+    pem = base64.b64decode(tls["connect_certificate_base64"])
+    if not serves_tls(pem):
+        raise ValueError(
+            f"the certificate of {Path(client_config).name} is not one a server may present "
+            f"(no serverAuth): put a server certificate and its key in {cert} and {key}"
+        )
+    for path, data in (
+        (cert, pem),
+        (key, base64.b64decode(tls["connect_private_key_base64"])),
+        (ca, base64.b64decode(tls["root_ca_certificate_base64"])),
     ):
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
         with os.fdopen(fd, "wb") as f:
-            f.write(base64.b64decode(tls[field]))
+            f.write(data)
     return cert, key
+
+
+def serves_tls(cert_pem: bytes) -> bool:
+    """Whether a certificate may be presented by a TLS server (no extended key usage, or one
+    that includes serverAuth): a browser or Foxglove refuses a node's clientAuth-only one."""
+    from cryptography import x509
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+
+    c = x509.load_pem_x509_certificate(cert_pem)
+    try:
+        eku = c.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+    except x509.ExtensionNotFound:
+        return True
+    return ExtendedKeyUsageOID.SERVER_AUTH in eku
 
 
 def _read_tls(cert: str | None, key: str | None) -> tuple[bytes, bytes] | None:

@@ -263,6 +263,60 @@ def test_the_view_serves_wss_and_https_with_the_given_certificate():
         fx.stop()
 
 
+def _client_only_cert() -> bytes:
+    """A self-signed certificate for clientAuth only (what a node's is to become)."""
+    import datetime as dt
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "observer")])
+    now = dt.datetime.now(dt.UTC)
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now)
+        .not_valid_after(now + dt.timedelta(days=1))
+        .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+        .sign(key, hashes.SHA256())
+    )
+    return cert.public_bytes(serialization.Encoding.PEM)
+
+
+def test_a_tls_run_serves_the_view_with_the_runs_certificate_or_not_at_all(tmp_path: Path):
+    from isapf.view_cli import serves_tls, view_tls_files
+
+    pki = _pki()
+    cert, key = pki.certs["observer"]
+    b64 = lambda b: base64.b64encode(b).decode()  # noqa: E731
+    tls = {
+        "root_ca_certificate_base64": b64(pki.ca),
+        "connect_certificate_base64": b64(cert),
+        "connect_private_key_base64": b64(key),
+    }
+    cfg = tmp_path / "observer.json5"
+    cfg.write_text(json.dumps({"transport": {"link": {"tls": tls}}}))
+    c, k = view_tls_files(cfg)
+    assert (c.read_bytes(), k.read_bytes()) == (cert, key)
+    assert (tmp_path / "view-ca.pem").read_bytes() == pki.ca
+    for f in (c, k, tmp_path / "view-ca.pem"):
+        assert oct(f.stat().st_mode & 0o777) == "0o600"
+    assert serves_tls(cert) and not serves_tls(_client_only_cert())
+    other = tmp_path / "node"
+    other.mkdir()
+    tls["connect_certificate_base64"] = b64(_client_only_cert())
+    (other / "observer.json5").write_text(json.dumps({"transport": {"link": {"tls": tls}}}))
+    with pytest.raises(ValueError, match="serverAuth"):
+        view_tls_files(other / "observer.json5")
+    assert not (other / "view-key.pem").exists()
+
+
 def _get(url: str, cookie: str | None = None) -> tuple[int, bytes, str | None]:
     """(status, body, Set-Cookie) of a GET."""
     req = urllib.request.Request(url, headers={"Cookie": cookie} if cookie else {})
