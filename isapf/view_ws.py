@@ -38,6 +38,11 @@ SDK_SUBPROTOCOL = "foxglove.sdk.v1"
 MAX_CLIENT_FRAME = 1 << 20
 #: Clients served at once; one more gets HTTP 503.
 MAX_CLIENTS = 32
+#: The websockets library's per-connection logging (a line, with a traceback, for every
+#: failed handshake: a port scanner would fill the log); refusals are counted instead.
+_QUIET = logging.getLogger("isapf.view.ws")
+_QUIET.setLevel(logging.CRITICAL)
+_QUIET.propagate = False
 
 
 def token_ok(given: str | None, token: str | None) -> bool:
@@ -130,6 +135,7 @@ class FrontDoor:
             compression=None,
             max_size=MAX_CLIENT_FRAME,
             server_header="isapf-view",
+            logger=_QUIET,  # a failed handshake is the client's problem: no log line each
         ) as server:
             bound = next(iter(server.sockets)).getsockname()[1]
             started.set_result(int(bound))
