@@ -128,6 +128,8 @@ def _exp_hilo(t_hi: np.ndarray, t_lo: np.ndarray) -> np.ndarray:
     t = r * r
     c = r - t * (_P[0] + t * (_P[1] + t * (_P[2] + t * (_P[3] + t * _P[4]))))
     y = 1.0 - ((lo - (r * c) / (2.0 - c)) - hi)
+    if t_hi.size and t_hi.min() > -700.0 and t_hi.max() < 700.0:  # the usual case: no limit
+        return np.ldexp(y, k.astype(np.int64))
     kk = np.where(np.isfinite(k), k, 0.0).astype(np.int64)
     # 2^k in two factors, so that results near the overflow and underflow limits stay exact
     half = kk // 2
@@ -149,7 +151,9 @@ def exp10(x: np.ndarray | float) -> np.ndarray:
     """10^x, elementwise: x ln 10 is formed in double-double (Dekker, no FMA) before exp."""
     x = _f64(x)
     with np.errstate(all="ignore"):
-        xc = np.clip(x, -400.0, 400.0)  # beyond, 10^x is 0 or inf anyway; keeps the split finite
+        usual = x.size and x.min() > -300.0 and x.max() < 300.0
+        # beyond +-400, 10^x is 0 or inf anyway; the clip keeps the split finite
+        xc = x if usual else np.clip(x, -400.0, 400.0)
         c = _SPLIT * xc
         xh = c - (c - xc)
         xl = xc - xh
@@ -157,7 +161,8 @@ def exp10(x: np.ndarray | float) -> np.ndarray:
         t_lo = xh * LN10_LO + xl * LN10 + xc * LN10_LO2
         hi = t_hi + t_lo
         lo = t_lo - (hi - t_hi)
-        return np.where(np.isnan(x), np.nan, _exp_hilo(hi, lo))
+        out = _exp_hilo(hi, lo)
+        return out if usual else np.where(np.isnan(x), np.nan, out)
 
 
 def _sin_kernel(x: np.ndarray) -> np.ndarray:

@@ -53,7 +53,7 @@ def _numpy() -> dict[str, Any]:
 
     info: dict[str, Any] = {"version": np.__version__}
     try:
-        from numpy._core import _multiarray_umath as mu
+        from numpy._core import _multiarray_umath as mu  # type: ignore[attr-defined]
 
         feats = mu.__cpu_features__
         info["simd_baseline"] = list(mu.__cpu_baseline__)

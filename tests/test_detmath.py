@@ -177,3 +177,13 @@ def test_matmul_and_inverse_do_not_depend_on_the_batch(b: int, n: int, m: int, s
     a = _spd(rng, b, n)
     inv = detmath.inv_spd(a)
     assert inv[-1].tobytes() == detmath.inv_spd(a[-1:])[0].tobytes()
+
+
+@settings(max_examples=100, deadline=None)
+@given(hnp.arrays(np.float64, st.integers(1, 20), elements=st.floats(-30.0, 30.0)))
+def test_an_extreme_neighbour_does_not_change_an_elements_bits(x: np.ndarray) -> None:
+    """The fast path (every element in range) and the careful one give the same bits."""
+    for f, extreme in ((detmath.exp, 800.0), (detmath.exp10, 500.0), (detmath.exp, np.nan)):
+        alone = f(x)
+        mixed = f(np.concatenate([x, [extreme]]))[:-1]
+        assert alone.tobytes() == mixed.tobytes()
