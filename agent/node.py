@@ -285,7 +285,7 @@ class AgentNode(NodeShell):
             )
         self.k = scen.agent_ids.index(self.node_id)
         opts = Options.from_dict(cfg["options"])
-        configured = {**opts.to_dict(), "seed": cfg["seed"], "z_is": cfg["z_is"], "mode": self.mode}
+        configured = {**opts.to_dict(), "z_is": cfg["z_is"], "mode": self.mode}
         self.log.info("configured by the world %s", in_effect(configured))
         self.cfg = agent_config(scen, opts, np.array([cfg["z_is"]]), (1,), np.array([self.k]))
         self.anchor_slot = {a: i for i, a in enumerate(scen.anchor_ids)}

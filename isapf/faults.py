@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from isapf import rng
+from isapf import keyed, rng
 from isapf.fault_parse import (
     COMPUTE,
     DEFAULT_STEPS,
@@ -96,6 +96,11 @@ class FaultPlan:
     def set_realtime(self, realtime: bool) -> None:
         self._realtime = realtime
         self.t0 = time.monotonic()
+
+    def node_key(self, node: str) -> int:
+        """The key of `node`'s own keyed draws (its `drop` decisions): derived from the seed,
+        which never leaves the world (isapf/keyed.py); the fault command carries it."""
+        return keyed.node_key(self.seed, node)
 
     def _elapsed(self) -> float:
         return time.monotonic() - self.t0
@@ -173,7 +178,8 @@ class FaultPlan:
         if self._realtime:
             return False
         return any(
-            f.node == node and rng.drop(self.seed, f.probability, step, node, MSG_REPORT)
+            f.node == node
+            and keyed.drop(self.node_key(node), f.probability, step, node, MSG_REPORT)
             for f in self._running(("drop",))
         )
 
@@ -195,7 +201,9 @@ class FaultPlan:
     def drop_fault(self, step: int, node: str) -> Fault | None:
         """The running `drop` fault that loses this node's report of this step, if any."""
         for f in self._running(("drop",)):
-            if f.node == node and rng.drop(self.seed, f.probability, step, node, MSG_REPORT):
+            if f.node == node and keyed.drop(
+                self.node_key(node), f.probability, step, node, MSG_REPORT
+            ):
                 return f
         return None
 

@@ -55,13 +55,15 @@ class ProcessGroup:
     #: forks agents and anchors from one template process (isapf/spawner.py); None: exec
     spawner: Spawner | None = None
     spawner_pid: int | None = None
+    #: what every child's environment adds (e.g. ISAPF_MAX_MESSAGE_SIZE, the run's limit)
+    env: dict[str, str] = field(default_factory=dict)
 
     def start_spawner(self) -> None:
         """Start the template process (it imports the node code while the router starts);
         ISAPF_SPAWN=exec starts every node with its own `python -m <role>` instead."""
         if os.environ.get("ISAPF_SPAWN") == "exec":
             return
-        e = dict(os.environ)
+        e = {**os.environ, **self.env}
         e["ISAPF_PARENT_PID"] = str(os.getpid())
         e.setdefault("PYTHONUNBUFFERED", "1")
         self.spawner = Spawner(self.log_dir / "spawner.log", e)
@@ -70,8 +72,8 @@ class ProcessGroup:
     def start(
         self, role: str, node_id: str, argv: list[str], env: dict[str, str] | None = None
     ) -> Child:
-        self.log_dir.mkdir(parents=True, exist_ok=True)
-        e = dict(os.environ)
+        self.log_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+        e = {**os.environ, **self.env}
         e["ISAPF_PARENT_PID"] = str(os.getpid())
         e.setdefault("PYTHONUNBUFFERED", "1")
         if role == "world":
@@ -93,7 +95,9 @@ class ProcessGroup:
         if sp is not None and role in FORKED_ROLES and argv[1:3] == ["-m", role] and sp.alive():
             child.popen = sp.spawn(role, argv[3:], e, child.log_path, name=node_id)
         else:
-            logf = open(child.log_path, "ab")  # noqa: SIM115 - handed to the child
+            # owner-only: a log may hold what a node was told (a router's debug log, its config)
+            fd = os.open(child.log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
+            logf = os.fdopen(fd, "ab")
             child.popen = subprocess.Popen(
                 argv,
                 env=e,

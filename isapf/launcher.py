@@ -28,6 +28,7 @@ from isapf.launch_progress import RunProgress, step_rate_line
 from isapf.launch_spec import LaunchSpec
 from isapf.options import argv_for
 from isapf.protocol import Keys
+from isapf.zconfig import message_limit
 
 log = logging.getLogger("isapf.launcher")
 
@@ -49,6 +50,13 @@ class Launcher(RunProgress):
         self.swarm = spec.swarm or f"run-{uuid.uuid4().hex[:8]}"
         self.keys = Keys(self.swarm)
         self.procs = ProcessGroup(Path(spec.out) / "logs")
+        # every session's message size limit, sized for the run's result (isapf/zconfig.py)
+        self.max_message = message_limit(
+            len(spec.scen.agents), spec.max_steps or spec.scen.params.max_steps
+        )
+        self.procs.env["ISAPF_MAX_MESSAGE_SIZE"] = os.environ.get(
+            "ISAPF_MAX_MESSAGE_SIZE", str(self.max_message)
+        )
         self.session: zenoh.Session | None = None
         self.recorder: Any = None
         self._progress: Any = None
@@ -81,8 +89,14 @@ class Launcher(RunProgress):
         if self.spec.secure:
             from isapf.secrets import generate
 
+            Path(self.spec.out).mkdir(parents=True, exist_ok=True)
+            os.chmod(self.spec.out, 0o700)  # a secured run's directory is its owner's only
             self.secrets = generate(
-                Path(self.spec.out) / "secrets", self.spec.scen, self.swarm, tls=self.spec.tls
+                Path(self.spec.out) / "secrets",
+                self.spec.scen,
+                self.swarm,
+                tls=self.spec.tls,
+                max_message_size=int(self.procs.env["ISAPF_MAX_MESSAGE_SIZE"]),
             )
             secured = ["--zenoh-config", str(self.secrets.router())]
         self.procs.start(
@@ -108,6 +122,8 @@ class Launcher(RunProgress):
         cfg = client_config(
             [self.endpoint], lease_ms=self.spec.lease_ms, config_file=self._creds("recorder")
         )
+        lim = self.procs.env["ISAPF_MAX_MESSAGE_SIZE"]
+        cfg.insert_json5("transport/link/rx/max_message_size", lim)  # the result's
         self.session = connect_session(cfg, [self.endpoint], timeout_s=self.spec.join_timeout)
         s = self.spec
         self.recorder = Recorder(

@@ -15,7 +15,7 @@ from typing import Any
 
 import zenoh
 
-from isapf import rng
+from isapf import keyed
 from isapf.node_io import Pub
 from isapf.protocol import BadMessage, Keys, Rejects, decode
 
@@ -60,7 +60,7 @@ class NetFault:
     id: str
     kind: str
     value: float  # drop: probability; delay: seconds
-    seed: int = 0
+    seed: int = 0  # the node's own key (isapf/keyed.py), never the run's seed
     first: int | None = None
     end: int | None = None
 
@@ -73,8 +73,9 @@ class NetFault:
 @dataclass
 class NetFaults:
     """Network faults a node applies to its own outgoing traffic (fault kinds delay, drop).
-    A drop's draw is keyed by (seed, step, node, message) (rng.drop): the world, which knows
-    the plan, draws the same number and does not wait for a report that is dropped."""
+    A drop's draw is keyed by (the node's key, step, node, message) (keyed.drop): the world,
+    which knows the plan and derives the same key from the seed, draws the same number and
+    does not wait for a report that is dropped."""
 
     running: dict[str, NetFault] = field(default_factory=dict)
     dropped: int = 0
@@ -87,7 +88,7 @@ class NetFaults:
         return any(
             f.kind == "drop"
             and f.covers(step, message)
-            and rng.drop(f.seed, f.value, step, node, message)
+            and keyed.drop(f.seed, f.value, step, node, message)
             for f in list(self.running.values())
         )
 

@@ -324,7 +324,7 @@ RUN: tuple[Opt, ...] = (
         frozenset({"run", "world", "sweep", "compose"}),
         lo=0,
         hi=2**63 - 1,
-        agent=True,
+        agent=False,  # never leaves the world: a node gets its own key (isapf/keyed.py)
         compose="world",
     ),
     Opt(

@@ -13,7 +13,7 @@ import logging
 import math
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import msgpack
@@ -292,6 +292,13 @@ class Message:
     description: str
     fields: dict[str, Field]
     note: str = ""
+    #: roles that put it (on their own `<role>/<id>` where the key has them): the router's
+    #: ACL (isapf/acl.py) is generated from these three
+    senders: tuple[str, ...] = ()
+    #: roles it is delivered to (agents and anchors: on their own `<id>` only)
+    receivers: tuple[str, ...] = ()
+    #: a queryable's: roles that may ask it (agents and anchors: their own `<id>` only)
+    askers: tuple[str, ...] = ()
 
 
 def _fd(
@@ -547,10 +554,10 @@ MESSAGES: dict[str, Message] = {
         },
     ),
     "config": Message(
-        "world/config",
-        "world → nodes (a queryable)",
+        "world/config/<id>",
+        "world → that node (a queryable; `world/config`: observers)",
         "isapf.Config",
-        "world -> nodes: the run's configuration",
+        "world -> a node: the run's configuration and its own state (never the seed)",
         {
             "run": _fd(_str, _jstr("run id")),
             "scenario": _fd(
@@ -559,8 +566,8 @@ MESSAGES: dict[str, Message] = {
             "options": _fd(
                 _options, {"type": "object", "description": "the run options (Options.to_dict)"}
             ),
-            # the run's options an agent takes from the world (isapf/options.py: seed, z_is,
-            # mode), each checked against the table
+            # the run's options an agent takes from the world (isapf/options.py: z_is, mode;
+            # never the seed), each checked against the table
             **{o.name: _option_field(o) for o in opt_table.RUN if o.agent},
             "step": _fd(_int, _jint("step the run is at")),
             "waypoints": _fd(
@@ -649,8 +656,8 @@ MESSAGES: dict[str, Message] = {
             ),
             "seed": _fd(
                 _int,
-                _jany("seed of a drop's keyed draws"),
-                "(a drop's keyed draws)",
+                _jany("the node's own key of a drop's keyed draws (never the run's seed)"),
+                "(the node's own key of a drop's keyed draws)",
                 optional=True,
             ),
             "end": _fd(
@@ -659,6 +666,28 @@ MESSAGES: dict[str, Message] = {
         },
     ),
 }
+
+#: The roles of a swarm (isapf/acl.py): the world; the observers (the recorder is the
+#: launcher's; an observer is `isapf ctl` or a viewer); the nodes, keyed by their own id.
+ROLES = ("world", "recorder", "observer", "anchor", "agent")
+OBSERVERS = ("recorder", "observer")
+#: type -> (senders, receivers, askers): who may send each message and who receives it, as
+#: the route column says; the secured router's ACL allows exactly this (isapf/acl.py).
+ROUTES: dict[str, tuple[tuple[str, ...], tuple[str, ...], tuple[str, ...]]] = {
+    "hello": (("agent", "anchor"), ("world", *OBSERVERS), ()),
+    "beacon": (("anchor",), ("world", *OBSERVERS), ()),
+    "obs": (("world",), ("agent", *OBSERVERS), ()),
+    "report": (("agent",), ("world", *OBSERVERS), ()),
+    "truth": (("world",), OBSERVERS, ()),
+    "event": (("world",), OBSERVERS, ()),
+    "result": (("world",), OBSERVERS, OBSERVERS),
+    "config": (("world",), (), ("agent", "anchor")),
+    "mission": (("world",), ("agent", *OBSERVERS), ()),
+    "busy": (("agent",), ("world", *OBSERVERS), ()),
+    "fault": (("world",), ("agent", "anchor", *OBSERVERS), ()),
+}
+for _t, (_s, _r, _a) in ROUTES.items():
+    MESSAGES[_t] = replace(MESSAGES[_t], senders=_s, receivers=_r, askers=_a)
 
 #: type -> (field validators, optional fields): what `decode` checks (derived from MESSAGES).
 SPECS: dict[str, tuple[dict[str, Callable[[Any, str], Any]], tuple[str, ...]]] = {

@@ -8,13 +8,16 @@ Writes, owner-only (files 0600, the directory 0700):
     world.json5           one client config per node: its own user/password (and, with
     recorder.json5        --tls, its certificate, key and the CA, inline): each works as
     observer.json5        `--zenoh-config FILE` for the node's command
+    viewer.json5          (viewer: an observer that only reads; operator: one with control)
+    operator.json5
     anchor-<id>.json5
     agent-<id>.json5
     secrets.json          what was generated (no secret in it)
 
-The ACL (SECURITY.md) is default-deny and names each node by its user (and, with --tls,
-also by its certificate's common name). What a node may receive is allowed on the router's
-EGRESS, key by key, so a wider subscription (`isapf/**`) does not get around it.
+The ACL (SECURITY.md) is default-deny, generated from the protocol's table (isapf/acl.py),
+and names each node by its user (and, with --tls, also by its certificate's common name).
+What a node may receive is allowed on the router's EGRESS, key by key, so a wider
+subscription (`isapf/**`) does not get around it.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from isapf.acl import READ_VERBS as READ_VERBS
 from isapf.acl import Node, acl, node_user, nodes_of, router_user
 from isapf.protocol import swarm_name
 from isapf.scenario import Scenario
+from isapf.zconfig import message_limit
 
 PASSWORDS = "passwords.txt"
 MANIFEST = "secrets.json"
@@ -53,9 +57,15 @@ class Pki:
     certs: dict[str, tuple[bytes, bytes]]
 
 
-def make_pki(users: Iterable[str], hosts: Sequence[str], days: int = 365) -> Pki:
-    """A fresh CA (its key is not kept) and a certificate per user, CN = the user name; each
-    valid for `hosts` (DNS names or IP addresses) so that it can also serve as a router's."""
+def make_pki(
+    users: Iterable[str], hosts: Sequence[str], days: int = 365, *, servers: Iterable[str] = ()
+) -> Pki:
+    """A fresh CA (its key is not kept) and a certificate per user, CN = the user name. TLS by
+    role: a server's (a router's, in `servers`) is for serverAuth and clientAuth (linked
+    routers connect to each other) and valid for `hosts` (DNS names or IP addresses); every
+    other one is for clientAuth only, with no host name, so that a node's certificate cannot
+    serve as the router."""
+    servers = set(servers)
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -102,7 +112,11 @@ def make_pki(users: Iterable[str], hosts: Sequence[str], days: int = 365) -> Pki
     certs = {}
     for u in users:
         key = ec.generate_private_key(ec.SECP256R1())
-        cert = (
+        server = u in servers
+        uses = [ExtendedKeyUsageOID.CLIENT_AUTH]
+        if server:
+            uses.insert(0, ExtendedKeyUsageOID.SERVER_AUTH)
+        b = (
             x509.CertificateBuilder()
             .subject_name(name(u))
             .issuer_name(ca.subject)
@@ -111,15 +125,11 @@ def make_pki(users: Iterable[str], hosts: Sequence[str], days: int = 365) -> Pki
             .not_valid_before(start)
             .not_valid_after(end)
             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(x509.SubjectAlternativeName(sans), critical=False)
-            .add_extension(
-                x509.ExtendedKeyUsage(
-                    [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
-                ),
-                critical=False,
-            )
-            .sign(ca_key, hashes.SHA256())
+            .add_extension(x509.ExtendedKeyUsage(uses), critical=False)
         )
+        if server:
+            b = b.add_extension(x509.SubjectAlternativeName(sans), critical=False)
+        cert = b.sign(ca_key, hashes.SHA256())
         certs[u] = (
             cert.public_bytes(pem),
             key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()),
@@ -190,19 +200,25 @@ def generate(
     hosts: Sequence[str] = ("localhost", "127.0.0.1"),
     control: bool = True,
     base: str | None = None,
+    max_message_size: int | None = None,
 ) -> Secrets:
     """Write every file of the swarm's credentials into `out` (see the module docstring).
 
     `base` is the directory the router will read `passwords.txt` from (default: `out`);
-    `routers` names the routers of a multi-host deployment (one per host)."""
+    `routers` names the routers of a multi-host deployment (one per host); every config
+    limits the messages it takes to `max_message_size` (default: sized for the scenario's
+    result, isapf/zconfig.py `message_limit`)."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out.mkdir(mode=0o700, parents=True, exist_ok=True)
     os.chmod(out, 0o700)
+    limit = max_message_size or message_limit(len(scen.agents), scen.params.max_steps)
+    rx = {"rx": {"max_message_size": int(limit)}}
     nodes = nodes_of(scen)
     rpass = {r: _rand.token_urlsafe(24) for r in routers}
     logins = [(n.user, n.password) for n in nodes] + [(router_user(r), rpass[r]) for r in routers]
     _write(out / PASSWORDS, "".join(f"{u}:{pw}\n" for u, pw in logins))
-    pki = make_pki([u for u, _ in logins], hosts) if tls else None
+    rusers = [router_user(r) for r in routers]
+    pki = make_pki([u for u, _ in logins], hosts, servers=rusers) if tls else None
     # a router that accepted our connection is named by its Zenoh id without TLS
     zids = {r: "1" + _rand.token_hex(16)[1:] for r in routers}  # Zenoh: no leading 0
     policy = acl(
@@ -219,22 +235,26 @@ def generate(
         cfg: dict[str, Any] = {
             "mode": "router",
             "transport": {
-                "auth": {"usrpwd": {"user": u, "password": rpass[r], "dictionary_file": dict_path}}
+                "auth": {"usrpwd": {"user": u, "password": rpass[r], "dictionary_file": dict_path}},
+                "link": dict(rx),
             },
             "access_control": policy,
         }
         if len(routers) > 1:
             cfg["id"] = zids[r]
         if pki is not None:
-            cfg["transport"]["link"] = {"tls": _tls_section(pki, u, listen=True)}
+            cfg["transport"]["link"]["tls"] = _tls_section(pki, u, listen=True)
         _write(out / f"{u}.json5", json.dumps(cfg, indent=2) + "\n")
     for n in nodes:
         ccfg: dict[str, Any] = {
             "mode": "client",
-            "transport": {"auth": {"usrpwd": {"user": n.user, "password": n.password}}},
+            "transport": {
+                "auth": {"usrpwd": {"user": n.user, "password": n.password}},
+                "link": dict(rx),
+            },
         }
         if pki is not None:
-            ccfg["transport"]["link"] = {"tls": _tls_section(pki, n.user, listen=False)}
+            ccfg["transport"]["link"]["tls"] = _tls_section(pki, n.user, listen=False)
         _write(out / n.file, json.dumps(ccfg, indent=2) + "\n")
     manifest = {
         "scenario": scen.name,
@@ -265,6 +285,12 @@ def cmd_secrets(args: argparse.Namespace) -> int:
             raise UsageError(f"--router {r!r}: letters, digits, '-' and '_' only")
     if len(set(routers)) != len(routers):
         raise UsageError(f"--router: names repeat ({', '.join(routers)})")
+    if len(routers) > 1 and not args.tls and not args.insecure_router_links:
+        raise UsageError(
+            f"--router {' --router '.join(routers)} without --tls: linked routers would trust "
+            "each other by Zenoh id, which a node with valid credentials could claim; add "
+            "--tls (or --insecure-router-links for a test bench)"
+        )
     out = Path(args.dir)
     if out.exists() and not out.is_dir():
         raise UsageError(f"DIR {args.dir}: exists and is not a directory")
@@ -323,6 +349,12 @@ def add_parser(sub: Any) -> None:
         metavar="NAME",
         help="one router per host, linked with `isapf router --connect` (repeatable; "
         "writes router-NAME.json5 each)",
+    )
+    p.add_argument(
+        "--insecure-router-links",
+        action="store_true",
+        help="allow more than one --router without --tls (linked routers then trust each "
+        "other by Zenoh id: not for production)",
     )
     p.add_argument(
         "--host",

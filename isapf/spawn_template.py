@@ -25,7 +25,7 @@ def _child(req: dict[str, Any], out_fd: int) -> None:
     try:
         os.setsid()
         os.close(out_fd)
-        fd = os.open(req["log"], os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        fd = os.open(req["log"], os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
         os.dup2(fd, 1)
         os.dup2(fd, 2)
         os.close(fd)

@@ -66,8 +66,9 @@ class Spawner:
     """The launcher's handle on a template process."""
 
     def __init__(self, log_path: Path, env: dict[str, str]) -> None:
-        log_path.parent.mkdir(parents=True, exist_ok=True)
-        with open(log_path, "ab") as logf:
+        log_path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+        fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)  # owner-only
+        with os.fdopen(fd, "ab") as logf:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "isapf.spawn_template"],
                 stdin=subprocess.PIPE,

@@ -3,11 +3,13 @@ and endpoints, and the connection flags with their ISAPF_* environment defaults.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import json
 import os
 import socket
 import time
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -17,6 +19,21 @@ from isapf.protocol import swarm_name
 
 DEFAULT_LEASE_MS: int = BY_NAME["lease_ms"].default
 ENV_PREFIX = "ISAPF_"
+
+
+#: The largest message a session takes (Zenoh's transport/link/rx/max_message_size, 1 GiB by
+#: default): above the largest legitimate one. Every per-step message is far below 1 MiB
+#: (protocol.MAX_PAYLOAD); the world's result carries the whole ground truth, about 53 bytes
+#: per agent and step measured (`message_limit` sizes a run's limit for it).
+MAX_MESSAGE_SIZE = 4 << 20
+_ZENOH_DEFAULT_MAX = 1 << 30
+
+
+def message_limit(n_agents: int, max_steps: int) -> int:
+    """A run's message size limit: 4 MiB, or more for a result that needs it (64 bytes per
+    agent and step and 512 per agent, with half again as margin), in whole MiB."""
+    need = (64 * n_agents * (max_steps + 1) + 512 * n_agents) * 3 // 2
+    return max(MAX_MESSAGE_SIZE, -(-need // (1 << 20)) << 20)
 
 
 #: How a client or a linked router reconnects: from 0.1 s, doubling, at most every 1 s.
@@ -30,6 +47,16 @@ def env(name: str, default: str | None = None) -> str | None:
 
 def _transport(c: zenoh.Config, lease_ms: int) -> None:
     """Settings every isapf session shares (clients and routers)."""
+    # a bound on what a peer may make this process reassemble: a config file's own limit
+    # (`isapf secrets` writes the run's), else ISAPF_MAX_MESSAGE_SIZE (the launcher's), else
+    # MAX_MESSAGE_SIZE; an oversized message is dropped (and logged) where it arrives
+    key = "transport/link/rx/max_message_size"
+    if int(json.loads(c.get_json(key))) == _ZENOH_DEFAULT_MAX:
+        try:
+            limit = int(env("max_message_size") or MAX_MESSAGE_SIZE)
+        except ValueError:
+            limit = MAX_MESSAGE_SIZE
+        c.insert_json5(key, str(limit if limit > 0 else MAX_MESSAGE_SIZE))
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("scouting/gossip/enabled", "false")
     c.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
@@ -157,7 +184,7 @@ def endpoint_hostport(endpoint: str) -> tuple[str, int] | None:
 
 
 def add_connection_args(p: Any) -> None:
-    """--connect/--swarm/--user/--password/--zenoh-config, with ISAPF_* environment defaults
+    """--connect/--swarm/--user/--password-file/--zenoh-config, with ISAPF_* environment defaults
     (compose); --lease-ms and --log-level come from the table of options (isapf/options.py)."""
     p.add_argument(
         "--connect",
@@ -173,12 +200,55 @@ def add_connection_args(p: Any) -> None:
         help="swarm name: every key lives under isapf/<swarm>/ (env ISAPF_SWARM)",
     )
     p.add_argument("--user", default=env("user"), help="Zenoh user (env ISAPF_USER)")
-    p.add_argument("--password", default=env("password"), help="Zenoh password (ISAPF_PASSWORD)")
+    # no secret on argv (every local user reads it in ps): a file, or the environment
+    p.add_argument(
+        "--password-file",
+        dest="password",
+        type=read_secret,
+        default=_password_default(),
+        metavar="FILE",
+        help="a file holding the Zenoh password (env ISAPF_PASSWORD_FILE, or the password "
+        "itself in ISAPF_PASSWORD)",
+    )
+    p.add_argument("--password", action=_NoSecretOnArgv, help=argparse.SUPPRESS)
     p.add_argument(
         "--zenoh-config",
         default=env("zenoh_config"),
         help="a Zenoh JSON5 config file to start from",
     )
+
+
+def read_secret(path: str) -> str:
+    """The secret in a file (its first line; an argparse `type`: a missing file exits 2)."""
+    try:
+        text = Path(path).read_text()
+    except OSError as e:
+        raise argparse.ArgumentTypeError(f"{path}: {e.strerror}") from None
+    secret = text.splitlines()[0].strip() if text.strip() else ""
+    if not secret:
+        raise argparse.ArgumentTypeError(f"{path}: empty")
+    return secret
+
+
+def _password_default() -> str | None:
+    f = env("password_file")
+    if f:
+        try:
+            return read_secret(f)
+        except argparse.ArgumentTypeError as e:
+            raise SystemExit(f"ISAPF_PASSWORD_FILE: {e}") from None
+    return env("password")
+
+
+class _NoSecretOnArgv(argparse.Action):
+    """`--password` on the command line: refused (exit 2), pointing at the file and the
+    environment."""
+
+    def __call__(self, parser: Any, namespace: Any, values: Any, option: Any = None) -> None:
+        parser.error(
+            "--password: a password on the command line is visible to every local user "
+            "(ps, /proc); use --password-file FILE, or ISAPF_PASSWORD / ISAPF_PASSWORD_FILE"
+        )
 
 
 def connect_list(args: Any) -> list[str]:

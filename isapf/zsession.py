@@ -213,14 +213,15 @@ class NodeShell(NodeFaults):
         return self._record("pub", Pub(self, key))
 
     def fetch_config(self, timeout_s: float) -> dict[str, Any] | None:
-        """Ask the world for the run's configuration (retrying until it answers, `timeout_s`
-        passes, or we are stopped); a bad reply is logged and asked again."""
+        """Ask the world for this node's configuration, on its own key world/config/<id>
+        (retrying until it answers, `timeout_s` passes, or we are stopped); a bad reply is
+        logged and asked again."""
         assert self.session is not None
         deadline = time.monotonic() + timeout_s
         last = 0.0
         while not self.stop.is_set() and time.monotonic() < deadline:
             for reply in self.session.get(
-                f"{self.keys.prefix}/world/config?id={self.node_id}", timeout=1.0
+                f"{self.keys.prefix}/world/config/{self.node_id}", timeout=1.0
             ):
                 if reply.ok is None:
                     continue

@@ -329,7 +329,6 @@ def test_options_from_dict_refuses_unknown_and_bad_keys():
         ("options", {"unknown": 1}),
         ("options", {"d_star": -1.0}),
         ("z_is", 50.0),
-        ("seed", -1),
         ("mode", "fast"),
     ],
 )
@@ -341,7 +340,6 @@ def test_a_config_message_with_a_bad_option_is_dropped(field: str, value: Any):
         "run": "r",
         "scenario": {},
         "options": Options().to_dict(),
-        "seed": 0,
         "z_is": 0.0,
         "mode": "lockstep",
         "step": 0,

@@ -60,7 +60,8 @@ class FaultRunner:
                 "duration_s": f.duration,
                 "delay_ms": f.delay_ms,
                 "probability": f.probability,
-                "seed": self.plan.seed,  # a drop's keyed draws
+                # a drop's keyed draws: the node's own key, never the run's seed
+                "seed": self.plan.node_key(f.node or ""),
             }
             if self.plan.lockstep:  # it lasts steps; the world ends it
                 msg.update(lockstep=True, steps=f.steps())

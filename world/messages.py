@@ -66,7 +66,6 @@ def config_message(
     opts: Options,
     *,
     run_id: str,
-    seed: int,
     z_is: float,
     mode: str,
     step: int,
@@ -75,14 +74,14 @@ def config_message(
     rate: float | None = None,
     busy_s: float | None = None,
 ) -> dict[str, Any]:
-    """What a node needs to run: scenario, options, seed, z_is, and (on a restart) the
-    agent's last reported state, so that it recovers its estimate and mission progress."""
+    """What a node needs to run: scenario, options, z_is, and (on a restart) the agent's last
+    reported state, so that it recovers its estimate and mission progress. Never the seed:
+    with it a node could rebuild every agent's noise, and the truth (isapf/keyed.py)."""
     msg: dict[str, Any] = {
         "type": "config",
         "run": run_id,
         "scenario": scen.to_dict(),
         "options": opts.to_dict(),
-        "seed": seed,
         "z_is": z_is,
         "mode": mode,
         "step": int(step),

@@ -38,6 +38,14 @@ from world.state import AgentSlot, AnchorSlot, Record, WorldOptions
 
 __all__ = ["AgentSlot", "AnchorSlot", "WorldNode", "WorldOptions"]
 
+#: The largest query body the world reads (ctl/* and fault acknowledgements: JSON objects of
+#: a few hundred bytes; `ctl waypoints` of a long mission a few KiB).
+MAX_QUERY_BODY = 64 << 10
+
+
+def key_of(query: zenoh.Query) -> str:
+    return str(query.key_expr)
+
 
 class WorldNode(NodeShell):
     role = "world"
@@ -159,7 +167,10 @@ class WorldNode(NodeShell):
             self.inbox.q.put((kind, str(sample.key_expr).encode()))  # type: ignore[arg-type]
 
         self.alive_subscriber(f"{k.prefix}/alive/**", on_alive)
+        # the run's configuration: world/config (observers) and world/config/<id>, a node's
+        # own (its waypoints, its last report): the ACL lets each node ask only its own key
         self.queryable(f"{k.prefix}/world/config", self._on_config)
+        self.queryable(f"{k.prefix}/world/config/*", self._on_config)
         self.queryable(f"{k.prefix}/ctl/*", self._on_ctl)
         self.queryable(k.fault_ack("*"), self._on_fault_ack)
         self.obs_pub = {a: self.publisher(k.obs(a)) for a in self.agents}
@@ -171,7 +182,6 @@ class WorldNode(NodeShell):
             self.scen,
             self.opts,
             run_id=self.run_id,
-            seed=self.seed,
             z_is=self.z_is,
             mode=self.wopts.mode,
             step=self.t,
@@ -182,9 +192,14 @@ class WorldNode(NodeShell):
         )
 
     def _on_config(self, query: zenoh.Query) -> None:
+        """world/config/<id>: that node's configuration (the id is read off the key, which the
+        ACL lets only that node ask); world/config: the run's, no node's own state."""
         try:
-            params = query.selector.parameters
-            agent_id = params.get("id") if params is not None else None
+            key = str(query.key_expr)
+            base = f"{self.keys.prefix}/world/config"
+            agent_id = key[len(base) + 1 :] if key.startswith(base + "/") else None
+            if agent_id is not None and agent_id not in self.agents:
+                agent_id = None  # an anchor's (or an unknown id's): the run's configuration
             with self.control.lock:
                 payload = encode(self.config_message(agent_id))
             query.reply(query.key_expr, payload)
@@ -200,6 +215,14 @@ class WorldNode(NodeShell):
         the error, as the reply (a bad query must never take the world down)."""
         try:
             body: dict[str, Any] = {}
+            # capped before it is read, let alone parsed (on Zenoh's thread): a control body
+            # is a few hundred bytes; a bigger one is refused and counted (too_large)
+            size = len(query.payload) if query.payload is not None else 0
+            if size > MAX_QUERY_BODY:
+                self.rejects.add(
+                    BadMessage("too_large", f"query body of {size} bytes"), key_of(query)
+                )
+                raise ValueError(f"body of {size} bytes (at most {MAX_QUERY_BODY})")
             raw = query.payload.to_bytes() if query.payload is not None else b""
             if raw:
                 body = json.loads(raw.decode())
