@@ -172,14 +172,17 @@ class Launcher(RunProgress):
         """What summary.json records of a secured run: TLS or not, the ACL's denials."""
         if self.secrets is None:
             return None
-        from isapf.router import count_denials
+        from isapf.router import log_counts
 
+        counts = log_counts(self.procs.log_dir / "router-router.log") or {}
         return {
             "acl": "default-deny",
             "auth": "user/password",
             "tls": self.spec.tls,
             "secrets": "secrets/",
-            "acl_denied": count_denials(self.procs.log_dir / "router-router.log"),
+            "acl_denied": counts.get("acl_denied"),
+            # messages above the router's max_message_size, dropped there
+            "oversized": counts.get("oversized"),
         }
 
     def start_view(self, common: list[str], port: int) -> None:

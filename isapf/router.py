@@ -1,8 +1,9 @@
 """The embedded Zenoh router (`isapf router`, `python -m isapf.nodes_cli router`).
 
 With an ACL in its config (`isapf secrets`), the router logs the messages its ACL denies
-("Msg intercepted!"), rate-limited: at most `BURST` lines every `WINDOW_S` seconds, the rest
-counted in a total line (`acl_denied=N`); `count_denials` adds both up. `acl_log="detail"`
+("Msg intercepted!") and those above its message size limit (dropped), rate-limited: at
+most `BURST` lines of each every `WINDOW_S` seconds, the rest counted in a totals line;
+`log_counts` adds both up. `acl_log="detail"`
 logs every ACL decision with the subject and the key instead (for debugging a policy: it
 costs). Zenoh's own log lines pass through the same filter, which blanks the config's
 secrets (passwords, private keys) out of them (RUST_LOG=debug prints the whole config).
@@ -32,33 +33,43 @@ log = logging.getLogger("isapf.router")
 
 #: What the ACL's interceptor logs for each message it denies (eclipse-zenoh 1.10).
 DENIED = "Msg intercepted!"
+#: What the transport logs (at trace) for a message above rx/max_message_size, which it drops.
+OVERSIZED = "Defragmentation buffer full"
 _ACL = "zenoh::net::routing::interceptor"
+_RX = "zenoh_transport::unicast::universal::rx"
 ACL_LOG = {
-    "count": f"warn,{_ACL}=trace,{_ACL}::access_control=info",
-    "detail": f"warn,{_ACL}=trace",
+    # (the transport's rx trace logs every frame: the filter keeps only its oversized drops)
+    "count": f"warn,{_ACL}=trace,{_ACL}::access_control=info,{_RX}=trace",
+    "detail": f"warn,{_ACL}=trace,{_RX}=trace",
     "off": "error",
 }
-
-
-#: Denial lines written per window; the rest are counted in the window's total line.
+#: Lines written per kind and window; the rest are counted in the window's totals line.
 BURST = 20
 WINDOW_S = 10.0
-#: The line that carries the running total of denials (`count_denials`).
-TOTAL = "isapf router: acl_denied="
-_TOTAL_RE = re.compile(re.escape(TOTAL) + r"(\d+)")
+#: How often the totals line is brought up to date (when it changed).
+TOTALS_S = 1.0
+#: What the router counts off Zenoh's log: name -> the marker of its lines.
+COUNTED = {"acl_denied": DENIED, "oversized": OVERSIZED}
+#: The line that carries the running totals (`log_counts`).
+TOTALS = "isapf router: totals"
+_TOTAL_RE = re.compile(r"(acl_denied|oversized)=(\d+)")
 
 
 class LogFilter:
-    """This process's stderr (where Zenoh logs) through a pipe and a thread: ACL denial lines
-    rate-limited and counted, secrets blanked out, everything else passed on."""
+    """Zenoh's log (it writes to stdout, isapf to stderr: both, through a pipe and a thread,
+    to this process's stderr): ACL denials and oversized messages counted, at most `BURST`
+    lines of each per `WINDOW_S` written, the rest in a totals line; the transport's other
+    rx trace lines dropped; the config's secrets blanked out; everything else passed on."""
 
     def __init__(self, secrets: set[str]) -> None:
         self.secrets = sorted((x for x in secrets if len(x) >= 8), key=len, reverse=True)
-        self.denied = 0
-        self._written_total = 0
-        self._window = (0.0, 0)  # (start, lines written in it)
+        self.counts = dict.fromkeys(COUNTED, 0)
+        self._written = dict(self.counts)
+        self._window = {k: (0.0, 0) for k in COUNTED}
         self._out = os.dup(2)
+        self._saved = (os.dup(1), os.dup(2))
         r, w = os.pipe()
+        os.dup2(w, 1)
         os.dup2(w, 2)
         os.close(w)
         self._r = r
@@ -69,40 +80,51 @@ class LogFilter:
         with contextlib.suppress(OSError):
             os.write(self._out, data)
 
-    def _total(self) -> None:
-        if self.denied != self._written_total:
-            self._written_total = self.denied
-            self._emit(f"{TOTAL}{self.denied} (ACL denials so far, not all logged)\n".encode())
+    def _totals(self) -> None:
+        if self.counts != self._written:
+            self._written = dict(self.counts)
+            kv = " ".join(f"{k}={n}" for k, n in self.counts.items())
+            self._emit(f"{TOTALS} {kv} (so far; not every line is logged)\n".encode())
 
     def line(self, raw: bytes) -> None:
-        """One line of the log: counted if a denial, written if within the burst."""
+        """One line of the log: counted, written if within its burst, or passed on."""
+        kind = None
+        if b"universal::rx" in raw:
+            if OVERSIZED.encode() not in raw:
+                return  # the rx trace of a frame: only its oversized drops are wanted
+            kind = "oversized"
+        elif DENIED.encode() in raw:
+            kind = "acl_denied"
         text = raw.decode(errors="replace")
         for x in self.secrets:
             if x in text:
                 text = text.replace(x, "<redacted>")
-        if DENIED in text:
-            self.denied += 1
-            now = time.monotonic()
-            start, n = self._window
-            if now - start > WINDOW_S:
-                self._total()
-                start, n = now, 0
-            self._window = (start, n + 1)
-            if n >= BURST:
-                return
-            self._written_total = self.denied  # this line counts itself
-            self._emit(f"{text.rstrip()} [{TOTAL.split(': ')[1]}{self.denied}]\n".encode())
+        if kind is None:
+            self._emit(text.encode())
             return
+        now = time.monotonic()
+        start, n = self._window[kind]
+        if now - start > WINDOW_S:
+            self._totals()
+            start, n = now, 0
+        self.counts[kind] += 1
+        self._window[kind] = (start, n + 1)
+        if n >= BURST or self.counts[kind] - 1 != self._written[kind]:
+            return  # (a line counts itself only when the totals so far are written)
+        self._written[kind] = self.counts[kind]
         self._emit(text.encode())
 
     def _pump(self) -> None:
         buf = b""
+        last = time.monotonic()
         while True:
-            ready, _, _ = select.select([self._r], [], [], 1.0)
+            ready, _, _ = select.select([self._r], [], [], TOTALS_S)
+            if time.monotonic() - last >= TOTALS_S:
+                self._totals()  # at least every TOTALS_S: the totals kept up to date
+                last = time.monotonic()
             if not ready:
-                self._total()  # quiet for a second: bring the total up to date
                 continue
-            chunk = os.read(self._r, 65536)
+            chunk = os.read(self._r, 1 << 16)
             if not chunk:
                 break
             buf += chunk
@@ -111,12 +133,13 @@ class LogFilter:
                 self.line(ln + b"\n")
         if buf:
             self.line(buf)
-        self._total()
+        self._totals()
         os.close(self._r)
 
     def close(self) -> None:
-        """Restore stderr, let the thread write what is left (the total) and end."""
-        os.dup2(self._out, 2)  # the pipe's last writer closes: the thread sees its end
+        """Restore stdout and stderr, let the thread write what is left and end."""
+        os.dup2(self._saved[0], 1)  # the pipe's last writers close: the thread sees its end
+        os.dup2(self._saved[1], 2)
         self._thread.join(5)
 
 
@@ -166,21 +189,28 @@ def acl_enabled(cfg: zenoh.Config) -> bool:
         return False
 
 
-def count_denials(log_path: str | Path) -> int | None:
-    """Messages the router's ACL denied, read off its log (None without a log): the last
-    total line's count, and the denial lines after it."""
-    total = 0
+def log_counts(log_path: str | Path) -> dict[str, int] | None:
+    """What the router counted (`COUNTED`), read off its log (None without a log): the last
+    totals line's counts, and the counted lines after it."""
+    counts = dict.fromkeys(COUNTED, 0)
     try:
         with open(log_path, errors="replace") as f:
             for line in f:
-                m = _TOTAL_RE.search(line)
-                if m and DENIED not in line:
-                    total = int(m.group(1))
+                if TOTALS in line:
+                    counts.update({k: int(n) for k, n in _TOTAL_RE.findall(line)})
+                elif "universal::rx" in line:
+                    counts["oversized"] += OVERSIZED in line
                 elif DENIED in line:
-                    total += 1
+                    counts["acl_denied"] += 1
     except OSError:
         return None
-    return total
+    return counts
+
+
+def count_denials(log_path: str | Path) -> int | None:
+    """Messages the router's ACL denied, read off its log (None without a log)."""
+    c = log_counts(log_path)
+    return None if c is None else c["acl_denied"]
 
 
 def run_router(
