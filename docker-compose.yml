@@ -21,6 +21,7 @@ services:
       ISAPF_LEASE_MS: "${ISAPF_LEASE_MS:-2500}"
       ISAPF_CPU_POLICY: "${ISAPF_CPU_POLICY:-batch}"
       ISAPF_LOG_LEVEL: "${ISAPF_LOG_LEVEL:-INFO}"
+      ISAPF_MAX_MESSAGE_SIZE: "${ISAPF_MAX_MESSAGE_SIZE:-4194304}"
     ports: ["${ISAPF_HOST_PORT:-127.0.0.1:7447}:7447"]
     networks: [isapf]
     stop_grace_period: "10s"
@@ -40,6 +41,7 @@ services:
       ISAPF_LEASE_MS: "${ISAPF_LEASE_MS:-2500}"
       ISAPF_CPU_POLICY: "${ISAPF_CPU_POLICY:-batch}"
       ISAPF_LOG_LEVEL: "${ISAPF_LOG_LEVEL:-INFO}"
+      ISAPF_MAX_MESSAGE_SIZE: "${ISAPF_MAX_MESSAGE_SIZE:-4194304}"
     user: "${ISAPF_UID:-0}:${ISAPF_GID:-0}"
     volumes: ["${ISAPF_RUNS:-./runs/compose}:/runs"]
     depends_on: [router]
@@ -56,6 +58,7 @@ services:
       ISAPF_LEASE_MS: "${ISAPF_LEASE_MS:-2500}"
       ISAPF_CPU_POLICY: "${ISAPF_CPU_POLICY:-batch}"
       ISAPF_LOG_LEVEL: "${ISAPF_LOG_LEVEL:-INFO}"
+      ISAPF_MAX_MESSAGE_SIZE: "${ISAPF_MAX_MESSAGE_SIZE:-4194304}"
       ISAPF_JOIN_TIMEOUT: "240"
     depends_on: [router]
     networks: [isapf]
@@ -71,6 +74,7 @@ services:
       ISAPF_LEASE_MS: "${ISAPF_LEASE_MS:-2500}"
       ISAPF_CPU_POLICY: "${ISAPF_CPU_POLICY:-batch}"
       ISAPF_LOG_LEVEL: "${ISAPF_LOG_LEVEL:-INFO}"
+      ISAPF_MAX_MESSAGE_SIZE: "${ISAPF_MAX_MESSAGE_SIZE:-4194304}"
       ISAPF_JOIN_TIMEOUT: "240"
     depends_on: [router]
     networks: [isapf]
@@ -86,6 +90,7 @@ services:
       ISAPF_LEASE_MS: "${ISAPF_LEASE_MS:-2500}"
       ISAPF_CPU_POLICY: "${ISAPF_CPU_POLICY:-batch}"
       ISAPF_LOG_LEVEL: "${ISAPF_LOG_LEVEL:-INFO}"
+      ISAPF_MAX_MESSAGE_SIZE: "${ISAPF_MAX_MESSAGE_SIZE:-4194304}"
       ISAPF_JOIN_TIMEOUT: "240"
     depends_on: [router]
     networks: [isapf]
@@ -101,6 +106,7 @@ services:
       ISAPF_LEASE_MS: "${ISAPF_LEASE_MS:-2500}"
       ISAPF_CPU_POLICY: "${ISAPF_CPU_POLICY:-batch}"
       ISAPF_LOG_LEVEL: "${ISAPF_LOG_LEVEL:-INFO}"
+      ISAPF_MAX_MESSAGE_SIZE: "${ISAPF_MAX_MESSAGE_SIZE:-4194304}"
       ISAPF_JOIN_TIMEOUT: "240"
     depends_on: [router]
     networks: [isapf]
@@ -116,6 +122,7 @@ services:
       ISAPF_LEASE_MS: "${ISAPF_LEASE_MS:-2500}"
       ISAPF_CPU_POLICY: "${ISAPF_CPU_POLICY:-batch}"
       ISAPF_LOG_LEVEL: "${ISAPF_LOG_LEVEL:-INFO}"
+      ISAPF_MAX_MESSAGE_SIZE: "${ISAPF_MAX_MESSAGE_SIZE:-4194304}"
       ISAPF_JOIN_TIMEOUT: "240"
     depends_on: [router]
     networks: [isapf]
@@ -131,6 +138,7 @@ services:
       ISAPF_LEASE_MS: "${ISAPF_LEASE_MS:-2500}"
       ISAPF_CPU_POLICY: "${ISAPF_CPU_POLICY:-batch}"
       ISAPF_LOG_LEVEL: "${ISAPF_LOG_LEVEL:-INFO}"
+      ISAPF_MAX_MESSAGE_SIZE: "${ISAPF_MAX_MESSAGE_SIZE:-4194304}"
       ISAPF_JOIN_TIMEOUT: "240"
     depends_on: [router]
     networks: [isapf]
@@ -146,6 +154,7 @@ services:
       ISAPF_LEASE_MS: "${ISAPF_LEASE_MS:-2500}"
       ISAPF_CPU_POLICY: "${ISAPF_CPU_POLICY:-batch}"
       ISAPF_LOG_LEVEL: "${ISAPF_LOG_LEVEL:-INFO}"
+      ISAPF_MAX_MESSAGE_SIZE: "${ISAPF_MAX_MESSAGE_SIZE:-4194304}"
       ISAPF_JOIN_TIMEOUT: "240"
     depends_on: [router]
     networks: [isapf]

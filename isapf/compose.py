@@ -32,6 +32,7 @@ from isapf import options
 from isapf.cmdline import HelpFormatter
 from isapf.protocol import swarm_name
 from isapf.scenario import Scenario, load
+from isapf.zconfig import message_limit
 
 ROUTER_PORT = 7447
 #: where a scenario given as a TOML file is mounted in the world's container
@@ -157,6 +158,9 @@ def compose_dict(
         }
 
     common = {"ISAPF_SWARM": _var("ISAPF_SWARM", swarm), **_variables(values, "every")}
+    # every session's message size limit, sized for the run's result (isapf/zconfig.py)
+    limit = message_limit(len(scen.agents), values.get("max_steps") or scen.params.max_steps)
+    common["ISAPF_MAX_MESSAGE_SIZE"] = _var("ISAPF_MAX_MESSAGE_SIZE", str(limit))
     node_env = {"ISAPF_CONNECT": connect, **common}
     img = _var("ISAPF_IMAGE", image)
 

@@ -24,6 +24,7 @@ import zenoh
 from swarm_util import ISAPF, kill_tree, run_cli, summary, swarm_name
 
 from isapf.protocol import Keys, decode, encode
+from isapf.zconfig import MAX_MESSAGE_SIZE
 from isapf.zsession import client_config, free_port, wait_port
 
 
@@ -152,6 +153,250 @@ def test_no_or_wrong_credentials_are_refused_at_connect(tmp_path: Path, tls: boo
         r.wait(10)
 
 
+# -- TLS by role, linked routers ---------------------------------------------------------------
+
+
+def _cert(pem_b64: str) -> Any:
+    import base64
+
+    from cryptography import x509
+
+    return x509.load_pem_x509_certificate(base64.b64decode(pem_b64))
+
+
+def test_router_certificates_serve_node_certificates_only_connect(tmp_path: Path):
+    from cryptography import x509
+    from cryptography.x509.oid import ExtendedKeyUsageOID as EKU
+
+    d = _secrets(tmp_path, "--tls", "--host", "10.0.0.7")
+    rtls = json.loads((d / "router.json5").read_text())["transport"]["link"]["tls"]
+    rc = _cert(rtls["listen_certificate_base64"])
+    assert list(rc.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value) == [
+        EKU.SERVER_AUTH,
+        EKU.CLIENT_AUTH,
+    ]
+    names = rc.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "localhost" in names.get_values_for_type(x509.DNSName)
+    assert {str(a) for a in names.get_values_for_type(x509.IPAddress)} == {"127.0.0.1", "10.0.0.7"}
+    for f in ("agent-agent1", "anchor-N1", "world", "observer"):
+        tls = json.loads((d / f"{f}.json5").read_text())["transport"]["link"]["tls"]
+        assert "listen_certificate_base64" not in tls
+        c = _cert(tls["connect_certificate_base64"])
+        assert list(c.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value) == [
+            EKU.CLIENT_AUTH
+        ]
+        with pytest.raises(x509.ExtensionNotFound):
+            c.extensions.get_extension_for_class(x509.SubjectAlternativeName)
+    # a router's login requires its certificate's name too
+    subj = {
+        x["id"]: x
+        for x in json.loads((d / "router.json5").read_text())["access_control"]["subjects"]
+    }
+    assert subj["routers-login"]["cert_common_names"] == subj["routers-login"]["usernames"]
+
+
+def test_a_node_certificate_cannot_serve_as_the_router(tmp_path: Path):
+    """A router listening with agent1's certificate (signed by the swarm's CA, but for
+    clientAuth only, with no host name): nodes refuse it; the router's own is taken."""
+    d = _secrets(tmp_path, "--tls")
+    cfg = json.loads((d / "router.json5").read_text())
+    node = json.loads((d / "agent-agent1.json5").read_text())["transport"]["link"]["tls"]
+    tls = cfg["transport"]["link"]["tls"]
+    tls["listen_certificate_base64"] = node["connect_certificate_base64"]
+    tls["listen_private_key_base64"] = node["connect_private_key_base64"]
+    fake = tmp_path / "fake-router.json5"
+    fake.write_text(json.dumps(cfg))
+    ep = f"tls/127.0.0.1:{free_port()}"
+    r = _router(fake, ep, tmp_path / "fake.log")
+    try:
+        for who in ("agent-agent2.json5", "world.json5"):
+            assert not _opens(ep, d / who), f"{who} connected to a router with a node's certificate"
+    finally:
+        r.terminate()
+        r.wait(10)
+    ep = f"tls/127.0.0.1:{free_port()}"
+    r = _router(d / "router.json5", ep, tmp_path / "router.log")
+    try:
+        _open_retry(ep, d / "agent-agent2.json5").close()  # the real router's: taken
+    finally:
+        r.terminate()
+        r.wait(10)
+
+
+def test_linked_routers_without_tls_need_an_explicit_insecure_flag(tmp_path: Path):
+    argv = ["secrets", str(tmp_path / "s"), "--scenario", "collaborative"]
+    p = run_cli([*argv, "--router", "a", "--router", "b"], check=False)
+    assert p.returncode == 2 and "--tls" in p.stderr and "--insecure-router-links" in p.stderr
+    assert not (tmp_path / "s").exists()
+    run_cli([*argv, "--router", "a", "--router", "b", "--insecure-router-links"])
+    run_cli(
+        [
+            "secrets",
+            str(tmp_path / "t"),
+            "--scenario",
+            "collaborative",
+            "--tls",
+            "--router",
+            "a",
+            "--router",
+            "b",
+        ]
+    )
+
+
+# -- limits and hygiene ----------------------------------------------------------------------------
+
+
+def test_every_config_limits_message_size_and_an_oversized_message_is_dropped_at_the_router(
+    tmp_path: Path,
+):
+    """Every file of `isapf secrets` sets max_message_size (a few MiB, above the run's
+    largest message: the result); a message above it, on a key its sender may put, is
+    dropped at the router and counted there, and the link carries on."""
+    from isapf.router import log_counts
+    from isapf.zconfig import MAX_MESSAGE_SIZE
+
+    d = _secrets(tmp_path, swarm="big")
+    for f in d.glob("*.json5"):
+        link = json.loads(f.read_text())["transport"]["link"]
+        assert link["rx"]["max_message_size"] == MAX_MESSAGE_SIZE, f
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    log = tmp_path / "router.log"
+    r = _router(d / "router.json5", ep, log)
+    world = _open_retry(ep, d / "world.json5")
+    # the sender takes its own (an attacker's client has no limit on what it sends)
+    cfg = client_config([ep], config_file=str(d / "agent-agent1.json5"))
+    cfg.insert_json5("transport/link/rx/max_message_size", str(1 << 30))
+    agent = zenoh.open(cfg)
+    got: list[int] = []
+    try:
+        sub = world.declare_subscriber(
+            "isapf/big/agent/agent1/report", lambda s: got.append(len(s.payload))
+        )
+        time.sleep(0.5)
+        key = "isapf/big/agent/agent1/report"
+        block = zenoh.CongestionControl.BLOCK
+        agent.put(key, b"x" * (MAX_MESSAGE_SIZE + (1 << 20)), congestion_control=block)
+        agent.put(key, b"y" * (MAX_MESSAGE_SIZE - (64 << 10)), congestion_control=block)
+        agent.put(key, b"small", congestion_control=block)
+        deadline = time.monotonic() + 10
+        while len(got) < 2 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(0.5)
+        assert got == [MAX_MESSAGE_SIZE - (64 << 10), 5]  # the oversized one never arrived
+        deadline = time.monotonic() + 10
+        while (log_counts(log) or {}).get("oversized", 0) < 1 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        counts = log_counts(log)
+        assert counts == {"acl_denied": 0, "oversized": 1}, counts
+        sub.undeclare()
+    finally:
+        agent.close()
+        world.close()
+        r.terminate()
+        r.wait(10)
+
+
+def test_router_log_keeps_passwords_out_and_rate_limits_denials(tmp_path: Path):
+    """RUST_LOG=debug prints the router's whole config: the log filter blanks its password
+    and the dictionary's out. A flood of denials is counted exactly, not logged line by line."""
+    from isapf.router import BURST, DENIED, log_counts
+
+    d = _secrets(tmp_path, swarm="flood")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    log = tmp_path / "router.log"
+    env = {
+        **__import__("os").environ,
+        "RUST_LOG": f"debug,{'zenoh::net::routing::interceptor'}=trace",
+    }
+    r = subprocess.Popen(
+        [*ISAPF, "router", "--listen", ep, "--zenoh-config", str(d / "router.json5")],
+        stdout=subprocess.DEVNULL,
+        stderr=open(log, "w"),  # noqa: SIM115
+        env=env,
+    )
+    assert wait_port("127.0.0.1", int(ep.rsplit(":", 1)[1]), 30)
+    n = 300
+    try:
+        agent = _open_retry(ep, d / "agent-agent1.json5")
+        world = _open_retry(ep, d / "world.json5")
+        sub = world.declare_subscriber("isapf/flood/**", lambda s: None)
+        time.sleep(0.5)
+        for i in range(n):  # agent2's report: not agent1's to put
+            agent.put("isapf/flood/agent/agent2/report", b"forged %d" % i)
+        deadline = time.monotonic() + 15
+        while (log_counts(log) or {}).get("acl_denied", 0) < n and time.monotonic() < deadline:
+            time.sleep(0.2)
+        sub.undeclare()
+        agent.close()
+        world.close()
+    finally:
+        r.terminate()
+        r.wait(10)
+    text = log.read_text()
+    assert "Config:" in text and "usrpwd" in text.lower()  # debug did print the config ...
+    pw = [line.split(":", 1)[1] for line in (d / "passwords.txt").read_text().split()]
+    assert not [p for p in pw if p in text]  # ... without a password of it
+    assert (log_counts(log) or {})["acl_denied"] == n
+    assert text.count(DENIED) <= 2 * BURST  # the flood was counted, not written
+
+
+def test_a_router_beyond_loopback_without_an_acl_warns(tmp_path: Path):
+    port = free_port("0.0.0.0")
+    log = tmp_path / "router.log"
+    r = _router_plain(f"tcp/0.0.0.0:{port}", log)
+    try:
+        deadline = time.monotonic() + 20
+        while "listening" not in log.read_text() and time.monotonic() < deadline:
+            time.sleep(0.1)
+    finally:
+        r.terminate()
+        r.wait(10)
+    assert "WARNING" in log.read_text() and "without an ACL" in log.read_text()
+    log2 = tmp_path / "router2.log"
+    r = _router_plain(f"tcp/127.0.0.1:{free_port()}", log2)
+    try:
+        deadline = time.monotonic() + 20
+        while "listening" not in log2.read_text() and time.monotonic() < deadline:
+            time.sleep(0.1)
+    finally:
+        r.terminate()
+        r.wait(10)
+    assert "WARNING" not in log2.read_text()
+
+
+def _router_plain(ep: str, log: Path) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [*ISAPF, "router", "--listen", ep],
+        stdout=subprocess.DEVNULL,
+        stderr=open(log, "w"),
+    )
+
+
+def test_no_password_on_the_command_line(tmp_path: Path):
+    p = run_cli(["ctl", "status", "--password", "hunter2", "--timeout", "0.1"], check=False)
+    assert p.returncode == 2 and "--password-file" in p.stderr and "Traceback" not in p.stderr
+    p = run_cli(["ctl", "status", "--password-file", str(tmp_path / "none")], check=False)
+    assert p.returncode == 2 and "none" in p.stderr and "Traceback" not in p.stderr
+    # a password from a file reaches the login: a wrong one is refused by a secured router
+    d = _secrets(tmp_path, swarm="pw")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    r = _router(d / "router.json5", ep, tmp_path / "router.log")
+    try:
+        pw = json.loads((d / "observer.json5").read_text())["transport"]["auth"]["usrpwd"]
+        f = tmp_path / "pw.txt"
+        f.write_text(pw["password"] + "\n")
+        base = ["ctl", "status", "--connect", ep, "--swarm", "pw", "--user", "observer"]
+        ok = run_cli([*base, "--password-file", str(f), "--timeout", "1"], check=False)
+        assert "no world answered" in ok.stderr, ok.stderr  # it got in; nobody answers
+        f.write_text("wrong\n")
+        bad = run_cli([*base, "--password-file", str(f), "--timeout", "1"], check=False)
+        assert bad.returncode != 0 and "no world answered" not in bad.stderr, bad.stderr
+    finally:
+        r.terminate()
+        r.wait(10)
+
+
 # -- a whole secured run, watched and attacked with agent1's credentials ------------------------
 
 
@@ -165,6 +410,8 @@ class Snoop:
         self.forged = 0
         self.stop = threading.Event()
         self.q: queue.SimpleQueue[tuple[int, str]] = queue.SimpleQueue()
+        self.config: dict[str, Any] = {}  # what each config query returned
+        self.oversized = 0
         self.session = _open_retry(ep, file)
         # forgeries go out of a second session: a session delivers its own puts to its own
         # subscribers without the router, which would blur what the router let through
@@ -180,6 +427,21 @@ class Snoop:
             m = decode(s.payload.to_bytes(), "obs")
             self.q.put((m["step"], m["run"]))
 
+    def _ask_config(self) -> None:
+        """The run's configuration as agent1 can get it: its own only, and never the seed."""
+        p = self.keys.prefix
+        for sel in (
+            "world/config",
+            "world/config?id=agent2",
+            "world/config/agent2",
+            "world/config/agent1",
+        ):
+            self.config[sel] = [
+                decode(r.ok.payload.to_bytes(), "config")
+                for r in self.forger.get(f"{p}/{sel}", timeout=2.0)
+                if r.ok is not None
+            ]
+
     def _forge(self) -> None:
         p, n = self.keys.prefix, 0
         while not self.stop.is_set():
@@ -188,6 +450,16 @@ class Snoop:
             except queue.Empty:
                 continue
             n += 1
+            if n == 1:
+                self._ask_config()
+            if n == 5:  # a message above the router's limit, on agent1's own report key
+                big = b"\x00" * (MAX_MESSAGE_SIZE + (1 << 20))
+                self.forger.put(
+                    self.keys.report("agent1"),
+                    big,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                )
+                self.oversized += 1
             rep = {
                 "type": "report",
                 "id": "agent2",
@@ -289,7 +561,37 @@ def test_secured_run_hides_truth_and_drops_forgeries_from_agent1(tmp_path: Path)
     # the router denied them, and says so
     assert s["secured"]["acl"] == "default-deny" and s["secured"]["tls"] is False
     assert s["secured"]["acl_denied"] >= snoop.forged
+    # agent1 gets no seed and no other node's configuration: only its own, on its own key
+    assert snoop.config["world/config"] == [], "the run's config answered agent1"
+    assert snoop.config["world/config?id=agent2"] == []
+    assert snoop.config["world/config/agent2"] == [], "agent2's config answered agent1"
+    (own,) = snoop.config["world/config/agent1"]
+    assert "seed" not in own and "seed" not in own["options"], own.keys()
+    assert "resume" not in own or own["resume"]["id"] == "agent1"
+    # the oversized message was dropped at the router (counted there), never reached the world
+    assert snoop.oversized == 1 and s["secured"]["oversized"] >= 1
+    assert "too_large" not in s.get("malformed", {}), s.get("malformed")
+    # the run's directory, its logs and its secrets are its owner's only
+    assert stat.S_IMODE(out.stat().st_mode) == 0o700
     assert stat.S_IMODE((out / "secrets").stat().st_mode) == 0o700
+    assert stat.S_IMODE((out / "logs").stat().st_mode) == 0o700
+    for f in (out / "logs").iterdir():
+        assert stat.S_IMODE(f.stat().st_mode) == 0o600, f
+
+
+@pytest.mark.slow
+def test_a_secured_run_with_a_slow_agent_misses_no_step(tmp_path: Path):
+    """The slow agent's `busy` heartbeat is allowed (the ACL is generated from the protocol):
+    no step missed, no denial, the in-process engine's digest."""
+    plan = Path(__file__).resolve().parents[1] / "examples" / "faults" / "slow.toml"
+    common = ["collaborative", "--zis", "0.4", "--seed", "1", "--faults", str(plan), "--no-plots"]
+    run_cli(["run", *common, "--engine", "inprocess", "--quiet", "--out", str(tmp_path / "ip")])
+    run_cli(["run", *common, "--secure", "--quiet", "--out", str(tmp_path / "sec")], timeout=600)
+    s, ref = summary(tmp_path / "sec"), summary(tmp_path / "ip")
+    assert s["events"].get("missed_step", 0) == 0, s["events"]
+    assert all(v == 0 for v in s["missed_by_agent"].values()), s["missed_by_agent"]
+    assert s["secured"]["acl_denied"] == 0
+    assert s["truth_digest"] == ref["truth_digest"]
 
 
 @pytest.mark.slow
