@@ -412,6 +412,7 @@ class Snoop:
         self.q: queue.SimpleQueue[tuple[int, str]] = queue.SimpleQueue()
         self.config: dict[str, Any] = {}  # what each config query returned
         self.oversized = 0
+        self.big_query: list[Any] = []
         self.session = _open_retry(ep, file)
         # forgeries go out of a second session: a session delivers its own puts to its own
         # subscribers without the router, which would blur what the router let through
@@ -452,6 +453,11 @@ class Snoop:
             n += 1
             if n == 1:
                 self._ask_config()
+            if n == 3:  # a query body above the world's cap, on a key agent1 may ask
+                body = b'{"x": "' + b"x" * (128 << 10) + b'"}'
+                self.big_query = list(
+                    self.forger.get(self.keys.ctl("status"), payload=body, timeout=2.0)
+                )
             if n == 5:  # a message above the router's limit, on agent1's own report key
                 big = b"\x00" * (MAX_MESSAGE_SIZE + (1 << 20))
                 self.forger.put(
@@ -570,7 +576,10 @@ def test_secured_run_hides_truth_and_drops_forgeries_from_agent1(tmp_path: Path)
     assert "resume" not in own or own["resume"]["id"] == "agent1"
     # the oversized message was dropped at the router (counted there), never reached the world
     assert snoop.oversized == 1 and s["secured"]["oversized"] >= 1
-    assert "too_large" not in s.get("malformed", {}), s.get("malformed")
+    assert "too_large" not in s["malformed"], s["malformed"]
+    # the query body above the world's cap was refused before it was parsed, and counted
+    assert [r.ok for r in snoop.big_query] == [None] and snoop.big_query[0].err is not None
+    assert s["malformed_by_node"]["world"] == {"query_too_large": 1}, s["malformed_by_node"]
     # the run's directory, its logs and its secrets are its owner's only
     assert stat.S_IMODE(out.stat().st_mode) == 0o700
     assert stat.S_IMODE((out / "secrets").stat().st_mode) == 0o700

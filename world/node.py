@@ -216,12 +216,10 @@ class WorldNode(NodeShell):
         try:
             body: dict[str, Any] = {}
             # capped before it is read, let alone parsed (on Zenoh's thread): a control body
-            # is a few hundred bytes; a bigger one is refused and counted (too_large)
+            # is a few hundred bytes; a bigger one is refused and counted (query_too_large)
             size = len(query.payload) if query.payload is not None else 0
             if size > MAX_QUERY_BODY:
-                self.rejects.add(
-                    BadMessage("too_large", f"query body of {size} bytes"), key_of(query)
-                )
+                self.rejects.add(BadMessage("query_too_large", f"{size} bytes"), key_of(query))
                 raise ValueError(f"body of {size} bytes (at most {MAX_QUERY_BODY})")
             raw = query.payload.to_bytes() if query.payload is not None else b""
             if raw:
