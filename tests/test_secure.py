@@ -244,6 +244,51 @@ def test_linked_routers_without_tls_need_an_explicit_insecure_flag(tmp_path: Pat
     )
 
 
+def test_linked_tls_routers_carry_the_swarm_and_check_each_others_names(tmp_path: Path):
+    """Two routers, linked over mutual TLS (each a user of the other, its login and its
+    certificate's name checked): the world behind one, agent1 behind the other, each gets
+    what the ACL lets it; agent1 still cannot put agent2's report."""
+    d = tmp_path / "s"
+    run_cli(
+        [
+            *("secrets", str(d), "--scenario", "collaborative", "--swarm", "two", "--tls"),
+            *("--router", "a", "--router", "b"),
+        ]
+    )
+    ea, eb = (f"tls/127.0.0.1:{free_port()}" for _ in range(2))
+    ra = _router(d / "router-a.json5", ea, tmp_path / "a.log")
+    rb = _router(d / "router-b.json5", eb, tmp_path / "b.log", "--connect", ea)
+    sessions: list[zenoh.Session] = []
+    try:
+        # a session delivers its own puts to its own subscribers: each side listens on one
+        # session and puts from another
+        w_sub, w_pub = (_open_retry(ea, d / "world.json5") for _ in range(2))
+        a_sub, a_pub = (_open_retry(eb, d / "agent-agent1.json5") for _ in range(2))
+        sessions += [w_sub, w_pub, a_sub, a_pub]
+        heard: list[str] = []
+        obs: list[str] = []
+        w_sub.declare_subscriber("isapf/two/**", lambda x: heard.append(str(x.key_expr)))
+        a_sub.declare_subscriber("isapf/two/**", lambda x: obs.append(str(x.key_expr)))
+        deadline = time.monotonic() + 20
+        rep, ob = "isapf/two/agent/agent1/report", "isapf/two/agent/agent1/obs"
+        while time.monotonic() < deadline and not (rep in heard and ob in obs):
+            a_pub.put("isapf/two/agent/agent1/report", b"r")
+            a_pub.put("isapf/two/agent/agent2/report", b"forged")
+            w_pub.put("isapf/two/agent/agent1/obs", b"o")
+            w_pub.put("isapf/two/world/truth", b"t")
+            time.sleep(0.3)
+        time.sleep(0.5)
+        # the world receives everything but the forgery; agent1 its own obs only
+        assert set(heard) == {rep, ob, "isapf/two/world/truth"}, set(heard)
+        assert set(obs) == {ob}, set(obs)
+    finally:
+        for sess in sessions:
+            sess.close()
+        for r in (rb, ra):
+            r.terminate()
+            r.wait(10)
+
+
 # -- limits and hygiene ----------------------------------------------------------------------------
 
 
