@@ -159,7 +159,8 @@ def compose_dict(
 
     common = {"ISAPF_SWARM": _var("ISAPF_SWARM", swarm), **_variables(values, "every")}
     # every session's message size limit, sized for the run's result (isapf/zconfig.py)
-    limit = message_limit(len(scen.agents), values.get("max_steps") or scen.params.max_steps)
+    steps = int(values.get("max_steps") or scen.params.max_steps)  # type: ignore[call-overload]
+    limit = message_limit(len(scen.agents), steps)
     common["ISAPF_MAX_MESSAGE_SIZE"] = _var("ISAPF_MAX_MESSAGE_SIZE", str(limit))
     node_env = {"ISAPF_CONNECT": connect, **common}
     img = _var("ISAPF_IMAGE", image)
