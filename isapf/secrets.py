@@ -10,6 +10,9 @@ Writes, owner-only (files 0600, the directory 0700):
     observer.json5        `--zenoh-config FILE` for the node's command
     viewer.json5          (viewer: an observer that only reads; operator: one with control)
     operator.json5
+    view-cert.pem         with --tls: the view's server certificate and key (wss, https),
+    view-key.pem          signed by a CA of their own (view-ca.pem), which no node trusts
+    view-ca.pem
     anchor-<id>.json5
     agent-<id>.json5
     secrets.json          what was generated (no secret in it)
@@ -256,6 +259,18 @@ def generate(
         if pki is not None:
             ccfg["transport"]["link"]["tls"] = _tls_section(pki, n.user, listen=False)
         _write(out / n.file, json.dumps(ccfg, indent=2) + "\n")
+    if tls:
+        # the view's wss/https certificate (isapf/view_cli.py uses view-cert.pem/view-key.pem
+        # when present): a server's, but from a CA of its own, which no node trusts, so that
+        # it cannot serve as the router either
+        vpki = make_pki(["view"], hosts, servers=["view"])
+        vcert, vkey = vpki.certs["view"]
+        for name, data in (
+            ("view-cert.pem", vcert),
+            ("view-key.pem", vkey),
+            ("view-ca.pem", vpki.ca),
+        ):
+            _write(out / name, data.decode())
     manifest = {
         "scenario": scen.name,
         "swarm": swarm,

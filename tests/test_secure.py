@@ -9,6 +9,7 @@ in-process engine's and the router counted the denials.
 
 from __future__ import annotations
 
+import base64
 import json
 import queue
 import stat
@@ -211,6 +212,19 @@ def test_a_node_certificate_cannot_serve_as_the_router(tmp_path: Path):
     try:
         for who in ("agent-agent2.json5", "world.json5"):
             assert not _opens(ep, d / who), f"{who} connected to a router with a node's certificate"
+    finally:
+        r.terminate()
+        r.wait(10)
+    # nor can the view's server certificate (signed by a CA of its own)
+    view = json.loads(json.dumps(cfg))
+    vt = view["transport"]["link"]["tls"]
+    vt["listen_certificate_base64"] = base64.b64encode((d / "view-cert.pem").read_bytes()).decode()
+    vt["listen_private_key_base64"] = base64.b64encode((d / "view-key.pem").read_bytes()).decode()
+    fake.write_text(json.dumps(view))
+    ep = f"tls/127.0.0.1:{free_port()}"
+    r = _router(fake, ep, tmp_path / "fake-view.log")
+    try:
+        assert not _opens(ep, d / "agent-agent2.json5"), "a node took the view's certificate"
     finally:
         r.terminate()
         r.wait(10)
