@@ -27,6 +27,7 @@ from isapf.options import BY_NAME, in_effect
 from isapf.params import Options
 from isapf.protocol import BadMessage, Rejects, decode, encode
 from isapf.scenario import Scenario, from_dict
+from isapf.tokens import StepTokens
 from isapf.zsession import Inbox, NodeShell
 
 #: how long an agent waits for the world's configuration (the table's join timeout)
@@ -268,12 +269,24 @@ class AgentNode(NodeShell):
         self.rate: float | None = None  # realtime tick rate, Hz (a bound on step jumps)
         self._accepted: tuple[int, float] | None = None  # last step taken, and when
         self._verified_step = -1  # the world was seen (asked) at this step
+        #: the run's step tokens (from the world's configuration): an obs or a mission whose
+        #: token is not its step's is a copy of another step's (a replay), and refused
+        self.tokens: StepTokens | None = None
+        #: the last mission taken (realtime): its step and waypoints
+        self._mission: tuple[int, list[list[float]]] = (-1, [])
 
     def configure(self, cfg: dict[str, Any]) -> None:
         self.run_id = cfg["run"]
         self.mode = cfg.get("mode", "lockstep")
         self.busy_s = float(cfg.get("busy_s", self.busy_s)) or self.busy_s
         self.rate = float(cfg["rate"]) if self.mode == "realtime" and cfg.get("rate") else None
+        if cfg.get("tok_key"):
+            try:
+                self.tokens = StepTokens.from_hex(cfg["tok_key"])
+            except ValueError as e:
+                raise SystemExit(f"the world's configuration: {e}") from None
+        else:  # a world from before the tokens: steps are checked, replays are not
+            self.log.warning("the world sends no step tokens: replayed messages are not told")
         scen = from_dict(cfg["scenario"], where="world/config")
         if "waypoints" in cfg:
             scen = _with_waypoints(scen, self.node_id, cfg["waypoints"])
@@ -346,14 +359,24 @@ class AgentNode(NodeShell):
         except BadMessage as e:
             self.rejects.add(e, key)
             return newest
+        if m["id"] != self.node_id:
+            self.rejects.add(BadMessage("wrong_sender", f"{m['type']} for {m['id']!r}"), key)
+            return newest
+        if self.tokens is not None and not self.tokens.ok(m["step"], m.get("tok")):
+            self.rejects.add(BadMessage("replayed", f"{m['type']} of step {m['step']}"), key)
+            return newest
         if m["type"] == "mission":
             if self.mode != "realtime":  # a lockstep world never changes a mission: forged
                 self.rejects.add(BadMessage("unexpected_type", "mission in a lockstep run"), key)
-            elif m["id"] == self.node_id:
+            elif m["step"] < self._mission[0] or (m["step"], m["waypoints"]) == self._mission:
+                # an older one, or the last one again: a copy
+                self.rejects.add(BadMessage("stale_step", f"mission of step {m['step']}"), key)
+            else:
+                self._mission = (m["step"], m["waypoints"])
                 self._new_waypoints(m["waypoints"])
             return newest
-        if m["id"] != self.node_id or m.get("run") != self.run_id:
-            self.rejects.add(BadMessage("wrong_run", f"obs for {m['id']!r}"), key)
+        if m.get("run") != self.run_id:
+            self.rejects.add(BadMessage("wrong_run", f"run={m.get('run')!r}"), key)
             return newest
         if m["step"] == self.last_step and self._last_report is not None:
             # the world sent this step again (its router restarted): send the same report
@@ -384,6 +407,8 @@ class AgentNode(NodeShell):
                 continue
             step = max(self._working, self.last_step + 1)
             msg = {"type": "busy", "id": self.node_id, "step": step, "run": self.run_id}
+            if self.tokens is not None:
+                msg["tok"] = self.tokens(step)
             try:
                 self.busy_pub.put(encode(msg))
             except Exception as e:  # the session may be closing
@@ -393,8 +418,8 @@ class AgentNode(NodeShell):
         """Whether a step ahead of the next one is the world's: within what its tick rate
         allows since the last step taken (realtime), else asked of the world (a forged obs
         far ahead would make the agent drop the real ones as stale)."""
-        if step <= self._verified_step:
-            return True
+        if step <= self._verified_step or self.tokens is not None:
+            return True  # (a step's token is the world's: `_take` checked it)
         if self.rate is not None and self._accepted is not None:
             s0, t0 = self._accepted
             if step <= s0 + (time.monotonic() - t0) * self.rate + 2:
@@ -438,6 +463,8 @@ class AgentNode(NodeShell):
             self.state, rep = scalar.step(self.cfg, self.state, obs)
             msg = report_message(self.node_id, rep, self.state, self.run_id)
         self.last_step = m["step"]
+        if "tok" in m:  # the world takes a report only with its step's token
+            msg["tok"] = m["tok"]
         dropped = self.rejects.field(self.incarnation)
         if dropped is not None:  # the world adds them up (summary.json: malformed_by_node)
             msg["malformed"] = dropped

@@ -101,6 +101,7 @@ class Launcher(RunProgress):
         print(f"isapf: router {listen}, swarm {self.swarm}", file=sys.stderr, flush=True)
 
     def open_session(self) -> None:
+        from isapf.record_filter import RecordFilter
         from isapf.recorder import Recorder
         from isapf.rundir import meta
         from isapf.zsession import client_config, connect_session
@@ -124,6 +125,9 @@ class Launcher(RunProgress):
                 swarm=self.swarm,
             ),
             on_message=self._on_message,
+            admit=RecordFilter.for_session(
+                self.session, self.keys, s.scen.agent_ids, s.scen.anchor_ids
+            ),
         ).start()
 
     def start_nodes(self) -> None:

@@ -135,6 +135,7 @@ def _world_with_recorder(node: Any, args: argparse.Namespace) -> int:
     """`isapf world --out DIR`: the world also records and writes the run directory (for
     swarms started by hand)."""
 
+    from isapf.record_filter import RecordFilter
     from isapf.recorder import Recorder, finish_run
     from isapf.rundir import meta
     from isapf.zsession import client_config, connect_session
@@ -159,6 +160,9 @@ def _world_with_recorder(node: Any, args: argparse.Namespace) -> int:
             engine="processes",
             mode=node.wopts.mode,
             swarm=node.keys.swarm,
+        ),
+        admit=RecordFilter.for_session(
+            session, node.keys, node.scen.agent_ids, node.scen.anchor_ids
         ),
     ).start()
     try:

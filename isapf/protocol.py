@@ -27,6 +27,14 @@ MAX_LINKS = 4096
 MAX_STR = 256
 #: At most this many kinds in a node's `malformed` counts (a report's or a beacon's).
 MAX_KINDS = 64
+#: Well-typed but impossible values are refused (kind `out_of_range`): any number beyond
+#: MAX_ABS (a -1e308 or a 2**70 is no variance, information or force either), a position
+#: (m) beyond MAX_COORD, a power (dB) beyond MAX_DB, a step beyond MAX_STEP (the table's
+#: largest max_steps: a step 10^9 ahead is no step of any run).
+MAX_ABS = 1e15
+MAX_COORD = 1e6
+MAX_DB = 1e3
+MAX_STEP = opt_table.BY_NAME["max_steps"].hi
 
 log = logging.getLogger("isapf.protocol")
 
@@ -47,13 +55,27 @@ class BadMessage(ValueError):
 # -- field checkers ---------------------------------------------------------------------------
 
 
-def _num(v: Any, name: str) -> float:
+def _num(v: Any, name: str, bound: float = MAX_ABS) -> float:
     if isinstance(v, bool) or not isinstance(v, int | float):
         raise BadMessage("bad_type", f"{name}: expected a number, got {type(v).__name__}")
+    if isinstance(v, int) and not -bound <= v <= bound:
+        raise BadMessage("out_of_range", f"{name}: {v} beyond {bound:g}")
     f = float(v)
     if not math.isfinite(f):
         raise BadMessage("non_finite", f"{name}: {v!r}")
+    if not -bound <= f <= bound:
+        raise BadMessage("out_of_range", f"{name}: {f:g} beyond {bound:g}")
     return f
+
+
+def _db(v: Any, name: str) -> float:
+    """A power or an RSS sample, dB."""
+    return _num(v, name, MAX_DB)
+
+
+def _step(v: Any, name: str) -> int:
+    """A step (or a count of steps): at most MAX_STEP."""
+    return _int(v, name, 0, MAX_STEP)
 
 
 def _int(v: Any, name: str, lo: int = 0, hi: int = 1 << 62) -> int:
@@ -78,10 +100,10 @@ def _bool(v: Any, name: str) -> bool:
     return v
 
 
-def _vec(v: Any, name: str, n: int) -> list[float]:
+def _vec(v: Any, name: str, n: int, bound: float = MAX_ABS) -> list[float]:
     if not isinstance(v, list | tuple) or len(v) != n:
         raise BadMessage("bad_shape", f"{name}: expected {n} numbers")
-    return [_num(x, f"{name}[{i}]") for i, x in enumerate(v)]
+    return [_num(x, f"{name}[{i}]", bound) for i, x in enumerate(v)]
 
 
 def _nonneg(v: Any, name: str) -> float:
@@ -129,6 +151,11 @@ def _vec2(x: Any, n: str) -> list[float]:
     return _vec(x, n, 2)
 
 
+def _pos2(x: Any, n: str) -> list[float]:
+    """A position [x, y], m (or a displacement): within MAX_COORD."""
+    return _vec(x, n, 2, MAX_COORD)
+
+
 def _vec3(x: Any, n: str) -> list[float]:
     return _vec(x, n, 3)
 
@@ -137,8 +164,8 @@ _link_fields = _map(
     {
         "tx": _str,
         "kind": _str,
-        "rss": _num,
-        "pos": _vec2,
+        "rss": _db,
+        "pos": _pos2,
         "var": _nonneg,
         "info": _vec3,
         "seq": _int,
@@ -196,7 +223,7 @@ def _ids(v: Any, name: str) -> list[str]:
 def _points(v: Any, name: str) -> list[list[float]]:
     if not isinstance(v, list) or len(v) > MAX_LINKS:
         raise BadMessage("bad_type", f"{name}: expected a list of points")
-    return [_vec2(x, f"{name}[{i}]") for i, x in enumerate(v)]
+    return [_pos2(x, f"{name}[{i}]") for i, x in enumerate(v)]
 
 
 def _counts(v: Any, name: str) -> dict[str, int]:
@@ -366,9 +393,9 @@ MESSAGES: dict[str, Message] = {
         "an anchor's beacon: its surveyed position",
         {
             "id": _fd(_str, _jstr("anchor id")),
-            "pos": _fd(_vec2, _jvec(2, "surveyed position [x, y], m"), "[x, y]"),
+            "pos": _fd(_pos2, _jvec(2, "surveyed position [x, y], m"), "[x, y]"),
             "P0": _fd(
-                _num,
+                _db,
                 _jnum("received power at the reference distance d0, dB"),
                 "(received power at d0, dB)",
                 optional=True,
@@ -384,7 +411,7 @@ MESSAGES: dict[str, Message] = {
         "world -> agent: one step's measurements for one agent",
         {
             "id": _fd(_str, _jstr("receiving agent id")),
-            "step": _fd(_int, _jint("lockstep step t")),
+            "step": _fd(_step, _jint("lockstep step t")),
             "links": _fd(
                 _links,
                 {
@@ -397,7 +424,7 @@ MESSAGES: dict[str, Message] = {
                 "`info` [Fxx, Fxy, Fyy] (agents), `seq`}]",
             ),
             "true_pos": _fd(
-                _opt(_vec2),
+                _opt(_pos2),
                 {
                     "type": ["array", "null"],
                     "items": {"type": "number"},
@@ -409,6 +436,11 @@ MESSAGES: dict[str, Message] = {
                 optional=True,
             ),
             "run": _fd(_str, _jstr("run id"), optional=True),
+            "tok": _fd(
+                _int,
+                _jint("the step's token (isapf/tokens.py): ties the message to its step"),
+                optional=True,
+            ),
         },
     ),
     "report": Message(
@@ -418,11 +450,11 @@ MESSAGES: dict[str, Message] = {
         "agent -> world: estimate, command and mission state for step t (also its beacon)",
         {
             "id": _fd(_str, _jstr("agent id")),
-            "step": _fd(_int, _jint("lockstep step t")),
-            "est": _fd(_vec2, _jvec(2, "position estimate [x, y] at step t, m"), "[x, y]"),
+            "step": _fd(_step, _jint("lockstep step t")),
+            "est": _fd(_pos2, _jvec(2, "position estimate [x, y] at step t, m"), "[x, y]"),
             "var": _fd(_nonneg, _jnonneg("estimate variance (covariance trace), m^2")),
             "u": _fd(
-                _vec2,
+                _pos2,
                 _jvec(2, "command u(t) = mu (f_a + f_r + f_is) (Eq. 5), m per step"),
                 "[ux, uy] m/step",
             ),
@@ -433,7 +465,7 @@ MESSAGES: dict[str, Message] = {
             ),
             "done": _fd(_bool, _jbool("mission completed")),
             "beacon": _fd(
-                _map({"pos": _vec2, "var": _nonneg, "info": _vec3}),
+                _map({"pos": _pos2, "var": _nonneg, "info": _vec3}),
                 _jobj(
                     {
                         "pos": _jvec(2, "predicted position for step t+1 (est + u), m"),
@@ -483,12 +515,17 @@ MESSAGES: dict[str, Message] = {
                 optional=True,
             ),
             "done_step": _fd(
-                lambda x, n: _int(x, n, -1),
+                lambda x, n: _int(x, n, -1, MAX_STEP),
                 _jint("step at which the mission was completed, -1 if not", -1),
                 optional=True,
             ),
             "run": _fd(_str, _jstr("run id"), optional=True),
             "malformed": _fd(_malformed, _MALFORMED_SCHEMA, optional=True),
+            "tok": _fd(
+                _int,
+                _jint("the step's token (isapf/tokens.py): ties the message to its step"),
+                optional=True,
+            ),
         },
     ),
     "truth": Message(
@@ -497,7 +534,7 @@ MESSAGES: dict[str, Message] = {
         "isapf.Truth",
         "world -> observers: ground truth of step t",
         {
-            "step": _fd(_int, _jint("lockstep step t")),
+            "step": _fd(_step, _jint("lockstep step t")),
             "ids": _fd(
                 _ids, {"type": "array", "items": _jstr("agent id"), "description": "agent ids"}
             ),
@@ -516,6 +553,12 @@ MESSAGES: dict[str, Message] = {
                 "(RMS bound, m)",
             ),
             "links": _fd(_int, _jint("number of links the channel let through"), optional=True),
+            "run": _fd(_str, _jstr("run id"), optional=True),
+            "tok": _fd(
+                _int,
+                _jint("the step's token (isapf/tokens.py): ties the message to its step"),
+                optional=True,
+            ),
         },
     ),
     "event": Message(
@@ -524,12 +567,17 @@ MESSAGES: dict[str, Message] = {
         "isapf.Event",
         "world -> observers: something happened (fault_start, fault_end, node_lost ...)",
         {
-            "step": _fd(_int, _jint("step at which it happened")),
+            "step": _fd(_step, _jint("step at which it happened")),
             "kind": _fd(_str, _jstr("event kind")),
             "node": _fd(_str, _jstr("node concerned"), optional=True),
             "detail": _fd(_any, _jany("kind-specific detail (fault events: {id})"), optional=True),
             "t": _fd(
                 _num, _jnum("wall-clock time, s since the Unix epoch"), "(unix s)", optional=True
+            ),
+            "tok": _fd(
+                _int,
+                _jint("the step's token (isapf/tokens.py): ties the message to its step"),
+                optional=True,
             ),
         },
     ),
@@ -562,7 +610,7 @@ MESSAGES: dict[str, Message] = {
             # the run's options an agent takes from the world (isapf/options.py: seed, z_is,
             # mode), each checked against the table
             **{o.name: _option_field(o) for o in opt_table.RUN if o.agent},
-            "step": _fd(_int, _jint("step the run is at")),
+            "step": _fd(_step, _jint("step the run is at")),
             "waypoints": _fd(
                 _any,
                 _jany("waypoints changed since the start, per agent, m"),
@@ -578,6 +626,11 @@ MESSAGES: dict[str, Message] = {
             "busy_s": _fd(
                 _nonneg,
                 _jany("how often a slow agent says it is still computing, s"),
+                optional=True,
+            ),
+            "tok_key": _fd(
+                _str,
+                _jany("the run's step-token key, hex (isapf/tokens.py)"),
                 optional=True,
             ),
         },
@@ -598,7 +651,12 @@ MESSAGES: dict[str, Message] = {
                 },
                 "[[x, y]...]",
             ),
-            "step": _fd(_int, _jint("step from which they apply")),
+            "step": _fd(_step, _jint("step from which they apply")),
+            "tok": _fd(
+                _int,
+                _jint("the step's token (isapf/tokens.py): ties the message to its step"),
+                optional=True,
+            ),
         },
         "(realtime `ctl waypoints`)",
     ),
@@ -611,8 +669,9 @@ MESSAGES: dict[str, Message] = {
         "agent -> world: it holds step `step`'s observation and is still computing",
         {
             "id": _fd(_str, _jany("agent id")),
-            "step": _fd(_int, _jany("the step whose observation it holds")),
+            "step": _fd(_step, _jany("the step whose observation it holds")),
             "run": _fd(_str, _jany("run id")),
+            "tok": _fd(_int, _jany("that step's token"), optional=True),
         },
         ": still computing step `step` (every `busy_s` while it holds an unanswered observation)",
     ),
@@ -637,9 +696,9 @@ MESSAGES: dict[str, Message] = {
             "probability": _fd(
                 _nonneg, _jany("drop: probability of dropping a message"), optional=True
             ),
-            "step": _fd(_int, _jany("lockstep: the first step it applies to"), optional=True),
+            "step": _fd(_step, _jany("lockstep: the first step it applies to"), optional=True),
             "steps": _fd(
-                _opt(_int),
+                _opt(_step),
                 _jany("lockstep: how many steps it lasts (null: to the end)"),
                 "(lockstep: it lasts steps)",
                 optional=True,
@@ -714,17 +773,17 @@ def markdown_table() -> str:
 # generic validator runs to name the problem (it stays the authority).
 
 
-def _ok_num(x: Any) -> bool:
+def _ok_num(x: Any, b: float = MAX_ABS) -> bool:
     t = type(x)
-    return (t is float and x - x == 0.0) or t is int  # x - x is nan for nan and inf
+    return (t is float or t is int) and -b <= x <= b  # (nan compares false)
 
 
-def _ok_vec(v: Any, n: int) -> bool:
+def _ok_vec(v: Any, n: int, b: float = MAX_ABS) -> bool:
     if type(v) is not list or len(v) != n:
         return False
     for x in v:
         t = type(x)
-        if not ((t is float and x - x == 0.0) or t is int):
+        if not ((t is float or t is int) and -b <= x <= b):
             return False
     return True
 
@@ -733,18 +792,31 @@ def _ok_str(v: Any) -> bool:
     return type(v) is str and len(v) <= MAX_STR
 
 
-def _ok_step(v: Any) -> bool:
+def _ok_int(v: Any) -> bool:
     return type(v) is int and 0 <= v <= 1 << 62
+
+
+def _ok_step(v: Any) -> bool:
+    return type(v) is int and 0 <= v <= MAX_STEP
+
+
+def _fast_tok(m: dict[str, Any], out: dict[str, Any]) -> bool:
+    """Copy an optional `tok` into `out`; False if it is invalid."""
+    if "tok" in m:
+        if not _ok_int(m["tok"]):
+            return False
+        out["tok"] = m["tok"]
+    return True
 
 
 def _fast_malformed(v: Any, out: dict[str, Any]) -> bool:
     """Check a `malformed` field and copy it into `out`; False if it is invalid."""
-    if type(v) is not dict or not _ok_step(v.get("incarnation")):
+    if type(v) is not dict or not _ok_int(v.get("incarnation")):
         return False
     c = v.get("counts")
     if type(c) is not dict or len(c) > MAX_KINDS:
         return False
-    if not all(_ok_str(k) and _ok_step(n) for k, n in c.items()):
+    if not all(_ok_str(k) and _ok_int(n) for k, n in c.items()):
         return False
     out["malformed"] = {"incarnation": v["incarnation"], "counts": c}
     return True
@@ -766,26 +838,28 @@ def _fast_obs(m: dict[str, Any]) -> dict[str, Any] | None:
         if not (
             _ok_str(ln.get("tx"))
             and (kind == "anchor" or kind == "agent")
-            and _ok_num(ln.get("rss"))
-            and _ok_vec(ln.get("pos"), 2)
+            and _ok_num(ln.get("rss"), MAX_DB)
+            and _ok_vec(ln.get("pos"), 2, MAX_COORD)
         ):
             return None
         if "var" in ln and not (_ok_num(ln["var"]) and ln["var"] >= 0):
             return None
         if "info" in ln and not _ok_vec(ln["info"], 3):
             return None
-        if "seq" in ln and not _ok_step(ln["seq"]):
+        if "seq" in ln and not _ok_int(ln["seq"]):
             return None
     out = {"id": m["id"], "step": m["step"], "links": links}
     if "true_pos" in m:
         tp = m["true_pos"]
-        if tp is not None and not _ok_vec(tp, 2):
+        if tp is not None and not _ok_vec(tp, 2, MAX_COORD):
             return None
         out["true_pos"] = tp
     if "run" in m:
         if not _ok_str(m["run"]):
             return None
         out["run"] = m["run"]
+    if not _fast_tok(m, out):
+        return None
     return out
 
 
@@ -794,14 +868,14 @@ def _fast_report(m: dict[str, Any]) -> dict[str, Any] | None:
     if not (
         _ok_str(m.get("id"))
         and _ok_step(m.get("step"))
-        and _ok_vec(m.get("est"), 2)
+        and _ok_vec(m.get("est"), 2, MAX_COORD)
         and _ok_num(m.get("var"))
         and m["var"] >= 0
-        and _ok_vec(m.get("u"), 2)
-        and _ok_step(m.get("wp"))
+        and _ok_vec(m.get("u"), 2, MAX_COORD)
+        and _ok_int(m.get("wp"))
         and type(m.get("done")) is bool
         and type(b) is dict
-        and _ok_vec(b.get("pos"), 2)
+        and _ok_vec(b.get("pos"), 2, MAX_COORD)
         and _ok_num(b.get("var"))
         and b["var"] >= 0
         and _ok_vec(b.get("info"), 3)
@@ -830,7 +904,7 @@ def _fast_report(m: dict[str, Any]) -> dict[str, Any] | None:
             return None
         out["track"] = {"cov": tr["cov"], "cusum": tr["cusum"]}
     if "refs" in m:
-        if not _ok_step(m["refs"]):
+        if not _ok_int(m["refs"]):
             return None
         out["refs"] = m["refs"]
     if "determined" in m:
@@ -839,7 +913,7 @@ def _fast_report(m: dict[str, Any]) -> dict[str, Any] | None:
         out["determined"] = m["determined"]
     if "done_step" in m:
         ds = m["done_step"]
-        if not (type(ds) is int and -1 <= ds <= 1 << 62):
+        if not (type(ds) is int and -1 <= ds <= MAX_STEP):
             return None
         out["done_step"] = ds
     if "run" in m:
@@ -847,6 +921,8 @@ def _fast_report(m: dict[str, Any]) -> dict[str, Any] | None:
             return None
         out["run"] = m["run"]
     if "malformed" in m and not _fast_malformed(m["malformed"], out):
+        return None
+    if not _fast_tok(m, out):
         return None
     return out
 
@@ -862,22 +938,30 @@ def _fast_truth(m: dict[str, Any]) -> dict[str, Any] | None:
         and _ok_num(m.get("crb"))
     ):
         return None
-    if not all(_ok_str(i) for i in ids) or not all(_ok_vec(q, 2) for q in pos):
+    if not all(_ok_str(i) for i in ids) or not all(_ok_vec(q, 2, MAX_COORD) for q in pos):
         return None
     out = {"step": m["step"], "ids": ids, "pos": pos, "crb": m["crb"]}
     if "links" in m:
-        if not _ok_step(m["links"]):
+        if not _ok_int(m["links"]):
             return None
         out["links"] = m["links"]
+    if "run" in m:
+        if not _ok_str(m["run"]):
+            return None
+        out["run"] = m["run"]
+    if not _fast_tok(m, out):
+        return None
     return out
 
 
 def _fast_beacon(m: dict[str, Any]) -> dict[str, Any] | None:
-    if not (_ok_str(m.get("id")) and _ok_vec(m.get("pos"), 2) and _ok_step(m.get("seq"))):
+    if not (
+        _ok_str(m.get("id")) and _ok_vec(m.get("pos"), 2, MAX_COORD) and _ok_int(m.get("seq"))
+    ):
         return None
     out = {"id": m["id"], "pos": m["pos"], "seq": m["seq"]}
     if "P0" in m:
-        if not _ok_num(m["P0"]):
+        if not _ok_num(m["P0"], MAX_DB):
             return None
         out["P0"] = m["P0"]
     if "malformed" in m and not _fast_malformed(m["malformed"], out):

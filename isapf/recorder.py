@@ -1,8 +1,9 @@
 """Record a swarm's traffic to MCAP as it happens, and turn the world's result into a summary.
 
 Subscribes to `isapf/<swarm>/**` through a Zenoh channel; a pump thread only queues its
-samples, a writer thread decodes (validates) and writes them. Messages that fail validation
-are counted, not recorded.
+samples, a writer thread decodes (validates) and writes them. Messages that fail validation,
+or that the world would not accept (`admit`: isapf/record_filter.py), are counted, not
+recorded.
 """
 
 from __future__ import annotations
@@ -46,9 +47,12 @@ class Recorder:
         path: Path,
         meta: dict[str, Any],
         on_message: Callable[[str, dict[str, Any]], None] | None = None,
+        admit: Any = None,
     ) -> None:
         from isapf.record import RecordWriter
 
+        #: the world's rules (a `record_filter.RecordFilter`): what it refuses is not recorded
+        self.admit = admit
         self.session = session
         self.keys = keys
         self.writer = RecordWriter(path, meta=meta)
@@ -90,9 +94,11 @@ class Recorder:
             key, payload = self._urgent.get()
             if self.on_message is None:
                 continue
-            try:  # (the writer counts what does not decode)
+            try:  # (the writer counts what does not decode, or is not admitted)
                 m = decode(payload)
             except BadMessage:
+                continue
+            if self.admit is not None and self.admit.sender(key, m) is not None:
                 continue
             try:
                 self.on_message(key, m)
@@ -130,6 +136,10 @@ class Recorder:
                 m = decode(payload, max_size=RESULT_MAX if key == self.keys.result else MAX_PAYLOAD)
             except BadMessage as e:
                 self.rejects.add(e, key)
+                continue
+            why = None if self.admit is None else self.admit.admit(key, m)
+            if why is not None:
+                self.rejects.add(BadMessage(why, f"{m['type']} not recorded"), key)
                 continue
             self.counts[m["type"]] += 1
             try:

@@ -420,6 +420,132 @@ def hostile_main(argv: list[str] | None = None) -> int:
     return 0
 
 
+# -- the replaying peer (issue 28) --------------------------------------------------------------
+
+#: Fields that hold a step (or a counter like one): shifted in replayed copies.
+STEP_FIELDS = ("t", "step", "tick", "seq", "k")
+#: Shifts of a step field: far away, and within the mission (where a copy could pass for the
+#: step to come: +1, +2 hit the next steps, +1000 a mission of ~1900 steps).
+SHIFTS = (-1000, -1, 1, 2, 10, 100, 500, 1000, 10**9)
+#: What each field is replaced by in turn.
+FIELD_VALUES: tuple[Any, ...] = ("x", None, [1, 2, 3], {"a": 1}, NAN, INF, -1e308, 2**70)
+
+
+def replay_mutants(payload: bytes, rnd: random.Random) -> list[bytes]:
+    """A genuine message's replays: an exact copy, junk made of it (random bytes, a
+    truncated copy, never-used bytes, empty), each field in turn replaced by wrong values
+    (and a list field by NaNs), each step-like field shifted, and the version raised."""
+    import msgpack
+
+    out = [payload, bytes(rnd.getrandbits(8) for _ in range(len(payload) or 8))]
+    out += [payload[: max(1, len(payload) // 2)], b"\xc1", b""]
+    try:
+        m = msgpack.unpackb(payload, raw=False)
+    except Exception:
+        return out
+    if not isinstance(m, dict):
+        return out
+
+    def pack(x: dict[str, Any]) -> None:
+        try:
+            out.append(msgpack.packb(x, use_bin_type=True))
+        except (OverflowError, TypeError, ValueError):  # 2**70 does not pack
+            pass
+
+    for k in m:
+        if k in ("v", "type"):
+            continue
+        for v in FIELD_VALUES:
+            pack({**m, k: v})
+        if isinstance(m[k], list) and m[k]:
+            pack({**m, k: [NAN] * len(m[k])})
+    for k in STEP_FIELDS:
+        if isinstance(m.get(k), int | float) and not isinstance(m.get(k), bool):
+            for d in SHIFTS:
+                pack({**m, k: m[k] + d})
+    if isinstance(m.get("v"), int):
+        pack({**m, "v": m["v"] + 99})
+    return out
+
+
+def replay_main(argv: list[str] | None = None) -> int:
+    """Subscribe to the whole swarm, keep the first message seen on each key (and, with
+    --recent, the latest every so often), and publish its mutants over and over (until
+    killed, or --seconds)."""
+    import hashlib
+
+    from isapf.protocol import Keys
+    from isapf.zsession import client_config, connect_session
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--replay", action="store_true")
+    ap.add_argument("--connect", required=True)
+    ap.add_argument("--swarm", required=True)
+    ap.add_argument("--seconds", type=float, default=600.0)
+    ap.add_argument("--recent", type=float, default=0.0, help="also replay a copy this recent")
+    ap.add_argument("--stats", help="write counts here (JSON) now and then")
+    args = ap.parse_args(argv)
+    keys = Keys(args.swarm)
+    rnd = random.Random(28)
+    lock = threading.Lock()
+    first: dict[str, bytes] = {}
+    recent: dict[str, tuple[float, bytes]] = {}
+    ours: set[bytes] = set()  # digests of what we put (we hear our own puts)
+    stats = {"puts": 0, "keys": 0, "copies": 0}
+
+    def on_sample(sample: Any) -> None:
+        key, payload = str(sample.key_expr), sample.payload.to_bytes()
+        if len(payload) > 1 << 16:
+            return  # (the world's result: too large to replay in a loop)
+        if hashlib.blake2b(payload, digest_size=16).digest() in ours:
+            return
+        now = time.monotonic()
+        with lock:
+            first.setdefault(key, payload)
+            if args.recent and now - recent.get(key, (-1e9, b""))[0] > args.recent:
+                recent[key] = (now, payload)
+
+    def on_term(signum: int, frame: Any) -> None:
+        if args.stats:
+            Path(args.stats).write_text(json.dumps(stats))
+        os._exit(0)
+
+    signal.signal(signal.SIGTERM, on_term)
+    deadline = time.monotonic() + args.seconds
+    with connect_session(client_config([args.connect]), [args.connect], 60.0) as s:
+        sub = s.declare_subscriber(keys.all, on_sample)
+        cache: dict[bytes, list[bytes]] = {}
+        last_stats = 0.0
+        try:
+            while time.monotonic() < deadline:
+                with lock:
+                    items = list(first.items()) + [(k, p) for k, (_, p) in recent.items()]
+                if not items:
+                    time.sleep(0.01)
+                    continue
+                for key, payload in items:
+                    muts = cache.get(payload)
+                    if muts is None:
+                        muts = cache[payload] = replay_mutants(payload, rnd)
+                        for x in muts:
+                            ours.add(hashlib.blake2b(x, digest_size=16).digest())
+                    for x in rnd.sample(muts, min(len(muts), 12)):
+                        s.put(key, x)
+                        stats["puts"] += 1
+                    stats["copies"] += 1
+                    time.sleep(0.001)
+                stats["keys"] = len(items)
+                if len(cache) > 512 or len(ours) > 200_000:
+                    cache.clear()
+                    ours.clear()
+                if args.stats and time.monotonic() - last_stats > 0.5:
+                    Path(args.stats).write_text(json.dumps(stats))
+                    last_stats = time.monotonic()
+        finally:
+            sub.undeclare()
+    return 0
+
+
 # -- the test -----------------------------------------------------------------------------------
 
 
@@ -550,4 +676,4 @@ def test_the_world_adds_up_a_nodes_counts_over_its_processes():
 
 
 if __name__ == "__main__":
-    sys.exit(hostile_main())
+    sys.exit(replay_main() if "--replay" in sys.argv else hostile_main())

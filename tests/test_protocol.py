@@ -9,14 +9,31 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from isapf.protocol import MAX_PAYLOAD, VERSION, BadMessage, Keys, Rejects, decode, encode
+from isapf.protocol import (
+    MAX_ABS,
+    MAX_COORD,
+    MAX_DB,
+    MAX_PAYLOAD,
+    MAX_STEP,
+    VERSION,
+    BadMessage,
+    Keys,
+    Rejects,
+    decode,
+    encode,
+)
 
-finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
-nonneg = st.floats(min_value=0, allow_nan=False, allow_infinity=False)
+# (the validators refuse what is well-typed but impossible: numbers beyond these bounds)
+finite = st.floats(-MAX_ABS, MAX_ABS, allow_nan=False, width=64)
+coord = st.floats(-MAX_COORD, MAX_COORD, allow_nan=False, width=64)
+power = st.floats(-MAX_DB, MAX_DB, allow_nan=False, width=64)
+nonneg = st.floats(min_value=0, max_value=MAX_ABS, allow_nan=False)
 vec2 = st.lists(finite, min_size=2, max_size=2)
+pos2 = st.lists(coord, min_size=2, max_size=2)
 vec3 = st.lists(finite, min_size=3, max_size=3)
 ident = st.text(alphabet="abcdefghijklmnopqrstuvwxyz0123456789_-", min_size=1, max_size=12)
-step = st.integers(min_value=0, max_value=10**6)
+step = st.integers(min_value=0, max_value=MAX_STEP)
+tok = st.integers(min_value=0, max_value=2**62)
 
 malformed = st.fixed_dictionaries(
     {
@@ -25,24 +42,24 @@ malformed = st.fixed_dictionaries(
     }
 )
 link = st.fixed_dictionaries(
-    {"tx": ident, "kind": st.sampled_from(["anchor", "agent"]), "rss": finite, "pos": vec2},
+    {"tx": ident, "kind": st.sampled_from(["anchor", "agent"]), "rss": power, "pos": pos2},
     optional={"var": nonneg, "info": vec3},
 )
 obs = st.fixed_dictionaries(
     {"type": st.just("obs"), "id": ident, "step": step, "links": st.lists(link, max_size=12)},
-    optional={"true_pos": vec2, "run": ident},
+    optional={"true_pos": pos2, "run": ident, "tok": tok},
 )
 report = st.fixed_dictionaries(
     {
         "type": st.just("report"),
         "id": ident,
         "step": step,
-        "est": vec2,
+        "est": pos2,
         "var": nonneg,
-        "u": vec2,
+        "u": pos2,
         "wp": st.integers(0, 100),
         "done": st.booleans(),
-        "beacon": st.fixed_dictionaries({"pos": vec2, "var": nonneg, "info": vec3}),
+        "beacon": st.fixed_dictionaries({"pos": pos2, "var": nonneg, "info": vec3}),
     },
     optional={
         "forces": st.fixed_dictionaries({"a": vec2, "r": vec2, "is": vec2}),
@@ -50,20 +67,22 @@ report = st.fixed_dictionaries(
         "determined": st.booleans(),
         "done_step": st.integers(-1, 10**6),
         "malformed": malformed,
+        "tok": tok,
     },
 )
 beacon = st.fixed_dictionaries(
-    {"type": st.just("beacon"), "id": ident, "pos": vec2, "seq": st.integers(0, 10**9)},
-    optional={"malformed": malformed},
+    {"type": st.just("beacon"), "id": ident, "pos": pos2, "seq": st.integers(0, 10**9)},
+    optional={"malformed": malformed, "P0": power},
 )
 truth = st.fixed_dictionaries(
     {
         "type": st.just("truth"),
         "step": step,
         "ids": st.lists(ident, max_size=5),
-        "pos": st.lists(vec2, max_size=5),
+        "pos": st.lists(pos2, max_size=5),
         "crb": finite,
     },
+    optional={"run": ident, "tok": tok},
 )
 valid = st.one_of(obs, report, beacon, truth)
 
@@ -192,6 +211,46 @@ def test_bad_messages_name_their_kind(bad, kind):
     with pytest.raises(BadMessage) as e:
         decode(msgpack.packb(bad))
     assert e.value.kind == kind
+
+
+_OBS = {"v": VERSION, "type": "obs", "id": "a", "step": 1, "run": "r", "tok": 5}
+_LINK = {"tx": "N1", "kind": "anchor", "rss": -40.0, "pos": [1.0, 2.0]}
+_TRUTH = {"v": VERSION, "type": "truth", "step": 1, "ids": ["a"], "pos": [[1.0, 2.0]], "crb": 1.0}
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {**_GOOD_REPORT, "v": VERSION, "est": [-1e308, 0.0]},
+        {**_GOOD_REPORT, "v": VERSION, "est": [0.0, 2e6]},
+        {**_GOOD_REPORT, "v": VERSION, "u": [1e7, 0.0]},
+        {**_GOOD_REPORT, "v": VERSION, "var": 1e308},
+        {**_GOOD_REPORT, "v": VERSION, "step": 10**9},
+        {**_GOOD_REPORT, "v": VERSION, "step": MAX_STEP + 1},
+        {**_GOOD_REPORT, "v": VERSION, "done_step": 10**9},
+        {**_GOOD_REPORT, "v": VERSION, "beacon": {"pos": [1e308, 0], "var": 0, "info": [0] * 3}},
+        {**_GOOD_REPORT, "v": VERSION, "beacon": {"pos": [0, 0], "var": 0, "info": [0, 1e300, 0]}},
+        {"v": VERSION, "type": "beacon", "id": "a", "pos": [1e308, 0.0], "seq": 1},
+        {"v": VERSION, "type": "beacon", "id": "a", "pos": [0.0, 0.0], "seq": 1, "P0": -1e308},
+        {"v": VERSION, "type": "beacon", "id": "a", "pos": [0.0, 0.0], "seq": 1, "P0": 1e4},
+        {**_OBS, "links": [{**_LINK, "rss": -1e308}]},
+        {**_OBS, "links": [{**_LINK, "pos": [-1e308, 0.0]}]},
+        {**_OBS, "links": [], "true_pos": [1e308, 0.0]},
+        {**_OBS, "links": [], "step": 10**9},
+        {**_TRUTH, "pos": [[1e308, 0.0]]},
+        {**_TRUTH, "crb": 1e308},
+        {**_TRUTH, "step": 10**9},
+        {"v": VERSION, "type": "busy", "id": "a", "step": 10**9, "run": "r"},
+        {"v": VERSION, "type": "event", "step": 10**9, "kind": "started"},
+        {"v": VERSION, "type": "mission", "id": "a", "waypoints": [[1e308, 0]], "step": 0},
+    ],
+)
+def test_impossible_values_are_out_of_range(bad):
+    """Well-typed but impossible (a position or power of +-1e308, a step 10^9 ahead):
+    refused by the validators (fast path and generic alike), counted as out_of_range."""
+    with pytest.raises(BadMessage) as e:
+        decode(msgpack.packb(bad))
+    assert e.value.kind == "out_of_range", e.value
 
 
 _BEACON = {"v": VERSION, "type": "beacon", "id": "a", "pos": [0, 0], "seq": 1}

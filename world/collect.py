@@ -152,7 +152,7 @@ class Collector:
             self.events.counts["duplicate_report"] += 1
         elif step < t:
             self.events.counts["late_report"] += 1
-            if not slot.responsive:
+            if not slot.responsive and step > slot.last_step:  # (not a copy of an old one)
                 slot.responsive = True
         else:
             self.rejects.add(BadMessage("wrong_step", f"{aid} step {step} at {t}"))

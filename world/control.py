@@ -36,6 +36,9 @@ class Control:
         self.lock = threading.Lock()  # with Zenoh's threads (config queries, ctl)
         self._commands: list[tuple[str, dict[str, Any]]] = []
         self._acks: dict[str, dict[str, Any]] = {}
+        #: the step tokens (isapf/tokens.py): a mission carries its step's, so that an agent
+        #: tells the world's from a replayed copy
+        self.token: Callable[[int], int] | None = None
 
     def handle(self, verb: str, body: dict[str, Any]) -> dict[str, Any]:
         """Handle one control command (called from Zenoh's thread; keeps to flags and a queue)."""
@@ -144,15 +147,11 @@ class Control:
             elif kind == "waypoints":
                 aid = body["agent"]
                 waypoints[aid] = body["waypoints"]
-                put(
-                    f"{prefix}/agent/{aid}/mission",
-                    {
-                        "type": "mission",
-                        "id": aid,
-                        "waypoints": body["waypoints"],
-                        "step": int(self._step()),
-                    },
-                )
+                step = int(self._step())
+                msg = {"type": "mission", "id": aid, "waypoints": body["waypoints"], "step": step}
+                if self.token is not None:
+                    msg["tok"] = self.token(step)
+                put(f"{prefix}/agent/{aid}/mission", msg)
                 events.emit("waypoints_changed", aid, waypoints=body["waypoints"])
             elif kind == "fault":
                 self.faults.add_runtime(body)

@@ -21,11 +21,14 @@ class EventLog:
         publish: Callable[[dict[str, Any]], None],
         step: Callable[[], int],
         held: Callable[[], bool],
+        sign: Callable[[dict[str, Any]], int] | None = None,
     ) -> None:
         self.log = log
         self._publish = publish
         self._step = step
         self._held = held  # the router is away: nobody would hear an event
+        #: an event's token (isapf/tokens.py `StepTokens.event`): a replayed one is told
+        self._sign = sign
         self.events: list[dict[str, Any]] = []
         self.counts: Counter[str] = Counter()
         self._unsent: list[dict[str, Any]] = []  # events emitted while the router was away
@@ -44,6 +47,8 @@ class EventLog:
             "detail": detail,
             "t": time.time(),
         }
+        if self._sign is not None:
+            ev["tok"] = self._sign(ev)
         self.events.append(ev)
         self.counts[kind] += 1
         level = 20 if kind not in WARN_KINDS else 30

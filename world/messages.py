@@ -74,6 +74,7 @@ def config_message(
     slot: AgentSlot | None = None,
     rate: float | None = None,
     busy_s: float | None = None,
+    tok_key: str | None = None,
 ) -> dict[str, Any]:
     """What a node needs to run: scenario, options, seed, z_is, and (on a restart) the
     agent's last reported state, so that it recovers its estimate and mission progress."""
@@ -91,6 +92,8 @@ def config_message(
         msg["rate"] = float(rate)
     if busy_s is not None:  # how often a slow agent says it is still computing
         msg["busy_s"] = float(busy_s)
+    if tok_key is not None:  # the step tokens' key (isapf/tokens.py): tells replays apart
+        msg["tok_key"] = tok_key
     if slot is not None:
         msg["waypoints"] = waypoints
         if slot.report is not None:
@@ -98,7 +101,9 @@ def config_message(
     return msg
 
 
-def obs_message(L: ObsLists, k: int, t: int, run_id: str) -> dict[str, Any]:
+def obs_message(
+    L: ObsLists, k: int, t: int, run_id: str, tok: int | None = None
+) -> dict[str, Any]:
     """Agent k's `obs` message: every link it hears, with the transmitter's beacon (anchors,
     then agents, each in index order: link lists hold their rows sorted by index). The world
     sends `ObsBytes`' packing of it; this is the message's readable definition, which
@@ -137,6 +142,8 @@ def obs_message(L: ObsLists, k: int, t: int, run_id: str) -> dict[str, Any]:
         "links": links,
         "run": run_id,
     }
+    if tok is not None:
+        msg["tok"] = tok
     if L.true_pos is not None:
         msg["true_pos"] = L.true_pos[k]
     return msg
@@ -169,7 +176,7 @@ class ObsBytes:
     them were a notable part of the world's step. One thread's: it keeps a msgpack Packer
     (packb's, use_bin_type=True, made once rather than a call)."""
 
-    def __init__(self, L: ObsLists, t: int, run_id: str) -> None:
+    def __init__(self, L: ObsLists, t: int, run_id: str, tok: int | None = None) -> None:
         self.L = L
         self.packer = packer = msgpack.Packer()
         pk = packer.pack
@@ -180,10 +187,10 @@ class ObsBytes:
             _POS + pk(p) + _VAR + pk(v) + _INFO + pk(f)
             for p, v, f in zip(L.g_pos, L.g_var, L.g_info)
         ]
-        keys = 6 if L.true_pos is None else 7
+        keys = (6 if L.true_pos is None else 7) + (tok is not None)
         self.head = packer.pack_map_header(keys) + _packed("v", VERSION, "type", "obs", "id")
         self.step = _packed("step", t, "links")
-        self.run = _packed("run", run_id)
+        self.run = _packed("run", run_id) + (b"" if tok is None else _packed("tok", tok))
 
     def __call__(self, k: int) -> bytes:
         """Agent k's payload (links in `obs_message`'s order: anchors, then agents)."""
@@ -205,10 +212,17 @@ class ObsBytes:
 
 
 def truth_message(
-    t: int, ids: list[str], truth: np.ndarray, crb: float, obs: Any
+    t: int,
+    ids: list[str],
+    truth: np.ndarray,
+    crb: float,
+    obs: Any,
+    run_id: str | None = None,
+    tok: int | None = None,
 ) -> dict[str, Any]:
-    """The step's ground truth for observers (the recorder)."""
-    return {
+    """The step's ground truth for observers (the recorder), with the run and the step's
+    token, by which the recorder tells it from a replayed copy."""
+    msg = {
         "type": "truth",
         "step": t,
         "ids": ids,
@@ -216,6 +230,11 @@ def truth_message(
         "crb": crb,
         "links": int(obs.a_heard.sum() + obs.n_heard.sum()),
     }
+    if run_id is not None:
+        msg["run"] = run_id
+    if tok is not None:
+        msg["tok"] = tok
+    return msg
 
 
 def beacons_of(

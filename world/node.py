@@ -22,6 +22,7 @@ from isapf.faults import FaultPlan
 from isapf.params import Options
 from isapf.protocol import BadMessage, decode, encode
 from isapf.scenario import Scenario
+from isapf.tokens import StepTokens
 from isapf.zsession import Inbox, NodeShell
 from world import brain
 from world.collect import Collector
@@ -70,8 +71,14 @@ class WorldNode(NodeShell):
         self.wake_on_stop(self.inbox.wake)
         self.t = 0
         self._state = "waiting"
+        #: this run's step tokens: every message of a step carries its token (replays don't)
+        self.tokens = StepTokens.new()
         self.events = EventLog(
-            self.log, lambda ev: self.put(self.keys.event, ev), lambda: self.t, self._held
+            self.log,
+            lambda ev: self.put(self.keys.event, ev),
+            lambda: self.t,
+            self._held,
+            self.tokens.event,
         )
         self.presence = Presence(scen, self.node_id, self.events, self.rejects)
         self.agents = self.presence.agents
@@ -87,6 +94,7 @@ class WorldNode(NodeShell):
         self.control = Control(
             list(self.agents), wopts.mode, self.faults, lambda: self.t, self.status
         )
+        self.control.token = self.tokens
         roles = {a.id: "agent" for a in scen.agents}
         roles.update({a.id: "anchor" for a in scen.anchors})
         self.fault_runner = FaultRunner(
@@ -179,6 +187,7 @@ class WorldNode(NodeShell):
             slot=self.agents.get(agent_id) if agent_id is not None else None,
             rate=self.wopts.rate if self.wopts.mode == "realtime" else None,
             busy_s=self.wopts.step_timeout / 4.0,
+            tok_key=self.tokens.hex,
         )
 
     def _on_config(self, query: zenoh.Query) -> None:
@@ -230,7 +239,12 @@ class WorldNode(NodeShell):
 
     # -- message handling ---------------------------------------------------------------------
     def _handle(self, key: str, payload: bytes) -> dict[str, Any] | None:
-        """Dispatch one inbox item; returns a valid report (for the step loop) or None."""
+        """Dispatch one inbox item; returns a valid report (for the step loop) or None.
+
+        A message's sender is its key's (`hello/<role>/<id>`, `agent/<id>/report` ...): one
+        whose payload names another is refused (`wrong_sender`), as is one of another run
+        (`wrong_run`) or whose step token is not its step's (`replayed`: a copy of an
+        earlier message, its step shifted or not)."""
         if key in ("alive+", "alive-"):
             self.presence.on_liveliness(payload.decode(), key == "alive+")
             return None
@@ -241,25 +255,30 @@ class WorldNode(NodeShell):
             return None
         parts = key.split("/")
         t = m["type"]
-        if t == "hello":
-            self.presence.on_hello(m, self.log)
+        if t == "hello" and len(parts) >= 5 and parts[-3] == "hello":
+            self.presence.on_hello(m, self.log, parts[-2], parts[-1], key)
         elif t == "beacon" and len(parts) >= 4 and parts[-1] == "beacon":
             self.presence.on_beacon(parts[-2], m, key)
-        elif t == "report" and len(parts) >= 4 and parts[-1] == "report":
+        elif t in ("report", "busy") and len(parts) >= 4 and parts[-1] == t:
             slot = self.agents.get(parts[-2])
-            if slot is None or m["id"] != slot.id:
-                self.rejects.add(BadMessage("unknown_sender", f"report from {m['id']!r}"), key)
+            if slot is None:
+                self.rejects.add(BadMessage("unknown_sender", f"{t} on {key}"), key)
+                return None
+            if m["id"] != slot.id:
+                self.rejects.add(BadMessage("wrong_sender", f"{t} of {m['id']!r} on {key}"), key)
                 return None
             if m.get("run") != self.run_id:  # agents always send it: a report without is forged
                 self.rejects.add(BadMessage("wrong_run", f"run={m.get('run')!r}"), key)
                 return None
-            return m
-        elif t == "busy" and len(parts) >= 4 and parts[-1] == "busy":
-            slot = self.agents.get(parts[-2])
-            if slot is None or m["id"] != slot.id or m["run"] != self.run_id:
-                self.rejects.add(BadMessage("unknown_sender", f"busy from {m['id']!r}"), key)
+            if not self.tokens.ok(m["step"], m.get("tok")):
+                self.rejects.add(BadMessage("replayed", f"{t} of step {m['step']}"), key)
                 return None
-            self.collector.on_busy(slot.id, m["step"])
+            if t == "report":
+                return m
+            if m["step"] > self.t:  # (an earlier step's, late: nothing to wait for)
+                self.rejects.add(BadMessage("wrong_step", f"busy {m['step']} at {self.t}"), key)
+            elif m["step"] == self.t:
+                self.collector.on_busy(slot.id, m["step"])
         else:
             self.rejects.add(BadMessage("unexpected_type", f"{t} on {key}"), key)
         return None

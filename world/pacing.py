@@ -109,7 +109,8 @@ class WorldSteps:
     def send(self, t: int, obs: Obs) -> None:
         w = self.w
         assert self.beacons is not None
-        self.obs_bytes = obs_bytes = ObsBytes(ObsLists.of(obs, self.beacons, w.scen), t, w.run_id)
+        L = ObsLists.of(obs, self.beacons, w.scen)
+        self.obs_bytes = obs_bytes = ObsBytes(L, t, w.run_id, w.tokens(t))
         self.expected = set()
         # lockstep faults: the plan says who is out, whose report is lost, who is due back
         self.out, self.back, self.dropped = out, back, dropped = (
@@ -137,7 +138,9 @@ class WorldSteps:
         w.record.crb.append(crb)
         w.record.beacon_pos.append(self.beacons.agent_pos[0].copy())
         w.record.beacon_var.append(self.beacons.agent_var[0].copy())
-        self.truth_msg = encode(truth_message(t, list(w.agents), truth, crb, obs))
+        self.truth_msg = encode(
+            truth_message(t, list(w.agents), truth, crb, obs, w.run_id, w.tokens(t))
+        )
         w.truth_pub.put(self.truth_msg)
         # keyed draws of this step's motion and the next step's RSS, also while they compute
         self.motion = brain.transition_noise(w.wcfg, t)

@@ -66,43 +66,69 @@ class Presence:
         return miss
 
     # -- hellos -------------------------------------------------------------------------------
-    def on_hello(self, m: dict[str, Any], log: Any) -> None:
-        role, nid = m["role"], m["id"]
-        if role == "agent" and nid in self.agents:
-            s = self.agents[nid]
-            if s.joined and s.incarnation != m.get("incarnation"):
-                if not s.lost_since_hello:
-                    # a second process claiming a live agent's id: not a restart
-                    self.rejects.add(BadMessage("forged_hello", f"{nid} pid {m['pid']}"))
-                    return
+    def on_hello(
+        self, m: dict[str, Any], log: Any, role: str, nid: str, key: str = ""
+    ) -> None:
+        """A hello on `hello/<role>/<id>`: role and id are the key's (a payload naming
+        another is refused: `wrong_sender`). A node's first hello joins it; a hello of
+        another process (incarnation) is a restart only if the world saw the node's token go
+        since its last hello (else `forged_hello`), and never one of an earlier process
+        (`replayed`); a hello of the current process must say what its first said."""
+        if m["role"] != role or m["id"] != nid:
+            self.rejects.add(
+                BadMessage("wrong_sender", f"hello of {m['role']} {m['id']!r} on {key}"), key
+            )
+            return
+        if role == "world":
+            if nid == self.node_id and m["pid"] == os.getpid():
+                return  # our own hello
+            if len(self.others) < MAX_INCARNATIONS or (role, nid) in self.others:
+                self.others[(role, nid)] = {
+                    "role": role,
+                    "id": nid,
+                    "pid": m["pid"],
+                    "host": m.get("host"),
+                }
+            return
+        s = self.slot(role, nid)
+        if s is None:
+            self.rejects.add(BadMessage("unknown_sender", f"{role} {nid!r} not in the scenario"))
+            return
+        inc = m.get("incarnation")
+        if s.joined and inc == s.incarnation:
+            if (m["pid"], m.get("host"), m.get("version")) != (s.pid, s.host, s.version):
+                self.rejects.add(BadMessage("forged_hello", f"{nid}: pid {m['pid']}"), key)
+            return  # the same process again (e.g. back from a partition)
+        if s.joined:
+            if inc in s.seen:
+                self.rejects.add(BadMessage("replayed", f"hello of {nid}'s process {inc}"), key)
+                return
+            if not s.lost_since_hello:
+                # a second process claiming a live node's id: not a restart
+                self.rejects.add(BadMessage("forged_hello", f"{nid} pid {m['pid']}"), key)
+                return
+            if isinstance(s, AgentSlot):
                 # a new process: its liveliness token reports the recovery (node_recovered)
                 self.events.counts["restarts"] += 1
                 s.resend = True  # if the world waits for it, it needs this step's obs
-                log.info("agent %s restarted (pid %s)", nid, m["pid"])
-            s.pid, s.incarnation, s.joined = m["pid"], m.get("incarnation"), True
-            self.hosts[("agent", nid)] = m.get("host")
-            s.lost_since_hello = False
+            log.info("%s %s restarted (pid %s)", role, nid, m["pid"])
+        s.pid, s.incarnation, s.joined = m["pid"], inc, True
+        s.host, s.version = m.get("host"), m.get("version")
+        if len(s.seen) < MAX_INCARNATIONS:
+            s.seen.append(inc)
+        self.hosts[(role, nid)] = m.get("host")
+        s.lost_since_hello = False
+        if isinstance(s, AgentSlot):
             s.responsive = True
-        elif role == "anchor" and nid in self.anchors:
-            self.anchors[nid].pid = m["pid"]
-            self.hosts[("anchor", nid)] = m.get("host")
-        elif role == "world" and nid == self.node_id and m["pid"] == os.getpid():
-            return  # our own hello
-        elif role in ("agent", "anchor"):
-            self.rejects.add(BadMessage("unknown_sender", f"{role} {nid!r} not in the scenario"))
-        else:
-            self.others[(role, nid)] = {
-                "role": role,
-                "id": nid,
-                "pid": m["pid"],
-                "host": m.get("host"),
-            }
 
     def on_beacon(self, aid: str, m: dict[str, Any], key: str) -> None:
         """An anchor's beacon (on its own key): its position, fixed once heard."""
         a = self.anchors.get(aid)
-        if a is None or m["id"] != a.id:
-            self.rejects.add(BadMessage("unknown_sender", f"beacon from {m['id']!r}"), key)
+        if a is None:
+            self.rejects.add(BadMessage("unknown_sender", f"beacon on {key}"), key)
+            return
+        if m["id"] != a.id:
+            self.rejects.add(BadMessage("wrong_sender", f"beacon of {m['id']!r} on {key}"), key)
             return
         pos = (m["pos"][0], m["pos"][1])
         if a.pos is not None and pos != a.pos:
@@ -131,8 +157,7 @@ class Presence:
             return
         if not alive:
             self._pending_loss.setdefault((role, nid), time.monotonic())
-            if isinstance(slot, AgentSlot):
-                slot.lost_since_hello = True  # a new incarnation may say hello (a restart)
+            slot.lost_since_hello = True  # a new incarnation may say hello (a restart)
             return
         if self._pending_loss.pop((role, nid), None) is not None and slot.alive:
             return  # a flap shorter than the debounce
@@ -170,8 +195,7 @@ class Presence:
             if slot is None or not slot.alive:
                 continue
             slot.alive = False
-            if isinstance(slot, AgentSlot):
-                slot.lost_since_hello = True
+            slot.lost_since_hello = True
             if router_gone:
                 slot.lost_by_router = True
                 if self.running:  # not the swarm being stopped after the mission

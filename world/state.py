@@ -25,6 +25,10 @@ class AgentSlot:
     lost_since_hello: bool = False
     lost_by_router: bool = False
     resend: bool = False  # a new process that missed this step's observation
+    host: str | None = None
+    version: str | None = None
+    #: the incarnations (processes) heard so far: a hello of an earlier one is a replay
+    seen: list[int | None] = field(default_factory=list)
 
 
 @dataclass
@@ -37,6 +41,12 @@ class AnchorSlot:
     pid: int | None = None
     lost_by_router: bool = False
     beacon_t: float = 0.0  # monotonic time of its last beacon
+    joined: bool = False  # its hello was heard
+    incarnation: int | None = None
+    lost_since_hello: bool = False
+    host: str | None = None
+    version: str | None = None
+    seen: list[int | None] = field(default_factory=list)
 
 
 @dataclass
