@@ -675,5 +675,336 @@ def test_the_world_adds_up_a_nodes_counts_over_its_processes():
     assert res["malformed"] == {"bad_type": 7, "wrong_run": 1, "too_large": 1, "out_of_range": 1}
 
 
+# -- replays and mutants (issue 28) -------------------------------------------------------------
+
+REPLAY_SCEN = ["collaborative", "--zis", "0.8", "--seed", "23", "--no-plots", "--rmse-samples", "0"]
+
+
+def _unit_world() -> Any:
+    from isapf.cmdline import load_scenario
+    from isapf.params import Options
+    from world.node import WorldNode, WorldOptions
+
+    return WorldNode(
+        load_scenario("collaborative"),
+        Options(),
+        seed=1,
+        z_is=0.4,
+        wopts=WorldOptions(),
+        swarm="unit",
+        connect=[],
+    )
+
+
+def _report(w: Any, aid: str, step: int) -> dict[str, Any]:
+    return {
+        "type": "report",
+        "id": aid,
+        "step": step,
+        "est": [4.0, 22.0],
+        "var": 0.1,
+        "u": [0.3, -0.1],
+        "wp": 0,
+        "done": False,
+        "done_step": -1,
+        "beacon": {"pos": [4.3, 21.9], "var": 0.1, "info": [1.0, 0.0, 1.0]},
+        "forces": {"a": [1.0, 0.0], "r": [0.0, 0.0], "is": [0.0, 0.8]},
+        "refs": 2,
+        "determined": False,
+        "run": w.run_id,
+        "tok": w.tokens(step),
+    }
+
+
+def _hello(role: str, nid: str, pid: int, inc: int, host: str = "h") -> dict[str, Any]:
+    return {"type": "hello", "role": role, "id": nid, "pid": pid, "host": host, "incarnation": inc}
+
+
+def test_the_world_takes_a_step_only_from_its_own_step_s_messages():
+    """A report's step token must be its step's: the step-0 report replayed as step 1000 (the
+    copy that reset the truth in issue 28), or any mutant of it, is never taken at step 1000;
+    a busy message likewise."""
+    from isapf.protocol import encode
+
+    w = _unit_world()
+    key = w.keys.report("agent1")
+    genuine = _report(w, "agent1", 0)
+    w.t = 0
+    assert w._handle(key, encode(genuine)) is not None
+    w.t = 1000
+    taken = []
+    for x in replay_mutants(encode(genuine), random.Random(1)):
+        r = w._handle(key, x)
+        if r is not None:
+            taken.append(r)
+    # what passes is an exact copy (late for step 0), never a report for the step at hand
+    assert taken and all(r["step"] == 0 for r in taken), taken
+    assert w._handle(key, encode({**genuine, "step": 1000})) is None
+    assert w._handle(key, encode(_report(w, "agent1", 1000))) is not None  # the real one
+    # another agent's report on this key, an unknown agent's key, a report without a token
+    assert w._handle(key, encode(_report(w, "agent2", 1000))) is None
+    assert w._handle(w.keys.report("x"), encode(_report(w, "x", 1000))) is None
+    no_tok = _report(w, "agent1", 1000)
+    del no_tok["tok"]
+    assert w._handle(key, encode(no_tok)) is None
+    busy = {"type": "busy", "id": "agent1", "step": 1000, "run": w.run_id}
+    w._handle(w.keys.busy("agent1"), encode({**busy, "tok": w.tokens(0)}))
+    assert "agent1" not in w.collector._busy
+    w._handle(w.keys.busy("agent1"), encode({**busy, "tok": w.tokens(1000)}))
+    assert w.collector._busy["agent1"][0] == 1000
+    c = w.rejects.counts
+    assert c["replayed"] >= 3 and c["wrong_sender"] >= 1 and c["unknown_sender"] >= 1, c
+    assert c["out_of_range"] > 0 and c["wrong_version"] > 0 and c["undecodable"] > 0, c
+
+
+def test_a_hello_s_sender_is_its_key_s_and_only_a_seen_loss_lets_a_new_process_in():
+    """Identity comes from the key (`hello/<role>/<id>`); a hello of the current process must
+    say what its first said; a new process is a restart only after its token went; a hello
+    of an earlier process is a replay (it must not undo the restart)."""
+    from isapf.protocol import encode
+
+    w = _unit_world()
+    k1 = w.keys.hello("agent", "agent1")
+    w._handle(k1, encode(_hello("agent", "x", 10, 1)))  # another id on agent1's key
+    w._handle(k1, encode(_hello("x", "agent1", 10, 1)))  # another role
+    w._handle(w.keys.hello("agent", "x"), encode(_hello("agent", "x", 10, 1)))
+    w._handle(w.keys.hello("x", "y"), encode(_hello("x", "y", 10, 1)))
+    assert not w.agents["agent1"].joined and not w.presence.others
+    w._handle(k1, encode(_hello("agent", "agent1", 10, 1)))
+    s = w.agents["agent1"]
+    assert s.joined and (s.pid, s.incarnation) == (10, 1)
+    w._handle(k1, encode(_hello("agent", "agent1", 10, 1, host="x")))  # a mutant
+    w._handle(k1, encode(_hello("agent", "agent1", 11, 2)))  # a second process, token alive
+    assert (s.pid, s.incarnation, s.host) == (10, 1, "h")
+    c = w.rejects.counts
+    assert c["wrong_sender"] == 2 and c["unknown_sender"] == 2 and c["forged_hello"] == 2, c
+    # the world sees its token go: a new process may take over; the old one's hello replayed
+    # in between must not (it would leave the restart refused as forged)
+    w.presence.on_liveliness(w.keys.alive("agent", "agent1"), False)
+    w._handle(k1, encode(_hello("agent", "agent1", 10, 1)))  # the old process's, again
+    assert s.lost_since_hello
+    w._handle(k1, encode(_hello("agent", "agent1", 12, 3)))
+    assert (s.pid, s.incarnation) == (12, 3) and w.events.counts["restarts"] == 1
+    w._handle(k1, encode(_hello("agent", "agent1", 10, 1)))
+    assert (s.pid, s.incarnation) == (12, 3) and c["replayed"] == 1, c
+    # anchors: the same rules
+    ka = w.keys.hello("anchor", "N1")
+    w._handle(ka, encode(_hello("anchor", "N1", 20, 1)))
+    w._handle(ka, encode(_hello("anchor", "N1", 21, 2)))
+    assert w.anchors["N1"].pid == 20 and c["forged_hello"] == 3
+
+
+def test_an_agent_takes_only_its_own_step_s_observation():
+    """An obs replayed with its step shifted (+1, the next step; +1000) carries another
+    step's token: refused (`replayed`), as are the mutants; the world's own is taken."""
+    from agent.node import AgentNode
+    from isapf.protocol import decode, encode
+
+    w = _unit_world()
+    a = AgentNode("agent1", "unit", [])
+    a.configure(decode(encode(w.config_message("agent1")), "config"))
+    key = w.keys.obs("agent1")
+
+    def obs(step: int, tok_step: int | None = None) -> dict[str, Any]:
+        return {
+            "type": "obs",
+            "id": "agent1",
+            "step": step,
+            "links": [{"tx": "N1", "kind": "anchor", "rss": -60.0, "pos": [0.0, 0.0]}],
+            "run": w.run_id,
+            "tok": w.tokens(step if tok_step is None else tok_step),
+        }
+
+    assert a._take((key, encode(obs(0))), None) is not None
+    a.last_step = 999
+    for x in replay_mutants(encode(obs(0)), random.Random(2)):
+        m = a._take((key, x), None)
+        assert m is None, m
+    assert a._take((key, encode(obs(1000, 0))), None) is None
+    assert a._take((key, encode(obs(1000, 999))), None) is None
+    assert a._take((key, encode({**obs(1000), "id": "agent2"})), None) is None
+    assert a._take((key, encode(obs(1000))), None)["step"] == 1000
+    assert a.rejects.counts["replayed"] >= 2 and a.rejects.counts["wrong_sender"] >= 1
+
+
+def _recording_ids(out: Path) -> set[str]:
+    """Every agent or anchor id a recording names: in its keys and in its messages."""
+    from isapf.record_reader import iter_messages
+
+    ids: set[str] = set()
+    for topic, m, _ in iter_messages(out / "recording.mcap"):
+        parts = topic.split("/")
+        if len(parts) >= 4 and parts[2] in ("agent", "anchor"):
+            ids.add(parts[3])
+        if len(parts) >= 5 and parts[2] in ("hello", "fault") and parts[3] != "world":
+            ids.add(parts[4])
+        t = m.get("type")
+        if t in ("obs", "report", "busy", "mission", "beacon"):
+            ids.add(m["id"])
+        elif t == "hello" and m.get("role") != "world":
+            ids.add(m["id"])
+        elif t == "truth":
+            ids.update(m["ids"])
+        elif t == "event" and m.get("node"):
+            ids.add(m["node"])
+        for ln in m.get("links") or [] if t == "obs" else []:
+            ids.add(ln["tx"])
+    return ids
+
+
+def test_the_recorder_records_only_what_the_world_accepts(tmp_path: Path):
+    """The recording filter (isapf/record_filter.py) against the world's own messages and
+    their replays: the genuine ones are recorded once, no copy of another step's, no id
+    outside the scenario."""
+    from isapf.protocol import decode, encode
+    from isapf.record_filter import RecordFilter
+
+    w = _unit_world()
+    scen = w.scen
+    f = RecordFilter(w.keys, scen.agent_ids, scen.anchor_ids, lambda: w.config_message())
+
+    def admit(key: str, payload: bytes) -> str | None:
+        try:
+            m = decode(payload)
+        except Exception:
+            return "undecodable"
+        return f.admit(key, m)
+
+    rep0 = encode(_report(w, "agent1", 0))
+    truth0 = encode(
+        {
+            "type": "truth",
+            "step": 0,
+            "ids": scen.agent_ids,
+            "pos": [[4.0, 22.0], [33.0, 5.0]],
+            "crb": 3.3,
+            "run": w.run_id,
+            "tok": w.tokens(0),
+        }
+    )
+    w.events.emit("started", nodes=7)
+    ev = dict(w.events.events[-1])
+    event0 = encode(ev)
+    hello = encode(_hello("agent", "agent1", 10, 1))
+    beacon = encode({"type": "beacon", "id": "N1", "pos": [0.0, 0.0], "seq": 0})
+    cases = [
+        (w.keys.report("agent1"), rep0),
+        (w.keys.truth, truth0),
+        (w.keys.event, event0),
+        (w.keys.hello("agent", "agent1"), hello),
+        (w.keys.beacon("N1"), beacon),
+    ]
+    for key, payload in cases:
+        assert admit(key, payload) is None, key  # the genuine message
+        for x in replay_mutants(payload, random.Random(3)):
+            why = admit(key, x)
+            if why is None:  # a beacon's counter is not the world's to check (as the world)
+                assert key.endswith("beacon") and decode(x)["pos"] == [0.0, 0.0], decode(x)
+    assert admit(w.keys.report("agent1"), encode(_report(w, "agent1", 1))) is None
+    assert admit(w.keys.report("agent1"), encode(_report(w, "agent2", 2))) == "wrong_sender"
+    assert admit(w.keys.report("x"), encode(_report(w, "x", 2))) == "unknown_sender"
+    assert admit(w.keys.report("agent1"), encode({**_report(w, "agent1", 2), "tok": 1})) == (
+        "replayed"
+    )
+    assert admit(w.keys.hello("agent", "agent1"), encode(_hello("agent", "x", 1, 1))) == (
+        "wrong_sender"
+    )
+    assert admit(w.keys.hello("x", "y"), encode(_hello("x", "y", 1, 1))) == "unknown_sender"
+    assert admit(f"{w.keys.prefix}/no/such", rep0) == "unexpected_type"
+    forged = {"type": "result", "summary": {"run": "forged", "truth": []}}
+    assert admit(w.keys.result, encode(forged)) == "wrong_run"
+
+
+def _hog() -> subprocess.Popen[bytes]:
+    """A CPU-bound process beside the run: who gets a core first decides which copy of a
+    message arrives first."""
+    return subprocess.Popen([sys.executable, "-c", "while True: pass"])
+
+
+def _replay_round(tmp: Path, clean: dict[str, Any], *, hog: bool, recent: float) -> None:
+    """One run of REPLAY_SCEN over processes beside a replaying peer (and a CPU hog): the
+    in-process digest, the scenario's ids only, the copies counted as dropped."""
+    from isapf.record_reader import iter_messages, read_run
+    from isapf.zsession import free_port
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    sw = swarm_name("replay")
+    stats_path = tmp / "peer.json"
+    peer_log = open(tmp / "peer.log", "w")  # noqa: SIM115
+    argv = [sys.executable, __file__, "--replay", "--connect", ep, "--swarm", sw]
+    argv += ["--recent", str(recent), "--stats", str(stats_path)]
+    peer = subprocess.Popen(argv, stdout=peer_log, stderr=subprocess.STDOUT)
+    hogp = _hog() if hog else None
+    out = tmp / "run"
+    try:
+        p = subprocess.run(
+            [*ISAPF, "run", *REPLAY_SCEN, "--listen", ep, "--swarm", sw, "--quiet"]
+            + ["--out", str(out)],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        assert peer.poll() is None, "the replaying peer died: see peer.log"
+    finally:
+        for proc in (peer, hogp):
+            if proc is None:
+                continue
+            proc.terminate()
+            try:
+                proc.wait(15)
+            except subprocess.TimeoutExpired:
+                kill_tree(proc.pid)
+        peer_log.close()
+    assert p.returncode == 0, p.stderr[-3000:]
+    s = summary(out)
+    stats = json.loads(stats_path.read_text())
+    assert stats["puts"] > 2000 and stats["keys"] >= 10, stats  # it did replay, on every key
+    assert s["truth_digest"] == clean["truth_digest"], (s["events"], s["malformed"])
+    assert s["steps"] == clean["steps"] and s["completed"] == clean["completed"]
+    mal = s["malformed"]
+    for kind in ("replayed", "out_of_range", "wrong_sender", "undecodable", "wrong_version"):
+        assert mal.get(kind, 0) > 0, (kind, mal)
+    by = s["malformed_by_node"]
+    assert by["world"].get("replayed", 0) > 0 and by["recorder"].get("replayed", 0) > 0, by
+    assert sum(by[a].get("replayed", 0) for a in AGENTS) > 0, by
+    assert s["events"].get("restarts", 0) == 0 and s["events"].get("node_lost", 0) == 0
+    # the recording: the scenario's ids only, the world's truth (every step once)
+    assert _recording_ids(out) <= {*AGENTS, *ANCHORS}, _recording_ids(out)
+    assert s["recorded"]["truth"] == s["steps"] + 1 and s["recorded"]["result"] == 1
+    rec = read_run(out)
+    results = [m for _, m, _ in iter_messages(out / "recording.mcap") if m.get("type") == "result"]
+    world_truth = results[0]["summary"]["truth"]
+    assert rec.truth.tolist() == world_truth
+    for log in (out / "logs").glob("*.log"):
+        assert "Traceback" not in log.read_text(errors="replace"), log.name
+
+
+@pytest.fixture(scope="module")
+def replay_clean(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    out = tmp_path_factory.mktemp("replay") / "clean"
+    run_cli(["run", *REPLAY_SCEN, "--engine", "inprocess", "--quiet", "--out", str(out)])
+    return summary(out)
+
+
+@pytest.mark.parametrize("hog", [False, True], ids=["plain", "cpu-hog"])
+def test_replayed_traffic_never_changes_a_lockstep_result(
+    tmp_path: Path, replay_clean: dict[str, Any], hog: bool
+):
+    """Issue 28: a peer replays the first message seen on each key (and a recent one) as
+    mutants, step shifts that land within the mission among them: the digest is the
+    in-process engine's, the recording holds only the scenario's ids."""
+    _replay_round(tmp_path, replay_clean, hog=hog, recent=0.3)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("round_", range(6))
+def test_replayed_traffic_never_changes_a_lockstep_result_over_rounds(
+    tmp_path: Path, replay_clean: dict[str, Any], round_: int
+):
+    """More rounds (timing decides which copy arrives first): every other one with a CPU
+    hog, first-seen copies only or recent ones too."""
+    _replay_round(tmp_path, replay_clean, hog=round_ % 2 == 1, recent=(0.0, 0.3, 1.0)[round_ % 3])
+
+
 if __name__ == "__main__":
     sys.exit(replay_main() if "--replay" in sys.argv else hostile_main())
