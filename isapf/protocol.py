@@ -34,7 +34,7 @@ MAX_KINDS = 64
 MAX_ABS = 1e15
 MAX_COORD = 1e6
 MAX_DB = 1e3
-MAX_STEP = opt_table.BY_NAME["max_steps"].hi
+MAX_STEP = int(opt_table.BY_NAME["max_steps"].hi or 10_000_000)
 
 log = logging.getLogger("isapf.protocol")
 
@@ -955,9 +955,7 @@ def _fast_truth(m: dict[str, Any]) -> dict[str, Any] | None:
 
 
 def _fast_beacon(m: dict[str, Any]) -> dict[str, Any] | None:
-    if not (
-        _ok_str(m.get("id")) and _ok_vec(m.get("pos"), 2, MAX_COORD) and _ok_int(m.get("seq"))
-    ):
+    if not (_ok_str(m.get("id")) and _ok_vec(m.get("pos"), 2, MAX_COORD) and _ok_int(m.get("seq"))):
         return None
     out = {"id": m["id"], "pos": m["pos"], "seq": m["seq"]}
     if "P0" in m:

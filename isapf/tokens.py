@@ -3,12 +3,13 @@
 A copy of an earlier message (a replay, or a mutant of one with its step changed) carries the
 step, run and ids of a genuine message, so checks on those alone take it for genuine once its
 step comes round. The world draws a secret key per run and puts `tok(t)` (a keyed BLAKE2b of
-the step, 62 bits) in every message of step t that it sends (obs, truth, missions; an event's is keyed on its content too);
-the agents, which get the key with the run's configuration, check the obs' token and put it
-in their reports and `busy` messages, which the world checks in turn. A message whose token
-is not its step's is dropped (kind `replayed`). The key never leaves the world but in its
-configuration queryable: a replaying peer cannot make the token of a step it has not seen.
-The truth does not depend on the tokens (they are not random draws of the mission).
+the step, 62 bits) in every message of step t that it sends (obs, truth, missions; an event's
+token is keyed on its content too); the agents, which get the key with the run's
+configuration, check the obs' token and put it in their reports and `busy` messages, which
+the world checks in turn. A message whose token is not its step's is dropped (kind
+`replayed`). The key leaves the world only in its configuration queryable's answers: a
+replaying peer cannot make the token of a step it has not seen. The truth does not depend on
+the tokens (they are no random draw of the mission).
 """
 
 from __future__ import annotations

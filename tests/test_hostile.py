@@ -447,10 +447,8 @@ def replay_mutants(payload: bytes, rnd: random.Random) -> list[bytes]:
         return out
 
     def pack(x: dict[str, Any]) -> None:
-        try:
+        with contextlib.suppress(OverflowError, TypeError, ValueError):  # 2**70 does not pack
             out.append(msgpack.packb(x, use_bin_type=True))
-        except (OverflowError, TypeError, ValueError):  # 2**70 does not pack
-            pass
 
     for k in m:
         if k in ("v", "type"):
@@ -839,9 +837,9 @@ def _recording_ids(out: Path) -> set[str]:
         if len(parts) >= 5 and parts[2] in ("hello", "fault") and parts[3] != "world":
             ids.add(parts[4])
         t = m.get("type")
-        if t in ("obs", "report", "busy", "mission", "beacon"):
-            ids.add(m["id"])
-        elif t == "hello" and m.get("role") != "world":
+        if t in ("obs", "report", "busy", "mission", "beacon") or (
+            t == "hello" and m.get("role") != "world"
+        ):
             ids.add(m["id"])
         elif t == "truth":
             ids.update(m["ids"])
@@ -936,10 +934,10 @@ def _replay_round(tmp: Path, clean: dict[str, Any], *, hog: bool, recent: float)
     peer = subprocess.Popen(argv, stdout=peer_log, stderr=subprocess.STDOUT)
     hogp = _hog() if hog else None
     out = tmp / "run"
+    cmd = [*ISAPF, "run", *REPLAY_SCEN, "--listen", ep, "--swarm", sw, "--quiet", "--out", str(out)]
     try:
         p = subprocess.run(
-            [*ISAPF, "run", *REPLAY_SCEN, "--listen", ep, "--swarm", sw, "--quiet"]
-            + ["--out", str(out)],
+            cmd,
             capture_output=True,
             text=True,
             timeout=600,

@@ -101,9 +101,7 @@ def config_message(
     return msg
 
 
-def obs_message(
-    L: ObsLists, k: int, t: int, run_id: str, tok: int | None = None
-) -> dict[str, Any]:
+def obs_message(L: ObsLists, k: int, t: int, run_id: str, tok: int | None = None) -> dict[str, Any]:
     """Agent k's `obs` message: every link it hears, with the transmitter's beacon (anchors,
     then agents, each in index order: link lists hold their rows sorted by index). The world
     sends `ObsBytes`' packing of it; this is the message's readable definition, which

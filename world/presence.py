@@ -66,9 +66,7 @@ class Presence:
         return miss
 
     # -- hellos -------------------------------------------------------------------------------
-    def on_hello(
-        self, m: dict[str, Any], log: Any, role: str, nid: str, key: str = ""
-    ) -> None:
+    def on_hello(self, m: dict[str, Any], log: Any, role: str, nid: str, key: str = "") -> None:
         """A hello on `hello/<role>/<id>`: role and id are the key's (a payload naming
         another is refused: `wrong_sender`). A node's first hello joins it; a hello of
         another process (incarnation) is a restart only if the world saw the node's token go
