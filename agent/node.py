@@ -465,6 +465,7 @@ class AgentNode(NodeShell):
         self.last_step = m["step"]
         if "tok" in m:  # the world takes a report only with its step's token
             msg["tok"] = m["tok"]
+        msg["incarnation"] = self.incarnation  # ... and only from the process it knows
         dropped = self.rejects.field(self.incarnation)
         if dropped is not None:  # the world adds them up (summary.json: malformed_by_node)
             msg["malformed"] = dropped

@@ -521,6 +521,9 @@ MESSAGES: dict[str, Message] = {
             ),
             "run": _fd(_str, _jstr("run id"), optional=True),
             "malformed": _fd(_malformed, _MALFORMED_SCHEMA, optional=True),
+            "incarnation": _fd(
+                _int, _jint("the sending process's incarnation (as in its hello)"), optional=True
+            ),
             "tok": _fd(
                 _int,
                 _jint("the step's token (isapf/tokens.py): ties the message to its step"),
@@ -922,6 +925,10 @@ def _fast_report(m: dict[str, Any]) -> dict[str, Any] | None:
         out["run"] = m["run"]
     if "malformed" in m and not _fast_malformed(m["malformed"], out):
         return None
+    if "incarnation" in m:
+        if not _ok_int(m["incarnation"]):
+            return None
+        out["incarnation"] = m["incarnation"]
     if not _fast_tok(m, out):
         return None
     return out

@@ -221,6 +221,8 @@ class RecordFilter:
                 return "duplicate" if incs[inc] == what else "forged_hello"
             if len(incs) < 64:
                 incs[inc] = what
+            if m["role"] == "anchor":  # a new process counts its beacons from 0 again
+                self._anchor_seq.pop(m["id"], None)
             return None
         if t == "event":
             fp = (m["step"], m["kind"], m.get("node"), m.get("t"), repr(m.get("detail")))

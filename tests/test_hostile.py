@@ -711,6 +711,7 @@ def _report(w: Any, aid: str, step: int) -> dict[str, Any]:
         "determined": False,
         "run": w.run_id,
         "tok": w.tokens(step),
+        "incarnation": 1,
     }
 
 
@@ -725,6 +726,7 @@ def test_the_world_takes_a_step_only_from_its_own_step_s_messages():
     from isapf.protocol import encode
 
     w = _unit_world()
+    w._handle(w.keys.hello("agent", "agent1"), encode(_hello("agent", "agent1", 10, 1)))
     key = w.keys.report("agent1")
     genuine = _report(w, "agent1", 0)
     w.t = 0
@@ -745,6 +747,9 @@ def test_the_world_takes_a_step_only_from_its_own_step_s_messages():
     no_tok = _report(w, "agent1", 1000)
     del no_tok["tok"]
     assert w._handle(key, encode(no_tok)) is None
+    # a report of another process than the one whose hello the world took
+    assert w._handle(key, encode({**_report(w, "agent1", 1000), "incarnation": 2})) is None
+    assert w.rejects.counts["wrong_incarnation"] == 1
     busy = {"type": "busy", "id": "agent1", "step": 1000, "run": w.run_id}
     w._handle(w.keys.busy("agent1"), encode({**busy, "tok": w.tokens(0)}))
     assert "agent1" not in w.collector._busy

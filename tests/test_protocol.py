@@ -68,6 +68,7 @@ report = st.fixed_dictionaries(
         "done_step": st.integers(-1, 10**6),
         "malformed": malformed,
         "tok": tok,
+        "incarnation": st.integers(0, 2**31),
     },
 )
 beacon = st.fixed_dictionaries(

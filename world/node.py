@@ -274,6 +274,11 @@ class WorldNode(NodeShell):
                 self.rejects.add(BadMessage("replayed", f"{t} of step {m['step']}"), key)
                 return None
             if t == "report":
+                if slot.joined and m.get("incarnation") != slot.incarnation:
+                    # another process than the one whose hello the world took
+                    why = f"report of process {m.get('incarnation')} of {slot.id}"
+                    self.rejects.add(BadMessage("wrong_incarnation", why), key)
+                    return None
                 return m
             if m["step"] > self.t:  # (an earlier step's, late: nothing to wait for)
                 self.rejects.add(BadMessage("wrong_step", f"busy {m['step']} at {self.t}"), key)
