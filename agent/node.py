@@ -362,6 +362,9 @@ class AgentNode(NodeShell):
         if m["id"] != self.node_id:
             self.rejects.add(BadMessage("wrong_sender", f"{m['type']} for {m['id']!r}"), key)
             return newest
+        if m["type"] == "obs" and m.get("run") != self.run_id:
+            self.rejects.add(BadMessage("wrong_run", f"run={m.get('run')!r}"), key)
+            return newest
         if self.tokens is not None and not self.tokens.ok(m["step"], m.get("tok")):
             self.rejects.add(BadMessage("replayed", f"{m['type']} of step {m['step']}"), key)
             return newest
@@ -374,9 +377,6 @@ class AgentNode(NodeShell):
             else:
                 self._mission = (m["step"], m["waypoints"])
                 self._new_waypoints(m["waypoints"])
-            return newest
-        if m.get("run") != self.run_id:
-            self.rejects.add(BadMessage("wrong_run", f"run={m.get('run')!r}"), key)
             return newest
         if m["step"] == self.last_step and self._last_report is not None:
             # the world sent this step again (its router restarted): send the same report

@@ -270,6 +270,9 @@ class WorldNode(NodeShell):
             if m.get("run") != self.run_id:  # agents always send it: a report without is forged
                 self.rejects.add(BadMessage("wrong_run", f"run={m.get('run')!r}"), key)
                 return None
+            if m["step"] > self.t:  # (no agent is ahead of the world)
+                self.rejects.add(BadMessage("wrong_step", f"{t} {m['step']} at {self.t}"), key)
+                return None
             if not self.tokens.ok(m["step"], m.get("tok")):
                 self.rejects.add(BadMessage("replayed", f"{t} of step {m['step']}"), key)
                 return None
@@ -280,9 +283,7 @@ class WorldNode(NodeShell):
                     self.rejects.add(BadMessage("wrong_incarnation", why), key)
                     return None
                 return m
-            if m["step"] > self.t:  # (an earlier step's, late: nothing to wait for)
-                self.rejects.add(BadMessage("wrong_step", f"busy {m['step']} at {self.t}"), key)
-            elif m["step"] == self.t:
+            if m["step"] == self.t:  # (an earlier step's is late: nothing to wait for)
                 self.collector.on_busy(slot.id, m["step"])
         else:
             self.rejects.add(BadMessage("unexpected_type", f"{t} on {key}"), key)
