@@ -227,7 +227,8 @@ CTL_ALL = ("status", "pause", "resume", "stop")
 def _pki():
     from isapf.secrets import make_pki
 
-    return make_pki(["observer"], ["localhost", "127.0.0.1"])
+    # a certificate for serving (serverAuth), as `isapf secrets --tls` makes the view's
+    return make_pki(["observer"], ["localhost", "127.0.0.1"], servers=["observer"])
 
 
 def test_the_view_serves_wss_and_https_with_the_given_certificate():
@@ -639,7 +640,8 @@ def test_a_secured_runs_view_is_read_only_behind_the_token_over_tls(tmp_path: Pa
         assert m and Path(m.group(1)).is_file() and m.group(1).endswith("foxglove-layout.json")
         observer = json.loads((out / "secrets" / "observer.json5").read_text())
         ca = base64.b64decode(observer["transport"]["link"]["tls"]["root_ca_certificate_base64"])
-        assert (out / "secrets" / "view-ca.pem").read_bytes() == ca  # the run's CA, for clients
+        # the view's own CA, for clients: not the nodes' (no node certificate can serve it)
+        assert (out / "secrets" / "view-ca.pem").read_bytes() != ca
         trust = ssl.create_default_context(cafile=str(out / "secrets" / "view-ca.pem"))
         c = FoxgloveClient(ws_url, subprotocols=(LEGACY_SUBPROTOCOL,), ssl=trust, timeout=60)
         c.subscribe_topics(lambda t: t.endswith("/world/truth"))
