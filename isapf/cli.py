@@ -39,6 +39,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     faults = run_plan(scen, args.faults, args.mode)  # validated before anything starts
     opts = options.options_from(args)
     out = Path(args.out or f"runs/{scen.name}-z{args.z_is:g}-s{args.seed}-{args.engine}")
+    from isapf.runfind import claim
+
+    out = claim(out, force=args.force)  # never over another run, unless --force
+    args.out = str(out)
     if args.engine == "inprocess":
         if args.mode != "lockstep":
             raise UsageError("--mode realtime needs --engine processes")
@@ -190,7 +194,10 @@ def add_run(sub: Any) -> None:
         help="restart policy for an agent or anchor process that dies",
     )
     p.add_argument("--no-plots", action="store_true", help="skip the plots")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--force", action="store_true", help="overwrite a run already in --out (else exit 2)"
+    )
+    p.add_argument("--quiet", "--no-progress", action="store_true", help="no progress bar")
     from isapf import view_cli
 
     view_cli.add_view_flag(
@@ -291,8 +298,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="Information-seeking artificial potential fields: a swarm of agent and "
         "anchor processes over Eclipse Zenoh, an in-process engine, sweeps and plots.",
     )
+    from isapf import __version__
+
+    p.add_argument("--version", action="version", version=f"isapf {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    from isapf import compare, compose, nodes_cli, reproduce, sweep, view_cli
+    from isapf import compare, compose, info, ls_cli, nodes_cli, reproduce, sweep, view_cli
 
     add_run(sub)
     sweep.add_parser(sub)
@@ -306,6 +316,11 @@ def build_parser() -> argparse.ArgumentParser:
     secrets.add_parser(sub)
     compose.add_parser(sub)
     view_cli.add_parser(sub)
+    info.add_parser(sub)
+    ls_cli.add_parser(sub)
+    from isapf.cli_help import complete_help
+
+    complete_help(sub)  # a description and examples for every command
     return p
 
 

@@ -301,9 +301,9 @@ def _scenario_text(scen: Scenario) -> str:
     d = scen.to_dict()
     if scen.faults:
         d["faults"] = [dict(f) for f in scen.faults]
-    from isapf import tomlw
+    import tomli_w  # a real TOML writer: any key, any string (non-ASCII included)
 
-    return tomlw.dumps(d)
+    return tomli_w.dumps(d)
 
 
 def cell_scenario(scen: Scenario, cell: Cell, out: Path) -> tuple[Scenario, str | None]:

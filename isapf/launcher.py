@@ -100,6 +100,15 @@ class Launcher(RunProgress):
             )
         print(f"isapf: router {listen}, swarm {self.swarm}", file=sys.stderr, flush=True)
 
+    def _write_endpoint(self) -> None:
+        """endpoint.json in the run directory: `isapf ctl/view --run DIR` find the swarm."""
+        from isapf.runfind import write_endpoint
+
+        s = self.spec
+        write_endpoint(
+            Path(s.out), endpoint=self.endpoint, swarm=self.swarm, scenario=s.scen.name, view=s.view
+        )
+
     def open_session(self) -> None:
         from isapf.recorder import Recorder
         from isapf.rundir import meta
@@ -202,6 +211,7 @@ class Launcher(RunProgress):
         try:
             self.procs.start_spawner()  # it imports the node code while the router starts
             self.start_router()
+            self._write_endpoint()
             self.open_session()
             self.start_nodes()
             if s.progress:

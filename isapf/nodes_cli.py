@@ -113,7 +113,7 @@ def cmd_world(args: argparse.Namespace) -> int:
         join_timeout=args.join_timeout,
         start_paused=args.paused,
         max_steps=args.max_steps,
-        fault_executor=args.fault_executor,
+        fault_executor="" if args.fault_executor == "none" else args.fault_executor,
     )
     node = WorldNode(
         scen,
@@ -199,9 +199,10 @@ def world_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--paused", action="store_true", help="start paused (isapf ctl resume)")
     p.add_argument(
         "--fault-executor",
-        default="",
-        choices=("", "launcher"),
-        help="who executes process/router faults (isapf run sets launcher)",
+        default="none",
+        choices=("none", "launcher"),
+        help="who executes process/router faults: none (they are recorded as not applied) "
+        "or launcher (isapf run sets it)",
     )
     p.add_argument(
         "--out",
@@ -275,8 +276,10 @@ def agent_parser(p: argparse.ArgumentParser) -> None:
 def cmd_ctl(args: argparse.Namespace) -> int:
 
     from isapf.protocol import Keys
+    from isapf.runfind import apply_run
     from isapf.zsession import client_config, connect_session
 
+    apply_run(args)  # --run DIR: the run's endpoint and swarm
     options.resolve(args, "ctl")
     body: dict[str, Any] = {}
     if args.verb == "waypoints":
@@ -352,6 +355,9 @@ def ctl_parser(p: argparse.ArgumentParser) -> None:
         "--timeout", type=float, default=3.0, help="seconds to wait for the router and the world"
     )
     add_connection_args(p)
+    from isapf.runfind import add_run_arg
+
+    add_run_arg(p)
     options.add_args(p, "ctl")
     p.set_defaults(func=cmd_ctl)
 
@@ -363,8 +369,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from isapf.replay import replay
 
     if args.view is not None:
+        from isapf.runfind import recorded_swarm
         from isapf.view_cli import replay_view
 
+        if args.swarm is None:  # the view names the swarm the run had
+            args.swarm = recorded_swarm(args.dir)
         options.resolve(args, "replay")
         return replay_view(args)
     _start(args, "replay", "replay")

@@ -317,7 +317,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     ap.add_argument("--out", required=True, help="output directory for the figures")
     ap.add_argument("--runs", type=int, default=100, help="missions per z_is for Fig. 4 (100)")
-    ap.add_argument("--jobs", type=int, default=0, help="worker processes (0 = all cores)")
+    from isapf.cmdline import add_jobs_arg
+
+    add_jobs_arg(ap)
     ap.add_argument(
         "--executor",
         choices=pool.EXECUTORS,
@@ -327,17 +329,19 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     ap.add_argument("--scheduler", metavar="tcp://HOST:8786", help="a Dask cluster's scheduler")
     ap.add_argument("--seed", type=int, default=0, help="seed of the first run (default 0)")
     ap.add_argument("--work", help="run and sweep directories (default OUT/work)")
-    ap.add_argument("--quiet", action="store_true", help="no progress output")
+    ap.add_argument("--quiet", "--no-progress", action="store_true", help="no progress output")
     ap.set_defaults(func=cmd_reproduce)
     return ap
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
+    from isapf.cmdline import jobs_of
+
     try:
         reproduce(
             args.out,
             runs=args.runs,
-            jobs=args.jobs or None,
+            jobs=jobs_of(args.jobs),
             executor=args.executor,
             scheduler=args.scheduler,
             seed=args.seed,

@@ -8,9 +8,9 @@ cluster) and `isapf.sweep_plots`. The names below are this module's API of old.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import textwrap
+import types
 from pathlib import Path
 from typing import Any
 
@@ -109,7 +109,9 @@ def _add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--runs", type=int, default=100, help="missions per cell")
     ap.add_argument("--positions", default=None, help="positions modes (default true,estimated)")
     ap.add_argument("--faults", help="a fault plan TOML for every cell (radio faults)")
-    ap.add_argument("--jobs", type=int, default=1, help="worker processes (0 = all cores)")
+    from isapf.cmdline import add_jobs_arg
+
+    add_jobs_arg(ap)
     ap.add_argument(
         "--executor",
         choices=EXECUTORS,
@@ -129,7 +131,9 @@ def _add_arguments(ap: argparse.ArgumentParser) -> None:
     # every cell uses seed SEED+i
     options_table.add_args(ap, "sweep")
     ap.add_argument("--batch", type=int, default=None, help="missions per engine call")
-    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument(
+        "--quiet", "--no-progress", dest="no_progress", action="store_true", help="no progress bar"
+    )
     ap.add_argument("--no-plots", action="store_true", help="skip the PNGs")
 
 
@@ -160,9 +164,9 @@ def main(args: argparse.Namespace) -> int:
     """``isapf sweep``: returns the exit code (2 for a bad flag or directory)."""
     try:
         zis, positions, axes = grid_from_args(args)
-        if args.jobs < 0:
-            raise SweepError(f"--jobs: expected a whole number >= 0, got {args.jobs}")
-        jobs = args.jobs if args.jobs > 0 else (os.cpu_count() or 1)
+        from isapf.cmdline import jobs_of
+
+        jobs = jobs_of(args.jobs)
         opts = options_from_args(args, scenario_mod.load(args.scenario))  # sets args.seed
         summary = run_sweep(
             args.scenario,
@@ -202,3 +206,16 @@ if __name__ == "__main__":
     _ap = argparse.ArgumentParser(prog="python -m isapf.sweep")
     _add_arguments(_ap)
     sys.exit(main(_ap.parse_args()))
+
+
+class _SweepModule(types.ModuleType):
+    """`isapf.sweep` is this module and the API's `isapf.sweep(scenario, **options)` at once
+    (isapf/api.py; found by name, as the package top finds it)."""
+
+    def __call__(self, scenario: Any, **options: Any) -> Any:
+        import importlib
+
+        return importlib.import_module("isapf.api").sweep(scenario, **options)
+
+
+sys.modules[__name__].__class__ = _SweepModule

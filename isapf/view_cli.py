@@ -169,6 +169,9 @@ def cmd_view(args: argparse.Namespace) -> int:
     from isapf import options
     from isapf.zsession import die_with_parent
 
+    from isapf.runfind import apply_run
+
+    apply_run(args)  # --run DIR: the run's endpoint and swarm
     options.resolve(args, "view")
     die_with_parent()
     setup_logging(args.log_level, "view", "view")
@@ -255,6 +258,9 @@ def add_parser(sub: Any) -> None:
     )
     add_serving_args(p)
     add_connection_args(p)
+    from isapf.runfind import add_run_arg
+
+    add_run_arg(p)
     options.add_args(p, "view")
     p.set_defaults(func=cmd_view)
 

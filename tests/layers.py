@@ -34,7 +34,6 @@ FLOORS: list[tuple[str, tuple[str, ...]]] = [
             "isapf.digest",
             "isapf.errors",
             "isapf.protocol",
-            "isapf.tomlw",
         ),
     ),
     (
@@ -49,6 +48,7 @@ FLOORS: list[tuple[str, tuple[str, ...]]] = [
             "isapf.node_faults",
             "isapf.zsession",
             "isapf.cmdline",
+            "isapf.runfind",
         ),
     ),
     (
@@ -86,6 +86,7 @@ FLOORS: list[tuple[str, tuple[str, ...]]] = [
             "isapf.viewer",
             "isapf.view_cli",
             "isapf.compose",
+            "isapf.ls_cli",
         ),
     ),
     (
@@ -105,12 +106,17 @@ FLOORS: list[tuple[str, tuple[str, ...]]] = [
             "isapf.errata_studies",
             "isapf.reproduce",
             "isapf.compare",
+            "isapf.info",
+            "isapf.testing",
         ),
     ),
     (
         "commands: the CLI and the processes' entry points",
         (
             "isapf.cli",
+            "isapf.cli_help",
+            "isapf.api",
+            "isapf.pytest_plugin",
             "isapf.nodes_cli",
             "isapf.spawn_template",
             "isapf.devtools",
