@@ -40,7 +40,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     opts = options.options_from(args)
     out = Path(args.out or f"runs/{scen.name}-z{args.z_is:g}-s{args.seed}-{args.engine}")
     from isapf.runfind import claim
+    from isapf.zconfig import check_endpoint
 
+    for flag, ep in (("--listen", args.listen), ("--connect", args.connect)):
+        if ep:
+            check_endpoint(flag, ep)
     out = claim(out, force=args.force)  # never over another run, unless --force
     args.out = str(out)
     if args.engine == "inprocess":
@@ -258,6 +262,10 @@ def cmd_plot(args: argparse.Namespace) -> int:
     for d in dirs:
         if not (d / "recording.mcap").exists() and not (d / "sweep.json").exists():
             raise UsageError(f"{d}: not a run directory (no recording.mcap) or sweep directory")
+        if not (d / "sweep.json").exists():
+            from isapf.info import check_recording
+
+            check_recording(d)  # junk is refused, not drawn as empty figures
     made: list[Path] = []
     if len(dirs) == 1 and (dirs[0] / "sweep.json").exists():
         from isapf.sweep import plot_sweep

@@ -86,11 +86,20 @@ def table(rows: list[dict[str, Any]]) -> str:
             f"{r.get('completed_frac', 0):.2f}{_ci(r.get('completed_ci95'), '.2f')}",
             str(r.get("capped", "?")),
             "-" if sc.get("mean") is None else f"{sc['mean']:.0f}{_ci(sc.get('ci95'), '.0f')}",
-            km if isinstance(km, str) else ("-" if km is None else f"{km:.0f}"),
+            _km(km, r.get("steps_km_median_reached")),
             "-" if crb.get("mean") is None else f"{crb['mean']:.4f}{_ci(crb.get('ci95'), '.4f')}",
         ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def _km(km: Any, reached: Any) -> str:
+    """A Kaplan-Meier median for the table (a sweep.json of schema 1 held a string)."""
+    if isinstance(km, str):
+        return km
+    if km is None:
+        return "not reached" if reached is False else "-"
+    return f"{km:.0f}"
 
 
 def figure(rows: list[dict[str, Any]], path: Path) -> Path:

@@ -69,6 +69,23 @@ def recording_info(path: Path, swarm: str | None = None) -> dict[str, Any]:
     }
 
 
+def check_recording(run_dir: str | Path) -> None:
+    """UsageError unless the run directory's recording holds a readable step (a file of junk,
+    or one cut before its first step, has nothing to plot)."""
+    from isapf.record_reader import read_run
+
+    try:
+        rec = read_run(run_dir)
+    except (OSError, FileNotFoundError) as e:
+        raise UsageError(f"{run_dir}: unreadable recording: {e}") from None
+    if rec.steps < 0:
+        raise UsageError(
+            f"{rec.path}: no readable step in this recording ({sum(rec.counts.values())} "
+            f"messages, {rec.bad} unreadable records): not an isapf recording, or cut short "
+            "before its first step"
+        )
+
+
 def describe(run_dir: str | Path) -> dict[str, Any]:
     """Everything `isapf info` shows, as a dict (UsageError for a directory that is no run)."""
     d = Path(run_dir)

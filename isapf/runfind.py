@@ -128,3 +128,4 @@ def recorded_swarm(run_dir: str | Path) -> str | None:
         if isinstance(s, dict) and isinstance(s.get("swarm"), str) and s["swarm"]:
             return str(s["swarm"])
     return None
+

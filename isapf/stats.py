@@ -5,8 +5,8 @@
 - duration of the *completed* missions: mean, std, median, and a **Student t** 95 % interval of
   the mean;
 - a censoring-aware duration: the **Kaplan-Meier** median of the mission steps, a capped
-  mission being right-censored at its last step ("not reached" when the survival curve never
-  falls to 0.5, e.g. when most missions are capped);
+  mission being right-censored at its last step (null, with `steps_km_median_reached`
+  false, when the survival curve never falls to 0.5, e.g. when most missions are capped);
 - summaries of CRB and estimate-error values: mean with a t interval.
 
 A capped mission (not completed when max_steps ran out) never enters a duration mean; the
@@ -36,7 +36,7 @@ METHODS = {
     "mean": "Student t interval of the mean, 95 %",
     "km_median": "Kaplan-Meier median of steps; capped missions right-censored at max_steps",
 }
-NOT_REACHED = "not reached"
+NOT_REACHED = "not reached"  # how tables show a median the curve never reached
 
 
 def t95(df: int) -> float:
@@ -131,10 +131,12 @@ def cell_stats(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "capped": int(capped.sum()),
         "capped_frac": float(capped.mean()) if n else None,
         "steps_completed": mean_ci(steps[done]),
-        "steps_km_median": NOT_REACHED if (n and km is None) else km,
+        # a number or null, never a string: a column of one type in pandas
+        "steps_km_median": km,
+        "steps_km_median_reached": (km is not None) if n else None,
         "crb_min": mean_ci([r["crb_min"] for r in rows]),
         "crb_min_completed": mean_ci([r["crb_min"] for r, d in zip(rows, done) if d]),
-        "crb_mean": mean_ci([r["crb_mean"] for r in rows]),
+        "crb_mean_stats": mean_ci([r["crb_mean"] for r in rows]),
     }
     errs = [r["final_error"] for r in rows if r.get("final_error") is not None]
     if errs:

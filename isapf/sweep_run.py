@@ -52,6 +52,10 @@ RUNS_FILE = "runs.jsonl"
 META_FILE = "sweep_meta.json"
 SWEEP_FILE = "sweep.json"
 META_VERSION = 2
+#: The layout of sweep.json (its `schema` field). 2: `crb_mean` is the float of old and
+#: `crb_mean_stats` its interval (it overwrote `crb_mean` before); `steps_km_median` is a number
+#: or null with `steps_km_median_reached`, no longer the string "not reached".
+SWEEP_SCHEMA = 2
 
 #: Memory the engine's per-batch buffers may take (truth and CRB of every step), bytes.
 _BATCH_BUDGET = 256 * 1024 * 1024
@@ -351,6 +355,7 @@ def run_sweep(
     if missing:
         raise RuntimeError(f"sweep ended with {len(missing)} missions missing")
     summary = {
+        "schema": SWEEP_SCHEMA,
         "scenario": scen.name,
         "seed": seed,
         "runs": runs,
@@ -402,10 +407,12 @@ def aggregate_cell(
     def mean(key: str) -> float | None:
         return float(np.mean([r[key] for r in rs])) if rs else None
 
-    return {
+    head = {
         **cell.axes,
         "zis": clean(cell.zis),
         "positions": cell.options.positions,
+    }
+    older = {
         "runs": n,
         "completed_frac": mean("completed"),
         "steps_mean": float(steps.mean()) if n else None,
@@ -413,9 +420,18 @@ def aggregate_cell(
         "path_length_mean": mean("path_length"),
         "crb_mean": mean("crb_mean"),
         "crb_min_mean": mean("crb_min"),
-        **_beyond_cell(rs),
-        **stats.cell_stats(rs),
-        "cell": cell.key,
-        "seeds": [seed, seed + n - 1],
-        "command": cmd,
     }
+    tail = {"cell": cell.key, "seeds": [seed, seed + n - 1], "command": cmd}
+    return _merged(head, older, _beyond_cell(rs), stats.cell_stats(rs), tail)
+
+
+def _merged(*parts: dict[str, Any]) -> dict[str, Any]:
+    """The parts as one row; a key two parts give is a bug (one would overwrite the other, as
+    the interval of crb_mean once overwrote its float), not a silent loss."""
+    out: dict[str, Any] = {}
+    for p in parts:
+        twice = set(out) & set(p)
+        if twice:
+            raise AssertionError(f"sweep.json row: {sorted(twice)} given twice")
+        out.update(p)
+    return out

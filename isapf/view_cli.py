@@ -253,8 +253,9 @@ def add_parser(sub: Any) -> None:
     p.add_argument(
         "--join-timeout",
         type=float,
-        default=float(env("join_timeout", "60") or 60),
-        help="seconds to wait for the router (env ISAPF_JOIN_TIMEOUT)",
+        default=float(env("join_timeout", "5") or 5),
+        help="seconds to wait for the router: with none there, the view says so and exits 3 "
+        "(env ISAPF_JOIN_TIMEOUT)",
     )
     add_serving_args(p)
     add_connection_args(p)

@@ -12,7 +12,7 @@ from typing import Any
 
 import zenoh
 
-from isapf.options import BY_NAME
+from isapf.options import BY_NAME, UsageError
 from isapf.protocol import swarm_name
 
 DEFAULT_LEASE_MS: int = BY_NAME["lease_ms"].default
@@ -182,9 +182,25 @@ def add_connection_args(p: Any) -> None:
 
 
 def connect_list(args: Any) -> list[str]:
+    """The router endpoints: --connect, else ISAPF_CONNECT, else the local default; each
+    checked as Zenoh parses it (UsageError, exit 2, naming the bad one)."""
     if args.connect:
-        return list(args.connect)
-    e = env("connect")
-    if e:
-        return [x.strip() for x in e.split(",") if x.strip()]
-    return ["tcp/127.0.0.1:7447"]
+        eps = list(args.connect)
+    elif e := env("connect"):
+        eps = [x.strip() for x in e.split(",") if x.strip()]
+    else:
+        return ["tcp/127.0.0.1:7447"]
+    for ep in eps:
+        check_endpoint("--connect", ep)
+    return eps
+
+
+def check_endpoint(flag: str, endpoint: str) -> str:
+    """A Zenoh endpoint (`tcp/127.0.0.1:7447`) as Zenoh itself parses it, or UsageError
+    naming the flag (before anything starts, not a traceback from deep in a launch)."""
+    try:
+        zenoh.Config().insert_json5("connect/endpoints", json.dumps([endpoint]))
+    except zenoh.ZError as e:
+        why = str(e).split('msg: "', 1)[-1].split(" at /", 1)[0].rstrip('"')
+        raise UsageError(f"{flag} {endpoint!r}: not a Zenoh endpoint ({why})") from None
+    return endpoint

@@ -261,6 +261,50 @@ def test_bad_flag_exits_2_naming_it(args: list[str], needle: str):
     assert needle in p.stderr and "Traceback" not in p.stderr
 
 
+def _junk_run(tmp: Path) -> Path:
+    """A directory whose recording.mcap is junk."""
+    d = tmp / "junk"
+    d.mkdir()
+    (d / "recording.mcap").write_bytes(bytes(range(256)) * 20)
+    return d
+
+
+def _a_file(tmp: Path) -> Path:
+    f = tmp / "a-file"
+    f.write_text("not a directory")
+    return f
+
+
+@pytest.mark.parametrize(
+    "args,code,needle",
+    [
+        # an --out that cannot be a directory (under a file: refused even as root)
+        (["run", "noncollaborative", "--engine", "inprocess", "--out", "{file}/run"], 2,
+         "cannot write the run directory"),
+        (["run", "noncollaborative", "--out", "{file}/run"], 2, "cannot write the run directory"),
+        (["run", "noncollaborative", "--listen", "garbage", "--out", "{tmp}/r"], 2,
+         "--listen 'garbage': not a Zenoh endpoint"),
+        (["ctl", "status", "--connect", "nonsense"], 2, "--connect 'nonsense': not a Zenoh"),
+        (["plot", "{junk}"], 2, "no readable step in this recording"),
+        (["info", "{file}"], 2, "no such run directory"),
+        (["ctl", "status", "--run", "{tmp}"], 2, "no endpoint recorded"),
+        # no router there: said, and exit 3 within the view's join timeout (5 s)
+        (["view", "--connect", "tcp/127.0.0.1:1", "--port", "0"], 3, "no Zenoh router answered"),
+    ],
+    ids=lambda v: " ".join(v[:3]) if isinstance(v, list) else str(v),
+)  # fmt: skip
+def test_bad_input_exits_2_or_3_within_seconds(
+    tmp_path: Path, args: list[str], code: int, needle: str
+):
+    subs = {"tmp": str(tmp_path), "file": str(_a_file(tmp_path))}
+    if any("{junk}" in a for a in args):
+        subs["junk"] = str(_junk_run(tmp_path))
+    p = run_cli([a.format(**subs) for a in args], check=False, timeout=30)
+    assert p.returncode == code, p.stderr
+    assert needle in p.stderr and "Traceback" not in p.stderr
+    assert not list(tmp_path.glob("junk/*.png"))  # nothing drawn of junk
+
+
 @pytest.mark.parametrize(
     "env,needle",
     [

@@ -99,7 +99,7 @@ def test_cell_stats_all_completed():
     assert s["completed"] == 4 and s["capped"] == 0 and s["capped_frac"] == 0.0
     assert s["completed_ci95"][1] == 1.0
     assert s["steps_completed"]["mean"] == 250.0 and s["steps_completed"]["n"] == 4
-    assert s["steps_km_median"] == 200.0
+    assert s["steps_km_median"] == 200.0 and s["steps_km_median_reached"] is True
     assert s["final_rmse"]["rmse"] == pytest.approx(0.5)
 
 
@@ -107,7 +107,7 @@ def test_cell_stats_none_completed_never_averages_capped_missions():
     s = stats.cell_stats([_row(1500, False) for _ in range(5)])
     assert s["completed"] == 0 and s["capped"] == 5 and s["completed_ci95"][0] == 0.0
     assert s["steps_completed"] == {"n": 0, "mean": None, "std": None, "median": None, "ci95": None}
-    assert s["steps_km_median"] == stats.NOT_REACHED
+    assert s["steps_km_median"] is None and s["steps_km_median_reached"] is False
     assert s["crb_min_completed"]["n"] == 0
 
 
