@@ -140,7 +140,9 @@ def options_of(command: str = "run") -> list[str]:
     return sorted(k for k in _keywords(p) if not k.startswith("no_"))
 
 
-def _parse(parser: argparse.ArgumentParser, scenario: Any, options: dict[str, Any], what: str):
+def _parse(
+    parser: argparse.ArgumentParser, scenario: Any, options: dict[str, Any], what: str
+) -> tuple[argparse.Namespace, list[str]]:
     if not isinstance(scenario, str | Path):
         raise TypeError(f"{what}: scenario must be a name or a path, not {type(scenario).__name__}")
     argv = [str(scenario), *_argv_of(_keywords(parser), options, what)]
@@ -247,14 +249,18 @@ class Run:
     def events_of(self, kind: str, node: str | None = None) -> list[dict[str, Any]]:
         """The events of one kind (and node)."""
         return [
-            e for e in self.events if e.get("kind") == kind and (node is None or e.get("node") == node)
+            e
+            for e in self.events
+            if e.get("kind") == kind and (node is None or e.get("node") == node)
         ]
 
     def __repr__(self) -> str:
         s = self.summary
+        digest = str(s.get("truth_digest") or "")[:12]
         return (
-            f"Run({str(self.dir)!r}, scenario={s.get('scenario')!r}, engine={s.get('engine')!r}, "
-            f"steps={s.get('steps')}, completed={s.get('completed')}, digest={s.get('truth_digest', '')[:12]})"
+            f"Run({str(self.dir)!r}, scenario={s.get('scenario')!r}, "
+            f"engine={s.get('engine')!r}, steps={s.get('steps')}, "
+            f"completed={s.get('completed')}, digest={digest})"
         )
 
 

@@ -60,9 +60,7 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
 def add_jobs_arg(p: argparse.ArgumentParser, what: str = "worker processes") -> None:
     """`--jobs`, with the same default in every command."""
-    p.add_argument(
-        "--jobs", type=int, default=JOBS_DEFAULT, help=f"{what} (0 = all cores; default 0)"
-    )
+    p.add_argument("--jobs", type=int, default=JOBS_DEFAULT, help=f"{what} (0 = all cores)")
 
 
 def jobs_of(jobs: int, flag: str = "--jobs") -> int:

@@ -190,7 +190,9 @@ def text(info: dict[str, Any]) -> str:
     rec = info.get("recording")
     if rec and "error" not in rec:
         rows.append(("recording", f"{rec['path']} ({rec['bytes'] / 1e6:.2f} MB)"))
-        rows.append(("duration", "-" if rec["duration_s"] is None else f"{rec['duration_s']:.3f} s"))
+        rows.append(
+            ("duration", "-" if rec["duration_s"] is None else f"{rec['duration_s']:.3f} s")
+        )
         state = "closed" if rec["complete"] else "cut short (no footer: killed or still writing)"
         rows.append(("messages", f"{rec['messages']} ({state}; {rec['bad']} unreadable)"))
         rows.append(("topics", f"{len(rec['topics'])} in {len(rec['topic_groups'])} groups"))
@@ -201,7 +203,9 @@ def text(info: dict[str, Any]) -> str:
     elif rec:
         rows.append(("recording", rec["error"]))
     width = max(len(k) for k, _ in rows)
-    return "\n".join(f"{k + ':' if k and not k.startswith(' ') else k:<{width + 1}} {v}" for k, v in rows)
+    return "\n".join(
+        f"{k + ':' if k and not k.startswith(' ') else k:<{width + 1}} {v}" for k, v in rows
+    )
 
 
 def cmd_info(args: argparse.Namespace) -> int:
@@ -229,4 +233,3 @@ def add_parser(sub: Any) -> None:
     p.add_argument("dir", metavar="RUNDIR", help="a run directory (of isapf run or isapf world)")
     p.add_argument("--json", action="store_true", help="machine-readable")
     p.set_defaults(func=cmd_info)
-

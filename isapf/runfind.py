@@ -42,7 +42,9 @@ def claim(out: Path, *, force: bool = False) -> Path:
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as e:
-        raise UsageError(f"--out {out}: cannot write the run directory: {e.strerror or e}") from None
+        raise UsageError(
+            f"--out {out}: cannot write the run directory: {e.strerror or e}"
+        ) from None
     if held:
         for name in _OLD_RUN:
             p = out / name
@@ -128,4 +130,3 @@ def recorded_swarm(run_dir: str | Path) -> str | None:
         if isinstance(s, dict) and isinstance(s.get("swarm"), str) and s["swarm"]:
             return str(s["swarm"])
     return None
-

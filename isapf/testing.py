@@ -67,7 +67,7 @@ def assert_no_missed_step(run: Any) -> None:
     if callable(record):
         rec = record()
         gaps = [t for t in range(rec.T) if all(math.isnan(x) for x in rec.truth[t].ravel())]
-        if rec.T != int(s.get("steps", rec.steps)) + 1 or gaps:
+        if int(s.get("steps", rec.steps)) + 1 != rec.T or gaps:
             raise AssertionError(
                 f"{_name(run)}: the recording has truth for steps 0..{rec.steps} of "
                 f"0..{s.get('steps')}" + (f", none at steps {gaps[:10]}" if gaps else "")
@@ -79,9 +79,13 @@ def lost_and_recovered(run: Any, node: str) -> tuple[list[int], list[int]]:
     events = getattr(run, "events", None)
     if events is None:
         raise TypeError("lost_and_recovered: needs an isapf.Run (its recording's events)")
-    lost = [int(e["step"]) for e in events if e.get("kind") == "node_lost" and e.get("node") == node]
+    lost = [
+        int(e["step"]) for e in events if e.get("kind") == "node_lost" and e.get("node") == node
+    ]
     back = [
-        int(e["step"]) for e in events if e.get("kind") == "node_recovered" and e.get("node") == node
+        int(e["step"])
+        for e in events
+        if e.get("kind") == "node_recovered" and e.get("node") == node
     ]
     return lost, back
 

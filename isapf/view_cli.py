@@ -167,9 +167,8 @@ def _stop_on_signals() -> threading.Event:
 
 def cmd_view(args: argparse.Namespace) -> int:
     from isapf import options
-    from isapf.zsession import die_with_parent
-
     from isapf.runfind import apply_run
+    from isapf.zsession import die_with_parent
 
     apply_run(args)  # --run DIR: the run's endpoint and swarm
     options.resolve(args, "view")
