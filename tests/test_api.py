@@ -296,3 +296,20 @@ def test_view_without_a_port_does_not_take_the_scenario(argv, scenario, view):
 
     a = build_parser().parse_args(optional_values_first(argv))
     assert (a.scenario, a.view) == (scenario, view)
+
+
+def test_a_cell_scenario_file_is_toml_whatever_its_text():
+    """A sweep cell's scenario file is written by tomli-w: non-ASCII names and keys, quotes
+    and backslashes read back the same."""
+    import tomllib
+
+    import tomli_w
+
+    from isapf.grid import _scenario_text
+    from isapf.scenario import from_dict, load
+
+    d = load("collaborative").to_dict()
+    d |= {"name": "découpe-é", "description": 'ünïcode "quoted" \\ back'}
+    scen = from_dict(d, where="test")
+    assert from_dict(tomllib.loads(_scenario_text(scen)), where="back").to_dict() == scen.to_dict()
+    assert tomllib.loads(tomli_w.dumps({"clé": {"ñ": 1}})) == {"clé": {"ñ": 1}}
