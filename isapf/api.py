@@ -17,6 +17,7 @@ import contextlib
 import io
 import json
 import sys
+import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -274,6 +275,11 @@ def run(scenario: str | Path, **options: Any) -> Run:
 
     options.setdefault("quiet", True)
     args, argv = _parse(_run_parser(), scenario, options, "isapf.run")
+    if args.engine != "inprocess" and threading.current_thread() is not threading.main_thread():
+        raise RuntimeError(
+            "isapf.run: a swarm of processes is started from the main thread (it stops its "
+            "processes on SIGINT/SIGTERM); use engine='inprocess' here, or a subprocess"
+        )
     with _captured() as (out, err):
         code = cli.cmd_run(args)
     text = out.getvalue()

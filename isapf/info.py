@@ -91,6 +91,8 @@ def describe(run_dir: str | Path) -> dict[str, Any]:
     d = Path(run_dir)
     if not d.is_dir():
         raise UsageError(f"{d}: no such run directory")
+    if (d / "sweep.json").is_file() and not (d / "summary.json").is_file():
+        raise UsageError(f"{d}: a sweep directory (sweep.json): see isapf compare {d}")
     out: dict[str, Any] = {"dir": str(d)}
     summary = None
     for name in ("summary.json", "endpoint.json"):

@@ -63,8 +63,10 @@ def list_swarms(session: Any, timeout: float = 2.0) -> list[dict[str, Any]]:
 
 def cmd_ls(args: argparse.Namespace) -> int:
     from isapf import options
+    from isapf.runfind import apply_run
     from isapf.zsession import client_config, connect_session
 
+    apply_run(args)  # --run DIR: that run's router
     options.resolve(args, "ctl")
     eps = connect_list(args)
     kw = {"lease_ms": args.lease_ms, "user": args.user, "password": args.password,
@@ -107,5 +109,8 @@ def add_parser(sub: Any) -> None:
     )
     p.add_argument("--json", action="store_true", help="machine-readable")
     add_connection_args(p)
+    from isapf.runfind import add_run_arg
+
+    add_run_arg(p)
     options.add_args(p, "ctl")
     p.set_defaults(func=cmd_ls)

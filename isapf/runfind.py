@@ -108,7 +108,9 @@ def add_run_arg(p: argparse.ArgumentParser) -> None:
 
 
 def apply_run(args: argparse.Namespace) -> None:
-    """With `--run DIR`, set args.connect (unless given) and args.swarm from the run."""
+    """With `--run DIR`, set args.connect (unless given) and args.swarm from the run; of a
+    secured run (--secure), log in as its observer (DIR/secrets/observer.json5) unless
+    --zenoh-config is given."""
     d = getattr(args, "run_dir", None)
     if not d:
         return
@@ -116,6 +118,9 @@ def apply_run(args: argparse.Namespace) -> None:
     if not getattr(args, "connect", None):
         args.connect = [str(info["endpoint"])]
     args.swarm = str(info["swarm"])
+    observer = Path(d) / "secrets" / "observer.json5"
+    if observer.is_file() and not getattr(args, "zenoh_config", None):
+        args.zenoh_config = str(observer)
 
 
 def recorded_swarm(run_dir: str | Path) -> str | None:
