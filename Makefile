@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 	rm -f $(VENV)/.installed-*; touch $@
 
 demo: venv
-	$(VENV)/bin/isapf run collaborative --zis 0.4 --seed 1 --out runs/demo
+	$(VENV)/bin/isapf run collaborative --zis 0.4 --seed 1 --out runs/demo --force
 
 # Debian packages for the netns (iptables, ip) and containers (podman...) tiers and the view
 # page test (chromium); without root
