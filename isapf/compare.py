@@ -20,7 +20,7 @@ _STAT_FIELDS = {
     "runs", "completed_frac", "steps_mean", "steps_std", "path_length_mean", "crb_mean",
     "crb_min_mean", "completed", "completed_ci95", "capped", "capped_frac", "steps_completed",
     "steps_km_median", "crb_min", "crb_min_completed", "final_rmse", "cell", "seeds", "command",
-    "est_rms_median", "reach_error_median",
+    "est_rms_median", "reach_error_median", "crb_mean_stats", "steps_km_median_reached",
 }  # fmt: skip
 
 
@@ -44,15 +44,20 @@ def load_rows(dirs: list[str], where: list[str]) -> list[dict[str, Any]]:
             summary = json.loads(p.read_text())
         except (OSError, ValueError) as e:
             raise CompareError(f"{p}: cannot read the sweep summary: {e}") from None
+        fixed = summary.get("options") or {}
         for r in summary.get("rows", []):
-            if all(_text(r.get(k)) == v for k, v in conds):
-                out.append({"sweep": Path(d).name, **r})
+            # an option fixed in this sweep and an axis in another is a coordinate of both
+            row = {"sweep": Path(d).name, **fixed, **r}
+            if all(_text(row.get(k)) == v for k, v in conds):
+                out.append(row)
     if not out:
         raise CompareError("no cell matches (check the directories and --where)")
     return out
 
 
 def _text(v: Any) -> str:
+    if v is None:
+        return "none"  # as the CLI spells it (--grid faults=none, --filter none)
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, float):
@@ -63,7 +68,7 @@ def _text(v: Any) -> str:
 def labels(rows: list[dict[str, Any]]) -> list[str]:
     """A label per row: the coordinates that differ among the rows (sweep, axes, z_is)."""
     keys = [k for k in dict.fromkeys(k for r in rows for k in r) if k not in _STAT_FIELDS]
-    vary = [k for k in keys if len({_text(r.get(k)) for r in rows}) > 1]
+    vary = [k for k in keys if len({_text(r.get(k)) for r in rows}) > 1 and k != "options"]
     return [", ".join(f"{k}={_text(r.get(k))}" for k in vary) or "(one cell)" for r in rows]
 
 
@@ -111,12 +116,12 @@ def figure(rows: list[dict[str, Any]], path: Path) -> Path:
     fig = Figure(figsize=(13, 1.2 + 0.32 * n), dpi=100, layout="constrained")
     axes = fig.subplots(1, 3, sharey=True)
     panels = (
-        ("completed (fraction, Wilson 95 %)", lambda r: (r.get("completed_frac"),
-                                                           r.get("completed_ci95"))),
-        ("steps of completed missions (mean, t 95 %); o: KM median",
+        ("completed\n(fraction, Wilson 95 %)", lambda r: (r.get("completed_frac"),
+                                                            r.get("completed_ci95"))),
+        ("steps of completed missions\n(mean, t 95 %; o: Kaplan-Meier median)",
          lambda r: ((r.get("steps_completed") or {}).get("mean"),
                     (r.get("steps_completed") or {}).get("ci95"))),
-        ("min CRB, m (mean, t 95 %)", lambda r: ((r.get("crb_min") or {}).get("mean"),
+        ("min CRB, m\n(mean, t 95 %)", lambda r: ((r.get("crb_min") or {}).get("mean"),
                                                  (r.get("crb_min") or {}).get("ci95"))),
     )  # fmt: skip
     y = list(range(n))[::-1]

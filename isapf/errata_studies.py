@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from isapf import engine, fisher, pool, scenario
+from isapf import engine, fisher, pool, scenario, stats
 from isapf.params import GRADIENTS, PRIOR_INFO, Options
 from isapf.scenario import Scenario
 
@@ -97,6 +97,16 @@ def errata6_study(runs: int, jobs: int, seed: int = 0, **where: Any) -> list[dic
                     "near_path_mean": mean("near_path"),
                     "waypoints_reached_mean": mean("waypoints_reached"),
                     "crb_min_mean": mean("crb_min"),
+                    # the honest statistics (isapf/stats.py): a capped mission never enters
+                    # a duration; what the figure shows
+                    "completed_ci95": list(
+                        stats.wilson(sum(bool(x["completed"]) for x in m), len(m)) or ()
+                    )
+                    or None,
+                    "steps_completed": stats.mean_ci([x["steps"] for x in m if x["completed"]]),
+                    "near_steps_completed": stats.mean_ci(
+                        [x["near_steps"] for x in m if x["completed"]]
+                    ),
                 }
             )
     order = {v: i for i, v in enumerate(E6_VARIANTS)}
@@ -230,6 +240,18 @@ def _plot_angles(raw: dict[str, np.ndarray], stats: dict[str, Any], path: Path) 
 # -- ERRATA 6 figure -------------------------------------------------------------------------------
 
 
+def _e6_point(r: dict[str, Any], key: str) -> tuple[float | None, tuple[float, float]]:
+    """(value, (lower, upper) error bar lengths) of an errata-6 row's statistic."""
+    if key == "completed_frac":
+        v, ci = r["completed_frac"], r.get("completed_ci95")
+    else:
+        s = r.get(key) or {}
+        v, ci = s.get("mean"), s.get("ci95")
+    if v is None:
+        return None, (0.0, 0.0)
+    return v, (0.0, 0.0) if not ci else (v - ci[0], ci[1] - v)
+
+
 def _plot_e6(rows: list[dict[str, Any]], path: Path) -> Path:
     from matplotlib.figure import Figure
 
@@ -237,20 +259,20 @@ def _plot_e6(rows: list[dict[str, Any]], path: Path) -> Path:
     fig = Figure(figsize=(15, 4.4), dpi=100, layout="constrained")
     axes = fig.subplots(1, 3)
     panels = (
-        ("completed_frac", "missions completed (fraction)"),
-        ("steps_mean", "mission steps (mean)"),
-        ("near_steps_mean", f"steps within {NEAR_WP:g} m of the current waypoint"),
+        ("completed_frac", "missions completed (fraction, Wilson 95 %)"),
+        ("steps_completed", "steps of completed missions (mean, t 95 %)"),
+        ("near_steps_completed", f"steps within {NEAR_WP:g} m of the waypoint (completed)"),
     )
     for ax, (key, label) in zip(axes, panels, strict=True):
         for i, v in enumerate(E6_VARIANTS):
             rs = sorted((r for r in est if r["variant"] == v), key=lambda r: r["zis"])
-            x = np.array([r["zis"] for r in rs]) + (i - 2) * 0.012
-            y = [r[key] for r in rs]
-            if key == "steps_mean":
-                ax.errorbar(x, y, yerr=[r["steps_std"] for r in rs], fmt="o-", capsize=2,
-                            label=v, color=f"C{i}")  # fmt: skip
-            else:
-                ax.plot(x, y, "o-", label=v, color=f"C{i}")
+            pts = [(r["zis"] + (i - 2) * 0.012, *_e6_point(r, key)) for r in rs]
+            pts = [p for p in pts if p[1] is not None]  # no completed mission: no point
+            if not pts:
+                continue
+            x, y, err = zip(*pts)
+            ax.errorbar(x, y, yerr=np.array(err).T, fmt="o-", capsize=2, label=v,
+                        color=f"C{i}")  # fmt: skip
         ax.set_xlabel("$z_{is}$")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
@@ -258,7 +280,8 @@ def _plot_e6(rows: list[dict[str, Any]], path: Path) -> Path:
     runs = est[0]["runs"] if est else 0
     fig.suptitle(
         f"ERRATA 6 remedies, non-collaborative scenario, estimated positions "
-        f"({runs} runs per point; max_steps caps the missions that do not complete)",
+        f"({runs} runs per point; durations of completed missions only, a capped one never "
+        "averaged in)",
         fontsize=10,
     )
     path.parent.mkdir(parents=True, exist_ok=True)

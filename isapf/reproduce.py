@@ -192,6 +192,7 @@ def reproduce(
     clock = _Clock(progress)
     nc, co = scenario.load(NC), scenario.load(CO)
     numbers: dict[str, Any] = {
+        "made_by": made_by(),  # the code that made these figures
         "scenarios": {NC: nc.to_dict(), CO: co.to_dict()},
         "reconstruction": True,
         "seed": seed,
@@ -287,6 +288,28 @@ def reproduce(
     if progress:
         print(summary_text(numbers), flush=True)
     return numbers
+
+
+def made_by() -> dict[str, Any]:
+    """The code that makes the figures: isapf's version, and the git commit of its checkout
+    (with `dirty` when it had uncommitted changes; None outside a git checkout)."""
+    import subprocess
+
+    from isapf import __version__
+
+    root = Path(__file__).resolve().parents[1]
+    out: dict[str, Any] = {"version": __version__, "commit": None, "dirty": None}
+    try:
+        git = ["git", "-C", str(root)]
+        head = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True)
+        if head.returncode == 0:
+            out["commit"] = head.stdout.strip()
+            st = subprocess.run([*git, "status", "--porcelain", "--untracked-files=no"],
+                                capture_output=True, text=True)  # fmt: skip
+            out["dirty"] = bool(st.stdout.strip()) if st.returncode == 0 else None
+    except OSError:  # no git on this machine
+        pass
+    return out
 
 
 def summary_text(numbers: dict[str, Any]) -> str:

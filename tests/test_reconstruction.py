@@ -377,6 +377,9 @@ def test_reproduce_writes_the_figure_set(tmp_path):
         assert f"{f}.png" in n["figures"]
     saved = json.loads((out / "numbers.json").read_text())
     assert saved["fig4"]["runs"] == 2 and len(saved["fig4"]["rows"]) == 20
+    assert saved["made_by"]["version"] and len(saved["made_by"]["commit"] or "x" * 40) == 40
+    e6 = saved["errata6"]["rows"][0]  # completed-only durations with intervals, what it shows
+    assert e6["steps_completed"]["n"] <= e6["runs"] and len(e6["completed_ci95"]) == 2
     # ERRATA 5: the paper's construction is the exact gradient for one agent
     assert saved["gradient_angles"]["1_agent/paper"]["median_deg"] < 1e-6
     assert saved["gradient_angles"]["2_agents/paper"]["median_deg"] > 1.0

@@ -237,3 +237,17 @@ def test_compare_table_and_figure(tmp_path, capsys):
     assert (tmp_path / "c.png").stat().st_size > 1000
     assert cli.main(["compare", str(tmp_path / "nothing")]) == 2
     assert cli.main(["compare", str(tmp_path / "a"), "--where", "bogus"]) == 2
+
+
+def test_compare_labels_an_option_fixed_in_one_sweep_and_an_axis_in_another(tmp_path):
+    """One sweep fixes filter=none, the other puts filter on its grid: the labels name the
+    fixed value as the CLI spells it (filter=none), never Python's None."""
+    from isapf.compare import labels, load_rows
+
+    run_sweep(SCEN, [0.3], 1, ["true"], grid={"max_steps": [60]}, out_dir=tmp_path / "a", **KW)
+    grid = {"max_steps": [60], "filter": ["none", "ekf"]}
+    run_sweep(SCEN, [0.3], 1, ["true"], grid=grid, out_dir=tmp_path / "b", **KW)
+    rows = load_rows([str(tmp_path / "a"), str(tmp_path / "b")], ["zis=0.3"])
+    labs = labels(rows)
+    assert labs == ["sweep=a, filter=none", "sweep=b, filter=none", "sweep=b, filter=ekf"]
+    assert not any("None" in lab for lab in labs)
