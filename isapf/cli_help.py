@@ -39,7 +39,7 @@ examples:
   isapf run collaborative --zis 0.4 --seed 1 --out runs/demo
   isapf run collaborative --engine inprocess --seed 1 --zis 0.4 --no-plots
   isapf run collaborative --faults examples/faults/partition.toml --out runs/partition
-  isapf run collaborative --view --control          # and open ws://127.0.0.1:8765
+  isapf run --view collaborative                    # Foxglove ws://127.0.0.1:8765
   isapf run swarm-64 --out runs/s64 --force         # over the run already there""",
     "scenarios": """\
 examples:
