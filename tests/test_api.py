@@ -313,3 +313,26 @@ def test_a_cell_scenario_file_is_toml_whatever_its_text():
     scen = from_dict(d, where="test")
     assert from_dict(tomllib.loads(_scenario_text(scen)), where="back").to_dict() == scen.to_dict()
     assert tomllib.loads(tomli_w.dumps({"clé": {"ñ": 1}})) == {"clé": {"ñ": 1}}
+
+
+def test_every_example_in_the_help_parses():
+    """The examples of every --help are command lines `isapf` accepts as written."""
+    import shlex
+
+    from isapf.cli import build_parser
+    from isapf.cmdline import optional_values_first
+
+    parser = build_parser()
+    parser.error = lambda msg: pytest.fail(f"{line}: {msg}")  # type: ignore[method-assign]
+    n = 0
+    for name, p in _commands().items():
+        text = (p.epilog or "").replace("\\\n", " ")
+        for line in text.splitlines()[1:]:
+            cmd = line.split("#")[0].split(">")[0].split("|")[0].split("&&")[0].strip()
+            if not cmd.startswith("isapf "):
+                continue
+            argv = shlex.split(cmd)[1:]
+            a, extra = parser.parse_known_args(optional_values_first(argv))
+            assert a.command == name and (not extra or name == "ctl"), line
+            n += 1
+    assert n >= 30
