@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 SYSDEPS := iptables iproute2 podman podman-compose debootstrap docker-compose chromium
 
-.PHONY: demo test lint typecheck unit slow netns containers sysdeps bench clean venv
+.PHONY: demo test lint typecheck unit slow netns containers sysdeps bench clean venv figures
 
 venv: $(STAMP)
 
@@ -57,6 +57,32 @@ test: lint typecheck sysdeps
 	$(PY) -m pytest -q -n 2 -m "not netns and not containers" --timeout 900
 	$(PY) -m pytest -q -m netns --timeout 900 || test $$? -eq 5
 	$(PY) -m pytest -q -m containers --timeout 2400 || test $$? -eq 5
+
+# Every figure of docs/figures from the current code (numbers.json records the commit that
+# made them): the paper's set and the errata studies (isapf reproduce), the errata-6 remedies
+# grid and the beyond-the-paper study (isapf sweep + isapf compare, REPRODUCTION.md); the
+# sweeps resume in $(FIGWORK). (view_page.png: tests/test_view.py with ISAPF_UPDATE_FIGURES=1.)
+FIGS    ?= docs/figures
+FIGWORK ?= runs/figures
+JOBS    ?= 2
+SWEEP    = $(VENV)/bin/isapf sweep --runs 20 --jobs $(JOBS) --resume --quiet --no-plots
+figures: venv
+	$(VENV)/bin/isapf reproduce --out $(FIGS) --work $(FIGWORK)/reproduce --jobs $(JOBS) --quiet
+	$(SWEEP) noncollaborative --positions estimated --out $(FIGWORK)/remedies --grid zis=0,0.3,0.6,0.9 \
+	  --grid attraction=conic,combined --grid fade_is=false,true --grid d_star=1,3
+	$(VENV)/bin/isapf compare $(FIGWORK)/remedies --where zis=0.6 \
+	  --out $(FIGS)/remedies_compare_z06.png > /dev/null
+	for S in noncollaborative collaborative; do \
+	  W=$(FIGWORK)/$$S; E="--zis 0:0.9:0.3 --positions estimated"; \
+	  $(SWEEP) $$S --zis 0:0.9:0.3 --positions true --out $$W-true && \
+	  $(SWEEP) $$S $$E --grid filter=none,ekf --grid adapt_is=false,true \
+	    --out $$W-grid && \
+	  $(SWEEP) $$S $$E --fade-is --d-star 3 --out $$W-fade && \
+	  $(SWEEP) $$S $$E --filter ekf --adapt-is --attraction combined \
+	    --goal-confidence 0.9 --out $$W-best && \
+	  $(VENV)/bin/isapf compare $$W-true $$W-grid $$W-fade $$W-best --where zis=0.9 \
+	    --out $(FIGS)/beyond_$${S}_z09.png > /dev/null || exit 1; \
+	done
 
 bench: venv
 	$(PY) benchmarks/run_all.py
