@@ -113,7 +113,9 @@ def figure(rows: list[dict[str, Any]], path: Path) -> Path:
 
     labs = labels(rows)
     n = len(rows)
-    fig = Figure(figsize=(13, 1.2 + 0.32 * n), dpi=100, layout="constrained")
+    # the panels keep their width (3.4 in each) beside labels as long as they need
+    wide = 0.058 * max((len(lab) for lab in labs), default=10)
+    fig = Figure(figsize=(10.5 + wide, 1.4 + 0.32 * n), dpi=100, layout="constrained")
     axes = fig.subplots(1, 3, sharey=True)
     panels = (
         ("completed\n(fraction, Wilson 95 %)", lambda r: (r.get("completed_frac"),
