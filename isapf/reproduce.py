@@ -192,6 +192,7 @@ def reproduce(
     clock = _Clock(progress)
     nc, co = scenario.load(NC), scenario.load(CO)
     numbers: dict[str, Any] = {
+        "made_by": made_by(),  # the code that made these figures
         "scenarios": {NC: nc.to_dict(), CO: co.to_dict()},
         "reconstruction": True,
         "seed": seed,
@@ -289,6 +290,28 @@ def reproduce(
     return numbers
 
 
+def made_by() -> dict[str, Any]:
+    """The code that makes the figures: isapf's version, and the git commit of its checkout
+    (with `dirty` when it had uncommitted changes; None outside a git checkout)."""
+    import subprocess
+
+    from isapf import __version__
+
+    root = Path(__file__).resolve().parents[1]
+    out: dict[str, Any] = {"version": __version__, "commit": None, "dirty": None}
+    try:
+        git = ["git", "-C", str(root)]
+        head = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True)
+        if head.returncode == 0:
+            out["commit"] = head.stdout.strip()
+            st = subprocess.run([*git, "status", "--porcelain", "--untracked-files=no"],
+                                capture_output=True, text=True)  # fmt: skip
+            out["dirty"] = bool(st.stdout.strip()) if st.returncode == 0 else None
+    except OSError:  # no git on this machine
+        pass
+    return out
+
+
 def summary_text(numbers: dict[str, Any]) -> str:
     """The headline numbers, as printed at the end of a run."""
     lines = ["Fig. 4 (non-collaborative sweep): z_is, positions, completed, steps, min CRB"]
@@ -317,7 +340,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     ap.add_argument("--out", required=True, help="output directory for the figures")
     ap.add_argument("--runs", type=int, default=100, help="missions per z_is for Fig. 4 (100)")
-    ap.add_argument("--jobs", type=int, default=0, help="worker processes (0 = all cores)")
+    from isapf.cmdline import add_jobs_arg
+
+    add_jobs_arg(ap)
     ap.add_argument(
         "--executor",
         choices=pool.EXECUTORS,
@@ -327,17 +352,19 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     ap.add_argument("--scheduler", metavar="tcp://HOST:8786", help="a Dask cluster's scheduler")
     ap.add_argument("--seed", type=int, default=0, help="seed of the first run (default 0)")
     ap.add_argument("--work", help="run and sweep directories (default OUT/work)")
-    ap.add_argument("--quiet", action="store_true", help="no progress output")
+    ap.add_argument("--quiet", "--no-progress", action="store_true", help="no progress output")
     ap.set_defaults(func=cmd_reproduce)
     return ap
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
+    from isapf.cmdline import jobs_of
+
     try:
         reproduce(
             args.out,
             runs=args.runs,
-            jobs=args.jobs or None,
+            jobs=jobs_of(args.jobs),
             executor=args.executor,
             scheduler=args.scheduler,
             seed=args.seed,

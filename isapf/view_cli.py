@@ -319,8 +319,10 @@ def _stop_on_signals() -> threading.Event:
 
 def cmd_view(args: argparse.Namespace) -> int:
     from isapf import options
+    from isapf.runfind import apply_run
     from isapf.zsession import die_with_parent
 
+    apply_run(args)  # --run DIR: the run's endpoint and swarm
     options.resolve(args, "view")
     die_with_parent()
     setup_logging(args.log_level, "view", "view")
@@ -421,11 +423,15 @@ def add_parser(sub: Any) -> None:
     p.add_argument(
         "--join-timeout",
         type=float,
-        default=float(env("join_timeout", "60") or 60),
-        help="seconds to wait for the router (env ISAPF_JOIN_TIMEOUT)",
+        default=float(env("join_timeout", "5") or 5),
+        help="seconds to wait for the router: with none there, the view says so and exits 3 "
+        "(env ISAPF_JOIN_TIMEOUT)",
     )
     add_serving_args(p)
     add_connection_args(p)
+    from isapf.runfind import add_run_arg
+
+    add_run_arg(p)
     options.add_args(p, "view")
     p.set_defaults(func=cmd_view)
 
