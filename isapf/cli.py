@@ -46,23 +46,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     for flag, ep in (("--listen", args.listen), ("--connect", args.connect)):
         if ep:
             check_endpoint(flag, ep)
-    out = claim(out, force=args.force)  # never over another run, unless --force
-    args.out = str(out)
     if args.engine == "inprocess":
         if args.mode != "lockstep":
             raise UsageError("--mode realtime needs --engine processes")
-        s = run_inprocess(
-            scen,
-            opts,
-            seed=args.seed,
-            z_is=args.z_is,
-            out=out,
-            rmse_samples=args.rmse_samples,
-            faults=_inprocess_faults(scen, faults),
-            crb_every=args.crb_every,
-            progress=not args.quiet,
-        )
-    else:
+    else:  # the processes engine's checks, before anything starts or is written
         options.check_processes(opts)
         from isapf.capacity import TooLarge, check_fits
 
@@ -79,6 +66,21 @@ def cmd_run(args: argparse.Namespace) -> int:
                 "--secure: secures the embedded router; to join a router of your own, "
                 "give it `isapf secrets` files (--connect with --zenoh-config per node)"
             )
+    out = claim(out, force=args.force)  # never over another run, unless --force
+    args.out = str(out)
+    if args.engine == "inprocess":
+        s = run_inprocess(
+            scen,
+            opts,
+            seed=args.seed,
+            z_is=args.z_is,
+            out=out,
+            rmse_samples=args.rmse_samples,
+            faults=_inprocess_faults(scen, faults),
+            crb_every=args.crb_every,
+            progress=not args.quiet,
+        )
+    else:
         spec = LaunchSpec(
             scen=scen,
             scenario_arg=args.scenario,
