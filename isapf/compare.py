@@ -20,7 +20,8 @@ _STAT_FIELDS = {
     "runs", "completed_frac", "steps_mean", "steps_std", "path_length_mean", "crb_mean",
     "crb_min_mean", "completed", "completed_ci95", "capped", "capped_frac", "steps_completed",
     "steps_km_median", "crb_min", "crb_min_completed", "final_rmse", "cell", "seeds", "command",
-    "est_rms_median", "reach_error_median",
+    "est_rms_median", "reach_error_median", "reach_error_p95", "reach_error_max",
+    "filter_restarts", "runs_restarted",
 }  # fmt: skip
 
 

@@ -50,6 +50,8 @@ class MissionResult:
     #: (Na,) RMS of the estimate's true error over the mission's steps (what the agent
     #: actually knew, not the Monte-Carlo RMSE of fresh estimates)
     est_rms: np.ndarray | None = None
+    #: (Na,) times the tracking filter restarted from the step's fix (--filter ekf; 0 else)
+    filter_restarts: np.ndarray | None = None
 
     @property
     def truth_digest(self) -> str:
@@ -89,6 +91,7 @@ class _Batch:
     path: np.ndarray  # (b, Na)
     reach: np.ndarray  # (b, Na, W) true distance to waypoint w when reached, NaN before
     err2: np.ndarray  # (b, Na) sum over steps of |est - truth|^2
+    restarts: np.ndarray  # (b, Na) the filter's restarts (rep.reset) so far
 
     def take(self, keep: np.ndarray) -> _Batch:
         """The rows in `keep` (per-mission arrays only; shared arrays stay as they are)."""
@@ -111,6 +114,7 @@ class _Batch:
             path=self.path[keep],
             reach=self.reach[keep],
             err2=self.err2[keep],
+            restarts=self.restarts[keep],
         )
 
 
@@ -182,6 +186,7 @@ def simulate(
         np.zeros((B, na)),
         reach0,
         np.zeros((B, na)),
+        np.zeros((B, na), dtype=np.int64),
     )
 
     view = fault_emulation.WorldView.start(state, beacons.agent_info) if faults else None
@@ -294,6 +299,9 @@ class _InProcess:
         before = batch.state
         prev_wp = batch.state.wp
         batch.state, rep = agent_brain.step(batch.cfg, batch.state, obs)
+        if rep.reset is not None:  # an agent out by a fault did not step: its reset is void
+            ran = rep.reset if plan is None else rep.reset & self.ag_in
+            batch.restarts = batch.restarts + ran
         moving = ~rep.done
         B = len(self.results)
         if self.rec is not None:
@@ -438,6 +446,8 @@ def _record(
     fields = [(name, np.asarray(getattr(rep, name))) for name in RECORD_FIELDS]
     if rep.cov is not None:  # --filter ekf: the estimate's covariance
         fields.append(("cov", rep.cov))
+    if rep.reset is not None:  # --filter ekf: where it restarted from the fix
+        fields.append(("reset", rep.reset))
     fields += [(name, getattr(obs, name)) for name in OBS_RECORD_FIELDS]
     for name, v in fields:
         if name not in rec:
@@ -496,4 +506,5 @@ def _result(
         record=record,
         reach_error=batch.reach[i].copy(),
         est_rms=np.sqrt(batch.err2[i] / (t + 1)),
+        filter_restarts=batch.restarts[i].copy(),
     )

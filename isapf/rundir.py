@@ -145,7 +145,10 @@ def _reach(res: engine.MissionResult, i: int) -> dict[str, Any]:
     if res.reach_error is None:
         return {}
     r = res.reach_error[i]
-    return {"reach_error": [float(x) for x in r[np.isfinite(r)]]}
+    out: dict[str, Any] = {"reach_error": [float(x) for x in r[np.isfinite(r)]]}
+    if res.filter_restarts is not None:
+        out["filter_restarts"] = int(res.filter_restarts[i])
+    return out
 
 
 def beacons_used(scen: Scenario, res: engine.MissionResult) -> tuple[np.ndarray, np.ndarray]:

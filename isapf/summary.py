@@ -66,6 +66,7 @@ def build(
         "steps": int(steps),
         "wall_s": float(wall_s),
         "agents": agents,
+        **_reach_and_restarts(agents),
         "crb_mean": float(np.mean(crb)) if crb.size else None,
         "crb_min": float(np.min(crb)) if crb.size else None,
         "rmse_mean": float(np.mean(rmse)) if rmse is not None and len(rmse) else None,
@@ -82,6 +83,18 @@ def build(
     if extra:
         s.update(extra)
     return _finite(s)
+
+
+def _reach_and_restarts(agents: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """reach_error_max: the largest true distance to a waypoint at the step it was declared
+    reached, over the agents (None: none was); filter_restarts: the tracking filter's
+    restarts over the agents (None where the engine does not report them)."""
+    reach = [float(x) for a in agents.values() for x in a.get("reach_error") or []]
+    fr = [a["filter_restarts"] for a in agents.values() if a.get("filter_restarts") is not None]
+    return {
+        "reach_error_max": max(reach) if reach else None,
+        "filter_restarts": int(sum(fr)) if fr else None,
+    }
 
 
 def write(path: Path, summary: dict[str, Any]) -> None:

@@ -110,14 +110,19 @@ def result_row(res: engine.MissionResult, max_steps: int, wall_s: float) -> dict
 
 
 def _beyond(res: engine.MissionResult) -> dict[str, Any]:
-    """est_rms: the estimate's RMS true error over the mission; reach_error: the median true
-    distance to a waypoint at the step it was declared reached (None if none was)."""
+    """est_rms: the estimate's RMS true error over the mission; reach_error and
+    reach_error_max: the median and the largest true distance to a waypoint at the step it
+    was declared reached (None if none was); filter_restarts: the tracking filter's restarts
+    over the mission's agents (0 without the filter)."""
     out: dict[str, Any] = {}
     if res.est_rms is not None:
         out["est_rms"] = float(np.sqrt(np.mean(np.square(res.est_rms))))
     if res.reach_error is not None:
         r = res.reach_error[np.isfinite(res.reach_error)]
         out["reach_error"] = float(np.median(r)) if r.size else None
+        out["reach_error_max"] = float(np.max(r)) if r.size else None
+    if res.filter_restarts is not None:
+        out["filter_restarts"] = int(np.sum(res.filter_restarts))
     return out
 
 
@@ -381,11 +386,20 @@ def run_sweep(
 
 
 def _beyond_cell(rs: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Medians over the runs of `_beyond`'s per-mission figures (runs without them skipped)."""
+    """Over the runs of `_beyond`'s per-mission figures (runs without them skipped): medians
+    of est_rms and reach_error; reach_error_p95 and reach_error_max, the 95th percentile and
+    the largest of the runs' reach_error_max (a median hides the one waypoint declared
+    reached far from it); filter_restarts, their sum, and runs_restarted, the runs with any."""
     out: dict[str, Any] = {}
     for key in ("est_rms", "reach_error"):
         v = [r[key] for r in rs if r.get(key) is not None]
         out[f"{key}_median"] = float(np.median(v)) if v else None
+    m = [r["reach_error_max"] for r in rs if r.get("reach_error_max") is not None]
+    out["reach_error_p95"] = float(np.percentile(m, 95)) if m else None
+    out["reach_error_max"] = float(np.max(m)) if m else None
+    fr = [int(r["filter_restarts"]) for r in rs if r.get("filter_restarts") is not None]
+    out["filter_restarts"] = sum(fr) if fr else None
+    out["runs_restarted"] = sum(1 for x in fr if x > 0) if fr else None
     return out
 
 

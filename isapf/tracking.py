@@ -43,12 +43,15 @@ def predict_cov(cov: np.ndarray, moving: np.ndarray, sigma_tr: float) -> np.ndar
 
 
 #: CUSUM of the standardized update cost, (cost - n) / sqrt(2 n) per step (a chi-square with
-#: n degrees of freedom for n ranges when the filter is right): drift and threshold. A
-#: consistent filter's statistic drifts down to 0, so false restarts are far rarer than one
-#: in 10^5 steps; a bias of one range standard deviation on three ranges (z ~ 2.4 a step) is
-#: caught in about 6 steps, a gross kidnap in one.
+#: n degrees of freedom for n ranges when the filter is right): drift and threshold. Their
+#: false-alarm rate per step, from the CUSUM's Markov chain over chi-square(n) increments and
+#: checked by Monte Carlo of the filter's own cost (isapf/cusum_study.py,
+#: scripts/cusum_false_alarm.py): 1.3e-8 with 3 ranges, 4.3e-8 with 2, 3.3e-7 with 1, all
+#: under 1e-6 (the former limit 12 gave 5.1e-5 with 3 ranges: one false restart in ~20,000
+#: steps). A bias of one range standard deviation on three ranges is caught in ~35 steps, of
+#: three in ~9, a gross kidnap in one or two.
 CUSUM_DRIFT = 0.5
-CUSUM_LIMIT = 12.0
+CUSUM_LIMIT = 25.0
 
 
 def cusum(prev: np.ndarray, cost: np.ndarray, n: np.ndarray) -> np.ndarray:
