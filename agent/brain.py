@@ -16,7 +16,7 @@ import numpy as np
 from isapf import channel, controller, detmath, fisher, neighbourhood, tracking
 from isapf.estimators import Estimate, wls_single
 from isapf.observation import Obs
-from isapf.params import Options, Params
+from isapf.params import Options, Params, initial_variance
 
 
 @dataclass(frozen=True)
@@ -78,9 +78,10 @@ class Report:
 
 
 def initial_state(cfg: AgentConfig, start: np.ndarray) -> AgentState:
-    """At step 0 an agent knows where it was put: its start, with the motion-noise variance."""
+    """At step 0 an agent believes it is at the scenario's start, with the motion-noise
+    variance (and `--start-sigma`'s, where its true start was drawn around it)."""
     shape = start.shape[:-1]
-    v0 = np.full(shape, 2.0 * cfg.params.sigma_tr**2)
+    v0 = np.full(shape, initial_variance(cfg.params, cfg.options))
     cov = cus = None
     if cfg.options.filter == "ekf":
         cov = np.broadcast_to(0.5 * v0[..., None, None] * np.eye(2), (*shape, 2, 2)).copy()
@@ -303,7 +304,7 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
 
     # 1. Localize (Eq. 3, per agent), dead-reckon without references.
     n_refs = np.add.reduce(obs.a_heard, axis=-1) + np.add.reduce(obs.n_heard, axis=-1)
-    cov = reset = cus = None
+    cov = reset = cus = cov_wls = None
     if o.positions == "true":
         if obs.true_pos is None:
             raise ValueError("positions=true needs the true position in the observation")
@@ -331,6 +332,7 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
             iters=o.gn_iters,
         )
         est, var, determined = e.pos, e.var, e.determined
+        cov_wls = e.cov  # for --goal-confidence: lambda_max of the fix's covariance
         if o.filter == "ekf":
             est, cov, cus, reset = _track(cfg, state, e, ref_pos, ref_var, d_hat, mask)
             var = cov[..., 0, 0] + cov[..., 1, 1]
@@ -339,10 +341,9 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
     goal = _waypoint(cfg.waypoints, state.wp)
     dist = _dist(goal, est)
     margin: np.ndarray | float = 0.0
-    if o.goal_confidence > 0.0:
-        margin = tracking.confidence_radius(
-            cov if cov is not None else _iso(var), o.goal_confidence
-        )
+    if o.goal_confidence > 0.0:  # the filter's covariance, else the WLS fix's, else var/2 I
+        c = cov if cov is not None else cov_wls
+        margin = tracking.confidence_radius(c if c is not None else _iso(var), o.goal_confidence)
     reached = ~state.done & (dist + margin <= p.goal_thres)
     wp = state.wp + reached
     done = state.done | (wp >= cfg.n_wp)

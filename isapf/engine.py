@@ -157,17 +157,18 @@ def simulate(
     na = len(scen.agents)
     seeds_a = np.array([int(s) for s in seeds], dtype=np.uint64)
     zis_a = np.asarray(z_is, dtype=np.float64)
-    starts = np.broadcast_to(scen.starts(), (B, na, 2)).copy()
+    believed = np.broadcast_to(scen.starts(), (B, na, 2)).copy()
     lead = (B, na)
     cfg = agent_config(scen, opts, zis_a[:, None], lead, np.arange(na))
     wcfg = world_brain.WorldConfig.for_scenario(scen, seeds_a, opts)
+    starts = world_brain.true_starts(wcfg, scen.starts(), opts.start_sigma)
     if links is None:
         links = cfg.bounded and faults is None and not record and opts.estimator != "joint"
     elif links and not cfg.bounded:
         raise ValueError("links=True needs a bounded local network (neighbours = K < N-1)")
     if crb_every < 1:
         raise ValueError(f"crb_every={crb_every}: must be >= 1")
-    state = agent_brain.initial_state(cfg, starts)
+    state = agent_brain.initial_state(cfg, believed)
     beacons = world_brain.Beacons(
         anchor_pos=np.broadcast_to(scen.anchor_positions(), (B, len(scen.anchors), 2)).copy(),
         agent_pos=state.beacon_pos.copy(),

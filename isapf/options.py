@@ -264,6 +264,14 @@ class Options:
         lo=0.0,
         hi=0.999999,
     )
+    start_sigma: float = _method(
+        0.0,
+        "an unknown start: each agent's true start is drawn around the scenario's with this "
+        "standard deviation (m, per axis, keyed by the seed), while the agent believes the "
+        "scenario's start with this uncertainty as its prior (0 = the start is known)",
+        lo=0.0,
+        hi=1000.0,
+    )
     neighbour_info: str = _method(
         "reported",
         "a neighbour's anchor information as a distributed swarm has it, reported a step "

@@ -73,3 +73,11 @@ class Params:
 
 
 PARAM_NAMES = tuple(f.name for f in fields(Params))
+
+
+def initial_variance(params: Params, options: Options) -> float:
+    """The variance trace of an agent's belief at step 0 (both engines, and the world's
+    beacon for an agent not yet heard): the motion noise's, plus `--start-sigma`'s (the true
+    start is drawn around the one the agent believes)."""
+    s = options.start_sigma
+    return 2.0 * (params.sigma_tr**2 + s * s) if s > 0.0 else 2.0 * params.sigma_tr**2

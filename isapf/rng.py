@@ -31,6 +31,8 @@ BEACON_LOSS = 4
 HOSTILE = 5
 SCENARIO = 6  # generated scenarios' layouts (seed 0)
 DROP = 7
+START = 8  # --start-sigma: the agents' true starts around the scenario's
+BURSTY = 9  # bursty_loss: the links' Gilbert-Elliott transitions and losses
 
 
 def entity_key(name: str) -> int:

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from isapf import engine, metrics, summary
-from isapf.params import Options
+from isapf.params import Options, initial_variance
 from isapf.protocol import Keys
 from isapf.scenario import Scenario
 
@@ -151,14 +151,16 @@ def _reach(res: engine.MissionResult, i: int) -> dict[str, Any]:
     return out
 
 
-def beacons_used(scen: Scenario, res: engine.MissionResult) -> tuple[np.ndarray, np.ndarray]:
+def beacons_used(
+    scen: Scenario, res: engine.MissionResult, opts: Options | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """The agents' beacons the world handed out at each step (for the MC RMSE)."""
     rec = res.record
     assert rec is not None
     bp = np.empty_like(res.truth)
     bv = np.empty(res.truth.shape[:2])
     bp[0] = scen.starts()
-    bv[0] = 2.0 * scen.params.sigma_tr**2
+    bv[0] = initial_variance(scen.params, opts or Options())
     bp[1:] = rec["beacon_pos"][: res.steps]
     bv[1:] = rec["beacon_var"][: res.steps]
     return bp, bv
@@ -209,7 +211,7 @@ def run_inprocess(
         scen, opts, [seed], [z_is], record=True, faults=faults, crb_every=crb_every
     )[0]
     wall = time.monotonic() - t0
-    bp, bv = beacons_used(scen, res)
+    bp, bv = beacons_used(scen, res, opts)
     rmse = metrics.mission_rmse(
         scen, opts, seed, res.truth, bp, bv, samples=rmse_samples, progress=progress
     )

@@ -130,6 +130,18 @@ def observe(
     )
 
 
+def true_starts(cfg: WorldConfig, starts: np.ndarray, sigma: float) -> np.ndarray:
+    """`--start-sigma`: each agent's true start, the scenario's `starts` (Na, 2) plus
+    sigma times standard normals keyed by (seed, agent, axis): (..., Na, 2) over the seeds.
+    sigma 0: the scenario's starts exactly (the agents believe them either way)."""
+    out = np.broadcast_to(starts, (*np.shape(cfg.seed), *starts.shape)).copy()
+    if sigma > 0.0:
+        s = seed_shape(cfg)
+        z = rng.normal(s, rng.START, cfg.agent_keys[:, None], np.arange(2)[None, :])
+        out = out + sigma * z
+    return out
+
+
 def transition_noise(cfg: WorldConfig, t: int) -> np.ndarray:
     """Step t's standard-normal motion noise (..., Na, 2), keyed by (agent, axis)."""
     s = seed_shape(cfg)

@@ -13,7 +13,7 @@ import msgpack
 import numpy as np
 
 from isapf.faults import FaultPlan
-from isapf.params import Options
+from isapf.params import Options, initial_variance
 from isapf.protocol import VERSION
 from isapf.scenario import Scenario
 from world import brain
@@ -219,7 +219,7 @@ def truth_message(
 
 
 def beacons_of(
-    presence: Presence, faults: FaultPlan, scen: Scenario, t: int
+    presence: Presence, faults: FaultPlan, scen: Scenario, t: int, opts: Options | None = None
 ) -> tuple[brain.Beacons, np.ndarray]:
     """The beacons as the nodes last sent them (anchors' positions after the plan's offsets;
     an agent's from its last report, or its start) and which agents' are of the last step."""
@@ -234,7 +234,7 @@ def beacons_of(
     info = np.zeros((1, na, 3))
     fresh = np.zeros(na, dtype=bool)
     starts = scen.starts()
-    v0 = 2.0 * scen.params.sigma_tr**2
+    v0 = initial_variance(scen.params, opts or Options())
     for s in presence.agents.values():
         r = s.report
         if r is None:

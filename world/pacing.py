@@ -79,7 +79,7 @@ class WorldSteps:
             w.fault_runner.end(f)
             w.holds.ended(f)
         w.holds.hold_anchors(w.drain, w.should_stop)
-        self.beacons, fresh = beacons_of(w.presence, w.faults, w.scen, t)
+        self.beacons, fresh = beacons_of(w.presence, w.faults, w.scen, t, w.opts)
         alive = w.holds.alive_mask(w.presence.alive_mask())
         return w.faults.link_faults(t, alive, w.holds.fresh(fresh))  # type: ignore[no-any-return]
 
@@ -204,7 +204,7 @@ class WorldSteps:
 
 def run_mission(w: Any) -> None:
     """Steps until every agent is done, max_steps, or a stop (`w`: the world node)."""
-    truth = w.scen.starts()[None].copy()
+    truth = brain.true_starts(w.wcfg, w.scen.starts(), w.opts.start_sigma)
     # what start-up made stays: out of the collections, whose full passes (tens of ms once
     # the heap is large) would stall a step; only what the mission adds is walked
     gc.collect()
