@@ -35,7 +35,7 @@ class Scenario(Protocol):
     def anchor_keys(self) -> np.ndarray: ...
 
 
-RADIO = ("link_cut", "beacon_loss", "anchor_silence", "anchor_offset")
+RADIO = ("link_cut", "beacon_loss", "bursty_loss", "anchor_silence", "anchor_offset")
 NETWORK = ("delay", "drop", "partition", "router_restart")
 PROCESS = ("kill", "stop", "restart")
 COMPUTE = ("slow",)
@@ -52,6 +52,7 @@ DEFAULT_STEPS = {"stop": 30, "partition": 50}
 _FIELDS: dict[str, tuple[str, ...]] = {
     "link_cut": ("between", "node"),
     "beacon_loss": ("node", "probability"),
+    "bursty_loss": ("node", "p_good_bad", "p_bad_good", "loss_good", "loss_bad"),
     "anchor_silence": ("node",),
     "anchor_offset": ("node", "offset"),
     "delay": ("node", "delay_ms"),
@@ -83,6 +84,12 @@ class Fault:
     delay_ms: float = 0.0
     down_s: float = 1.0
     restart_after: float | None = None
+    #: bursty_loss (Gilbert-Elliott, per link): the per-step chances of a good link turning
+    #: bad and of a bad one turning good, and the loss probability in each state
+    p_good_bad: float = 0.0
+    p_bad_good: float = 1.0
+    loss_good: float = 0.0
+    loss_bad: float = 1.0
 
     @property
     def executor(self) -> str:
@@ -154,6 +161,9 @@ class Fault:
             d["probability"] = self.probability
         if self.kind == "anchor_offset":
             d["offset"] = list(self.offset)
+        if self.kind == "bursty_loss":
+            for k in ("p_good_bad", "p_bad_good", "loss_good", "loss_bad"):
+                d[k] = getattr(self, k)
         if self.kind in ("delay", "slow"):
             d["delay_ms"] = self.delay_ms
         if self.kind == "router_restart":
@@ -230,6 +240,20 @@ def parse_fault(raw: Any, scen: Scenario, where: str, index: int = 0) -> Fault:
         raise FaultError(f"{where}: a link_cut needs between = [a, b] or node = id")
     if "probability" in raw:
         f.probability = _num(raw["probability"], f"{where}.probability", 0.0, 1.0)
+    for k in ("p_good_bad", "p_bad_good", "loss_good", "loss_bad"):
+        if k in raw:
+            setattr(f, k, _num(raw[k], f"{where}.{k}", 0.0, 1.0))
+    if kind == "bursty_loss":
+        if "p_good_bad" not in raw or "p_bad_good" not in raw:
+            raise FaultError(
+                f"{where}: a bursty_loss fault needs p_good_bad and p_bad_good (the per-step "
+                "chances of a link turning bad and good again)"
+            )
+        if f.p_good_bad + f.p_bad_good <= 0.0:
+            raise FaultError(
+                f"{where}.p_bad_good: p_good_bad and p_bad_good are both 0: the links' state "
+                "never changes (give one of them > 0)"
+            )
     if "offset" in raw:
         o = raw["offset"]
         if not isinstance(o, list) or len(o) != 2:

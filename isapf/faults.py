@@ -9,8 +9,9 @@ its end step and holds that step until the node is back, so a run is a function 
 seed, plan). Realtime: network and process faults last seconds of wall clock.
 
 Who applies what:
-- radio faults (link_cut, beacon_loss, anchor_silence, anchor_offset) are masks the world
-  applies to the channel, with keyed random draws, so a lockstep run stays reproducible;
+- radio faults (link_cut, beacon_loss, bursty_loss, anchor_silence, anchor_offset) are masks
+  the world applies to the channel, with keyed random draws, so a lockstep run stays
+  reproducible;
 - network faults (delay, drop, partition) are applied by the target node's shell to its own
   traffic; router_restart by the launcher;
 - process faults (kill, stop, restart) by the launcher, which owns the processes;
@@ -83,6 +84,9 @@ class FaultPlan:
     _not_applied: dict[str, str] = field(default_factory=dict)
     _hold: dict[str, dict[str, Any]] = field(default_factory=dict)
     _drops: dict[str, int] = field(default_factory=dict)
+    #: bursty_loss: fault id -> (step, the links' bad states then): a cache, the states
+    #: being a pure function of (seed, the fault's start, step)
+    _bursty: dict[str, tuple[int, np.ndarray, np.ndarray]] = field(default_factory=dict)
 
     @classmethod
     def empty(cls, scen: Scenario) -> FaultPlan:
@@ -243,6 +247,8 @@ class FaultPlan:
                     self._cut_all(aa, gg, f.node)  # type: ignore[arg-type]
             elif f.kind == "beacon_loss":
                 self._beacon_loss(aa, gg, step, f)
+            elif f.kind == "bursty_loss":
+                self._bursty_loss(aa, gg, step, f)
         gg = gg | np.swapaxes(gg, -1, -2)
         if not aa.any() and not gg.any():
             return None
@@ -285,6 +291,68 @@ class FaultPlan:
             ug &= sel_g
         aa |= ua[None]
         gg |= ug[None]
+
+    def _link_keys(self) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+        """The order-free keys of the agent-anchor (Na, Nb) and agent-agent (Na, Na) links."""
+        ak, bk = self.scen.agent_keys(), self.scen.anchor_keys()
+        return rng.pair_keys(ak[:, None], bk[None, :]), rng.pair_keys(ak[:, None], ak[None, :])
+
+    def _select(self, node: str | None, shape_a: tuple[int, ...], shape_g: tuple[int, ...]) -> Any:
+        """The links of `node` (agent-anchor, agent-agent masks); None: every link."""
+        if node is None:
+            return None
+        sel_a = np.zeros(shape_a, dtype=bool)
+        sel_g = np.zeros(shape_g, dtype=bool)
+        if node in self._agent_index:
+            i = self._agent_index[node]
+            sel_a[i, :] = True
+            sel_g[i, :] = sel_g[:, i] = True
+        else:
+            sel_a[:, self._anchor_index[node]] = True
+        return sel_a, sel_g
+
+    def _bursty_state(self, step: int, f: Fault) -> tuple[np.ndarray, np.ndarray]:
+        """Which links are in the bad state at `step` of a bursty_loss fault (Gilbert-Elliott
+        per link): at its first step each link is bad with the chain's stationary
+        probability p_gb / (p_gb + p_bg), then it turns bad with p_good_bad and good with
+        p_bad_good at each step, by keyed draws (seed, step, link), so that the state is a
+        function of (seed, start, step) whichever engine asks and however often."""
+        start = f.step if f.step is not None else self._started.get(f.id, step)
+        (k1, k2), (g1, g2) = self._link_keys()
+        cached = self._bursty.get(f.id)
+        if cached is not None and cached[0] == step:
+            return cached[1], cached[2]
+        if cached is not None and start <= cached[0] < step:
+            t, bad_a, bad_g = cached
+        else:
+            t = start
+            pi = f.p_good_bad / (f.p_good_bad + f.p_bad_good)
+            bad_a = rng.uniform(self.seed, rng.BURSTY, t, k1, k2, 0) < pi
+            bad_g = rng.uniform(self.seed, rng.BURSTY, t, g1, g2, 0) < pi
+        while t < step:
+            t += 1
+            ua = rng.uniform(self.seed, rng.BURSTY, t, k1, k2, 0)
+            ug = rng.uniform(self.seed, rng.BURSTY, t, g1, g2, 0)
+            bad_a = np.where(bad_a, ua >= f.p_bad_good, ua < f.p_good_bad)
+            bad_g = np.where(bad_g, ug >= f.p_bad_good, ug < f.p_good_bad)
+        self._bursty[f.id] = (step, bad_a, bad_g)
+        return bad_a, bad_g
+
+    def _bursty_loss(self, aa: np.ndarray, gg: np.ndarray, step: int, f: Fault) -> None:
+        """Each link (of f.node, or all) is lost with loss_bad in its bad state and loss_good
+        in its good one (`_bursty_state`), the loss keyed by (seed, step, link) too."""
+        bad_a, bad_g = self._bursty_state(step, f)
+        (k1, k2), (g1, g2) = self._link_keys()
+        ua = rng.uniform(self.seed, rng.BURSTY, step, k1, k2, 1)
+        ug = rng.uniform(self.seed, rng.BURSTY, step, g1, g2, 1)
+        la = ua < np.where(bad_a, f.loss_bad, f.loss_good)
+        lg = ug < np.where(bad_g, f.loss_bad, f.loss_good)
+        sel = self._select(f.node, la.shape, lg.shape)
+        if sel is not None:
+            la &= sel[0]
+            lg &= sel[1]
+        aa |= la[None]
+        gg |= lg[None]
 
     # -- runtime ------------------------------------------------------------------------------
     def validate_runtime(self, body: dict[str, Any], *, mode: str, now_step: int) -> dict[str, Any]:

@@ -147,7 +147,7 @@ def test_inprocess_engine_emulates_every_kind_in_steps(ref: Refs):
     assert ref["kill"].digest == ref["stop"].digest != clean
     for name in ("delay", "restart", "router_restart", "slow"):
         assert ref[name].digest == clean, name
-    for name in ("drop", "partition", "kill", "link_cut", "beacon_loss"):
+    for name in ("drop", "partition", "kill", "link_cut", "beacon_loss", "bursty"):
         assert ref[name].digest != clean, name
     p = ref["partition"]
     assert p.steps_of("node_lost", "agent1") == [150]
@@ -207,6 +207,20 @@ def test_beacon_loss(tmp_path: Path, ref: Refs):
     before = np.mean([n[t] for t in range(50, 100)])
     during = np.mean([n[t] for t in range(100, min(250, r.s["steps"]))])
     assert 0.3 * before < during < 0.7 * before  # about half of the links
+
+
+def test_bursty(tmp_path: Path, ref: Refs):
+    """Gilbert-Elliott loss over processes: the in-process engine's digest (keyed states and
+    losses), not the clean run's, and fewer links heard during the fault (a 31 % mean loss)."""
+    r = run_example(tmp_path, "bursty")
+    check_common(r, ref, "bursty", clean_digest=False)
+    obs = r.messages("obs")
+    n = {t: 0 for t in range(r.s["steps"] + 1)}
+    for (_, t), m in obs.items():
+        n[t] += len(m["links"])
+    before = np.mean([n[t] for t in range(50, 100)])
+    during = np.mean([n[t] for t in range(100, min(250, r.s["steps"]))])
+    assert 0.45 * before < during < 0.85 * before
 
 
 def test_link_cut(tmp_path: Path, ref: Refs):

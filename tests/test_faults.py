@@ -252,6 +252,15 @@ def test_bad_plans_name_the_field(tmp_path: Path):
         ({"kind": "anchor_silence", "node": "agent1", "step": 1}, "faults[0].node"),
         ({"kind": "link_cut", "step": 1}, "link_cut needs"),
         ({"kind": "beacon_loss", "probability": 2.0, "step": 1}, "faults[0].probability"),
+        ({"kind": "bursty_loss", "p_good_bad": 0.1, "step": 1}, "needs p_good_bad and"),
+        (
+            {"kind": "bursty_loss", "p_good_bad": 0.1, "p_bad_good": 1.5, "step": 1},
+            "faults[0].p_bad_good",
+        ),
+        (
+            {"kind": "bursty_loss", "p_good_bad": 0, "p_bad_good": 0, "step": 1},
+            "faults[0].p_bad_good",
+        ),
         ({"kind": "delay", "node": "agent1", "step": 1}, "faults[0].delay_ms"),
         ({"kind": "stop", "node": "agent1"}, "needs a start"),
         ({"kind": "stop", "node": "agent1", "step": 1, "time": 1.0}, "not both"),
@@ -657,3 +666,48 @@ def test_a_fault_is_acknowledged_only_by_its_executor():
         c.ack("agent2", {"id": "nope"})
     with pytest.raises(ValueError, match="ctl/fault_ack/"):
         c.handle("fault_ack", {"id": "d"})
+
+
+def test_bursty_loss_is_a_keyed_gilbert_elliott_chain():
+    """bursty_loss: the links' states are a function of (seed, start, step) however often and
+    in whatever order they are asked for; over a long fault their bad fraction is the chain's
+    stationary p_gb / (p_gb + p_bg), their bursts last 1 / p_bg steps on average, and the
+    loss in each state is its own (here 0 in the good state, 1 in the bad one)."""
+    from isapf.faults import FaultPlan, parse_plan
+    from isapf.scenario import load
+
+    scen = load(SCEN)
+    pgb, pbg, T = 0.05, 0.25, 4000
+    row = {"kind": "bursty_loss", "p_good_bad": pgb, "p_bad_good": pbg, "step": 10, "id": "b"}
+
+    def plan(seed: int) -> FaultPlan:
+        p = FaultPlan(scen, parse_plan([row], scen))
+        p.seed = seed
+        return p
+
+    a = plan(3)
+    f = a.faults[0]
+    states = np.stack([np.concatenate([x.ravel() for x in a._bursty_state(t, f)])
+                       for t in range(10, 10 + T)])  # fmt: skip
+    b = plan(3)  # asked out of order, and again: the same states
+    for t in (10 + T - 1, 500, 17, 500, 10):
+        got = np.concatenate([x.ravel() for x in b._bursty_state(t, f)])
+        np.testing.assert_array_equal(got, states[t - 10])
+    assert not np.array_equal(
+        np.concatenate([x.ravel() for x in plan(4)._bursty_state(500, f)]), states[490]
+    )  # another seed, other draws
+    pi = pgb / (pgb + pbg)
+    n = states.size
+    lam = 1 - pgb - pbg  # the chain's correlation from one step to the next
+    assert abs(states.mean() - pi) < 4 * math.sqrt(pi * (1 - pi) / n * (1 + lam) / (1 - lam))
+    runs = []  # the lengths of the bad bursts
+    for col in states.T:
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], col.astype(int), [0]])))
+        runs += list(edges[1::2] - edges[::2])
+    assert abs(np.mean(runs) - 1 / pbg) < 0.1 / pbg
+    # the losses: loss_bad = 1 where bad, loss_good = 0 where good
+    lf = a.link_faults(600, (np.ones(2, bool), np.ones(5, bool)), np.ones(2, bool))
+    bad_a, bad_g = a._bursty_state(600, f)
+    assert lf is not None
+    np.testing.assert_array_equal(lf.aa_cut[0], bad_a)
+    np.testing.assert_array_equal(lf.gg_cut[0], bad_g | bad_g.T)
