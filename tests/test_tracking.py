@@ -273,3 +273,52 @@ def test_neighbour_info_current_is_refused_over_processes(tmp_path):
         check=False,
     )
     assert p.returncode == 2 and "--neighbour-info current" in p.stderr
+
+
+def test_start_sigma_draws_the_true_start_and_the_prior():
+    """--start-sigma S: the true starts are the scenario's plus S times keyed normals (one
+    draw per seed, agent and axis: other seeds, other starts), the agents believe the
+    scenario's start with variance 2 (sigma_tr^2 + S^2), and S = 0 is the known start."""
+    scen = load("collaborative").with_params(max_steps=30)
+    seeds = list(range(40))
+    res = engine.simulate(scen, Options(start_sigma=1.0), seeds, [0.0] * 40, record=True)
+    d = np.stack([r.truth[0] for r in res]) - scen.starts()  # (runs, agents, 2)
+    assert abs(d.std() - 1.0) < 0.2 and abs(d.mean()) < 0.3
+    assert len({tuple(x.ravel().round(9)) for x in d}) == 40
+    for r in res:  # step 0: each agent localizes from the start it believes, not the true one
+        assert np.isfinite(r.record["est"][0]).all()
+    (again,) = engine.simulate(scen, Options(start_sigma=1.0), [7], [0.0])
+    np.testing.assert_array_equal(again.truth[0], res[7].truth[0])  # keyed: not batch order
+    (known,) = engine.simulate(scen, Options(), [7], [0.0])
+    np.testing.assert_array_equal(known.truth[0], scen.starts())
+    from agent.brain import initial_state
+    from agent.config import agent_config
+
+    o = Options(start_sigma=1.0, filter="ekf")
+    cfg = agent_config(scen, o, np.zeros(2), (2,), np.arange(2))
+    st = initial_state(cfg, scen.starts())
+    np.testing.assert_array_equal(st.est, scen.starts())
+    sig2 = scen.params.sigma_tr**2 + 1.0
+    np.testing.assert_allclose(st.var, 2 * sig2)
+    np.testing.assert_allclose(st.cov, np.broadcast_to(sig2 * np.eye(2), (2, 2, 2)))
+
+
+@pytest.mark.slow
+def test_start_sigma_processes_equal_inprocess(tmp_path):
+    """--start-sigma over real processes: the world draws the true starts, the agents believe
+    the scenario's with the prior, and the truth is the in-process engine's, bit for bit."""
+    from swarm_util import run_cli, summary, swarm_name
+
+    common = [
+        "collaborative", "--zis", "0.4", "--seed", "3", "--start-sigma", "1", "--max-steps",
+        "300", "--no-plots", "--rmse-samples", "0", "--quiet",
+    ]  # fmt: skip
+    run_cli(["run", *common, "--engine", "inprocess", "--out", str(tmp_path / "in")])
+    run_cli(["run", *common, "--swarm", swarm_name("ss"), "--out", str(tmp_path / "proc")])
+    a, b = summary(tmp_path / "in"), summary(tmp_path / "proc")
+    assert b["engine"] == "processes" and a["steps"] == b["steps"]
+    assert a["truth_digest"] == b["truth_digest"]
+    assert a["options"]["start_sigma"] == b["options"]["start_sigma"] == 1.0
+    run_cli(["run", *common[:5], *common[7:], "--engine", "inprocess", "--out",
+             str(tmp_path / "known")])  # fmt: skip
+    assert summary(tmp_path / "known")["truth_digest"] != a["truth_digest"]
