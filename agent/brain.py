@@ -55,6 +55,7 @@ class AgentState:
     done_step: np.ndarray  # (...) int, step at which the mission was completed, -1 if not
     cov: np.ndarray | None = None  # (..., 2, 2) the estimate's covariance (--filter ekf only)
     cusum: np.ndarray | None = None  # (...) the filter's divergence statistic (--filter ekf)
+    restarts: np.ndarray | None = None  # (...) int: the filter's restarts so far (--filter ekf)
 
 
 @dataclass(frozen=True)
@@ -82,10 +83,11 @@ def initial_state(cfg: AgentConfig, start: np.ndarray) -> AgentState:
     variance (and `--start-sigma`'s, where its true start was drawn around it)."""
     shape = start.shape[:-1]
     v0 = np.full(shape, initial_variance(cfg.params, cfg.options))
-    cov = cus = None
+    cov = cus = restarts = None
     if cfg.options.filter == "ekf":
         cov = np.broadcast_to(0.5 * v0[..., None, None] * np.eye(2), (*shape, 2, 2)).copy()
         cus = np.zeros(shape)
+        restarts = np.zeros(shape, dtype=np.int64)
     return AgentState(
         est=start.copy(),
         var=v0,
@@ -96,6 +98,7 @@ def initial_state(cfg: AgentConfig, start: np.ndarray) -> AgentState:
         done_step=np.full(shape, -1, dtype=np.int64),
         cov=cov,
         cusum=cus,
+        restarts=restarts,
     )
 
 
@@ -304,7 +307,7 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
 
     # 1. Localize (Eq. 3, per agent), dead-reckon without references.
     n_refs = np.add.reduce(obs.a_heard, axis=-1) + np.add.reduce(obs.n_heard, axis=-1)
-    cov = reset = cus = cov_wls = None
+    cov = reset = cus = cov_wls = restarts = None
     if o.positions == "true":
         if obs.true_pos is None:
             raise ValueError("positions=true needs the true position in the observation")
@@ -335,6 +338,8 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
         cov_wls = e.cov  # for --goal-confidence: lambda_max of the fix's covariance
         if o.filter == "ekf":
             est, cov, cus, reset = _track(cfg, state, e, ref_pos, ref_var, d_hat, mask)
+            before = state.restarts if state.restarts is not None else np.zeros(reset.shape, int)
+            restarts = before + reset
             var = cov[..., 0, 0] + cov[..., 1, 1]
 
     # 2. Waypoints: reached when within goal_thres of the position the controller uses.
@@ -381,6 +386,7 @@ def step(cfg: AgentConfig, state: AgentState, obs: Obs) -> tuple[AgentState, Rep
         done_step=done_step,
         cov=cov,
         cusum=cus,
+        restarts=restarts,
     )
     rep = Report(
         step=obs.step,

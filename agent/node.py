@@ -220,16 +220,20 @@ def _track_field(state: brain.AgentState) -> dict[str, Any]:
         return {}
     c = state.cov[0]
     cov = [float(c[0, 0]), float(c[0, 1]), float(c[1, 1])]
-    return {"track": {"cov": cov, "cusum": float(state.cusum[0])}}
+    tr: dict[str, Any] = {"cov": cov, "cusum": float(state.cusum[0])}
+    if state.restarts is not None:
+        tr["restarts"] = int(state.restarts[0])
+    return {"track": tr}
 
 
 def state_from_report(r: dict[str, Any]) -> brain.AgentState:
     """Recover an agent's estimate and mission progress from its last report (a restart)."""
-    cov = cusum = None
+    cov = cusum = restarts = None
     if "track" in r:
         xx, xy, yy = r["track"]["cov"]
         cov = np.array([[[xx, xy], [xy, yy]]], dtype=np.float64)
         cusum = np.array([r["track"]["cusum"]], dtype=np.float64)
+        restarts = np.array([r["track"].get("restarts", 0)], dtype=np.int64)
     return brain.AgentState(
         est=np.array([r["est"]], dtype=np.float64),
         var=np.array([r["var"]], dtype=np.float64),
@@ -240,6 +244,7 @@ def state_from_report(r: dict[str, Any]) -> brain.AgentState:
         done_step=np.array([r.get("done_step", -1)], dtype=np.int64),
         cov=cov,
         cusum=cusum,
+        restarts=restarts,
     )
 
 

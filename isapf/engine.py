@@ -91,7 +91,6 @@ class _Batch:
     path: np.ndarray  # (b, Na)
     reach: np.ndarray  # (b, Na, W) true distance to waypoint w when reached, NaN before
     err2: np.ndarray  # (b, Na) sum over steps of |est - truth|^2
-    restarts: np.ndarray  # (b, Na) the filter's restarts (rep.reset) so far
 
     def take(self, keep: np.ndarray) -> _Batch:
         """The rows in `keep` (per-mission arrays only; shared arrays stay as they are)."""
@@ -114,7 +113,6 @@ class _Batch:
             path=self.path[keep],
             reach=self.reach[keep],
             err2=self.err2[keep],
-            restarts=self.restarts[keep],
         )
 
 
@@ -187,7 +185,6 @@ def simulate(
         np.zeros((B, na)),
         reach0,
         np.zeros((B, na)),
-        np.zeros((B, na), dtype=np.int64),
     )
 
     view = fault_emulation.WorldView.start(state, beacons.agent_info) if faults else None
@@ -300,9 +297,6 @@ class _InProcess:
         before = batch.state
         prev_wp = batch.state.wp
         batch.state, rep = agent_brain.step(batch.cfg, batch.state, obs)
-        if rep.reset is not None:  # an agent out by a fault did not step: its reset is void
-            ran = rep.reset if plan is None else rep.reset & self.ag_in
-            batch.restarts = batch.restarts + ran
         moving = ~rep.done
         B = len(self.results)
         if self.rec is not None:
@@ -507,5 +501,7 @@ def _result(
         record=record,
         reach_error=batch.reach[i].copy(),
         est_rms=np.sqrt(batch.err2[i] / (t + 1)),
-        filter_restarts=batch.restarts[i].copy(),
+        filter_restarts=(
+            np.zeros(len(done), dtype=np.int64) if st.restarts is None else st.restarts[i].copy()
+        ),
     )

@@ -460,16 +460,17 @@ MESSAGES: dict[str, Message] = {
                 optional=True,
             ),
             "track": _fd(
-                _map({"cov": _vec3, "cusum": _nonneg}),
+                _map({"cov": _vec3, "cusum": _nonneg, "restarts": _int}, ("restarts",)),
                 _jobj(
                     {
                         "cov": _jvec(3, "the estimate's covariance [xx, xy, yy], m^2"),
                         "cusum": _jnonneg("the filter's divergence statistic"),
+                        "restarts": _jint("the filter's restarts from the fix so far"),
                     },
                     ["cov", "cusum"],
                     "the tracking filter's state (--filter ekf only)",
                 ),
-                "{`cov`, `cusum`} (`--filter ekf`)",
+                "{`cov`, `cusum`, `restarts`} (`--filter ekf`)",
                 optional=True,
             ),
             "refs": _fd(
@@ -826,9 +827,12 @@ def _fast_report(m: dict[str, Any]) -> dict[str, Any] | None:
             and _ok_vec(tr.get("cov"), 3)
             and _ok_num(tr.get("cusum"))
             and tr["cusum"] >= 0
+            and ("restarts" not in tr or _ok_step(tr["restarts"]))
         ):
             return None
         out["track"] = {"cov": tr["cov"], "cusum": tr["cusum"]}
+        if "restarts" in tr:
+            out["track"]["restarts"] = tr["restarts"]
     if "refs" in m:
         if not _ok_step(m["refs"]):
             return None

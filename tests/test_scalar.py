@@ -137,6 +137,7 @@ OPTION_STRATEGIES: dict[str, Any] = {
     "adapt_is": st.sampled_from((False, False, False, True)),
     "adapt_radius": st.sampled_from([3.0, 0.5]),
     "goal_confidence": st.sampled_from([0.0, 0.0, 0.0, 0.9]),
+    "start_sigma": st.sampled_from([0.0, 1.0]),  # the initial state's, not the step's
     "neighbour_info": st.sampled_from(NEIGHBOUR_INFO),  # the engine's, not the agent's step
 }
 

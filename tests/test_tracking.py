@@ -248,6 +248,9 @@ def test_new_options_processes_equal_inprocess(tmp_path):
     for aid in a["agents"]:  # the world reports the true distance at "reached" as the engine
         assert a["agents"][aid]["reach_error"] == b["agents"][aid]["reach_error"]
         assert len(a["agents"][aid]["reach_error"]) == a["agents"][aid]["waypoints_reached"]
+        assert a["agents"][aid]["filter_restarts"] == b["agents"][aid]["filter_restarts"]
+    assert a["filter_restarts"] == b["filter_restarts"] is not None
+    assert a["reach_error_max"] == b["reach_error_max"] is not None
 
 
 def test_neighbour_info_current_removes_the_delay():

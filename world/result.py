@@ -51,6 +51,7 @@ def agent_outcomes(
             "waypoints_reached": int(min(r.get("wp", 0), len(waypoints[s.id]))),
             "final_error": fe,
             "reach_error": list(record.reach.get(s.id, [])),
+            "filter_restarts": int((r.get("track") or {}).get("restarts", 0)),
         }
     return truth, steps, agents
 
