@@ -45,20 +45,22 @@ def predict_cov(cov: np.ndarray, moving: np.ndarray, sigma_tr: float) -> np.ndar
 #: CUSUM of the standardized update cost, (cost - n) / sqrt(2 n) per step (a chi-square with
 #: n degrees of freedom for n ranges when the filter is right): drift and threshold. Their
 #: false-alarm rate per step, from the CUSUM's Markov chain over chi-square(n) increments and
-#: checked by Monte Carlo of the filter's own cost (isapf/cusum_study.py,
+#: checked by Monte Carlo of the filter's own cost (isapf/filter_study.py,
 #: scripts/cusum_false_alarm.py): 1.3e-8 with 3 ranges, 4.3e-8 with 2, 3.3e-7 with 1, all
 #: under 1e-6 (the former limit 12 gave 5.1e-5 with 3 ranges: one false restart in ~20,000
-#: steps). A bias of one range standard deviation on three ranges is caught in ~35 steps, of
-#: three in ~9, a gross kidnap in one or two.
+#: steps). A bias of one range standard deviation on each of three ranges is caught in ~35
+#: steps, of three in ~3, a gross kidnap in one.
 CUSUM_DRIFT = 0.5
 CUSUM_LIMIT = 25.0
 
 
-def cusum(prev: np.ndarray, cost: np.ndarray, n: np.ndarray) -> np.ndarray:
+def cusum(
+    prev: np.ndarray, cost: np.ndarray, n: np.ndarray, drift: float = CUSUM_DRIFT
+) -> np.ndarray:
     """One CUSUM step over the standardized cost; unchanged where there were no ranges."""
     k = np.maximum(n, 1.0)
     z = (cost - n) / np.sqrt(2.0 * k)
-    return np.where(n > 0, np.maximum(0.0, prev + z - CUSUM_DRIFT), prev)
+    return np.where(n > 0, np.maximum(0.0, prev + z - drift), prev)
 
 
 def map_update(

@@ -121,30 +121,25 @@ def test_adaptive_zis(z, ang_a, ang_i, dist, radius):
         assert out == pytest.approx(0.0, abs=1e-9)
 
 
-def _nees(scen_name: str, n: int, steps: int, opts: Options = EKF, zis: float = 0.0):
-    scen = load(scen_name).with_params(max_steps=steps)
-    res = engine.simulate(scen, opts, list(range(n)), [zis] * n, record=True)
-    T = min(r.steps for r in res)
-    ne = np.stack(
-        [
-            tracking.nees(r.record["est"][: T + 1] - r.truth[: T + 1], r.record["cov"][: T + 1])
-            for r in res
-        ]
-    )
-    return ne[:, 1:]  # (runs, steps, agents)
-
-
 @pytest.mark.slow
-def test_tracking_filter_is_consistent():
-    """NEES over 100 runs: the average over runs and steps inside the 95 % band of a
-    chi-square(2) average over 100 runs (neither over- nor under-confident)."""
-    ne = _nees("noncollaborative", 100, 200)
-    n = ne.shape[0]
-    lo = (2 * n - 1.96 * math.sqrt(4 * n)) / n
-    hi = (2 * n + 1.96 * math.sqrt(4 * n)) / n
+@pytest.mark.parametrize("scen_name", ["noncollaborative", "collaborative"])
+@pytest.mark.parametrize("block", [0, 1, 2])
+def test_tracking_filter_is_consistent(scen_name: str, block: int):
+    """NEES over 100 runs of 200 steps (seeds 100 b .. 100 b + 99), both scenarios: the
+    average over runs, agents and steps inside the exact 95 % band of a consistent filter's
+    average over runs and agents, chi-square(2 R Na) / (R Na) (neither over- nor
+    under-confident); no step's average above twice its top. scripts/anees.py prints them."""
+    from scipy import stats
+
+    from isapf.filter_study import nees, nees_band
+
+    ne = nees(scen_name, list(range(100 * block, 100 * block + 100)), 200)
+    lo, hi = nees_band(ne.shape[0], ne.shape[2])
+    k = ne.shape[0] * ne.shape[2]
+    assert (lo, hi) == pytest.approx(tuple(stats.chi2.ppf([0.025, 0.975], 2 * k) / k))
     anees = float(ne.mean())
     assert lo <= anees <= hi, (anees, lo, hi)
-    per_step = ne.mean(axis=0)
+    per_step = ne.mean(axis=(0, 2))
     assert np.isfinite(per_step).all() and float(per_step.max()) < 2 * hi
 
 
@@ -325,3 +320,27 @@ def test_start_sigma_processes_equal_inprocess(tmp_path):
     run_cli(["run", *common[:5], *common[7:], "--engine", "inprocess", "--out",
              str(tmp_path / "known")])  # fmt: skip
     assert summary(tmp_path / "known")["truth_digest"] != a["truth_digest"]
+
+
+@pytest.mark.slow
+def test_restart_test_false_alarms_are_rarer_than_one_in_a_million():
+    """The CUSUM's false-alarm rate per step, two ways (isapf/filter_study.py): its Markov
+    chain over chi-square(n) increments is under 1e-6 for 1 to 6 ranges at the constants; and
+    Monte Carlo of the filter's own update cost (4e5 agent-steps, 3 anchors) is chi-square(3)
+    in mean and variance, alarms at the chain's rate at the former limit 12 (~5e-5), and not
+    once at the constants. A bias of 3 sd on each of three ranges is still caught in ~3 steps."""
+    from isapf import filter_study as cs
+
+    for n in range(1, 7):
+        assert cs.alarm_rate(n) <= 1e-6, n
+    assert cs.alarm_rate(3, 0.5, 12.0) > 4e-5  # what the issue measured (one in ~20,000)
+    costs = cs.filter_costs(500, 800, 3, seed=7)
+    N = costs.size
+    assert abs(costs.mean() - 3.0) < 4 * math.sqrt(6.0 / N)
+    assert abs(costs.var() - 6.0) < 0.3
+    expect = cs.alarm_rate(3, 0.5, 12.0) * N  # ~20 alarms
+    got = cs.count_alarms(costs, 3, 0.5, 12.0)
+    assert abs(got - expect) < 4 * math.sqrt(expect) + 1, (got, expect)
+    assert cs.count_alarms(costs, 3) == 0
+    assert cs.detection_steps(3, 27.0) < 5  # 3 sd on each of 3 ranges
+    assert cs.detection_steps(3, 1e4) <= 2  # a kidnap
