@@ -344,3 +344,43 @@ def test_restart_test_false_alarms_are_rarer_than_one_in_a_million():
     assert cs.count_alarms(costs, 3) == 0
     assert cs.detection_steps(3, 27.0) < 5  # 3 sd on each of 3 ranges
     assert cs.detection_steps(3, 1e4) <= 2  # a kidnap
+
+
+def test_goal_confidence_without_the_filter_uses_the_fix_covariances_largest_eigenvalue():
+    """--goal-confidence with the per-step WLS: the margin is r_C of lambda_max of the fix's
+    covariance, not of its mean eigenvalue (trace / 2): a waypoint between the two radii is
+    not reached."""
+    from dataclasses import replace
+
+    from agent import brain
+    from agent.config import agent_config
+    from isapf import channel
+    from isapf.estimators import wls_single
+
+    scen = load("noncollaborative").with_params(max_steps=12, goal_thres=6.0)
+    seen: list = []
+    engine.simulate(scen, Options(), [4], [0.0], on_observe=lambda o, s: seen.append((o, s)))
+    obs, state = seen[10]
+    p, C = scen.params, 0.9
+    ref_pos = np.concatenate([obs.a_pos, obs.n_pos], axis=-2)
+    ref_var = np.concatenate([np.zeros(obs.a_rss.shape), obs.n_var], axis=-1)
+    mask = np.concatenate([obs.a_heard, obs.n_heard & False], axis=-1)
+    d = channel.distance(np.concatenate([obs.a_rss, obs.n_rss], axis=-1), p)
+    e = wls_single(ref_pos, ref_var, d, mask, state.beacon_pos, state.beacon_var,
+                   p.range_sd_factor)  # fmt: skip
+    lam = np.linalg.eigvalsh(e.cov[0, 0])
+    assert lam[1] > 1.2 * lam.mean()  # an anisotropic fix
+    r_max = float(tracking.confidence_radius(e.cov[0, 0], C))
+    r_mid = float(tracking.confidence_radius(0.5 * lam.sum() * np.eye(2), C))
+    assert r_mid < r_max < p.goal_thres
+    gap = 0.5 * (r_max + r_mid)  # the waypoint where d + r_mid < thres < d + r_max
+    wp = e.pos[0, 0] + np.array([p.goal_thres - gap, 0.0])
+    opts = Options(goal_confidence=C)
+    cfg = agent_config(scen, opts, np.zeros((1, 1)), (1, 1), np.arange(1))
+    cfg = replace(cfg, waypoints=np.broadcast_to(wp, cfg.waypoints.shape).copy())
+    _, rep = brain.step(cfg, state, obs)
+    np.testing.assert_array_equal(rep.est, e.pos)
+    assert rep.wp[0, 0] == 0  # lambda_max: not reached (trace / 2 would have reached it)
+    far = replace(cfg, waypoints=np.broadcast_to(e.pos[0, 0] + [p.goal_thres - r_max - 0.01, 0.0],
+                                                  cfg.waypoints.shape).copy())  # fmt: skip
+    assert brain.step(far, state, obs)[1].wp[0, 0] == 1
