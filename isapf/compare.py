@@ -21,7 +21,7 @@ _STAT_FIELDS = {
     "crb_min_mean", "completed", "completed_ci95", "capped", "capped_frac", "steps_completed",
     "steps_km_median", "crb_min", "crb_min_completed", "final_rmse", "cell", "seeds", "command",
     "est_rms_median", "reach_error_median", "reach_error_p95", "reach_error_max",
-    "filter_restarts", "runs_restarted",
+    "filter_restarts", "runs_restarted", "pcrb_mean",
 }  # fmt: skip
 
 

@@ -19,7 +19,7 @@ from isapf import channel, fault_emulation
 from isapf.digest import truth_digest
 from isapf.estimators import wls_joint
 from isapf.faults import FaultPlan
-from isapf.params import Options
+from isapf.params import Options, initial_variance
 from isapf.scenario import Scenario
 from world import brain as world_brain
 from world import links as world_links
@@ -52,6 +52,9 @@ class MissionResult:
     est_rms: np.ndarray | None = None
     #: (Na,) times the tracking filter restarted from the step's fix (--filter ekf; 0 else)
     filter_restarts: np.ndarray | None = None
+    #: (steps+1,) the posterior CRB (Tichavsky's recursion along the true trajectory, from
+    #: the agents' prior), RMS m; None above fisher.DENSE_CRB_MAX agents
+    pcrb: np.ndarray | None = None
 
     @property
     def truth_digest(self) -> str:
@@ -91,6 +94,9 @@ class _Batch:
     path: np.ndarray  # (b, Na)
     reach: np.ndarray  # (b, Na, W) true distance to waypoint w when reached, NaN before
     err2: np.ndarray  # (b, Na) sum over steps of |est - truth|^2
+    #: (b, 2Na, 2Na) the posterior CRB's covariance: before this step's ranges, and after
+    #: them from bookkeeping to advance (None: too many agents)
+    pcrb_P: np.ndarray | None = None
 
     def take(self, keep: np.ndarray) -> _Batch:
         """The rows in `keep` (per-mission arrays only; shared arrays stay as they are)."""
@@ -113,6 +119,7 @@ class _Batch:
             path=self.path[keep],
             reach=self.reach[keep],
             err2=self.err2[keep],
+            pcrb_P=None if self.pcrb_P is None else self.pcrb_P[keep],
         )
 
 
@@ -185,6 +192,7 @@ def simulate(
         np.zeros((B, na)),
         reach0,
         np.zeros((B, na)),
+        world_brain.pcrb_prior(wcfg, (B,), na, initial_variance(p, opts)),
     )
 
     view = fault_emulation.WorldView.start(state, beacons.agent_info) if faults else None
@@ -232,6 +240,7 @@ class _InProcess:
         self.T = T = scen.params.max_steps + 1
         self.truth_buf = np.zeros((T, B, na, 2))
         self.crb_buf = np.zeros((T, B))
+        self.pcrb_buf = np.zeros((T, B))
         self.rec: dict[str, np.ndarray] | None = {} if record else None
         self.results: list[MissionResult | None] = [None] * B
         self.events: list[dict[str, Any]] = []
@@ -290,6 +299,10 @@ class _InProcess:
             self.crb_buf[t, rows] = world_brain.true_crb(self.batch.wcfg, truth)
         else:
             self.crb_buf[t, rows] = self.crb_buf[t - 1, rows]
+        if self.batch.pcrb_P is not None:
+            self.batch.pcrb_P, self.pcrb_buf[t, rows] = world_brain.pcrb_update(
+                self.batch.wcfg, self.batch.pcrb_P, truth
+            )
 
     def collect(self, t: int, truth: np.ndarray) -> mission.Moves:
         batch, obs, plan = self.batch, self.obs, self.plan
@@ -329,6 +342,7 @@ class _InProcess:
                 t,
                 self.truth_buf[: t + 1, m],
                 self.crb_buf[: t + 1, m],
+                None if batch.pcrb_P is None else self.pcrb_buf[: t + 1, m],
                 batch,
                 rep,
                 int(i),
@@ -350,6 +364,8 @@ class _InProcess:
         step_len = np.sqrt(((new_truth - truth) ** 2).sum(axis=-1))
         batch.truth = new_truth
         batch.path = batch.path + step_len
+        if batch.pcrb_P is not None:
+            batch.pcrb_P = world_brain.pcrb_predict(batch.wcfg, batch.pcrb_P, moves.moving)
         batch.beacons = world_brain.Beacons(
             anchor_pos=batch.beacons.anchor_pos,
             agent_pos=rep.beacon_pos,
@@ -473,6 +489,7 @@ def _result(
     t: int,
     truth: np.ndarray,
     crb: np.ndarray,
+    pcrb: np.ndarray | None,
     batch: _Batch,
     rep: agent_brain.Report,
     i: int,
@@ -493,6 +510,7 @@ def _result(
         completed=bool(done.all()),
         truth=truth.copy(),
         crb=crb.copy(),
+        pcrb=None if pcrb is None else pcrb.copy(),
         agent_steps=agent_steps.astype(np.int64),
         agent_completed=done.copy(),
         waypoints_reached=np.minimum(rep.wp[i], batch.cfg.n_wp[i]).astype(np.int64),

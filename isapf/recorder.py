@@ -241,6 +241,7 @@ def finish_run(
             "missed_by_agent": res.get("missed_by_agent"),
             "aborted": res.get("aborted"),
             "run": res.get("run"),
+            **summary.pcrb_fields(res.get("pcrb")),
         }
     else:
         # the world is gone: summarise what the recording saw, and say so

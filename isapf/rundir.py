@@ -302,7 +302,7 @@ def _summary(
         nodes=[{"role": "inprocess", "id": "engine", "pid": os.getpid()}],
         faults=faults.applied(res.steps) if faults is not None else [],
         events=_count_events(res.events),
-        extra={**extra, "crb_every": crb_every},
+        extra={**extra, "crb_every": crb_every, **summary.pcrb_fields(res.pcrb)},
     )
 
 

@@ -85,6 +85,15 @@ def build(
     return _finite(s)
 
 
+def pcrb_fields(pcrb: Any) -> dict[str, Any]:
+    """The posterior CRB's summary (both engines): its mean, minimum and last value over the
+    steps (RMS m, beside the one-step crb_mean and crb_min); {} where it was not computed."""
+    if pcrb is None or not len(pcrb):
+        return {}
+    a = np.asarray(pcrb, dtype=np.float64)
+    return {"pcrb_mean": float(a.mean()), "pcrb_min": float(a.min()), "pcrb_final": float(a[-1])}
+
+
 def _reach_and_restarts(agents: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """reach_error_max: the largest true distance to a waypoint at the step it was declared
     reached, over the agents (None: none was); filter_restarts: the tracking filter's

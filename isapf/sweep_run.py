@@ -113,7 +113,7 @@ def _beyond(res: engine.MissionResult) -> dict[str, Any]:
     """est_rms: the estimate's RMS true error over the mission; reach_error and
     reach_error_max: the median and the largest true distance to a waypoint at the step it
     was declared reached (None if none was); filter_restarts: the tracking filter's restarts
-    over the mission's agents (0 without the filter)."""
+    over the mission's agents (0 without the filter); pcrb_mean: the posterior CRB's mean."""
     out: dict[str, Any] = {}
     if res.est_rms is not None:
         out["est_rms"] = float(np.sqrt(np.mean(np.square(res.est_rms))))
@@ -123,6 +123,8 @@ def _beyond(res: engine.MissionResult) -> dict[str, Any]:
         out["reach_error_max"] = float(np.max(r)) if r.size else None
     if res.filter_restarts is not None:
         out["filter_restarts"] = int(np.sum(res.filter_restarts))
+    if res.pcrb is not None:
+        out["pcrb_mean"] = float(np.mean(res.pcrb))
     return out
 
 
@@ -389,7 +391,8 @@ def _beyond_cell(rs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Over the runs of `_beyond`'s per-mission figures (runs without them skipped): medians
     of est_rms and reach_error; reach_error_p95 and reach_error_max, the 95th percentile and
     the largest of the runs' reach_error_max (a median hides the one waypoint declared
-    reached far from it); filter_restarts, their sum, and runs_restarted, the runs with any."""
+    reached far from it); filter_restarts, their sum, and runs_restarted, the runs with any;
+    pcrb_mean, the mean of the runs' posterior CRB means."""
     out: dict[str, Any] = {}
     for key in ("est_rms", "reach_error"):
         v = [r[key] for r in rs if r.get(key) is not None]
@@ -400,6 +403,8 @@ def _beyond_cell(rs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     fr = [int(r["filter_restarts"]) for r in rs if r.get("filter_restarts") is not None]
     out["filter_restarts"] = sum(fr) if fr else None
     out["runs_restarted"] = sum(1 for x in fr if x > 0) if fr else None
+    pc = [r["pcrb_mean"] for r in rs if r.get("pcrb_mean") is not None]
+    out["pcrb_mean"] = float(np.mean(pc)) if pc else None
     return out
 
 

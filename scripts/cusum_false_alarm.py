@@ -11,6 +11,7 @@
 Prints markdown tables (REPRODUCTION.md section 7).
 
     python scripts/cusum_false_alarm.py [--chains 1000] [--steps 1000] [--runs 100]
+        [--parts chain,mc,missions]
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ def missions(runs: int) -> None:
     print(f"\nFault-free missions, --filter ekf --adapt-is, {runs} seeds a cell\n")
     print("| scenario | start_sigma | z_is | restarts | agent-steps | per step |")
     print("|---|---|---|---|---|---|")
+    total = steps = 0
     for name in ("noncollaborative", "collaborative"):
         scen = load(name)
         for ss in (0.0, 1.0):
@@ -65,6 +67,9 @@ def missions(runs: int) -> None:
                 n = sum(int(np.sum(r.agent_steps)) for r in res)
                 rate = f"{fr / n:.1e}" if fr else f"0 (< {3 / n:.1e})"
                 print(f"| {name} | {ss:g} | {z:g} | {fr} | {n} | {rate} |")
+                total, steps = total + fr, steps + n
+    rate = f"{total / steps:.1e}" if total else f"0 (< {3 / steps:.1e})"
+    print(f"| all | | | {total} | {steps} | {rate} |")
 
 
 def main() -> None:
@@ -73,10 +78,17 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--runs", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument(
+        "--parts", default="chain,mc,missions", help="which of chain, mc, missions to run"
+    )
     a = ap.parse_args()
-    chain_table()
-    monte_carlo(a.chains, a.steps, a.seed)
-    missions(a.runs)
+    parts = set(a.parts.split(","))
+    if "chain" in parts:
+        chain_table()
+    if "mc" in parts:
+        monte_carlo(a.chains, a.steps, a.seed)
+    if "missions" in parts:
+        missions(a.runs)
 
 
 if __name__ == "__main__":

@@ -246,6 +246,8 @@ def test_new_options_processes_equal_inprocess(tmp_path):
         assert a["agents"][aid]["filter_restarts"] == b["agents"][aid]["filter_restarts"]
     assert a["filter_restarts"] == b["filter_restarts"] is not None
     assert a["reach_error_max"] == b["reach_error_max"] is not None
+    for k in ("pcrb_mean", "pcrb_min", "pcrb_final"):  # the world's recursion is the engine's
+        assert a[k] == b[k] is not None, k
 
 
 def test_neighbour_info_current_removes_the_delay():
@@ -384,3 +386,38 @@ def test_goal_confidence_without_the_filter_uses_the_fix_covariances_largest_eig
     far = replace(cfg, waypoints=np.broadcast_to(e.pos[0, 0] + [p.goal_thres - r_max - 0.01, 0.0],
                                                   cfg.waypoints.shape).copy())  # fmt: skip
     assert brain.step(far, state, obs)[1].wp[0, 0] == 1
+
+
+def test_posterior_crb_is_the_last_block_of_the_trajectorys_information():
+    """The posterior CRB (Tichavsky's recursion, world.brain.pcrb_*) at step T is the inverse
+    of the whole trajectory's information, prior + ranges at each true position + the
+    random walk's links between steps, at its last state (the recursion is exact for additive
+    Gaussian motion); and the filter's error over runs does not beat it by much."""
+    from agent.brain import anchor_information
+
+    scen = load("noncollaborative").with_params(max_steps=30)
+    (r,) = engine.simulate(scen, Options(start_sigma=0.5), [3], [0.0])
+    assert r.pcrb is not None and r.pcrb.shape == (31,)
+    p, T = scen.params, 30
+    A = scen.anchor_positions()
+    n = 2 * (T + 1)
+    J = np.zeros((n, n))
+    J[:2, :2] = np.eye(2) / (p.sigma_tr**2 + 0.25)
+    q = 1.0 / p.sigma_tr**2
+    for t in range(T + 1):
+        f = anchor_information(r.truth[t, 0][None], A[None], np.ones((1, 3), bool), p.gamma)[0]
+        J[2 * t : 2 * t + 2, 2 * t : 2 * t + 2] += [[f[0], f[1]], [f[1], f[2]]]
+        if t < T:  # x(t+1) = x(t) + u + nu: the link's information q [[I, -I], [-I, I]]
+            i, j = slice(2 * t, 2 * t + 2), slice(2 * t + 2, 2 * t + 4)
+            J[i, i] += q * np.eye(2)
+            J[j, j] += q * np.eye(2)
+            J[i, j] -= q * np.eye(2)
+            J[j, i] -= q * np.eye(2)
+    last = np.linalg.inv(J)[-2:, -2:]
+    assert r.pcrb[T] == pytest.approx(math.sqrt(np.trace(last)), rel=1e-9)
+    # the filter, over 40 runs: its RMS error at the last step is at least near the bound
+    res = engine.simulate(scen, Options(filter="ekf", start_sigma=0.5), list(range(40)),
+                          [0.0] * 40, record=True)  # fmt: skip
+    err2 = [np.sum((x.record["est"][T] - x.truth[T]) ** 2) for x in res]
+    bound2 = [x.pcrb[T] ** 2 for x in res]
+    assert math.sqrt(np.mean(err2)) > 0.7 * math.sqrt(np.mean(bound2))

@@ -185,3 +185,42 @@ def true_crb(cfg: WorldConfig, truth: np.ndarray) -> np.ndarray:
         cfg.prior_info,
     )
     return np.sqrt(fisher.trace(detmath.inv_spd(F)) / truth.shape[-2])
+
+
+# -- the posterior CRB (Tichavsky, Muravchik and Nehorai 1998), along the true trajectory -------
+
+
+#: The posterior CRB is computed up to this many agents (two dense 2Na x 2Na inverses a
+#: step on top of the CRB's); above, summaries and rows leave it out.
+PCRB_MAX_AGENTS = 16
+
+
+def pcrb_prior(cfg: WorldConfig, lead: tuple[int, ...], na: int, var0: float) -> np.ndarray | None:
+    """The posterior CRB's covariance before step 0's ranges, (..., 2Na, 2Na): the agents'
+    prior, var0 / 2 I per agent (`params.initial_variance`). None above PCRB_MAX_AGENTS."""
+    if na > PCRB_MAX_AGENTS:
+        return None
+    return np.broadcast_to(0.5 * var0 * np.eye(2 * na), (*lead, 2 * na, 2 * na)).copy()
+
+
+def pcrb_update(
+    cfg: WorldConfig, P_pred: np.ndarray, truth: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """One measurement step of the recursion: J = P_pred^-1 + F(truth), F the network's
+    log-range Fisher information at the true positions (links by sensing range, as the CRB);
+    returns (P = J^-1, the RMS bound sqrt(tr P / Na) in m)."""
+    aa, gg = fisher.link_masks(truth, cfg.anchors, cfg.params.sens_range)
+    F = fisher.assemble(fisher.fim_blocks(truth, cfg.anchors, aa, gg, cfg.params.gamma))
+    P = detmath.inv_spd(detmath.inv_spd(P_pred) + F)
+    return P, np.sqrt(fisher.trace(P) / truth.shape[-2])
+
+
+def pcrb_predict(cfg: WorldConfig, P: np.ndarray, moving: np.ndarray) -> np.ndarray:
+    """One motion step (Eq. 4, additive noise): P + sigma_tr^2 I on the robots that moved
+    ([x..., y...] order); a robot that held still did not drift."""
+    q = np.where(moving, cfg.params.sigma_tr**2, 0.0)
+    q2 = np.concatenate([q, q], axis=-1)
+    out = P.copy()
+    idx = np.arange(q2.shape[-1])
+    out[..., idx, idx] += q2
+    return out

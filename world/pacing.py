@@ -12,6 +12,7 @@ import numpy as np
 
 from isapf import neighbourhood
 from isapf.observation import LinkFaults, Obs
+from isapf.params import initial_variance
 from isapf.protocol import encode
 from world import brain, links, mission
 from world.messages import ObsBytes, ObsLists, beacons_of, truth_message
@@ -49,6 +50,10 @@ class WorldSteps:
         self.dropped: set[str] = set()
         self.truth_msg = b""
         self.crb = 0.0
+        #: the posterior CRB's covariance (Tichavsky's recursion, as the in-process engine)
+        self.pcrb_P = brain.pcrb_prior(
+            w.wcfg, (1,), len(w.agents), initial_variance(w.scen.params, w.opts)
+        )
 
     def begin(self, t: int) -> bool:
         w = self.w
@@ -135,6 +140,9 @@ class WorldSteps:
         crb = self.crb
         w.record.truth.append(truth[0].copy())
         w.record.crb.append(crb)
+        if self.pcrb_P is not None:
+            self.pcrb_P, pcrb = brain.pcrb_update(w.wcfg, self.pcrb_P, truth)
+            w.record.pcrb.append(float(pcrb[0]))
         w.record.beacon_pos.append(self.beacons.agent_pos[0].copy())
         w.record.beacon_var.append(self.beacons.agent_var[0].copy())
         self.truth_msg = encode(truth_message(t, list(w.agents), truth, crb, obs))
@@ -197,6 +205,8 @@ class WorldSteps:
         self, t: int, truth: np.ndarray, moves: mission.Moves, keep: np.ndarray
     ) -> np.ndarray:
         new = brain.transition(self.w.wcfg, t, truth, moves.u, moves.moving, self.motion)
+        if self.pcrb_P is not None:
+            self.pcrb_P = brain.pcrb_predict(self.w.wcfg, self.pcrb_P, moves.moving)
         if self.period is not None:
             self.next_tick += self.period
         return new

@@ -100,6 +100,7 @@ def build_result(
         "truth": truth.tolist(),
         "truth_digest": truth_digest(truth),
         "crb": record.crb,
+        "pcrb": record.pcrb or None,
         "beacon_pos": np.array(record.beacon_pos).tolist(),
         "beacon_var": np.array(record.beacon_var).tolist(),
         "agents": agents,

@@ -68,6 +68,7 @@ class Record:
 
     truth: list[np.ndarray] = field(default_factory=list)
     crb: list[float] = field(default_factory=list)
+    pcrb: list[float] = field(default_factory=list)  # the posterior CRB (<= 16 agents)
     beacon_pos: list[np.ndarray] = field(default_factory=list)
     beacon_var: list[np.ndarray] = field(default_factory=list)
     #: per agent, the true distance to each waypoint at the step it was declared reached
