@@ -11,7 +11,7 @@
 Prints markdown tables (REPRODUCTION.md section 7).
 
     python scripts/cusum_false_alarm.py [--chains 1000] [--steps 1000] [--runs 100]
-        [--parts chain,mc,missions]
+        [--parts chain,mc,missions] [--limit 25]
 """
 
 from __future__ import annotations
@@ -53,7 +53,8 @@ def monte_carlo(chains: int, steps: int, seed: int) -> None:
 
 
 def missions(runs: int) -> None:
-    print(f"\nFault-free missions, --filter ekf --adapt-is, {runs} seeds a cell\n")
+    print(f"\nFault-free missions, --filter ekf --adapt-is, {runs} seeds a cell, CUSUM limit "
+          f"{tracking.CUSUM_LIMIT:g}\n")  # fmt: skip
     print("| scenario | start_sigma | z_is | restarts | agent-steps | per step |")
     print("|---|---|---|---|---|---|")
     total = steps = 0
@@ -81,7 +82,14 @@ def main() -> None:
     ap.add_argument(
         "--parts", default="chain,mc,missions", help="which of chain, mc, missions to run"
     )
+    ap.add_argument(
+        "--limit",
+        type=float,
+        default=tracking.CUSUM_LIMIT,
+        help="the CUSUM limit the missions run with (e.g. 12, the former one)",
+    )
     a = ap.parse_args()
+    tracking.CUSUM_LIMIT = a.limit  # the brain reads it at each step
     parts = set(a.parts.split(","))
     if "chain" in parts:
         chain_table()
