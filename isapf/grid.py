@@ -4,8 +4,11 @@
 ``zis`` (alias ``z_is``), a field of `Options` (``gradient``, ``fade_is``, ``d_star`` ...), a
 scenario `[params]` key (``sens_range``, ``max_steps`` ...) or ``faults`` (fault plan TOML
 files, ``none`` for no file). VALUES: comma-separated values; numbers may also be given as
-``START:STOP:STEP`` ranges (STOP included); booleans as true/false. A bad spec raises
-GridError naming the axis and the value.
+``START:STOP:STEP`` ranges (STOP included); booleans as true/false. ``fault.FIELD`` (a number
+field of `FAULT_FIELDS`, e.g. ``fault.p_good_bad``) sets that field of every fault of the
+cell's plan file that has it: a fault process's parameters swept like any option (each
+cell's plan is also written to DIR/faults/, for its rows' `isapf run` commands). A bad spec
+raises GridError naming the axis and the value.
 
 A `Cell` is one point of the product; its `key` is its full option set (z_is, every option,
 the parameters changed from the scenario's, the fault plan's file and digest), so that rows
@@ -30,6 +33,11 @@ if TYPE_CHECKING:
     from isapf.scenario import Scenario
 
 SCEN_DIR = "scenarios"
+FAULT_DIR = "faults"
+#: The fault-plan fields a ``fault.FIELD`` axis sets (numbers; isapf/fault_parse.py checks them).
+FAULT_FIELDS = (
+    "probability", "p_good_bad", "p_bad_good", "loss_good", "loss_bad", "delay_ms", "duration",
+)  # fmt: skip
 
 _MAX_VALUES = 10_000
 _TRUE = ("true", "yes", "on", "1")
@@ -54,7 +62,7 @@ GridError = SweepError
 
 def axis_names() -> list[str]:
     """Every name `--grid` accepts."""
-    return ["zis", *OPTION_TYPES, *PARAM_TYPES, "faults"]
+    return ["zis", *OPTION_TYPES, *PARAM_TYPES, "faults", *("fault." + f for f in FAULT_FIELDS)]
 
 
 # -- values -----------------------------------------------------------------------------------
@@ -141,6 +149,8 @@ def parse_values(name: str, text: str, flag: str) -> list[Any]:
         return parse_zis(text, flag)
     if name == "faults":
         return [None if s == "none" else s for s in _items(text, flag)]
+    if name.startswith("fault."):
+        return parse_numbers(text, flag)  # checked with the plan (`fault_plans`)
     kind = OPTION_TYPES.get(name) or PARAM_TYPES.get(name)
     if kind is None:
         raise GridError(f"{flag}: unknown axis {name!r} (known: {', '.join(axis_names())})")
@@ -212,11 +222,17 @@ class Cell:
     faults: str | None = None
     faults_sha256: str | None = None
     axes: dict[str, Any] = field(default_factory=dict)
+    #: ``fault.FIELD`` axes: the fields set on the plan file's faults
+    fault_fields: dict[str, float] = field(default_factory=dict)
 
     @property
     def key(self) -> dict[str, Any]:
         """The cell's full option set, as stored in every runs.jsonl row."""
-        fl = None if self.faults is None else {"file": self.faults, "sha256": self.faults_sha256}
+        fl: dict[str, Any] | None = None
+        if self.faults is not None:
+            fl = {"file": self.faults, "sha256": self.faults_sha256}
+            if self.fault_fields:
+                fl["set"] = dict(sorted(self.fault_fields.items()))
         return {
             "zis": clean(self.zis),
             "options": self.options.to_dict(),
@@ -252,6 +268,12 @@ def cells(
             k: v for k, v in values.items() if k in PARAM_TYPES and getattr(base_params, k) != v
         }
         fl = values.get("faults", faults)
+        ff = {k[len("fault.") :]: v for k, v in values.items() if k.startswith("fault.")}
+        if ff and fl is None:
+            raise GridError(
+                f"--grid fault.{next(iter(ff))}: sets a field of a fault plan's faults: give "
+                "the plan (--faults FILE or --grid faults=FILE)"
+            )
         try:
             o = Options(**{**base.to_dict(), **opts})
         except ValueError as e:
@@ -264,6 +286,7 @@ def cells(
                 faults=fl,
                 faults_sha256=digests.get(fl) if fl else None,
                 axes={k: values[k] for k in axes},
+                fault_fields=ff,
             )
         )
     return out
@@ -273,7 +296,12 @@ def cells(
 
 
 def command(
-    cell: Cell, seed: int, scen_arg: str, scen: Scenario | None = None, scen_file: str | None = None
+    cell: Cell,
+    seed: int,
+    scen_arg: str,
+    scen: Scenario | None = None,
+    scen_file: str | None = None,
+    fault_file: str | None = None,
 ) -> str:
     """The `isapf run` command that reproduces one mission of `cell` alone: every option
     that differs from its default or that the scenario file sets is spelled out; a cell
@@ -290,7 +318,7 @@ def command(
     if set(cell.params) == {"max_steps"}:
         values["max_steps"] = cell.params["max_steps"]
     if cell.faults is not None:
-        values["faults"] = cell.faults
+        values["faults"] = fault_file or cell.faults
     return " ".join(["isapf", "run", arg, "--engine", "inprocess", *table.argv_for("run", values)])
 
 
@@ -322,15 +350,68 @@ def cell_scenario(scen: Scenario, cell: Cell, out: Path) -> tuple[Scenario, str 
     return s, str(path)
 
 
-def fault_plans(scen: Scenario, grid: Sequence[Cell]) -> dict[str | None, Any]:
-    """The parsed fault plan (scenario's [[faults]] plus the file) of every cell's file;
-    None when there are no faults. Only radio faults exist in process."""
-    from isapf.faults import RADIO, run_plan
+def plan_key(cell: Cell) -> str:
+    """What identifies a cell's fault plan: its file, and the fields its axes set."""
+    return canonical({"faults": cell.faults, "set": cell.fault_fields})
 
-    plans: dict[str | None, Any] = {}
-    for f in dict.fromkeys(c.faults for c in grid):
+
+def plan_text(cell: Cell) -> str | None:
+    """The TOML of a cell's plan file with its ``fault.FIELD`` values set on every fault
+    whose kind has the field (GridError if none has it); None without such axes."""
+    if not cell.fault_fields or cell.faults is None:
+        return None
+    import tomllib
+
+    from isapf import tomlw
+    from isapf.fault_parse import _FIELDS
+
+    try:
+        raw = tomllib.loads(Path(cell.faults).read_text())
+    except (OSError, ValueError) as e:
+        raise GridError(f"--grid faults={cell.faults}: cannot read it as TOML: {e}") from None
+    rows = [dict(r) for r in raw.get("faults", []) if isinstance(r, dict)]
+    for k, v in cell.fault_fields.items():
+        hit = [r for r in rows if k == "duration" or k in _FIELDS.get(str(r.get("kind")), ())]
+        if not hit:
+            raise GridError(f"--grid fault.{k}: no fault of {cell.faults} has the field {k}")
+        for r in hit:
+            r[k] = v
+    return tomlw.dumps({"faults": rows})
+
+
+def cell_fault_file(cell: Cell, out: Path) -> str | None:
+    """A cell's plan with its ``fault.FIELD`` values, written to DIR/faults/NAME-HASH.toml
+    (what its rows' `isapf run` commands pass to --faults); None without such axes."""
+    text = plan_text(cell)
+    if text is None:
+        return None
+    stem = Path(str(cell.faults)).stem
+    path = out / FAULT_DIR / f"{stem}-{hashlib.sha256(text.encode()).hexdigest()[:10]}.toml"
+    if not path.exists():
+        path.parent.mkdir(exist_ok=True)
+        path.write_text(text)
+    return str(path)
+
+
+def fault_plans(scen: Scenario, grid: Sequence[Cell]) -> dict[str, Any]:
+    """The parsed fault plan (scenario's [[faults]] plus the file, its ``fault.FIELD``
+    values set) of every cell, by `plan_key`; None when there are no faults. Only radio
+    faults exist in process."""
+    import tomllib
+
+    from isapf.faults import RADIO, parse_plan, run_plan
+
+    plans: dict[str, Any] = {}
+    for c in {plan_key(c): c for c in grid}.values():
+        f = c.faults
         try:
-            plan = run_plan(scen, f)
+            text = plan_text(c)
+            if text is None:
+                plan = run_plan(scen, f)
+            else:
+                plan = run_plan(scen) + parse_plan(
+                    tomllib.loads(text)["faults"], scen, where=f"{f} ({c.fault_fields})"
+                )
         except ValueError as e:
             raise SweepError(f"--grid faults={f}: {e}") from None
         other = sorted({x.kind for x in plan if x.kind not in RADIO})
@@ -339,5 +420,5 @@ def fault_plans(scen: Scenario, grid: Sequence[Cell]) -> dict[str | None, Any]:
                 f"--grid faults={f}: the in-process engine applies radio faults only, not "
                 f"{', '.join(other)}"
             )
-        plans[f] = plan or None
+        plans[plan_key(c)] = plan or None
     return plans

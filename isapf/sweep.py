@@ -100,8 +100,9 @@ def _add_arguments(ap: argparse.ArgumentParser) -> None:
         default=[],
         metavar="NAME=VALUES",
         help="an axis of the grid (repeatable): NAME a method option, a scenario [params] "
-        "key, zis or faults; VALUES a,b,c or START:STOP:STEP (STOP included), true/false, "
-        "'none' for no fault plan; the cells are the cartesian product",
+        "key, zis, faults, or fault.FIELD (a field of the plan's faults, e.g. "
+        "fault.p_good_bad of a bursty_loss); VALUES a,b,c or START:STOP:STEP (STOP "
+        "included), true/false, 'none' for no fault plan; the cells are the cartesian product",
     )
     ap.add_argument(
         "--zis", default=None, help="z_is values: START:STOP:STEP and/or a,b,c (default 0:0.9:0.1)"

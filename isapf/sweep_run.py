@@ -38,11 +38,13 @@ from isapf.grid import (
     Cell,
     SweepError,
     canonical,
+    cell_fault_file,
     cell_scenario,
     cells,
     clean,
     command,
     fault_plans,
+    plan_key,
 )
 from isapf.params import POSITIONS, Options
 from isapf.runsfile import RunsWriter, read_runs, row_key, write_json
@@ -174,7 +176,7 @@ def _payloads(
     for ts in groups.values():
         c = grid[ts[0][0]]
         size = max(1, min(cap, math.ceil(len(ts) / max(1, jobs))))
-        plan = plans[c.faults]
+        plan = plans[plan_key(c)]
         if plan is not None:
             size = max(1, min(size, 8))
         for lo in range(0, len(ts), size):
@@ -303,9 +305,10 @@ def run_sweep(
             raise SweepError(f"{runs_path}: row {row_key(r)} has seed {r.get('seed')}")
         done.setdefault(row_key(r), r)
     keys = [c.key_text for c in the_cells]
-    scens, files = {}, {}
+    scens, files, ffiles = {}, {}, {}
     for i, c in enumerate(the_cells):
         scens[i], files[i] = cell_scenario(scen, c, out)
+        ffiles[i] = cell_fault_file(c, out)
     todo: list[Task] = [
         (i, c.zis, r, seed + r)
         for i, c in enumerate(the_cells)
@@ -336,7 +339,7 @@ def run_sweep(
         c = the_cells[i]
         row = {"zis": clean(c.zis), "positions": c.options.positions, "run": run, **res}
         row["cell"] = c.key
-        row["command"] = command(c, res["seed"], scen_arg, scen, files[i])
+        row["command"] = command(c, res["seed"], scen_arg, scen, files[i], ffiles[i])
         if (keys[i], run) in done:
             return  # a rerun of a lost worker's batch that had reached us already
         writer.write(row)
@@ -373,7 +376,7 @@ def run_sweep(
             aggregate_cell(
                 c,
                 [done[(keys[i], r)] for r in range(runs)],
-                command(c, seed, scen_arg, scen, files[i]),
+                command(c, seed, scen_arg, scen, files[i], ffiles[i]),
                 seed,
             )
             for i, c in enumerate(the_cells)

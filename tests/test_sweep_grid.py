@@ -180,6 +180,38 @@ def test_changed_parameters_and_fault_plans_reproduce_with_isapf_run(tmp_path):
         assert _run_command(r["command"], tmp_path / f"run{len(r['command'])}") == r["truth_digest"]
 
 
+def test_a_fault_process_parameter_is_an_axis(tmp_path):
+    """--grid fault.p_good_bad=...: each value is a cell of its own plan (the plan file's
+    bursty_loss with that field set, written to DIR/faults/), its rows' commands reproduce
+    them with `isapf run`, and a field without a plan, or that no fault of the plan has, is a
+    GridError naming the axis."""
+    plan = str(ROOT / "examples" / "faults" / "bursty.toml")
+    grid = {"faults": [plan], "fault.p_good_bad": [0.05, 0.4], "max_steps": [300]}
+    s = run_sweep("collaborative", [0.4], 1, ["estimated"], seed=4, grid=grid,
+                  out_dir=tmp_path / "g", **KW)  # fmt: skip
+    rows = _lines(tmp_path / "g")
+    assert len(rows) == 2 and len(s["rows"]) == 2
+    assert {r["cell"]["faults"]["set"]["p_good_bad"] for r in rows} == {0.05, 0.4}
+    assert rows[0]["truth_digest"] != rows[1]["truth_digest"]
+    files = sorted((tmp_path / "g" / "faults").glob("bursty-*.toml"))
+    assert len(files) == 2
+    for r in rows:
+        f = shlex.split(r["command"])[shlex.split(r["command"]).index("--faults") + 1]
+        assert f"p_good_bad = {r['cell']['faults']['set']['p_good_bad']}" in Path(f).read_text()
+        assert _run_command(r["command"], tmp_path / f"run{r['truth_digest'][:6]}") == r[
+            "truth_digest"
+        ]
+    with pytest.raises(SweepError, match=r"fault\.p_good_bad.*give the plan"):
+        run_sweep("collaborative", [0.4], 1, ["estimated"], grid={"fault.p_good_bad": [0.1]},
+                  out_dir=tmp_path / "e1", **KW)  # fmt: skip
+    drop = str(ROOT / "examples" / "faults" / "beacon_loss.toml")
+    with pytest.raises(SweepError, match=r"fault\.loss_bad: no fault"):
+        run_sweep("collaborative", [0.4], 1, ["estimated"],
+                  grid={"faults": [drop], "fault.loss_bad": [0.5]}, out_dir=tmp_path / "e2",
+                  **KW)  # fmt: skip
+    assert parse_axis("fault.p_good_bad=0:0.2:0.1") == ("fault.p_good_bad", [0.0, 0.1, 0.2])
+
+
 @pytest.mark.slow
 def test_killed_grid_sweep_resumes_without_loss_or_duplicates(tmp_path):
     argv = [
