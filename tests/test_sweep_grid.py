@@ -198,9 +198,10 @@ def test_a_fault_process_parameter_is_an_axis(tmp_path):
     for r in rows:
         f = shlex.split(r["command"])[shlex.split(r["command"]).index("--faults") + 1]
         assert f"p_good_bad = {r['cell']['faults']['set']['p_good_bad']}" in Path(f).read_text()
-        assert _run_command(r["command"], tmp_path / f"run{r['truth_digest'][:6]}") == r[
-            "truth_digest"
-        ]
+        assert (
+            _run_command(r["command"], tmp_path / f"run{r['truth_digest'][:6]}")
+            == r["truth_digest"]
+        )
     with pytest.raises(SweepError, match=r"fault\.p_good_bad.*give the plan"):
         run_sweep("collaborative", [0.4], 1, ["estimated"], grid={"fault.p_good_bad": [0.1]},
                   out_dir=tmp_path / "e1", **KW)  # fmt: skip
