@@ -46,6 +46,9 @@ report = st.fixed_dictionaries(
     },
     optional={
         "forces": st.fixed_dictionaries({"a": vec2, "r": vec2, "is": vec2}),
+        "track": st.fixed_dictionaries(
+            {"cov": vec3, "cusum": nonneg}, optional={"restarts": st.integers(0, 10**6)}
+        ),
         "refs": st.integers(0, 100),
         "determined": st.booleans(),
         "done_step": st.integers(-1, 10**6),
