@@ -79,5 +79,6 @@ def initial_variance(params: Params, options: Options) -> float:
     """The variance trace of an agent's belief at step 0 (both engines, and the world's
     beacon for an agent not yet heard): the motion noise's, plus `--start-sigma`'s (the true
     start is drawn around the one the agent believes)."""
-    s = options.start_sigma
-    return 2.0 * (params.sigma_tr**2 + s * s) if s > 0.0 else 2.0 * params.sigma_tr**2
+    q, s = params.sigma_tr, options.start_sigma
+    # x * x, not x**2 (libm's pow: docs/ARCHITECTURE.md, the truth path's arithmetic)
+    return 2.0 * (q * q + s * s) if s > 0.0 else 2.0 * (q * q)

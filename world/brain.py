@@ -218,7 +218,7 @@ def pcrb_update(
 def pcrb_predict(cfg: WorldConfig, P: np.ndarray, moving: np.ndarray) -> np.ndarray:
     """One motion step (Eq. 4, additive noise): P + sigma_tr^2 I on the robots that moved
     ([x..., y...] order); a robot that held still did not drift."""
-    q = np.where(moving, cfg.params.sigma_tr**2, 0.0)
+    q = np.where(moving, cfg.params.sigma_tr * cfg.params.sigma_tr, 0.0)
     q2 = np.concatenate([q, q], axis=-1)
     out = P.copy()
     idx = np.arange(q2.shape[-1])
