@@ -104,6 +104,7 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
         a.set_xlabel("mean link loss (%)")
         a.set_title(t)
         a.grid(alpha=0.3)
+    ax[0].set_ylim(0.0, 1.05)
     ax[1].set_yscale("log")
     ax[2].set_yscale("log")
     ax[0].legend(fontsize=8)
