@@ -19,7 +19,7 @@ from isapf import channel, fault_emulation
 from isapf.digest import truth_digest
 from isapf.estimators import wls_joint
 from isapf.faults import FaultPlan
-from isapf.params import Options
+from isapf.params import Options, initial_variance
 from isapf.scenario import Scenario
 from world import brain as world_brain
 from world import links as world_links
@@ -50,6 +50,11 @@ class MissionResult:
     #: (Na,) RMS of the estimate's true error over the mission's steps (what the agent
     #: actually knew, not the Monte-Carlo RMSE of fresh estimates)
     est_rms: np.ndarray | None = None
+    #: (Na,) times the tracking filter restarted from the step's fix (--filter ekf; 0 else)
+    filter_restarts: np.ndarray | None = None
+    #: (steps+1,) the posterior CRB (Tichavsky's recursion along the true trajectory, from
+    #: the agents' prior), RMS m; None above fisher.DENSE_CRB_MAX agents
+    pcrb: np.ndarray | None = None
 
     @property
     def truth_digest(self) -> str:
@@ -89,6 +94,9 @@ class _Batch:
     path: np.ndarray  # (b, Na)
     reach: np.ndarray  # (b, Na, W) true distance to waypoint w when reached, NaN before
     err2: np.ndarray  # (b, Na) sum over steps of |est - truth|^2
+    #: (b, 2Na, 2Na) the posterior CRB's covariance: before this step's ranges, and after
+    #: them from bookkeeping to advance (None: too many agents)
+    pcrb_P: np.ndarray | None = None
 
     def take(self, keep: np.ndarray) -> _Batch:
         """The rows in `keep` (per-mission arrays only; shared arrays stay as they are)."""
@@ -111,6 +119,7 @@ class _Batch:
             path=self.path[keep],
             reach=self.reach[keep],
             err2=self.err2[keep],
+            pcrb_P=None if self.pcrb_P is None else self.pcrb_P[keep],
         )
 
 
@@ -153,17 +162,18 @@ def simulate(
     na = len(scen.agents)
     seeds_a = np.array([int(s) for s in seeds], dtype=np.uint64)
     zis_a = np.asarray(z_is, dtype=np.float64)
-    starts = np.broadcast_to(scen.starts(), (B, na, 2)).copy()
+    believed = np.broadcast_to(scen.starts(), (B, na, 2)).copy()
     lead = (B, na)
     cfg = agent_config(scen, opts, zis_a[:, None], lead, np.arange(na))
     wcfg = world_brain.WorldConfig.for_scenario(scen, seeds_a, opts)
+    starts = world_brain.true_starts(wcfg, scen.starts(), opts.start_sigma)
     if links is None:
         links = cfg.bounded and faults is None and not record and opts.estimator != "joint"
     elif links and not cfg.bounded:
         raise ValueError("links=True needs a bounded local network (neighbours = K < N-1)")
     if crb_every < 1:
         raise ValueError(f"crb_every={crb_every}: must be >= 1")
-    state = agent_brain.initial_state(cfg, starts)
+    state = agent_brain.initial_state(cfg, believed)
     beacons = world_brain.Beacons(
         anchor_pos=np.broadcast_to(scen.anchor_positions(), (B, len(scen.anchors), 2)).copy(),
         agent_pos=state.beacon_pos.copy(),
@@ -182,6 +192,7 @@ def simulate(
         np.zeros((B, na)),
         reach0,
         np.zeros((B, na)),
+        world_brain.pcrb_prior(wcfg, (B,), na, initial_variance(p, opts)),
     )
 
     view = fault_emulation.WorldView.start(state, beacons.agent_info) if faults else None
@@ -229,6 +240,7 @@ class _InProcess:
         self.T = T = scen.params.max_steps + 1
         self.truth_buf = np.zeros((T, B, na, 2))
         self.crb_buf = np.zeros((T, B))
+        self.pcrb_buf = np.zeros((T, B))
         self.rec: dict[str, np.ndarray] | None = {} if record else None
         self.results: list[MissionResult | None] = [None] * B
         self.events: list[dict[str, Any]] = []
@@ -287,6 +299,10 @@ class _InProcess:
             self.crb_buf[t, rows] = world_brain.true_crb(self.batch.wcfg, truth)
         else:
             self.crb_buf[t, rows] = self.crb_buf[t - 1, rows]
+        if self.batch.pcrb_P is not None:
+            self.batch.pcrb_P, self.pcrb_buf[t, rows] = world_brain.pcrb_update(
+                self.batch.wcfg, self.batch.pcrb_P, truth
+            )
 
     def collect(self, t: int, truth: np.ndarray) -> mission.Moves:
         batch, obs, plan = self.batch, self.obs, self.plan
@@ -326,6 +342,7 @@ class _InProcess:
                 t,
                 self.truth_buf[: t + 1, m],
                 self.crb_buf[: t + 1, m],
+                None if batch.pcrb_P is None else self.pcrb_buf[: t + 1, m],
                 batch,
                 rep,
                 int(i),
@@ -347,6 +364,8 @@ class _InProcess:
         step_len = np.sqrt(((new_truth - truth) ** 2).sum(axis=-1))
         batch.truth = new_truth
         batch.path = batch.path + step_len
+        if batch.pcrb_P is not None:
+            batch.pcrb_P = world_brain.pcrb_predict(batch.wcfg, batch.pcrb_P, moves.moving)
         batch.beacons = world_brain.Beacons(
             anchor_pos=batch.beacons.anchor_pos,
             agent_pos=rep.beacon_pos,
@@ -438,6 +457,8 @@ def _record(
     fields = [(name, np.asarray(getattr(rep, name))) for name in RECORD_FIELDS]
     if rep.cov is not None:  # --filter ekf: the estimate's covariance
         fields.append(("cov", rep.cov))
+    if rep.reset is not None:  # --filter ekf: where it restarted from the fix
+        fields.append(("reset", rep.reset))
     fields += [(name, getattr(obs, name)) for name in OBS_RECORD_FIELDS]
     for name, v in fields:
         if name not in rec:
@@ -468,6 +489,7 @@ def _result(
     t: int,
     truth: np.ndarray,
     crb: np.ndarray,
+    pcrb: np.ndarray | None,
     batch: _Batch,
     rep: agent_brain.Report,
     i: int,
@@ -488,6 +510,7 @@ def _result(
         completed=bool(done.all()),
         truth=truth.copy(),
         crb=crb.copy(),
+        pcrb=None if pcrb is None else pcrb.copy(),
         agent_steps=agent_steps.astype(np.int64),
         agent_completed=done.copy(),
         waypoints_reached=np.minimum(rep.wp[i], batch.cfg.n_wp[i]).astype(np.int64),
@@ -496,4 +519,7 @@ def _result(
         record=record,
         reach_error=batch.reach[i].copy(),
         est_rms=np.sqrt(batch.err2[i] / (t + 1)),
+        filter_restarts=(
+            np.zeros(len(done), dtype=np.int64) if st.restarts is None else st.restarts[i].copy()
+        ),
     )

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from isapf import engine, metrics, summary
-from isapf.params import Options
+from isapf.params import Options, initial_variance
 from isapf.protocol import Keys
 from isapf.scenario import Scenario
 
@@ -145,17 +145,22 @@ def _reach(res: engine.MissionResult, i: int) -> dict[str, Any]:
     if res.reach_error is None:
         return {}
     r = res.reach_error[i]
-    return {"reach_error": [float(x) for x in r[np.isfinite(r)]]}
+    out: dict[str, Any] = {"reach_error": [float(x) for x in r[np.isfinite(r)]]}
+    if res.filter_restarts is not None:
+        out["filter_restarts"] = int(res.filter_restarts[i])
+    return out
 
 
-def beacons_used(scen: Scenario, res: engine.MissionResult) -> tuple[np.ndarray, np.ndarray]:
+def beacons_used(
+    scen: Scenario, res: engine.MissionResult, opts: Options | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """The agents' beacons the world handed out at each step (for the MC RMSE)."""
     rec = res.record
     assert rec is not None
     bp = np.empty_like(res.truth)
     bv = np.empty(res.truth.shape[:2])
     bp[0] = scen.starts()
-    bv[0] = 2.0 * scen.params.sigma_tr**2
+    bv[0] = initial_variance(scen.params, opts or Options())
     bp[1:] = rec["beacon_pos"][: res.steps]
     bv[1:] = rec["beacon_var"][: res.steps]
     return bp, bv
@@ -206,7 +211,7 @@ def run_inprocess(
         scen, opts, [seed], [z_is], record=True, faults=faults, crb_every=crb_every
     )[0]
     wall = time.monotonic() - t0
-    bp, bv = beacons_used(scen, res)
+    bp, bv = beacons_used(scen, res, opts)
     rmse = metrics.mission_rmse(
         scen, opts, seed, res.truth, bp, bv, samples=rmse_samples, progress=progress
     )
@@ -297,7 +302,7 @@ def _summary(
         nodes=[{"role": "inprocess", "id": "engine", "pid": os.getpid()}],
         faults=faults.applied(res.steps) if faults is not None else [],
         events=_count_events(res.events),
-        extra={**extra, "crb_every": crb_every},
+        extra={**extra, "crb_every": crb_every, **summary.pcrb_fields(res.pcrb)},
     )
 
 

@@ -38,11 +38,13 @@ from isapf.grid import (
     Cell,
     SweepError,
     canonical,
+    cell_fault_file,
     cell_scenario,
     cells,
     clean,
     command,
     fault_plans,
+    plan_key,
 )
 from isapf.params import POSITIONS, Options
 from isapf.runsfile import RunsWriter, read_runs, row_key, write_json
@@ -114,14 +116,21 @@ def result_row(res: engine.MissionResult, max_steps: int, wall_s: float) -> dict
 
 
 def _beyond(res: engine.MissionResult) -> dict[str, Any]:
-    """est_rms: the estimate's RMS true error over the mission; reach_error: the median true
-    distance to a waypoint at the step it was declared reached (None if none was)."""
+    """est_rms: the estimate's RMS true error over the mission; reach_error and
+    reach_error_max: the median and the largest true distance to a waypoint at the step it
+    was declared reached (None if none was); filter_restarts: the tracking filter's restarts
+    over the mission's agents (0 without the filter); pcrb_mean: the posterior CRB's mean."""
     out: dict[str, Any] = {}
     if res.est_rms is not None:
         out["est_rms"] = float(np.sqrt(np.mean(np.square(res.est_rms))))
     if res.reach_error is not None:
         r = res.reach_error[np.isfinite(res.reach_error)]
         out["reach_error"] = float(np.median(r)) if r.size else None
+        out["reach_error_max"] = float(np.max(r)) if r.size else None
+    if res.filter_restarts is not None:
+        out["filter_restarts"] = int(np.sum(res.filter_restarts))
+    if res.pcrb is not None:
+        out["pcrb_mean"] = float(np.mean(res.pcrb))
     return out
 
 
@@ -171,7 +180,7 @@ def _payloads(
     for ts in groups.values():
         c = grid[ts[0][0]]
         size = max(1, min(cap, math.ceil(len(ts) / max(1, jobs))))
-        plan = plans[c.faults]
+        plan = plans[plan_key(c)]
         if plan is not None:
             size = max(1, min(size, 8))
         for lo in range(0, len(ts), size):
@@ -300,9 +309,10 @@ def run_sweep(
             raise SweepError(f"{runs_path}: row {row_key(r)} has seed {r.get('seed')}")
         done.setdefault(row_key(r), r)
     keys = [c.key_text for c in the_cells]
-    scens, files = {}, {}
+    scens, files, ffiles = {}, {}, {}
     for i, c in enumerate(the_cells):
         scens[i], files[i] = cell_scenario(scen, c, out)
+        ffiles[i] = cell_fault_file(c, out)
     todo: list[Task] = [
         (i, c.zis, r, seed + r)
         for i, c in enumerate(the_cells)
@@ -333,7 +343,7 @@ def run_sweep(
         c = the_cells[i]
         row = {"zis": clean(c.zis), "positions": c.options.positions, "run": run, **res}
         row["cell"] = c.key
-        row["command"] = command(c, res["seed"], scen_arg, scen, files[i])
+        row["command"] = command(c, res["seed"], scen_arg, scen, files[i], ffiles[i])
         if (keys[i], run) in done:
             return  # a rerun of a lost worker's batch that had reached us already
         writer.write(row)
@@ -371,7 +381,7 @@ def run_sweep(
             aggregate_cell(
                 c,
                 [done[(keys[i], r)] for r in range(runs)],
-                command(c, seed, scen_arg, scen, files[i]),
+                command(c, seed, scen_arg, scen, files[i], ffiles[i]),
                 seed,
             )
             for i, c in enumerate(the_cells)
@@ -386,11 +396,23 @@ def run_sweep(
 
 
 def _beyond_cell(rs: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Medians over the runs of `_beyond`'s per-mission figures (runs without them skipped)."""
+    """Over the runs of `_beyond`'s per-mission figures (runs without them skipped): medians
+    of est_rms and reach_error; reach_error_p95 and reach_error_max, the 95th percentile and
+    the largest of the runs' reach_error_max (a median hides the one waypoint declared
+    reached far from it); filter_restarts, their sum, and runs_restarted, the runs with any;
+    pcrb_mean, the mean of the runs' posterior CRB means."""
     out: dict[str, Any] = {}
     for key in ("est_rms", "reach_error"):
         v = [r[key] for r in rs if r.get(key) is not None]
         out[f"{key}_median"] = float(np.median(v)) if v else None
+    m = [r["reach_error_max"] for r in rs if r.get("reach_error_max") is not None]
+    out["reach_error_p95"] = float(np.percentile(m, 95)) if m else None
+    out["reach_error_max"] = float(np.max(m)) if m else None
+    fr = [int(r["filter_restarts"]) for r in rs if r.get("filter_restarts") is not None]
+    out["filter_restarts"] = sum(fr) if fr else None
+    out["runs_restarted"] = sum(1 for x in fr if x > 0) if fr else None
+    pc = [r["pcrb_mean"] for r in rs if r.get("pcrb_mean") is not None]
+    out["pcrb_mean"] = float(np.mean(pc)) if pc else None
     return out
 
 

@@ -110,6 +110,7 @@ FLOORS: list[tuple[str, tuple[str, ...]]] = [
             "isapf.sweep_run",
             "isapf.sweep",
             "isapf.errata_studies",
+            "isapf.filter_study",
             "isapf.reproduce",
             "isapf.compare",
             "isapf.info",

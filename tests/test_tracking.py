@@ -121,30 +121,25 @@ def test_adaptive_zis(z, ang_a, ang_i, dist, radius):
         assert out == pytest.approx(0.0, abs=1e-9)
 
 
-def _nees(scen_name: str, n: int, steps: int, opts: Options = EKF, zis: float = 0.0):
-    scen = load(scen_name).with_params(max_steps=steps)
-    res = engine.simulate(scen, opts, list(range(n)), [zis] * n, record=True)
-    T = min(r.steps for r in res)
-    ne = np.stack(
-        [
-            tracking.nees(r.record["est"][: T + 1] - r.truth[: T + 1], r.record["cov"][: T + 1])
-            for r in res
-        ]
-    )
-    return ne[:, 1:]  # (runs, steps, agents)
-
-
 @pytest.mark.slow
-def test_tracking_filter_is_consistent():
-    """NEES over 100 runs: the average over runs and steps inside the 95 % band of a
-    chi-square(2) average over 100 runs (neither over- nor under-confident)."""
-    ne = _nees("noncollaborative", 100, 200)
-    n = ne.shape[0]
-    lo = (2 * n - 1.96 * math.sqrt(4 * n)) / n
-    hi = (2 * n + 1.96 * math.sqrt(4 * n)) / n
+@pytest.mark.parametrize("scen_name", ["noncollaborative", "collaborative"])
+@pytest.mark.parametrize("block", [0, 1, 2])
+def test_tracking_filter_is_consistent(scen_name: str, block: int):
+    """NEES over 100 runs of 200 steps (seeds 100 b .. 100 b + 99), both scenarios: the
+    average over runs, agents and steps inside the exact 95 % band of a consistent filter's
+    average over runs and agents, chi-square(2 R Na) / (R Na) (neither over- nor
+    under-confident); no step's average above twice its top. scripts/anees.py prints them."""
+    from scipy import stats
+
+    from isapf.filter_study import nees, nees_band
+
+    ne = nees(scen_name, list(range(100 * block, 100 * block + 100)), 200)
+    lo, hi = nees_band(ne.shape[0], ne.shape[2])
+    k = ne.shape[0] * ne.shape[2]
+    assert (lo, hi) == pytest.approx(tuple(stats.chi2.ppf([0.025, 0.975], 2 * k) / k))
     anees = float(ne.mean())
     assert lo <= anees <= hi, (anees, lo, hi)
-    per_step = ne.mean(axis=0)
+    per_step = ne.mean(axis=(0, 2))
     assert np.isfinite(per_step).all() and float(per_step.max()) < 2 * hi
 
 
@@ -248,6 +243,11 @@ def test_new_options_processes_equal_inprocess(tmp_path):
     for aid in a["agents"]:  # the world reports the true distance at "reached" as the engine
         assert a["agents"][aid]["reach_error"] == b["agents"][aid]["reach_error"]
         assert len(a["agents"][aid]["reach_error"]) == a["agents"][aid]["waypoints_reached"]
+        assert a["agents"][aid]["filter_restarts"] == b["agents"][aid]["filter_restarts"]
+    assert a["filter_restarts"] == b["filter_restarts"] is not None
+    assert a["reach_error_max"] == b["reach_error_max"] is not None
+    for k in ("pcrb_mean", "pcrb_min", "pcrb_final"):  # the world's recursion is the engine's
+        assert a[k] == b[k] is not None, k
 
 
 def test_neighbour_info_current_removes_the_delay():
@@ -273,3 +273,151 @@ def test_neighbour_info_current_is_refused_over_processes(tmp_path):
         check=False,
     )
     assert p.returncode == 2 and "--neighbour-info current" in p.stderr
+
+
+def test_start_sigma_draws_the_true_start_and_the_prior():
+    """--start-sigma S: the true starts are the scenario's plus S times keyed normals (one
+    draw per seed, agent and axis: other seeds, other starts), the agents believe the
+    scenario's start with variance 2 (sigma_tr^2 + S^2), and S = 0 is the known start."""
+    scen = load("collaborative").with_params(max_steps=30)
+    seeds = list(range(40))
+    res = engine.simulate(scen, Options(start_sigma=1.0), seeds, [0.0] * 40, record=True)
+    d = np.stack([r.truth[0] for r in res]) - scen.starts()  # (runs, agents, 2)
+    assert abs(d.std() - 1.0) < 0.2 and abs(d.mean()) < 0.3
+    assert len({tuple(x.ravel().round(9)) for x in d}) == 40
+    for r in res:  # step 0: each agent localizes from the start it believes, not the true one
+        assert np.isfinite(r.record["est"][0]).all()
+    (again,) = engine.simulate(scen, Options(start_sigma=1.0), [7], [0.0])
+    np.testing.assert_array_equal(again.truth[0], res[7].truth[0])  # keyed: not batch order
+    (known,) = engine.simulate(scen, Options(), [7], [0.0])
+    np.testing.assert_array_equal(known.truth[0], scen.starts())
+    from agent.brain import initial_state
+    from agent.config import agent_config
+
+    o = Options(start_sigma=1.0, filter="ekf")
+    cfg = agent_config(scen, o, np.zeros(2), (2,), np.arange(2))
+    st = initial_state(cfg, scen.starts())
+    np.testing.assert_array_equal(st.est, scen.starts())
+    sig2 = scen.params.sigma_tr**2 + 1.0
+    np.testing.assert_allclose(st.var, 2 * sig2)
+    np.testing.assert_allclose(st.cov, np.broadcast_to(sig2 * np.eye(2), (2, 2, 2)))
+
+
+@pytest.mark.slow
+def test_start_sigma_processes_equal_inprocess(tmp_path):
+    """--start-sigma over real processes: the world draws the true starts, the agents believe
+    the scenario's with the prior, and the truth is the in-process engine's, bit for bit."""
+    from swarm_util import run_cli, summary, swarm_name
+
+    common = [
+        "collaborative", "--zis", "0.4", "--seed", "3", "--start-sigma", "1", "--max-steps",
+        "300", "--no-plots", "--rmse-samples", "0", "--quiet",
+    ]  # fmt: skip
+    run_cli(["run", *common, "--engine", "inprocess", "--out", str(tmp_path / "in")])
+    run_cli(["run", *common, "--swarm", swarm_name("ss"), "--out", str(tmp_path / "proc")])
+    a, b = summary(tmp_path / "in"), summary(tmp_path / "proc")
+    assert b["engine"] == "processes" and a["steps"] == b["steps"]
+    assert a["truth_digest"] == b["truth_digest"]
+    assert a["options"]["start_sigma"] == b["options"]["start_sigma"] == 1.0
+    run_cli(["run", *common[:5], *common[7:], "--engine", "inprocess", "--out",
+             str(tmp_path / "known")])  # fmt: skip
+    assert summary(tmp_path / "known")["truth_digest"] != a["truth_digest"]
+
+
+@pytest.mark.slow
+def test_restart_test_false_alarms_are_rarer_than_one_in_a_million():
+    """The CUSUM's false-alarm rate per step, two ways (isapf/filter_study.py): its Markov
+    chain over chi-square(n) increments is under 1e-6 for 1 to 6 ranges at the constants; and
+    Monte Carlo of the filter's own update cost (4e5 agent-steps, 3 anchors) is chi-square(3)
+    in mean and variance, alarms at the chain's rate at the former limit 12 (~5e-5), and not
+    once at the constants. A bias of 3 sd on each of three ranges is still caught in ~3 steps."""
+    from isapf import filter_study as cs
+
+    for n in range(1, 7):
+        assert cs.alarm_rate(n) <= 1e-6, n
+    assert cs.alarm_rate(3, 0.5, 12.0) > 4e-5  # what the issue measured (one in ~20,000)
+    costs = cs.filter_costs(500, 800, 3, seed=7)
+    N = costs.size
+    assert abs(costs.mean() - 3.0) < 4 * math.sqrt(6.0 / N)
+    assert abs(costs.var() - 6.0) < 0.3
+    expect = cs.alarm_rate(3, 0.5, 12.0) * N  # ~20 alarms
+    got = cs.count_alarms(costs, 3, 0.5, 12.0)
+    assert abs(got - expect) < 4 * math.sqrt(expect) + 1, (got, expect)
+    assert cs.count_alarms(costs, 3) == 0
+    assert cs.detection_steps(3, 27.0) < 5  # 3 sd on each of 3 ranges
+    assert cs.detection_steps(3, 1e4) <= 2  # a kidnap
+
+
+def test_goal_confidence_without_the_filter_uses_the_fix_covariances_largest_eigenvalue():
+    """--goal-confidence with the per-step WLS: the margin is r_C of lambda_max of the fix's
+    covariance, not of its mean eigenvalue (trace / 2): a waypoint between the two radii is
+    not reached."""
+    from dataclasses import replace
+
+    from agent import brain
+    from agent.config import agent_config
+    from isapf import channel
+    from isapf.estimators import wls_single
+
+    scen = load("noncollaborative").with_params(max_steps=12, goal_thres=6.0)
+    seen: list = []
+    engine.simulate(scen, Options(), [4], [0.0], on_observe=lambda o, s: seen.append((o, s)))
+    obs, state = seen[10]
+    p, C = scen.params, 0.9
+    ref_pos = np.concatenate([obs.a_pos, obs.n_pos], axis=-2)
+    ref_var = np.concatenate([np.zeros(obs.a_rss.shape), obs.n_var], axis=-1)
+    mask = np.concatenate([obs.a_heard, obs.n_heard & False], axis=-1)
+    d = channel.distance(np.concatenate([obs.a_rss, obs.n_rss], axis=-1), p)
+    e = wls_single(ref_pos, ref_var, d, mask, state.beacon_pos, state.beacon_var,
+                   p.range_sd_factor)  # fmt: skip
+    lam = np.linalg.eigvalsh(e.cov[0, 0])
+    assert lam[1] > 1.2 * lam.mean()  # an anisotropic fix
+    r_max = float(tracking.confidence_radius(e.cov[0, 0], C))
+    r_mid = float(tracking.confidence_radius(0.5 * lam.sum() * np.eye(2), C))
+    assert r_mid < r_max < p.goal_thres
+    gap = 0.5 * (r_max + r_mid)  # the waypoint where d + r_mid < thres < d + r_max
+    wp = e.pos[0, 0] + np.array([p.goal_thres - gap, 0.0])
+    opts = Options(goal_confidence=C)
+    cfg = agent_config(scen, opts, np.zeros((1, 1)), (1, 1), np.arange(1))
+    cfg = replace(cfg, waypoints=np.broadcast_to(wp, cfg.waypoints.shape).copy())
+    _, rep = brain.step(cfg, state, obs)
+    np.testing.assert_array_equal(rep.est, e.pos)
+    assert rep.wp[0, 0] == 0  # lambda_max: not reached (trace / 2 would have reached it)
+    far = replace(cfg, waypoints=np.broadcast_to(e.pos[0, 0] + [p.goal_thres - r_max - 0.01, 0.0],
+                                                  cfg.waypoints.shape).copy())  # fmt: skip
+    assert brain.step(far, state, obs)[1].wp[0, 0] == 1
+
+
+def test_posterior_crb_is_the_last_block_of_the_trajectorys_information():
+    """The posterior CRB (Tichavsky's recursion, world.brain.pcrb_*) at step T is the inverse
+    of the whole trajectory's information, prior + ranges at each true position + the
+    random walk's links between steps, at its last state (the recursion is exact for additive
+    Gaussian motion); and the filter's error over runs does not beat it by much."""
+    from agent.brain import anchor_information
+
+    scen = load("noncollaborative").with_params(max_steps=30)
+    (r,) = engine.simulate(scen, Options(start_sigma=0.5), [3], [0.0])
+    assert r.pcrb is not None and r.pcrb.shape == (31,)
+    p, T = scen.params, 30
+    A = scen.anchor_positions()
+    n = 2 * (T + 1)
+    J = np.zeros((n, n))
+    J[:2, :2] = np.eye(2) / (p.sigma_tr**2 + 0.25)
+    q = 1.0 / p.sigma_tr**2
+    for t in range(T + 1):
+        f = anchor_information(r.truth[t, 0][None], A[None], np.ones((1, 3), bool), p.gamma)[0]
+        J[2 * t : 2 * t + 2, 2 * t : 2 * t + 2] += [[f[0], f[1]], [f[1], f[2]]]
+        if t < T:  # x(t+1) = x(t) + u + nu: the link's information q [[I, -I], [-I, I]]
+            i, j = slice(2 * t, 2 * t + 2), slice(2 * t + 2, 2 * t + 4)
+            J[i, i] += q * np.eye(2)
+            J[j, j] += q * np.eye(2)
+            J[i, j] -= q * np.eye(2)
+            J[j, i] -= q * np.eye(2)
+    last = np.linalg.inv(J)[-2:, -2:]
+    assert r.pcrb[T] == pytest.approx(math.sqrt(np.trace(last)), rel=1e-9)
+    # the filter, over 40 runs: its RMS error at the last step is at least near the bound
+    res = engine.simulate(scen, Options(filter="ekf", start_sigma=0.5), list(range(40)),
+                          [0.0] * 40, record=True)  # fmt: skip
+    err2 = [np.sum((x.record["est"][T] - x.truth[T]) ** 2) for x in res]
+    bound2 = [x.pcrb[T] ** 2 for x in res]
+    assert math.sqrt(np.mean(err2)) > 0.7 * math.sqrt(np.mean(bound2))

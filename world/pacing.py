@@ -12,6 +12,7 @@ import numpy as np
 
 from isapf import neighbourhood
 from isapf.observation import LinkFaults, Obs
+from isapf.params import initial_variance
 from isapf.protocol import encode
 from world import brain, links, mission
 from world.messages import ObsBytes, ObsLists, beacons_of, truth_message
@@ -49,6 +50,10 @@ class WorldSteps:
         self.dropped: set[str] = set()
         self.truth_msg = b""
         self.crb = 0.0
+        #: the posterior CRB's covariance (Tichavsky's recursion, as the in-process engine)
+        self.pcrb_P = brain.pcrb_prior(
+            w.wcfg, (1,), len(w.agents), initial_variance(w.scen.params, w.opts)
+        )
 
     def begin(self, t: int) -> bool:
         w = self.w
@@ -79,7 +84,7 @@ class WorldSteps:
             w.fault_runner.end(f)
             w.holds.ended(f)
         w.holds.hold_anchors(w.drain, w.should_stop)
-        self.beacons, fresh = beacons_of(w.presence, w.faults, w.scen, t)
+        self.beacons, fresh = beacons_of(w.presence, w.faults, w.scen, t, w.opts)
         alive = w.holds.alive_mask(w.presence.alive_mask())
         return w.faults.link_faults(t, alive, w.holds.fresh(fresh))  # type: ignore[no-any-return]
 
@@ -136,6 +141,9 @@ class WorldSteps:
         crb = self.crb
         w.record.truth.append(truth[0].copy())
         w.record.crb.append(crb)
+        if self.pcrb_P is not None:
+            self.pcrb_P, pcrb = brain.pcrb_update(w.wcfg, self.pcrb_P, truth)
+            w.record.pcrb.append(float(pcrb[0]))
         w.record.beacon_pos.append(self.beacons.agent_pos[0].copy())
         w.record.beacon_var.append(self.beacons.agent_var[0].copy())
         self.truth_msg = encode(
@@ -200,6 +208,8 @@ class WorldSteps:
         self, t: int, truth: np.ndarray, moves: mission.Moves, keep: np.ndarray
     ) -> np.ndarray:
         new = brain.transition(self.w.wcfg, t, truth, moves.u, moves.moving, self.motion)
+        if self.pcrb_P is not None:
+            self.pcrb_P = brain.pcrb_predict(self.w.wcfg, self.pcrb_P, moves.moving)
         if self.period is not None:
             self.next_tick += self.period
         return new
@@ -207,7 +217,7 @@ class WorldSteps:
 
 def run_mission(w: Any) -> None:
     """Steps until every agent is done, max_steps, or a stop (`w`: the world node)."""
-    truth = w.scen.starts()[None].copy()
+    truth = brain.true_starts(w.wcfg, w.scen.starts(), w.opts.start_sigma)
     # what start-up made stays: out of the collections, whose full passes (tens of ms once
     # the heap is large) would stall a step; only what the mission adds is walked
     gc.collect()
