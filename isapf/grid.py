@@ -362,7 +362,8 @@ def plan_text(cell: Cell) -> str | None:
         return None
     import tomllib
 
-    from isapf import tomlw
+    import tomli_w
+
     from isapf.fault_parse import _FIELDS
 
     try:
@@ -376,7 +377,7 @@ def plan_text(cell: Cell) -> str | None:
             raise GridError(f"--grid fault.{k}: no fault of {cell.faults} has the field {k}")
         for r in hit:
             r[k] = v
-    return tomlw.dumps({"faults": rows})
+    return tomli_w.dumps({"faults": rows})
 
 
 def cell_fault_file(cell: Cell, out: Path) -> str | None:
