@@ -525,6 +525,13 @@ class Snoop:
                     congestion_control=zenoh.CongestionControl.BLOCK,
                 )
                 self.oversized += 1
+            if n == 7:  # a hello for agent2: on agent1's own key (refused by the world, which
+                # reads the id off the key), and on agent2's (denied at the router)
+                hello = {"type": "hello", "role": "agent", "id": "agent2", "pid": 4242,
+                         "host": "forger", "incarnation": 99}  # fmt: skip
+                self.forger.put(f"{p}/hello/agent/agent1", encode(hello))
+                self.forger.put(f"{p}/hello/agent/agent2", encode(hello))
+                self.forged += 2
             rep = {
                 "type": "report",
                 "id": "agent2",
@@ -638,7 +645,11 @@ def test_secured_run_hides_truth_and_drops_forgeries_from_agent1(tmp_path: Path)
     assert "too_large" not in s["malformed"], s["malformed"]
     # the query body above the world's cap was refused before it was parsed, and counted
     assert [r.ok for r in snoop.big_query] == [None] and snoop.big_query[0].err is not None
-    assert s["malformed_by_node"]["world"] == {"query_too_large": 1}, s["malformed_by_node"]
+    # ... and the hello forged for agent2 on agent1's own key was refused and counted
+    assert s["malformed_by_node"]["world"] == {"query_too_large": 1, "wrong_sender": 1}, s[
+        "malformed_by_node"
+    ]
+    assert {n["id"] for n in s["nodes"] if n["role"] == "agent"} == {"agent1", "agent2"}
     # the run's directory, its logs and its secrets are its owner's only
     assert stat.S_IMODE(out.stat().st_mode) == 0o700
     assert stat.S_IMODE((out / "secrets").stat().st_mode) == 0o700
