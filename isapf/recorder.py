@@ -46,12 +46,13 @@ class Recorder:
         path: Path,
         meta: dict[str, Any],
         on_message: Callable[[str, dict[str, Any]], None] | None = None,
+        split_every: int | None = None,
     ) -> None:
         from isapf.record import RecordWriter
 
         self.session = session
         self.keys = keys
-        self.writer = RecordWriter(path, meta=meta)
+        self.writer = RecordWriter(path, meta=meta, split_every=split_every)
         self.on_message = on_message
         self.q: queue.SimpleQueue[tuple[str, bytes, int] | None] = queue.SimpleQueue()
         self.rejects = Rejects(log)
@@ -59,9 +60,9 @@ class Recorder:
         self.result: dict[str, Any] | None = None
         self.result_event = threading.Event()
         self.result_hint = threading.Event()  # a result was published (not yet confirmed)
+        #: the last truth message only: the run's truth is the world's result's, or (the world
+        #: lost) read back from the recording (`recorded_truth`), so memory stays flat
         self.last_truth: dict[str, Any] | None = None
-        self.truth: dict[int, list[list[float]]] = {}
-        self.crb: dict[int, float] = {}
         self._sub: Any = None
         self._thread = threading.Thread(target=self._loop, name="recorder", daemon=True)
         #: events (faults the launcher executes) and hellos (join progress) are handed to
@@ -138,8 +139,6 @@ class Recorder:
                 log.warning("could not record a %s message: %s", m["type"], e)
             if m["type"] == "truth":
                 self.last_truth = m
-                self.truth[m["step"]] = m["pos"]
-                self.crb[m["step"]] = m["crb"]
             elif m["type"] == "result" and key == self.keys.result:
                 # a put can be forged: the result is taken from the world's queryable
                 # (fetch_result), which the world declares before it publishes
@@ -184,6 +183,25 @@ class Recorder:
             if now >= left:
                 break
             left = now
+
+    def recorded_truth(self, na: int) -> tuple[np.ndarray, np.ndarray, int]:
+        """The truth (T, na, 2), CRB (T,) and last step of the truth messages recorded so far,
+        read back from the recording's files (what a summary has when the world is lost)."""
+        from isapf.record_reader import _iter_all
+
+        self.writer.flush()
+        pos: dict[int, Any] = {}
+        crb: dict[int, float] = {}
+        for path in self.writer.paths:
+            for kind, _topic, m, _ns in _iter_all(path):
+                if kind != "message" or not isinstance(m, dict) or m.get("type") != "truth":
+                    continue
+                step = m.get("step")
+                if isinstance(step, int) and "pos" in m:
+                    pos[step], crb[step] = m["pos"], m.get("crb", np.nan)
+        steps = sorted(pos)
+        truth = np.array([pos[t] for t in steps], dtype=np.float64).reshape(-1, na, 2)
+        return truth, np.array([crb[t] for t in steps], dtype=np.float64), (steps or [0])[-1]
 
     def write_metrics(self, crb: np.ndarray, rmse: np.ndarray | None) -> None:
         """Record step t's CRB and RMSE at the log time of step t's truth message, so that
@@ -244,12 +262,10 @@ def finish_run(
         }
     else:
         # the world is gone: summarise what the recording saw, and say so
-        steps_seen = sorted(rec.truth)
-        truth = np.array([rec.truth[t] for t in steps_seen], dtype=np.float64).reshape(-1, na, 2)
-        crb = np.array([rec.crb[t] for t in steps_seen])
+        truth, crb, steps = rec.recorded_truth(na)
         rmse = None
         nodes, agents, faults, events, by_node = [], {}, [], {}, {}
-        steps, completed = (steps_seen[-1] if steps_seen else 0), False
+        completed = False
         more = {"aborted": "world lost; summary from the recording"}
     if extra_nodes:
         have = {(n["role"], n["id"]) for n in nodes}

@@ -268,8 +268,10 @@ def waypoint_label(i: int) -> str:
     return s
 
 
-#: Link ends `Scene._link_point` keeps (a few steps' worth at 1,000 agents; then it starts over).
-_POINTS_KEPT = 65536
+#: Link ends `Scene._link_point` keeps (a few steps' worth at 1,000 agents; then it starts
+#: over). ~400 bytes each: 65,536 of them were 26 MB of a recorder's memory, filled within
+#: its first two minutes at field-16 (every step's positions are new).
+_POINTS_KEPT = 8192
 
 
 class Scene:
@@ -282,7 +284,11 @@ class Scene:
         self.colors: dict[str, tuple[float, float, float]] = {}
         for a in self.scenario.get("agents", []) or []:
             self._agent_color(str(a.get("id")))
+        #: each agent's path: every k-th true position (k doubles whenever the path would
+        #: pass 2 x max_points, so a day's run keeps as many as a minute's), then the latest
         self.paths: dict[str, list[tuple[int, float, float]]] = {}
+        #: per path: (positions seen, k, whether its last point is one of the k-th)
+        self.path_state: dict[str, tuple[int, int, bool]] = {}
         #: each path (the list in `paths`) and its points as drawn (rounded once: `_path_points`)
         self._drawn: dict[str, tuple[list[Any], list[dict[str, float]]]] = {}
         self.last_refresh: int | None = None
@@ -343,12 +349,34 @@ class Scene:
         """The path's points, rounded as the scene draws them: each once, as it comes (a path
         is redrawn whole every `path_every` steps); rebuilt if `paths` was replaced."""
         pts = self.paths.get(aid, [])
+        sample = self.path_state.get(aid, (0, 1, True))[2]
+        m = len(pts) if sample else len(pts) - 1  # the kept points (a tail is replaced)
         of, drawn = self._drawn.get(aid, (None, []))
-        if of is not pts or len(drawn) > len(pts):
+        if of is not pts or len(drawn) > m:
             drawn = []
             self._drawn[aid] = (pts, drawn)
-        drawn.extend({"x": _r(x), "y": _r(y), "z": 0.0} for _, x, y in pts[len(drawn) :])
-        return drawn
+        drawn.extend({"x": _r(x), "y": _r(y), "z": 0.0} for _, x, y in pts[len(drawn) : m])
+        if sample:
+            return drawn
+        _, x, y = pts[-1]
+        return [*drawn, {"x": _r(x), "y": _r(y), "z": 0.0}]
+
+    def _extend_path(self, aid: str, path: list[tuple[int, float, float]], pt: Any) -> None:
+        """Append the latest true position, keeping every k-th one and the last (bounded)."""
+        n, k, sample = self.path_state.get(aid, (len(path), 1, True))
+        if path and not sample:
+            path.pop()  # the previous latest, not a k-th one
+        path.append(pt)
+        sample = n % k == 0
+        n += 1
+        if len(path) > 2 * self.max_points:  # keep every 2k-th: samples[j] is position j*k
+            samples, tail = (path, None) if sample else (path[:-1], path[-1])
+            if sample and (len(samples) - 1) % 2:
+                tail = samples[-1]  # the latest stays, as the tail
+            k *= 2
+            sample = tail is None
+            self.paths[aid] = samples[::2] + ([] if tail is None else [tail])
+        self.path_state[aid] = (n, k, sample)
 
     def _path_entity(self, aid: str, ns: int) -> dict[str, Any]:
         pts = self._path_points(aid)
@@ -389,7 +417,7 @@ class Scene:
             rgb = self._agent_color(aid)
             path = self.paths.setdefault(aid, [])
             if not path or path[-1][0] < step:
-                path.append((step, x, y))
+                self._extend_path(aid, path, (step, x, y))
             rx, ry = _r(x), _r(y)
             sphere = {
                 "pose": _pose_r(rx, ry, 0.25),

@@ -115,6 +115,7 @@ class LiveState:
         old = self._scene
         self._scene = _Scene(scenario, self.path_every, self.max_path_points)
         self._scene.paths = old.paths  # keep the paths drawn so far
+        self._scene.path_state = old.path_state
 
     def _known(self, aid: str) -> bool:
         """An agent of the scenario (before it is known: one of the first MAX_AGENTS seen), so

@@ -1,5 +1,6 @@
-"""The world's event log: every event counted, kept for the result and published, except
-while the router is away (then held and published once the observers are back)."""
+"""The world's event log: every event counted for the result and published, except while
+the router is away (then held and published once the observers are back). Events are not
+kept once published: a long run's missed ticks would grow the world without bound."""
 
 from __future__ import annotations
 
@@ -26,7 +27,6 @@ class EventLog:
         self._publish = publish
         self._step = step
         self._held = held  # the router is away: nobody would hear an event
-        self.events: list[dict[str, Any]] = []
         self.counts: Counter[str] = Counter()
         self._unsent: list[dict[str, Any]] = []  # events emitted while the router was away
         self._flush_at: float | None = None  # when to publish them (observers reconnected)
@@ -44,7 +44,6 @@ class EventLog:
             "detail": detail,
             "t": time.time(),
         }
-        self.events.append(ev)
         self.counts[kind] += 1
         level = 20 if kind not in WARN_KINDS else 30
         self.log.log(level, "event %s %s %s", kind, node, detail or "")

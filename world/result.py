@@ -35,7 +35,7 @@ def agent_outcomes(
     presence: Presence, record: Record, waypoints: dict[str, list[list[float]]]
 ) -> tuple[np.ndarray, int, dict[str, dict[str, Any]]]:
     """The truth (steps+1, Na, 2), the step count and each agent's outcome."""
-    truth = np.array(record.truth).reshape(-1, len(presence.agents), 2)
+    truth = record.truth.array().reshape(-1, len(presence.agents), 2)
     steps = max(len(record.truth) - 1, 0)
     agents = {}
     for s in presence.agents.values():
@@ -98,9 +98,9 @@ def build_result(
         "aborted": aborted,
         "truth": truth.tolist(),
         "truth_digest": truth_digest(truth),
-        "crb": record.crb,
-        "beacon_pos": np.array(record.beacon_pos).tolist(),
-        "beacon_var": np.array(record.beacon_var).tolist(),
+        "crb": record.crb.tolist(),
+        "beacon_pos": record.beacon_pos.tolist(),
+        "beacon_var": record.beacon_var.tolist(),
         "agents": agents,
         "nodes": nodes(presence),
         "events": events,

@@ -5,9 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from isapf.options import BY_NAME, check
+from world.history import Spill
 
 
 @dataclass
@@ -64,11 +63,12 @@ class WorldOptions:
 
 @dataclass
 class Record:
-    """What the world keeps of the mission for its result (the summary's source)."""
+    """What the world keeps of the mission for its result (the summary's source): per step,
+    on disk (world.history), so that a long run's memory stays flat."""
 
-    truth: list[np.ndarray] = field(default_factory=list)
-    crb: list[float] = field(default_factory=list)
-    beacon_pos: list[np.ndarray] = field(default_factory=list)
-    beacon_var: list[np.ndarray] = field(default_factory=list)
+    truth: Spill = field(default_factory=Spill)  # (Na, 2) per step
+    crb: Spill = field(default_factory=Spill)  # () per step
+    beacon_pos: Spill = field(default_factory=Spill)  # (Na, 2) per step
+    beacon_var: Spill = field(default_factory=Spill)  # (Na,) per step
     #: per agent, the true distance to each waypoint at the step it was declared reached
     reach: dict[str, list[float]] = field(default_factory=dict)
