@@ -70,6 +70,27 @@ def find_mcap(run_dir_or_mcap_path: str | Path) -> Path:
     return p
 
 
+def part_name(k: int) -> str:
+    """The file name of part k of a split recording (`isapf run --split-every`): part 0 is
+    recording.mcap, then recording-00001.mcap, recording-00002.mcap, ..."""
+    return MCAP_NAME if k == 0 else f"{MCAP_NAME[: -len('.mcap')]}-{k:05d}.mcap"
+
+
+def find_mcaps(run_dir_or_mcap_path: str | Path) -> list[Path]:
+    """The files of a run's recording in order: `find_mcap`'s, and when that is
+    recording.mcap, the parts that follow it (a split recording, read as one run). A part
+    named by its own path is read alone (each part is complete on its own)."""
+    first = find_mcap(run_dir_or_mcap_path)
+    if first.name != MCAP_NAME:
+        return [first]
+    parts = [first]
+    k = 1
+    while (nxt := first.parent / part_name(k)).is_file():
+        parts.append(nxt)
+        k += 1
+    return parts
+
+
 def iter_records(f: Any) -> Iterator[Any]:
     """Every complete MCAP record of a stream in file order; stops quietly at a truncation."""
     reader = StreamReader(f, emit_chunks=True, validate_crcs=False)
@@ -94,13 +115,16 @@ def iter_records(f: Any) -> Iterator[Any]:
 
 
 def iter_messages(path: str | Path) -> Iterator[tuple[str, dict[str, Any], int]]:
-    """(topic, decoded JSON message, log_time_ns) in file order, tolerant of truncation."""
-    for kind, a, b, c in _iter_all(find_mcap(path)):
-        if kind == "message":
-            yield a, b, c
+    """(topic, decoded JSON message, log_time_ns) in file order, tolerant of truncation; a
+    split recording's parts one after the other."""
+    for part in find_mcaps(path):
+        for kind, a, b, c in _iter_all(part):
+            if kind == "message":
+                yield a, b, c
 
 
 def _iter_all(path: Path) -> Iterator[tuple[str, Any, Any, Any]]:
+    """Every record of one file, decoded: (kind, ...) (channels are per file)."""
     channels: dict[int, McapChannel] = {}
     with open(path, "rb") as f:
         for rec in iter_records(f):
@@ -133,18 +157,20 @@ def _vec2(v: Any) -> tuple[float, float]:
 
 
 def read_run(run_dir_or_mcap_path: str | Path) -> RunRecord:
-    """Read a recording (complete or cut short by a kill) into per-step arrays."""
-    path = find_mcap(run_dir_or_mcap_path)
+    """Read a recording (complete or cut short by a kill; one file or a split one's parts)
+    into per-step arrays."""
+    parts = find_mcaps(run_dir_or_mcap_path)
+    path = parts[0]
     meta: dict[str, Any] = {}
     counts: Counter[str] = Counter()
     truths: dict[int, dict[str, Any]] = {}
     reports: dict[tuple[int, str], dict[str, Any]] = {}
     metrics: dict[int, dict[str, Any]] = {}
     events: list[dict[str, Any]] = []
-    complete = False
+    footers = 0
     bad = 0
     have_metrics = False
-    for kind, a, b, c in _iter_all(path):
+    for kind, a, b, c in (r for part in parts for r in _iter_all(part)):
         if kind == "message":
             topic, msg, ns = a, b, c
             counts[topic] += 1
@@ -174,7 +200,7 @@ def read_run(run_dir_or_mcap_path: str | Path) -> RunRecord:
                 except ValueError:
                     meta[k] = v
         elif kind == "footer":
-            complete = True
+            footers += 1
         elif kind == "bad":
             bad += 1
 
@@ -250,7 +276,7 @@ def read_run(run_dir_or_mcap_path: str | Path) -> RunRecord:
         rmse=rmse,
         events=events,
         counts=dict(counts),
-        complete=complete,
+        complete=footers == len(parts),
         bad=bad,
         summary=summary,
     )

@@ -7,6 +7,7 @@ import json
 import logging
 import threading
 import time
+from array import array
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -14,7 +15,8 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 
 from isapf import __version__
-from isapf.record_consts import META_NAME, SCENE_TOPIC
+from isapf.record_consts import MAX_STEPS, META_NAME, SCENE_TOPIC
+from isapf.record_reader import part_name
 from isapf.record_schemas import (
     _jsonable,
     _schema_parts,
@@ -138,32 +140,36 @@ class RecordWriter:
         meta: dict[str, Any],
         swarm: str | None = None,
         compression: str = "auto",
-        chunk_size: int = 64 * 1024,
+        chunk_size: int = 1 << 20,
         flush_interval_s: float = 1.0,
         scene: bool = True,
         path_every: int = 25,
         max_path_points: int = 250,
+        split_every: int | None = None,
     ) -> None:
-        """Open `path` (truncating it) and write the header, metadata and scenario.json."""
+        """Open `path` (truncating it) and write the header, metadata and scenario.json.
+
+        `split_every` N: the recording is consecutive files (`path`, then
+        recording-00001.mcap, ...: `isapf.record_reader.part_name`), a new one at each truth
+        of a step that is a multiple of N; each is complete on its own (metadata, scenario,
+        schemas, the scene's statics and paths again), and the reader reads the set as one.
+        It bounds each file and what the mcap writer keeps for a file's index."""
         self.path = Path(path)
+        self.paths = [self.path]  # every file written so far (a split recording's parts)
         self.meta = dict(meta)
         self.swarm = swarm or self.meta.get("swarm")
         self._lock = threading.Lock()
         self._closed = False
-        comp = _compression(compression)  # fail before creating the file
-        self._file = _FlushingFile(self.path)
-        self._writer = Writer(
-            self._file,  # type: ignore[arg-type]
-            chunk_size=int(chunk_size),
-            compression=comp,
-        )
+        self._comp = _compression(compression)  # fail before creating the file
+        self._chunk_size = int(chunk_size)
+        if split_every is not None and split_every < 1:
+            raise ValueError(f"split_every={split_every}: expected a whole number >= 1")
+        self.split_every = split_every
+        self._part_step = 0  # the step the current part starts at
         self._flush_interval = float(flush_interval_s)
-        self._last_flush = time.monotonic()
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[tuple[str, str], int] = {}
-        self._seq: Counter[int] = Counter()
         self.counts: Counter[str] = Counter()
-        self._truth_ns: dict[int, int] = {}  # step -> log time of its truth message
+        #: step -> log time of its truth message (-1: none): 8 bytes a step, not a dict's ~100
+        self._truth_ns = array("q")
         self._last_ns = 0
         scen = self.meta.get("scenario")
         self._scene = (
@@ -172,6 +178,21 @@ class RecordWriter:
             else None
         )
         self._batch = _SceneBatch()
+        self._open(self.path)
+
+    def _open(self, path: Path) -> None:
+        """Start a file: header, metadata, scenario.json; channels and schemas anew."""
+        self._file = _FlushingFile(path)
+        self._writer = Writer(
+            self._file,  # type: ignore[arg-type]
+            chunk_size=self._chunk_size,
+            compression=self._comp,
+        )
+        self._last_flush = time.monotonic()
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[tuple[str, str], int] = {}
+        self._seq: Counter[int] = Counter()
+        scen = self.meta.get("scenario")
         w = self._writer
         w.start(profile="", library=f"isapf/{__version__}")
         w.add_metadata(META_NAME, {str(k): dumps(v).decode() for k, v in self.meta.items()})
@@ -269,16 +290,42 @@ class RecordWriter:
                 return
             if self.swarm is None and topic.startswith("isapf/"):
                 self.swarm = topic.split("/")[1]
+            step = msg.get("step") if kind == "truth" else None
+            if isinstance(step, int) and not isinstance(step, bool) and 0 <= step <= MAX_STEPS:
+                self._maybe_split(step)
+                self._note_truth(step, ns)
             self._add(topic, kind, data, ns)
             self._last_ns = max(self._last_ns, ns)
-            if kind == "truth" and isinstance(msg.get("step"), int):
-                self._truth_ns[msg["step"]] = ns
             if self._scene is not None and kind in ("truth", "report", "obs"):
                 upd = self._scene.update(kind, msg, ns)
                 if upd is not None and upd["entities"]:
                     self._add_scene(kind, upd, ns)
             if self._batch.ids and time.monotonic() - self._batch.since >= self._flush_interval:
                 self._write_scene()
+
+    def _note_truth(self, step: int, ns: int) -> None:
+        t = self._truth_ns
+        if step >= len(t) + 65536:
+            return  # (not a run's next step: a forged one must not allocate)
+        if step >= len(t):
+            t.extend([-1] * (step + 1 - len(t)))
+        t[step] = ns
+
+    def _maybe_split(self, step: int) -> None:
+        """At a truth of step k x split_every: finish this file and start the next one."""
+        n = self.split_every
+        if n is None or step % n or step <= self._part_step:
+            return
+        self._write_scene()
+        self._writer.finish()
+        self._file.flush()
+        self._file.close()
+        self._part_step = step
+        path = self.path.parent / part_name(len(self.paths))
+        self.paths.append(path)
+        self._open(path)
+        if self._scene is not None:
+            self._scene.last_refresh = None  # the next truth draws statics and paths again
 
     def metrics_topic(self) -> str:
         """isapf/<swarm>/world/metrics (swarm from the constructor, meta or the topics seen)."""
@@ -298,7 +345,9 @@ class RecordWriter:
             if self._closed:
                 return
             if log_time_ns is None:
-                log_time_ns = self._truth_ns.get(int(step), self._last_ns)
+                t = self._truth_ns
+                k = int(step)
+                log_time_ns = t[k] if 0 <= k < len(t) and t[k] >= 0 else self._last_ns
             self._add(self.metrics_topic(), "metrics", data, max(int(log_time_ns), 0))
 
     def flush(self) -> None:
