@@ -42,6 +42,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.engine == "inprocess":
         if args.mode != "lockstep":
             raise UsageError("--mode realtime needs --engine processes")
+        if args.max_steps == 0 or args.duration is not None or args.split_every is not None:
+            raise UsageError("--max-steps 0, --duration, --split-every: need --engine processes")
         s = run_inprocess(
             scen,
             opts,
@@ -89,8 +91,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             crb_every=args.crb_every,
             log_level=args.log_level,
             cpu_policy=args.cpu_policy,
-            max_steps=args.max_steps,
+            max_steps=0 if args.duration is not None and args.max_steps is None else args.max_steps,
             timeout=args.timeout,
+            duration=args.duration,
+            split_every=args.split_every,
             restart=args.restart,
             view=args.view,
             secure=args.secure,
@@ -152,6 +156,21 @@ def _print_run(s: dict[str, Any], out: Path) -> None:
     )
 
 
+def _positive(kind: Any) -> Any:
+    """An argparse type: a number of `kind` above 0."""
+
+    def parse(text: str) -> Any:
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected a number") from None
+        if not v > 0:
+            raise argparse.ArgumentTypeError(f"{text}: expected a number above 0")
+        return v
+
+    return parse
+
+
 def add_run(sub: Any) -> None:
     p = sub.add_parser(
         "run",
@@ -183,6 +202,20 @@ def add_run(sub: Any) -> None:
         "--swarm", type=swarm_name, help="swarm name (key prefix isapf/<swarm>/); default: random"
     )
     p.add_argument("--timeout", type=float, help="give up after this many seconds")
+    p.add_argument(
+        "--duration",
+        type=_positive(float),
+        metavar="SECONDS",
+        help="stop the mission this long after it started, with its summary and plots "
+        "(no step limit unless --max-steps)",
+    )
+    p.add_argument(
+        "--split-every",
+        type=_positive(int),
+        metavar="STEPS",
+        help="write the recording as consecutive files, a new one every STEPS steps "
+        "(recording.mcap, recording-00001.mcap, ...; each readable alone, read as one run)",
+    )
     p.add_argument(
         "--restart",
         choices=("never", "on-failure"),

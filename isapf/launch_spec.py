@@ -38,6 +38,10 @@ class LaunchSpec:
     cpu_policy: str = BY_NAME["cpu_policy"].default_for("run")
     max_steps: int | None = None
     timeout: float | None = None
+    #: stop the mission (its summary written) this many seconds after it started
+    duration: float | None = None
+    #: a recording of consecutive files, a new one every this many steps (RecordWriter)
+    split_every: int | None = None
     restart: str = "never"
     view: int | None = None  # serve the run live on this port (`isapf view` beside it)
     secure: bool = False

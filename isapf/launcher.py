@@ -124,6 +124,7 @@ class Launcher(RunProgress):
                 swarm=self.swarm,
             ),
             on_message=self._on_message,
+            split_every=s.split_every,
         ).start()
 
     def start_nodes(self) -> None:
@@ -208,7 +209,7 @@ class Launcher(RunProgress):
                 from tqdm import tqdm
 
                 self._progress = tqdm(
-                    total=(s.max_steps or s.scen.params.max_steps),
+                    total=_bar_total(s),
                     unit="step",
                     file=sys.stderr,
                     dynamic_ncols=True,
@@ -314,6 +315,14 @@ class Launcher(RunProgress):
                 )
                 if s.restart == "on-failure" and code not in (0, None):
                     self.procs.restart(c.role, c.id)
+            if (
+                s.duration is not None
+                and self._started_at is not None
+                and time.monotonic() - self._started_at >= s.duration
+            ):  # the mission's time is up: it stops as if by `isapf ctl stop`
+                self._graceful_stop()
+                if rec.result is not None or rec.fetch_result(timeout=2.0) is not None:
+                    break
             if s.timeout is not None and time.monotonic() - t0 > s.timeout:
                 self._graceful_stop()
                 return f"the run did not finish within --timeout {s.timeout:g} s"
@@ -342,3 +351,10 @@ class Launcher(RunProgress):
                 pass
         if self.recorder is not None:
             self.recorder.result_event.wait(3.0)
+
+
+def _bar_total(s: LaunchSpec) -> int | None:
+    """The step bar's length: the step limit (None: --max-steps 0, no limit)."""
+    if s.max_steps == 0:
+        return None
+    return s.max_steps or s.scen.params.max_steps

@@ -18,7 +18,7 @@ from swarm_util import run_cli
         (["ctl", "fault"], "needs KEY=VALUE fields"),
         (["ctl", "fault", "kind"], "'kind' is not KEY=VALUE"),
         (["world", "noncollaborative", "--estimator", "joint"], "--estimator joint is central"),
-        (["world", "noncollaborative", "--max-steps", "0"], "--max-steps 0: must be >= 1"),
+        (["world", "noncollaborative", "--max-steps", "-1"], "--max-steps -1: must be >= 0"),
     ],
 )
 def test_bad_node_and_ctl_arguments_exit_2(args: list[str], needle: str):
@@ -52,4 +52,5 @@ def test_every_help_reads_well():
     run = " ".join(sub.choices["run"].format_help().split())
     assert "--zis ZIS information-seeking weight z_is (Eq. 20), in [0, 2]" in run
     assert "(default: 0.0; env ISAPF_ZIS)" in run
-    assert "--max-steps MAX_STEPS mission duration limit (default: the scenario's; env" in run
+    assert "--max-steps MAX_STEPS mission duration limit (steps; 0: none, until `isapf ctl" in run
+    assert "stop` or Ctrl-C) (default: the scenario's; env" in run

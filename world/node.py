@@ -21,6 +21,7 @@ import zenoh
 from isapf.faults import FaultPlan
 from isapf.params import Options
 from isapf.protocol import BadMessage, decode, encode
+from isapf.record_consts import MAX_STEPS
 from isapf.scenario import Scenario
 from isapf.zsession import Inbox, NodeShell
 from world import brain
@@ -63,6 +64,8 @@ class WorldNode(NodeShell):
         self.z_is = float(z_is)
         self.wopts = wopts
         self.max_steps = wopts.max_steps if wopts.max_steps is not None else scen.params.max_steps
+        if self.max_steps == 0:  # no step limit: until `isapf ctl stop` or Ctrl-C
+            self.max_steps = MAX_STEPS
         self.faults = faults or FaultPlan.empty(scen)
         self.faults.seed = int(seed)
         self.faults.set_realtime(wopts.mode == "realtime")
