@@ -41,12 +41,18 @@ def acl_enabled(cfg: zenoh.Config) -> bool:
 
 
 def count_denials(log_path: str | Path) -> int | None:
-    """Messages the router's ACL denied, read off its log (None without a log)."""
-    try:
-        with open(log_path, errors="replace") as f:
-            return sum(DENIED in line for line in f)
-    except OSError:
-        return None
+    """Messages the router's ACL denied, read off its log and the log's rotated files
+    (isapf.zsession.LOG_MAX_BYTES; None without a log)."""
+    p = Path(log_path)
+    n = None
+    for f in [p, *(p.with_name(f"{p.name}.{k}") for k in range(1, 10))]:
+        try:
+            with open(f, errors="replace") as fh:
+                n = (n or 0) + sum(DENIED in line for line in fh)
+        except OSError:
+            if f is p:
+                return None
+    return n
 
 
 def run_router(

@@ -11,6 +11,7 @@ import contextlib
 import ctypes
 import faulthandler
 import logging
+import logging.handlers
 import os
 import signal
 import socket
@@ -353,10 +354,68 @@ class NodeShell(NodeFaults):
             self.close()
 
 
+#: A node's log (its stderr, when that is a file: the run directory's logs/ROLE-ID.log) is
+#: rotated once it passes this size: ROLE-ID.log.1 ... .LOG_BACKUPS, the oldest dropped.
+#: ISAPF_LOG_MAX_BYTES overrides it (0: never rotate).
+LOG_MAX_BYTES = 64 << 20
+LOG_BACKUPS = 3
+
+
+class RotatingStderr(logging.handlers.RotatingFileHandler):
+    """The log records of a node whose stderr is a file, rotated by size; at each rollover
+    the process's stderr (and stdout, if it was the same file) moves to the new file too, so
+    that native (Zenoh) output and tracebacks follow it."""
+
+    def __init__(self, path: str, max_bytes: int, fds: tuple[int, ...]) -> None:
+        super().__init__(path, maxBytes=max_bytes, backupCount=LOG_BACKUPS, encoding="utf-8")
+        self.fds = fds
+
+    def doRollover(self) -> None:
+        with contextlib.suppress(OSError, ValueError):
+            sys.stderr.flush()
+        super().doRollover()
+        if self.stream is not None:
+            for fd in self.fds:
+                with contextlib.suppress(OSError):
+                    os.dup2(self.stream.fileno(), fd)
+
+
+def _stderr_file() -> tuple[str, tuple[int, ...]] | None:
+    """The regular file that fd 2 writes to, and the fds (1, 2) that write to it."""
+    import stat
+
+    try:
+        st = os.fstat(2)
+        path = os.readlink("/proc/self/fd/2")
+    except OSError:
+        return None
+    if not stat.S_ISREG(st.st_mode) or not os.path.isabs(path) or path.endswith(" (deleted)"):
+        return None
+    fds = [2]
+    with contextlib.suppress(OSError):
+        o = os.fstat(1)
+        if (o.st_dev, o.st_ino) == (st.st_dev, st.st_ino):
+            fds.append(1)
+    return path, tuple(fds)
+
+
 def setup_logging(level: str, role: str, node_id: str) -> None:
+    """The node's log: stderr, rotated by size when it is a file (`LOG_MAX_BYTES`)."""
+    fmt = f"%(asctime)s {role}/{node_id} %(levelname)s %(message)s"
+    lvl = getattr(logging, str(level).upper(), logging.INFO)
+    try:
+        max_bytes = int(os.environ.get("ISAPF_LOG_MAX_BYTES", LOG_MAX_BYTES))
+    except ValueError:
+        max_bytes = LOG_MAX_BYTES
+    target = _stderr_file() if max_bytes > 0 else None
+    if target is not None:
+        h = RotatingStderr(target[0], max_bytes, target[1])
+        h.setFormatter(logging.Formatter(fmt))
+        logging.basicConfig(level=lvl, handlers=[h], force=True)
+        return
     logging.basicConfig(
-        level=getattr(logging, str(level).upper(), logging.INFO),
-        format=f"%(asctime)s {role}/{node_id} %(levelname)s %(message)s",
+        level=lvl,
+        format=fmt,
         stream=sys.stderr,
         force=True,  # the CLI configured a default before the role was known
     )
