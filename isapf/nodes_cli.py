@@ -100,8 +100,10 @@ def cmd_world(args: argparse.Namespace) -> int:
         raise UsageError("a scenario is required (or ISAPF_SCENARIO)")
     scen = load_scenario(args.scenario)
     _start(args, "world", "world", scen)
-    if args.max_steps is not None:
-        scen = scen.with_params(max_steps=args.max_steps)
+    if args.max_steps is not None:  # (0: no limit; the nodes are told the largest step)
+        from isapf.record_consts import MAX_STEPS
+
+        scen = scen.with_params(max_steps=args.max_steps or MAX_STEPS)
     opts = options.options_from(args)
     options.check_processes(opts)
     faults = run_plan(scen, args.faults, args.mode)

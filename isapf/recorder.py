@@ -238,7 +238,16 @@ def finish_run(
 
     res = rec.result
     na = len(scen.agents)
-    if res is not None:
+    digest = None
+    if res is not None and res.get("truth") is None:
+        # a run too long for its result to carry the arrays (world.result.RESULT_AGENT_STEPS):
+        # the world's digest, and no Monte-Carlo RMSE (it would need every step's beacons)
+        truth, digest = None, str(res["truth_digest"])
+        crb = np.array(res["crb"], dtype=np.float64)
+        if rmse_samples > 0:
+            log.warning("a run of %s steps has no post-mission RMSE", res.get("steps"))
+        rmse = None
+    elif res is not None:
         truth = np.array(res["truth"], dtype=np.float64).reshape(-1, na, 2)
         crb = np.array(res["crb"], dtype=np.float64)
         bp = np.array(res["beacon_pos"], dtype=np.float64).reshape(-1, na, 2)
@@ -246,6 +255,8 @@ def finish_run(
         rmse = metrics.mission_rmse(
             scen, opts, seed, truth, bp, bv, samples=rmse_samples, progress=progress
         )
+        del bp, bv
+    if res is not None:
         rec.write_metrics(crb, rmse)
         nodes = list(res["nodes"])
         agents = res["agents"]
@@ -283,6 +294,7 @@ def finish_run(
         wall_s=wall_s,
         agents=agents,
         truth=truth,
+        truth_digest=digest,
         crb=crb,
         rmse=rmse,
         nodes=nodes,

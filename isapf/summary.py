@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from isapf import __version__
-from isapf.digest import truth_digest
+from isapf.digest import truth_digest as _digest
 from isapf.params import Options
 from isapf.scenario import Scenario
 
@@ -41,15 +41,20 @@ def build(
     completed: bool,
     wall_s: float,
     agents: dict[str, dict[str, Any]],
-    truth: np.ndarray,
+    truth: np.ndarray | None,
     crb: np.ndarray,
     rmse: np.ndarray | None,
     nodes: list[dict[str, Any]],
     faults: list[dict[str, Any]] | None = None,
     events: dict[str, int] | None = None,
     extra: dict[str, Any] | None = None,
+    truth_digest: str | None = None,
 ) -> dict[str, Any]:
-    """The summary dict: the contract's fields first, then what else a user wants to see."""
+    """The summary dict: the contract's fields first, then what else a user wants to see.
+    `truth_digest`: the digest of a truth not given (None: a run too long to carry it)."""
+    if truth_digest is None:
+        assert truth is not None, "a truth or its digest"
+        truth_digest = _digest(truth)
     crb = np.asarray(crb, dtype=np.float64)
     s: dict[str, Any] = {
         "scenario": scen.name,
@@ -68,7 +73,7 @@ def build(
         "crb_mean": float(np.mean(crb)) if crb.size else None,
         "crb_min": float(np.min(crb)) if crb.size else None,
         "rmse_mean": float(np.mean(rmse)) if rmse is not None and len(rmse) else None,
-        "truth_digest": truth_digest(truth),
+        "truth_digest": truth_digest,
         "nodes": nodes,
         "faults": faults or [],
         "events": dict(events or {}),

@@ -195,3 +195,36 @@ def test_node_log_rotates_by_size(tmp_path: Path):
     text = log.read_text()
     assert "line 0399" in text and text.endswith("native after\n")
     assert "line 0000" not in "".join((tmp_path / n).read_text() for n in files)
+
+
+def test_a_long_runs_result_has_the_digest_and_outcomes_without_the_arrays(monkeypatch):
+    """Past RESULT_AGENT_STEPS the world's result carries the truth's digest (the same
+    sha256), each agent's path length (the same up to the order of the sum) and final error,
+    not the arrays; below it, the truth as before."""
+    from types import SimpleNamespace
+
+    from isapf.digest import truth_digest
+    from world import result
+    from world.state import AgentSlot, Record
+
+    rng = np.random.default_rng(5)
+    truth = np.cumsum(rng.normal(0, 0.2, (3001, 4, 2)), axis=0)
+    rec = Record()
+    for row in truth:
+        rec.truth.append(row)
+    slots = {
+        f"a{k}": AgentSlot(f"a{k}", k, report={"est": [1.0, 2.0], "wp": 1, "done": False})
+        for k in range(4)
+    }
+    presence = SimpleNamespace(agents=slots)
+    wps = {a: [[0.0, 0.0]] for a in slots}
+    whole, d0, steps0, ag0 = result.agent_outcomes(presence, rec, wps)
+    assert whole is not None and whole.tobytes() == truth.tobytes() and steps0 == 3000
+    assert d0 == truth_digest(truth)
+    monkeypatch.setattr(result, "RESULT_AGENT_STEPS", 1000)
+    monkeypatch.setattr(rec.truth, "blocks", lambda: rec.truth.__class__.blocks(rec.truth, 4096))
+    none, d1, steps1, ag1 = result.agent_outcomes(presence, rec, wps)
+    assert none is None and d1 == d0 and steps1 == steps0
+    for a in slots:
+        assert ag1[a]["path_length"] == pytest.approx(ag0[a]["path_length"], rel=1e-12)
+        assert ag1[a]["final_error"] == ag0[a]["final_error"]

@@ -64,8 +64,10 @@ def _ctl(ep: str, swarm: str, *args: str) -> tuple[int, dict | str]:
     return (0, json.loads(p.stdout)) if p.returncode == 0 else (p.returncode, p.stderr)
 
 
-def _start(out: Path, *extra: str, ep: str | None = None, sw: str | None = None):
-    args = [*ISAPF, "run", "collaborative", "--zis", "1.5", "--mode", "realtime", "--rate", "20"]
+def _start(
+    out: Path, *extra: str, ep: str | None = None, sw: str | None = None, scen="collaborative"
+):
+    args = [*ISAPF, "run", str(scen), "--zis", "1.5", "--mode", "realtime", "--rate", "20"]
     args += ["--rmse-samples", "0", "--quiet", "--out", str(out), *extra]
     if ep is not None and sw is not None:
         args += ["--listen", ep, "--swarm", sw]
@@ -84,20 +86,24 @@ def _wait_step(ep: str, sw: str, step: int, timeout: float = 90.0) -> dict:
 
 
 def test_no_step_limit_runs_until_ctl_stop_then_writes_summary_and_plots(tmp_path: Path):
-    """`--max-steps 0`: the mission passes the scenario's max_steps (collaborative: 400; z_is
-    1.5 keeps the agents from finishing) and goes on until `isapf ctl stop`; then the run
-    exits 0 with its summary (every step's truth, its digest that of the recording's truth)
-    and plots, its recording split in files of 150 steps read as one run."""
+    """`--max-steps 0`: the mission passes the scenario's max_steps (collaborative's, made
+    100; z_is 1.5 keeps the agents from finishing) and goes on until `isapf ctl stop`; then
+    the run exits 0 with its summary (its digest that of the recording's truth) and plots,
+    its recording split in files of 50 steps read as one run."""
     from isapf.digest import truth_digest
     from isapf.record import find_mcaps, read_run
     from isapf.zsession import free_port
 
+    toml = (ROOT / "isapf" / "scenarios" / "collaborative.toml").read_text()
+    assert "max_steps = 2000" in toml
+    scen = tmp_path / "short.toml"
+    scen.write_text(toml.replace("max_steps = 2000", "max_steps = 100"))
     ep, sw = f"tcp/127.0.0.1:{free_port()}", swarm_name("nolimit")
     out = tmp_path / "run"
-    proc = _start(out, "--max-steps", "0", "--split-every", "150", ep=ep, sw=sw)
+    proc = _start(out, "--max-steps", "0", "--split-every", "50", ep=ep, sw=sw, scen=scen)
     try:
-        st = _wait_step(ep, sw, 460)
-        assert st["max_steps"] > 400
+        st = _wait_step(ep, sw, 160)
+        assert st["max_steps"] > 100
         assert _ctl(ep, sw, "stop")[0] == 0
         _, err = proc.communicate(timeout=120)
         assert proc.returncode == 0, err[-3000:]
@@ -105,13 +111,14 @@ def test_no_step_limit_runs_until_ctl_stop_then_writes_summary_and_plots(tmp_pat
         if proc.poll() is None:
             kill_tree(proc.pid)
     s = summary(out)
-    assert s["steps"] >= 460 and not s["completed"] and s["events"].get("stopped") == 1
+    assert s["steps"] >= 160 and not s["completed"] and s["events"].get("stopped") == 1
     parts = find_mcaps(out)
     assert len(parts) >= 4 and parts[1].name == "recording-00001.mcap"
     rec = read_run(out)
     assert rec.complete and rec.steps >= s["steps"]
     assert truth_digest(rec.truth[: s["steps"] + 1]) == s["truth_digest"]
-    assert (out / "plots").is_dir() and any((out / "plots").iterdir())
+    for png in ("paths.png", "crb.png", "forces.png"):
+        assert (out / png).stat().st_size > 0, png
 
 
 def test_duration_stops_the_mission_and_ctrl_c_writes_the_summary(tmp_path: Path):

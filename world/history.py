@@ -10,6 +10,7 @@ variances, 8 per step for the CRB.
 from __future__ import annotations
 
 import tempfile
+from collections.abc import Iterator
 from typing import IO
 
 import numpy as np
@@ -72,6 +73,21 @@ class Spill:
         self._f.seek(0)
         data = self._f.read()
         return np.frombuffer(data, dtype=np.float64).reshape(self._n, *shape).copy()
+
+    def blocks(self, max_bytes: int = 16 << 20) -> Iterator[np.ndarray]:
+        """The rows in order, as arrays (k, *shape) of at most `max_bytes` each."""
+        if self._n == 0 or self._shape is None:
+            return
+        self._write()
+        assert self._f is not None
+        self._f.flush()
+        row = 8 * int(np.prod(self._shape, dtype=np.int64))
+        per = max(1, max_bytes // max(row, 1))
+        for start in range(0, self._n, per):
+            k = min(per, self._n - start)
+            self._f.seek(start * row)
+            data = self._f.read(k * row)
+            yield np.frombuffer(data, dtype=np.float64).reshape(k, *self._shape).copy()
 
     def tolist(self) -> list[object]:
         """`array().tolist()`: what a JSON result carries."""

@@ -31,19 +31,60 @@ def nodes(presence: Presence) -> list[dict[str, Any]]:
     return out
 
 
+#: A result carries the run's arrays (truth, beacons) up to this many agent-steps (~100 MB
+#: of message, field-100 at 10 Hz for 28 minutes); a longer run's result carries their digest
+#: and outcomes only, computed a block at a time (`truth` None: the summary has no
+#: Monte-Carlo RMSE), so that the end of a day's run fits in memory and in one message.
+RESULT_AGENT_STEPS = 1_000_000
+
+
+def _long_outcomes(record: Record, na: int) -> tuple[str, np.ndarray, np.ndarray | None]:
+    """A long run's truth digest, each agent's path length and last true position, read a
+    block of steps at a time (the digest is the same; the path a sum in another order)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    path = np.zeros(na)
+    last: np.ndarray | None = None
+    for block in record.truth.blocks():
+        b = block.reshape(-1, na, 2)
+        h.update(np.ascontiguousarray(b).tobytes())
+        seq = b if last is None else np.concatenate([last[None], b])
+        path += np.sqrt((np.diff(seq, axis=0) ** 2).sum(axis=-1)).sum(axis=0)
+        last = b[-1].copy()
+    return h.hexdigest(), path, last
+
+
 def agent_outcomes(
     presence: Presence, record: Record, waypoints: dict[str, list[list[float]]]
-) -> tuple[np.ndarray, int, dict[str, dict[str, Any]]]:
-    """The truth (steps+1, Na, 2), the step count and each agent's outcome."""
-    truth = record.truth.array().reshape(-1, len(presence.agents), 2)
+) -> tuple[np.ndarray | None, str, int, dict[str, dict[str, Any]]]:
+    """The truth (steps+1, Na, 2) (None: a run longer than RESULT_AGENT_STEPS), its digest,
+    the step count and each agent's outcome."""
+    na = len(presence.agents)
     steps = max(len(record.truth) - 1, 0)
+    truth: np.ndarray | None = None
+    if len(record.truth) * na <= RESULT_AGENT_STEPS:
+        truth = record.truth.array().reshape(-1, na, 2)
+        digest = truth_digest(truth)
+    else:
+        digest, paths, last = _long_outcomes(record, na)
     agents = {}
     for s in presence.agents.values():
         r = s.report or {}
-        tr = truth[:, s.index]
-        path = float(np.sqrt((np.diff(tr, axis=0) ** 2).sum(axis=-1)).sum()) if len(tr) else 0.0
+        if truth is not None:
+            tr = truth[:, s.index]
+            n = len(tr)
+            path = float(np.sqrt((np.diff(tr, axis=0) ** 2).sum(axis=-1)).sum()) if n else 0.0
+            end = tr[-1] if n else None
+        else:
+            path = float(paths[s.index])
+            end = None if last is None else last[s.index]
         done = bool(r.get("done", False))
-        fe = float(np.sqrt(((np.array(r["est"]) - tr[-1]) ** 2).sum())) if r and len(tr) else None
+        fe = (
+            float(np.sqrt(((np.array(r["est"]) - end) ** 2).sum()))
+            if r and end is not None
+            else None
+        )
         agents[s.id] = {
             "completed": done,
             "steps": int(_done_step(r, record)) if done else steps,
@@ -52,7 +93,7 @@ def agent_outcomes(
             "final_error": fe,
             "reach_error": list(record.reach.get(s.id, [])),
         }
-    return truth, steps, agents
+    return truth, digest, steps, agents
 
 
 def note_reached(
@@ -90,17 +131,18 @@ def build_result(
     wall: float,
     run_id: str,
 ) -> dict[str, Any]:
-    truth, steps, agents = agent_outcomes(presence, record, waypoints)
+    truth, digest, steps, agents = agent_outcomes(presence, record, waypoints)
     by_node = presence.malformed_by_node()
+    whole = truth is not None
     return {
         "steps": steps,
         "completed": bool(completed and not aborted),
         "aborted": aborted,
-        "truth": truth.tolist(),
-        "truth_digest": truth_digest(truth),
+        "truth": truth.tolist() if truth is not None else None,
+        "truth_digest": digest,
         "crb": record.crb.tolist(),
-        "beacon_pos": record.beacon_pos.tolist(),
-        "beacon_var": record.beacon_var.tolist(),
+        "beacon_pos": record.beacon_pos.tolist() if whole else None,
+        "beacon_var": record.beacon_var.tolist() if whole else None,
         "agents": agents,
         "nodes": nodes(presence),
         "events": events,
