@@ -198,31 +198,41 @@ def test_node_log_rotates_by_size(tmp_path: Path):
 
 
 def test_a_long_runs_result_has_the_digest_and_outcomes_without_the_arrays(monkeypatch):
-    """Past RESULT_AGENT_STEPS the world's result carries the truth's digest (the same
-    sha256), each agent's path length (the same up to the order of the sum) and final error,
-    not the arrays; below it, the truth as before."""
+    """Past RESULT_AGENT_STEPS the world streams the truth: its result carries the same
+    digest, each agent's path length (the same up to the order of the sum) and final error,
+    not the arrays, whose files are dropped; below it, the truth as before."""
     from types import SimpleNamespace
 
     from isapf.digest import truth_digest
-    from world import result
+    from world import history, result, state
     from world.state import AgentSlot, Record
 
     rng = np.random.default_rng(5)
     truth = np.cumsum(rng.normal(0, 0.2, (3001, 4, 2)), axis=0)
-    rec = Record()
-    for row in truth:
-        rec.truth.append(row)
     slots = {
         f"a{k}": AgentSlot(f"a{k}", k, report={"est": [1.0, 2.0], "wp": 1, "done": False})
         for k in range(4)
     }
     presence = SimpleNamespace(agents=slots)
     wps = {a: [[0.0, 0.0]] for a in slots}
+
+    def recorded() -> Record:
+        rec = Record()
+        for t, row in enumerate(truth):
+            rec.add(row, 0.1 * t, row + 0.5, np.ones(4))
+        return rec
+
+    rec = recorded()
     whole, d0, steps0, ag0 = result.agent_outcomes(presence, rec, wps)
-    assert whole is not None and whole.tobytes() == truth.tobytes() and steps0 == 3000
-    assert d0 == truth_digest(truth)
-    monkeypatch.setattr(result, "RESULT_AGENT_STEPS", 1000)
-    monkeypatch.setattr(rec.truth, "blocks", lambda: rec.truth.__class__.blocks(rec.truth, 4096))
+    assert rec.streamed is None and whole is not None and whole.tobytes() == truth.tobytes()
+    assert d0 == truth_digest(truth) and steps0 == 3000
+    monkeypatch.setattr(state, "RESULT_AGENT_STEPS", 1000)
+    monkeypatch.setattr(history, "BUFFER_BYTES", 512)  # rows reach the file before the bound
+    real = history.Spill.blocks
+    monkeypatch.setattr(history.Spill, "blocks", lambda self: real(self, 4096))  # many blocks
+    rec = recorded()
+    assert rec.streamed is not None and rec.n == 3001 and rec.crb.tolist()[-1] == 300.0
+    assert all(sp._f is None for sp in (rec.truth, rec.beacon_pos, rec.beacon_var))
     none, d1, steps1, ag1 = result.agent_outcomes(presence, rec, wps)
     assert none is None and d1 == d0 and steps1 == steps0
     for a in slots:

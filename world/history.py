@@ -1,5 +1,6 @@
 """A mission's per-step arrays kept on disk, not in the heap: the world's memory stays flat
-however long a run goes (issue 27), and the result still carries every step.
+however long a run goes (issue 27), and the result still carries every step (up to its
+bound: world.state.RESULT_AGENT_STEPS; past it, `StreamedTruth`).
 
 Each `Spill` appends fixed-shape float64 rows to an unlinked temporary file (page cache, not
 the process's resident memory) and reads them back, bit for bit, when the result is built:
@@ -9,6 +10,7 @@ variances, 8 per step for the CRB.
 
 from __future__ import annotations
 
+import hashlib
 import tempfile
 from collections.abc import Iterator
 from typing import IO
@@ -94,6 +96,37 @@ class Spill:
         return list(self.array().tolist())
 
     def close(self) -> None:
+        """Drop the rows (the file is freed); `len` and `last` stay."""
         if self._f is not None:
             self._f.close()
             self._f = None
+        self._buf, self._buffered = [], 0
+
+
+class StreamedTruth:
+    """A run's truth past the bound of what its result carries: the sha256 of every row so
+    far (the truth digest: rows in order are the array's C-order bytes), each agent's path
+    length and the last row, updated a step at a time; nothing else is kept."""
+
+    def __init__(self, spill: Spill, na: int) -> None:
+        """Start from the rows `spill` holds (read a block at a time)."""
+        self.h = hashlib.sha256()
+        self.path = np.zeros(na)
+        self.last: np.ndarray | None = None
+        self.na = na
+        for block in spill.blocks():
+            b = block.reshape(-1, na, 2)
+            self.h.update(np.ascontiguousarray(b).tobytes())
+            seq = b if self.last is None else np.concatenate([self.last[None], b])
+            self.path += np.sqrt((np.diff(seq, axis=0) ** 2).sum(axis=-1)).sum(axis=0)
+            self.last = b[-1].copy()
+
+    def append(self, row: np.ndarray) -> None:
+        r = np.array(row, dtype=np.float64).reshape(self.na, 2)
+        self.h.update(r.tobytes())
+        if self.last is not None:
+            self.path += np.sqrt(((r - self.last) ** 2).sum(axis=-1))
+        self.last = r
+
+    def digest(self) -> str:
+        return self.h.hexdigest()

@@ -360,7 +360,7 @@ class WorldNode(NodeShell):
             completed=completed,
             aborted=aborted,
             events=dict(self.events.counts),
-            faults=self.faults.applied(max(len(self.record.truth) - 1, 0)),
+            faults=self.faults.applied(max(self.record.n - 1, 0)),
             mode=self.wopts.mode,
             wall=time.monotonic() - (self.loop_t0 or self._t0),
             run_id=self.run_id,

@@ -133,10 +133,7 @@ class WorldSteps:
         if t % w.wopts.crb_every == 0:  # (else the last value holds: --crb-every)
             self.crb = float(brain.true_crb(w.wcfg, truth)[0])
         crb = self.crb
-        w.record.truth.append(truth[0])  # (copied: world.history)
-        w.record.crb.append(crb)
-        w.record.beacon_pos.append(self.beacons.agent_pos[0])
-        w.record.beacon_var.append(self.beacons.agent_var[0])
+        w.record.add(truth[0], crb, self.beacons.agent_pos[0], self.beacons.agent_var[0])
         self.truth_msg = encode(truth_message(t, list(w.agents), truth, crb, obs))
         w.truth_pub.put(self.truth_msg)
         # keyed draws of this step's motion and the next step's RSS, also while they compute

@@ -31,54 +31,32 @@ def nodes(presence: Presence) -> list[dict[str, Any]]:
     return out
 
 
-#: A result carries the run's arrays (truth, beacons) up to this many agent-steps (~100 MB
-#: of message, field-100 at 10 Hz for 28 minutes); a longer run's result carries their digest
-#: and outcomes only, computed a block at a time (`truth` None: the summary has no
-#: Monte-Carlo RMSE), so that the end of a day's run fits in memory and in one message.
-RESULT_AGENT_STEPS = 1_000_000
-
-
-def _long_outcomes(record: Record, na: int) -> tuple[str, np.ndarray, np.ndarray | None]:
-    """A long run's truth digest, each agent's path length and last true position, read a
-    block of steps at a time (the digest is the same; the path a sum in another order)."""
-    import hashlib
-
-    h = hashlib.sha256()
-    path = np.zeros(na)
-    last: np.ndarray | None = None
-    for block in record.truth.blocks():
-        b = block.reshape(-1, na, 2)
-        h.update(np.ascontiguousarray(b).tobytes())
-        seq = b if last is None else np.concatenate([last[None], b])
-        path += np.sqrt((np.diff(seq, axis=0) ** 2).sum(axis=-1)).sum(axis=0)
-        last = b[-1].copy()
-    return h.hexdigest(), path, last
-
-
 def agent_outcomes(
     presence: Presence, record: Record, waypoints: dict[str, list[list[float]]]
 ) -> tuple[np.ndarray | None, str, int, dict[str, dict[str, Any]]]:
-    """The truth (steps+1, Na, 2) (None: a run longer than RESULT_AGENT_STEPS), its digest,
-    the step count and each agent's outcome."""
+    """The truth (steps+1, Na, 2) (None: a run past RESULT_AGENT_STEPS, streamed), its
+    digest, the step count and each agent's outcome."""
     na = len(presence.agents)
-    steps = max(len(record.truth) - 1, 0)
+    steps = max(record.n - 1, 0)
+    long = record.streamed
     truth: np.ndarray | None = None
-    if len(record.truth) * na <= RESULT_AGENT_STEPS:
+    if long is None:
         truth = record.truth.array().reshape(-1, na, 2)
         digest = truth_digest(truth)
     else:
-        digest, paths, last = _long_outcomes(record, na)
+        digest = long.digest()
     agents = {}
     for s in presence.agents.values():
         r = s.report or {}
-        if truth is not None:
+        if long is None:
+            assert truth is not None
             tr = truth[:, s.index]
             n = len(tr)
             path = float(np.sqrt((np.diff(tr, axis=0) ** 2).sum(axis=-1)).sum()) if n else 0.0
             end = tr[-1] if n else None
-        else:
-            path = float(paths[s.index])
-            end = None if last is None else last[s.index]
+        else:  # (the same sum in another order: blocks, then step by step)
+            path = float(long.path[s.index])
+            end = None if long.last is None else long.last[s.index]
         done = bool(r.get("done", False))
         fe = (
             float(np.sqrt(((np.array(r["est"]) - end) ** 2).sum()))
@@ -115,7 +93,7 @@ def note_reached(
 def _done_step(report: dict[str, Any], record: Record) -> int:
     """The step at which an agent completed its mission (its mission duration)."""
     ds = int(report.get("done_step", -1))
-    return ds if ds >= 0 else len(record.truth) - 1
+    return ds if ds >= 0 else record.n - 1
 
 
 def build_result(

@@ -5,8 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from isapf.options import BY_NAME, check
-from world.history import Spill
+from world.history import Spill, StreamedTruth
 
 
 @dataclass
@@ -61,6 +63,14 @@ class WorldOptions:
             check(BY_NAME[name], getattr(self, name), f"world option {name}")
 
 
+#: A result carries the run's arrays (truth, beacons) up to this many agent-steps (~100 MB
+#: of message: field-100 at 10 Hz for 28 minutes). Past it the world keeps the truth's digest,
+#: each agent's path length and the last positions, streamed (`StreamedTruth`), and drops the
+#: arrays: the end of a day's run fits in memory, on disk and in one message, and its summary
+#: has no Monte-Carlo RMSE (which needs every step's beacons).
+RESULT_AGENT_STEPS = 1_000_000
+
+
 @dataclass
 class Record:
     """What the world keeps of the mission for its result (the summary's source): per step,
@@ -72,3 +82,23 @@ class Record:
     beacon_var: Spill = field(default_factory=Spill)  # (Na,) per step
     #: per agent, the true distance to each waypoint at the step it was declared reached
     reach: dict[str, list[float]] = field(default_factory=dict)
+    #: the steps recorded
+    n: int = 0
+    #: past RESULT_AGENT_STEPS: the truth, streamed (the spills above are then closed)
+    streamed: StreamedTruth | None = None
+
+    def add(self, truth: np.ndarray, crb: float, beacon_pos: np.ndarray, var: np.ndarray) -> None:
+        """Step n's true positions (Na, 2), CRB, and the beacons the agents sent."""
+        self.n += 1
+        self.crb.append(crb)
+        if self.streamed is not None:
+            self.streamed.append(truth)
+            return
+        self.truth.append(truth)
+        self.beacon_pos.append(beacon_pos)
+        self.beacon_var.append(var)
+        na = len(truth)
+        if self.n * na > RESULT_AGENT_STEPS:
+            self.streamed = StreamedTruth(self.truth, na)
+            for sp in (self.truth, self.beacon_pos, self.beacon_var):
+                sp.close()
