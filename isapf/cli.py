@@ -63,6 +63,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             check_fits(scen)
         except TooLarge as e:
             raise UsageError(str(e)) from None
+        if args.split_mb < 0:
+            raise UsageError(f"--split-mb {args.split_mb}: expected 0 (never) or more")
         if args.tls and not args.secure:
             raise UsageError("--tls: needs --secure")
         if args.secure and args.connect:
@@ -95,6 +97,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             timeout=args.timeout,
             duration=args.duration,
             split_every=args.split_every,
+            split_mb=args.split_mb,
             restart=args.restart,
             view=args.view,
             secure=args.secure,
@@ -215,6 +218,13 @@ def add_run(sub: Any) -> None:
         metavar="STEPS",
         help="write the recording as consecutive files, a new one every STEPS steps "
         "(recording.mcap, recording-00001.mcap, ...; each readable alone, read as one run)",
+    )
+    p.add_argument(
+        "--split-mb",
+        type=int,
+        default=256,
+        metavar="MB",
+        help="also a new recording file once one has MB megabytes (0: never)",
     )
     p.add_argument(
         "--restart",

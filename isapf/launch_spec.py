@@ -42,6 +42,9 @@ class LaunchSpec:
     duration: float | None = None
     #: a recording of consecutive files, a new one every this many steps (RecordWriter)
     split_every: int | None = None
+    #: ... and once a file has this many MB (0: never): each file's index is dropped as it
+    #: closes, so that a long run's recorder stays flat (isapf/record.py)
+    split_mb: int = 256
     restart: str = "never"
     view: int | None = None  # serve the run live on this port (`isapf view` beside it)
     secure: bool = False

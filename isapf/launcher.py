@@ -125,6 +125,7 @@ class Launcher(RunProgress):
             ),
             on_message=self._on_message,
             split_every=s.split_every,
+            split_bytes=(s.split_mb << 20) or None,
         ).start()
 
     def start_nodes(self) -> None:

@@ -146,6 +146,7 @@ class RecordWriter:
         path_every: int = 25,
         max_path_points: int = 250,
         split_every: int | None = None,
+        split_bytes: int | None = None,
     ) -> None:
         """Open `path` (truncating it) and write the header, metadata and scenario.json.
 
@@ -153,7 +154,9 @@ class RecordWriter:
         recording-00001.mcap, ...: `isapf.record_reader.part_name`), a new one at each truth
         of a step that is a multiple of N; each is complete on its own (metadata, scenario,
         schemas, the scene's statics and paths again), and the reader reads the set as one.
-        It bounds each file and what the mcap writer keeps for a file's index."""
+        It bounds each file and what the mcap writer keeps for a file's index (~50 bytes a
+        chunk and channel, a chunk a second: 0.2 MB a minute at field-16, 1-2 at field-100).
+        `split_bytes`: likewise at the first truth once the file has this many bytes."""
         self.path = Path(path)
         self.paths = [self.path]  # every file written so far (a split recording's parts)
         self.meta = dict(meta)
@@ -165,6 +168,9 @@ class RecordWriter:
         if split_every is not None and split_every < 1:
             raise ValueError(f"split_every={split_every}: expected a whole number >= 1")
         self.split_every = split_every
+        if split_bytes is not None and split_bytes < 1:
+            raise ValueError(f"split_bytes={split_bytes}: expected a whole number >= 1")
+        self.split_bytes = split_bytes
         self._part_step = 0  # the step the current part starts at
         self._flush_interval = float(flush_interval_s)
         self.counts: Counter[str] = Counter()
@@ -312,9 +318,13 @@ class RecordWriter:
         t[step] = ns
 
     def _maybe_split(self, step: int) -> None:
-        """At a truth of step k x split_every: finish this file and start the next one."""
-        n = self.split_every
-        if n is None or step % n or step <= self._part_step:
+        """At a truth of step k x split_every, or once the file has split_bytes: finish this
+        file and start the next one."""
+        n, size = self.split_every, self.split_bytes
+        if step <= self._part_step:
+            return
+        by_steps = n is not None and step % n == 0
+        if not by_steps and (size is None or self._file.tell() < size):
             return
         self._write_scene()
         self._writer.finish()

@@ -47,12 +47,15 @@ class Recorder:
         meta: dict[str, Any],
         on_message: Callable[[str, dict[str, Any]], None] | None = None,
         split_every: int | None = None,
+        split_bytes: int | None = None,
     ) -> None:
         from isapf.record import RecordWriter
 
         self.session = session
         self.keys = keys
-        self.writer = RecordWriter(path, meta=meta, split_every=split_every)
+        self.writer = RecordWriter(
+            path, meta=meta, split_every=split_every, split_bytes=split_bytes
+        )
         self.on_message = on_message
         self.q: queue.SimpleQueue[tuple[str, bytes, int] | None] = queue.SimpleQueue()
         self.rejects = Rejects(log)

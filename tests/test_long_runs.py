@@ -121,6 +121,36 @@ def test_split_recording_cut_short_reads_up_to_the_cut(tmp_path: Path):
 def test_split_every_must_be_positive(tmp_path: Path):
     with pytest.raises(ValueError, match="split_every"):
         record.RecordWriter(tmp_path / "r.mcap", meta={}, split_every=0)
+    with pytest.raises(ValueError, match="split_bytes"):
+        record.RecordWriter(tmp_path / "r.mcap", meta={}, split_bytes=0)
+
+
+def test_split_by_size_starts_a_file_at_the_first_truth_past_the_size(tmp_path: Path):
+    """split_bytes: a new file at the first truth once the file has that many bytes (on disk:
+    chunks are finished at least every flush_interval_s), each holding whole steps, and the
+    set reads as the single file's run."""
+    msgs = list(_messages(3, 200))
+    (tmp_path / "one").mkdir()
+    (tmp_path / "split").mkdir()
+    _write(tmp_path / "one" / "recording.mcap", msgs)
+    w = _write(
+        tmp_path / "split" / "recording.mcap",
+        msgs,
+        split_bytes=20_000,
+        chunk_size=4096,
+    )
+    assert len(w.paths) >= 3
+    for p in w.paths[:-1]:
+        assert p.stat().st_size >= 20_000
+    a, b = record.read_run(tmp_path / "one"), record.read_run(tmp_path / "split")
+    assert b.complete and a.truth.tobytes() == b.truth.tobytes() and a.steps == b.steps
+    first_steps = []
+    for p in w.paths:
+        steps = [m["step"] for t, m, _ in record.iter_messages(p) if t == "isapf/s/world/truth"]
+        reps = {m["step"] for t, m, _ in record.iter_messages(p) if t.endswith("/report")}
+        first_steps.append(steps[0])
+        assert reps == set(steps)  # a step's reports are in its truth's file
+    assert first_steps == sorted(first_steps) and first_steps[0] == 0
 
 
 @pytest.mark.parametrize("n", [0, 1, 5000, 20011])

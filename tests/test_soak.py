@@ -23,8 +23,9 @@ from bench_soak import soak  # noqa: E402
 pytestmark = pytest.mark.slow
 
 #: What a process's RSS may grow by per minute after the warm-up (least-squares slope over
-#: the samples). Main at 63158ab: the launcher ~22 MB/min, the world ~1.6 MB/min at field-16,
-#: 20 Hz (issue 27); a flat process's allocator steps stay well under this over two minutes.
+#: the samples). This test on main's code at 63158ab failed with the launcher at 14.2 MB/min
+#: (+20.4 MB in 90 s) and the world at 1.4 MB/min (issue 27); a flat process's allocator
+#: steps stay well under the bound over 90 s.
 SLOPE_MAX_MB_MIN = 1.0
 
 
