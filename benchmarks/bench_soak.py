@@ -193,7 +193,7 @@ def soak(
         next_at = 0.0
         while proc.poll() is None and time.monotonic() < deadline:
             now = time.monotonic()
-            if t0 is not None and now - t0 > duration:
+            if t0 is not None and now - t0 > duration + 1.0:
                 break  # the samples are taken: the run is asked to stop (SIGINT, below)
             if t0 is None:
                 snap = sample(launcher, agents, anchors)

@@ -22,24 +22,25 @@ as one SceneUpdate of at most 128 entities, each id once, at the last one's log 
 interleave, not 201); `isapf view` sends one per message. Plot panel:
 `"isapf/<swarm>/world/metrics".crb` and `.rmse`, or `"isapf/<swarm>/world/truth".crb`.
 
-Crash safety: messages go into chunks (`chunk_size`, 1 MiB uncompressed by default, the mcap
-library's), and each finished chunk is flushed to the operating system at once, and a chunk
-is finished at least every `flush_interval_s` (1 s), so a process killed with SIGKILL leaves
-a file whose only loss is the chunk in progress (at most that second) and the scene's
-pending batch. (The mcap writer keeps an index entry per chunk and channel until the file is
-closed, ~2 KB a chunk at field-16: 64 KiB chunks made that ~20 a second, a recorder's memory
-growing by 1.5 MB a minute; 1 MiB chunks make it about one a second. `split_every` and
-`split_bytes` bound it: each file's index is written and dropped as the file closes.) A
-killed run's file has no summary or footer. Of the `mcap` library's readers,
-`mcap.reader.make_reader` on a seekable file gives a `SeekingReader`, which starts from the
-footer and summary and raises on such a file (`InvalidMagic`, `RecordLengthLimitExceeded` or
-another `McapError`, depending on where the cut fell). The `NonSeekingReader` (what
-`make_reader` returns for a pipe, or `mcap.reader.NonSeekingReader(f)`, best with
-`iter_messages(log_time_order=False)`) and `mcap.stream_reader.StreamReader` read from the
-start and yield every complete record before raising `EndOfFile` (or `struct.error`) at the
-cut: they tolerate truncation if the caller catches that. `read_run` and `iter_messages` use
-a `StreamReader` that yields whole chunks, decode each under its CRC, and stop quietly at
-the first incomplete record, so a truncated recording reads as far as it was written.
+Crash safety: messages go into small chunks (`chunk_size`, 64 KiB uncompressed by default;
+the run's recorder, isapf.recorder, uses 1 MiB), each finished chunk is flushed to the
+operating system at once, and a chunk is finished at least every `flush_interval_s` (1 s),
+so a process killed with SIGKILL leaves a file whose only loss is the chunk in progress (at
+most that second) and the scene's pending batch. (The mcap writer keeps an index entry per
+chunk and channel until the file is closed, ~2 KB a chunk at field-16: the recorder's 64 KiB
+chunks made that ~20 a second, its memory growing by 1.5 MB a minute; 1 MiB chunks make it
+about one a second. `split_every` and `split_bytes` bound it: each file's index is written
+and dropped as the file closes.) A killed run's file has no summary or footer. Of the `mcap`
+library's readers, `mcap.reader.make_reader` on a seekable file gives a `SeekingReader`,
+which starts from the footer and summary and raises on such a file (`InvalidMagic`,
+`RecordLengthLimitExceeded` or another `McapError`, depending on where the cut fell). The
+`NonSeekingReader` (what `make_reader` returns for a pipe, or
+`mcap.reader.NonSeekingReader(f)`, best with `iter_messages(log_time_order=False)`) and
+`mcap.stream_reader.StreamReader` read from the start and yield every complete record before
+raising `EndOfFile` (or `struct.error`) at the cut: they tolerate truncation if the caller
+catches that. `read_run` and `iter_messages` use a `StreamReader` that yields whole chunks,
+decode each under its CRC, and stop quietly at the first incomplete record, so a truncated
+recording reads as far as it was written.
 
 Size (measured): a 1,500-step, 2-agent collaborative run is 2.0 MB with truth, reports,
 metrics and scene (1.1 MB of it protocol messages), 2.6 MB when the agents' obs messages are

@@ -140,7 +140,7 @@ class RecordWriter:
         meta: dict[str, Any],
         swarm: str | None = None,
         compression: str = "auto",
-        chunk_size: int = 1 << 20,
+        chunk_size: int = 64 * 1024,
         flush_interval_s: float = 1.0,
         scene: bool = True,
         path_every: int = 25,

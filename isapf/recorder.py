@@ -36,6 +36,13 @@ RESULT_MAX = 256 << 20
 CHANNEL_SAMPLES = 8192
 
 
+#: The recording's chunks (uncompressed): the writer finishes one at least every second
+#: anyway (what a kill loses), and it keeps an index entry per chunk and channel until the file
+#: closes: 64 KiB chunks made ~20 a second at field-16, 1.5 MB of the recorder's memory a
+#: minute; 1 MiB chunks make about one a second (isapf/record.py, "Crash safety").
+CHUNK_SIZE = 1 << 20
+
+
 class Recorder:
     """Writes every valid message under the swarm's prefix to an MCAP file."""
 
@@ -54,7 +61,11 @@ class Recorder:
         self.session = session
         self.keys = keys
         self.writer = RecordWriter(
-            path, meta=meta, split_every=split_every, split_bytes=split_bytes
+            path,
+            meta=meta,
+            split_every=split_every,
+            split_bytes=split_bytes,
+            chunk_size=CHUNK_SIZE,
         )
         self.on_message = on_message
         self.q: queue.SimpleQueue[tuple[str, bytes, int] | None] = queue.SimpleQueue()

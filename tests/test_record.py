@@ -645,8 +645,7 @@ def test_scene_batches_are_written_by_size_flush_and_age(tmp_path):
     def scene_sizes(path):
         return [len(m["entities"]) for t, m, _ in record.iter_messages(path) if t == "scene"]
 
-    # (64 KiB chunks: the full batch's message finishes a chunk, and so reaches the file)
-    with record.RecordWriter(tmp_path / "a.mcap", meta={}, swarm="f", chunk_size=1 << 16) as w:
+    with record.RecordWriter(tmp_path / "a.mcap", meta={}, swarm="f") as w:
         for topic, msg, ns in msgs:
             w.write(topic, msg, ns)
         assert scene_sizes(w.path) == [cap]  # full: written (the rest pending)
