@@ -111,6 +111,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"isapf run: what was recorded is in {out}", file=sys.stderr)
             _plots(args, out)
             return EXIT_RUNTIME
+        except KeyboardInterrupt:  # stopped by Ctrl-C: its summary is written, and its plots
+            _plots(args, out)
+            raise
     _plots(args, out)
     _print_run(s, out)
     return 0

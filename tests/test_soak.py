@@ -124,7 +124,8 @@ def test_no_step_limit_runs_until_ctl_stop_then_writes_summary_and_plots(tmp_pat
 
 def test_duration_stops_the_mission_and_ctrl_c_writes_the_summary(tmp_path: Path):
     """`--duration 8`: the mission (no step limit) stops ~8 s after it started, exit 0, with
-    its summary; a run with no limit stopped by Ctrl-C (SIGINT) writes its summary too."""
+    its summary; a run with no limit stopped by Ctrl-C (SIGINT) writes its summary and plots
+    too (exit 130)."""
     out = tmp_path / "dur"
     t0 = time.monotonic()
     p = _start(out, "--duration", "8", "--no-plots")
@@ -135,7 +136,7 @@ def test_duration_stops_the_mission_and_ctrl_c_writes_the_summary(tmp_path: Path
     assert time.monotonic() - t0 < 90
 
     out2 = tmp_path / "sigint"
-    p = _start(out2, "--max-steps", "0", "--no-plots")
+    p = _start(out2, "--max-steps", "0")
     try:
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline and not (out2 / "recording.mcap").exists():
@@ -147,5 +148,6 @@ def test_duration_stops_the_mission_and_ctrl_c_writes_the_summary(tmp_path: Path
         if p.poll() is None:
             kill_tree(p.pid)
     s2 = summary(out2)
-    assert s2["interrupted"] and s2["steps"] > 20
+    assert s2["interrupted"] and s2["steps"] > 20 and p.returncode == 130
     assert np.isfinite(s2["crb_mean"])
+    assert (out2 / "paths.png").stat().st_size > 0  # and its plots
