@@ -12,6 +12,8 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from mcap.data_stream import RecordBuilder
+from mcap.records import ChunkIndex
 from mcap.writer import CompressionType, Writer
 
 from isapf import __version__
@@ -53,6 +55,27 @@ class _FlushingFile:
 
     def close(self) -> None:
         self._f.close()
+
+
+#: Keep each finished chunk's index record serialized (`_PackedChunkIndex`).
+PACK_CHUNK_INDEXES = True
+
+
+class _PackedChunkIndex:
+    """A chunk's index record, serialized: what the mcap writer keeps of each chunk until the
+    file closes. As a ChunkIndex with a dict of channel offsets it was ~3.6 KB at field-16
+    (1.7 chunks a second: the recorder's memory grew 0.4 MB a minute), as bytes ~0.6 KB; the
+    file's summary holds the same bytes."""
+
+    __slots__ = ("data",)
+
+    def __init__(self, index: ChunkIndex) -> None:
+        b = RecordBuilder()
+        index.write(b)
+        self.data = b.end()
+
+    def write(self, stream: RecordBuilder) -> None:
+        stream.write(self.data)
 
 
 def _compression(name: str) -> CompressionType:
@@ -195,6 +218,7 @@ class RecordWriter:
             compression=self._comp,
         )
         self._last_flush = time.monotonic()
+        self._packed = 0  # the chunk indexes packed so far (`_pack`)
         self._schemas: dict[str, int] = {}
         self._channels: dict[tuple[str, str], int] = {}
         self._seq: Counter[int] = Counter()
@@ -258,10 +282,24 @@ class RecordWriter:
         if self._file.tell() != before:  # a chunk was finished: hand it to the OS now
             self._file.flush()
             self._last_flush = now
+            self._pack()
         elif now - self._last_flush >= self._flush_interval:
             self._writer.flush()
             self._file.flush()
             self._last_flush = now
+            self._pack()
+
+    def _pack(self) -> None:
+        """Serialize the chunk indexes the mcap writer added since the last call (it writes
+        each one's `write` into the summary at `finish`; a library without that list is
+        left alone)."""
+        idx = getattr(self._writer, "_Writer__chunk_indices", None)
+        if not PACK_CHUNK_INDEXES or not isinstance(idx, list):
+            return
+        for i in range(self._packed, len(idx)):
+            if isinstance(idx[i], ChunkIndex):
+                idx[i] = _PackedChunkIndex(idx[i])
+        self._packed = len(idx)
 
     def _add_scene(self, kind: str, upd: dict[str, Any], ns: int) -> None:
         """Merge a SceneUpdate into the pending batch, writing the batch first if it cannot

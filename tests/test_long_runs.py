@@ -268,3 +268,31 @@ def test_a_long_runs_result_has_the_digest_and_outcomes_without_the_arrays(monke
     for a in slots:
         assert ag1[a]["path_length"] == pytest.approx(ag0[a]["path_length"], rel=1e-12)
         assert ag1[a]["final_error"] == ag0[a]["final_error"]
+
+
+def test_packed_chunk_indexes_make_the_same_summary(tmp_path: Path, monkeypatch):
+    """The writer keeps each chunk's index serialized (record_writer._PackedChunkIndex): the
+    file's summary lists the same chunk indexes as the mcap writer's own, and an indexed
+    reader finds every message through them."""
+    import json
+
+    from isapf import record_writer
+
+    msgs = list(_messages(3, 300))
+
+    def summary_of(path: Path):
+        with open(path, "rb") as f:
+            r = make_reader(f)
+            got = [(ch.topic, json.loads(m.data)) for _, ch, m in r.iter_messages()]
+            return r.get_summary().chunk_indexes, got
+
+    w = _write(tmp_path / "packed.mcap", msgs, chunk_size=4096)
+    kept = w._writer._Writer__chunk_indices  # type: ignore[attr-defined]
+    assert kept and all(isinstance(x, record_writer._PackedChunkIndex) for x in kept)
+    monkeypatch.setattr(record_writer, "PACK_CHUNK_INDEXES", False)
+    _write(tmp_path / "plain.mcap", msgs, chunk_size=4096)
+    a, got_a = summary_of(tmp_path / "packed.mcap")
+    b, got_b = summary_of(tmp_path / "plain.mcap")
+    assert len(a) > 20 and a == b
+    assert all(ci.message_index_offsets for ci in a)
+    assert got_a == got_b and len(got_a) >= len(msgs)
