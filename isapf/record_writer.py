@@ -7,14 +7,18 @@ import json
 import logging
 import threading
 import time
+from array import array
 from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from mcap.data_stream import RecordBuilder
+from mcap.records import ChunkIndex
 from mcap.writer import CompressionType, Writer
 
 from isapf import __version__
-from isapf.record_consts import META_NAME, SCENE_TOPIC
+from isapf.record_consts import MAX_STEPS, META_NAME, SCENE_TOPIC
+from isapf.record_reader import part_name
 from isapf.record_schemas import (
     _jsonable,
     _schema_parts,
@@ -51,6 +55,27 @@ class _FlushingFile:
 
     def close(self) -> None:
         self._f.close()
+
+
+#: Keep each finished chunk's index record serialized (`_PackedChunkIndex`).
+PACK_CHUNK_INDEXES = True
+
+
+class _PackedChunkIndex:
+    """A chunk's index record, serialized: what the mcap writer keeps of each chunk until the
+    file closes. As a ChunkIndex with a dict of channel offsets it was ~3.6 KB at field-16
+    (1.7 chunks a second: the recorder's memory grew 0.4 MB a minute), as bytes ~0.6 KB; the
+    file's summary holds the same bytes."""
+
+    __slots__ = ("data",)
+
+    def __init__(self, index: ChunkIndex) -> None:
+        b = RecordBuilder()
+        index.write(b)
+        self.data = b.end()
+
+    def write(self, stream: RecordBuilder) -> None:
+        stream.write(self.data)
 
 
 def _compression(name: str) -> CompressionType:
@@ -143,27 +168,37 @@ class RecordWriter:
         scene: bool = True,
         path_every: int = 25,
         max_path_points: int = 250,
+        split_every: int | None = None,
+        split_bytes: int | None = None,
     ) -> None:
-        """Open `path` (truncating it) and write the header, metadata and scenario.json."""
+        """Open `path` (truncating it) and write the header, metadata and scenario.json.
+
+        `split_every` N: the recording is consecutive files (`path`, then
+        recording-00001.mcap, ...: `isapf.record_reader.part_name`), a new one at each truth
+        of a step that is a multiple of N; each is complete on its own (metadata, scenario,
+        schemas, the scene's statics and paths again), and the reader reads the set as one.
+        It bounds each file and what the mcap writer keeps for a file's index (~50 bytes a
+        chunk and channel, a chunk a second: 0.2 MB a minute at field-16, 1-2 at field-100).
+        `split_bytes`: likewise at the first truth once the file has this many bytes."""
         self.path = Path(path)
+        self.paths = [self.path]  # every file written so far (a split recording's parts)
         self.meta = dict(meta)
         self.swarm = swarm or self.meta.get("swarm")
         self._lock = threading.Lock()
         self._closed = False
-        comp = _compression(compression)  # fail before creating the file
-        self._file = _FlushingFile(self.path)
-        self._writer = Writer(
-            self._file,  # type: ignore[arg-type]
-            chunk_size=int(chunk_size),
-            compression=comp,
-        )
+        self._comp = _compression(compression)  # fail before creating the file
+        self._chunk_size = int(chunk_size)
+        if split_every is not None and split_every < 1:
+            raise ValueError(f"split_every={split_every}: expected a whole number >= 1")
+        self.split_every = split_every
+        if split_bytes is not None and split_bytes < 1:
+            raise ValueError(f"split_bytes={split_bytes}: expected a whole number >= 1")
+        self.split_bytes = split_bytes
+        self._part_step = 0  # the step the current part starts at
         self._flush_interval = float(flush_interval_s)
-        self._last_flush = time.monotonic()
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[tuple[str, str], int] = {}
-        self._seq: Counter[int] = Counter()
         self.counts: Counter[str] = Counter()
-        self._truth_ns: dict[int, int] = {}  # step -> log time of its truth message
+        #: step -> log time of its truth message (-1: none): 8 bytes a step, not a dict's ~100
+        self._truth_ns = array("q")
         self._last_ns = 0
         scen = self.meta.get("scenario")
         self._scene = (
@@ -172,6 +207,22 @@ class RecordWriter:
             else None
         )
         self._batch = _SceneBatch()
+        self._open(self.path)
+
+    def _open(self, path: Path) -> None:
+        """Start a file: header, metadata, scenario.json; channels and schemas anew."""
+        self._file = _FlushingFile(path)
+        self._writer = Writer(
+            self._file,  # type: ignore[arg-type]
+            chunk_size=self._chunk_size,
+            compression=self._comp,
+        )
+        self._last_flush = time.monotonic()
+        self._packed = 0  # the chunk indexes packed so far (`_pack`)
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[tuple[str, str], int] = {}
+        self._seq: Counter[int] = Counter()
+        scen = self.meta.get("scenario")
         w = self._writer
         w.start(profile="", library=f"isapf/{__version__}")
         w.add_metadata(META_NAME, {str(k): dumps(v).decode() for k, v in self.meta.items()})
@@ -231,10 +282,24 @@ class RecordWriter:
         if self._file.tell() != before:  # a chunk was finished: hand it to the OS now
             self._file.flush()
             self._last_flush = now
+            self._pack()
         elif now - self._last_flush >= self._flush_interval:
             self._writer.flush()
             self._file.flush()
             self._last_flush = now
+            self._pack()
+
+    def _pack(self) -> None:
+        """Serialize the chunk indexes the mcap writer added since the last call (it writes
+        each one's `write` into the summary at `finish`; a library without that list is
+        left alone)."""
+        idx = getattr(self._writer, "_Writer__chunk_indices", None)
+        if not PACK_CHUNK_INDEXES or not isinstance(idx, list):
+            return
+        for i in range(self._packed, len(idx)):
+            if isinstance(idx[i], ChunkIndex):
+                idx[i] = _PackedChunkIndex(idx[i])
+        self._packed = len(idx)
 
     def _add_scene(self, kind: str, upd: dict[str, Any], ns: int) -> None:
         """Merge a SceneUpdate into the pending batch, writing the batch first if it cannot
@@ -269,16 +334,46 @@ class RecordWriter:
                 return
             if self.swarm is None and topic.startswith("isapf/"):
                 self.swarm = topic.split("/")[1]
+            step = msg.get("step") if kind == "truth" else None
+            if isinstance(step, int) and not isinstance(step, bool) and 0 <= step <= MAX_STEPS:
+                self._maybe_split(step)
+                self._note_truth(step, ns)
             self._add(topic, kind, data, ns)
             self._last_ns = max(self._last_ns, ns)
-            if kind == "truth" and isinstance(msg.get("step"), int):
-                self._truth_ns[msg["step"]] = ns
             if self._scene is not None and kind in ("truth", "report", "obs"):
                 upd = self._scene.update(kind, msg, ns)
                 if upd is not None and upd["entities"]:
                     self._add_scene(kind, upd, ns)
             if self._batch.ids and time.monotonic() - self._batch.since >= self._flush_interval:
                 self._write_scene()
+
+    def _note_truth(self, step: int, ns: int) -> None:
+        t = self._truth_ns
+        if step >= len(t) + 65536:
+            return  # (not a run's next step: a forged one must not allocate)
+        if step >= len(t):
+            t.extend([-1] * (step + 1 - len(t)))
+        t[step] = ns
+
+    def _maybe_split(self, step: int) -> None:
+        """At a truth of step k x split_every, or once the file has split_bytes: finish this
+        file and start the next one."""
+        n, size = self.split_every, self.split_bytes
+        if step <= self._part_step:
+            return
+        by_steps = n is not None and step % n == 0
+        if not by_steps and (size is None or self._file.tell() < size):
+            return
+        self._write_scene()
+        self._writer.finish()
+        self._file.flush()
+        self._file.close()
+        self._part_step = step
+        path = self.path.parent / part_name(len(self.paths))
+        self.paths.append(path)
+        self._open(path)
+        if self._scene is not None:
+            self._scene.last_refresh = None  # the next truth draws statics and paths again
 
     def metrics_topic(self) -> str:
         """isapf/<swarm>/world/metrics (swarm from the constructor, meta or the topics seen)."""
@@ -298,7 +393,9 @@ class RecordWriter:
             if self._closed:
                 return
             if log_time_ns is None:
-                log_time_ns = self._truth_ns.get(int(step), self._last_ns)
+                t = self._truth_ns
+                k = int(step)
+                log_time_ns = t[k] if 0 <= k < len(t) and t[k] >= 0 else self._last_ns
             self._add(self.metrics_topic(), "metrics", data, max(int(log_time_ns), 0))
 
     def flush(self) -> None:

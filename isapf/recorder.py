@@ -37,6 +37,13 @@ RESULT_MAX = 256 << 20
 CHANNEL_SAMPLES = 8192
 
 
+#: The recording's chunks (uncompressed): the writer finishes one at least every second
+#: anyway (what a kill loses), and it keeps an index entry per chunk and channel until the file
+#: closes: 64 KiB chunks made ~20 a second at field-16, 1.5 MB of the recorder's memory a
+#: minute; 1 MiB chunks make about one a second (isapf/record.py, "Crash safety").
+CHUNK_SIZE = 1 << 20
+
+
 class Recorder:
     """Writes every valid message under the swarm's prefix to an MCAP file."""
 
@@ -48,6 +55,8 @@ class Recorder:
         meta: dict[str, Any],
         on_message: Callable[[str, dict[str, Any]], None] | None = None,
         admit: Any = None,
+        split_every: int | None = None,
+        split_bytes: int | None = None,
     ) -> None:
         from isapf.record import RecordWriter
 
@@ -55,7 +64,13 @@ class Recorder:
         self.admit = admit
         self.session = session
         self.keys = keys
-        self.writer = RecordWriter(path, meta=meta)
+        self.writer = RecordWriter(
+            path,
+            meta=meta,
+            split_every=split_every,
+            split_bytes=split_bytes,
+            chunk_size=CHUNK_SIZE,
+        )
         self.on_message = on_message
         self.q: queue.SimpleQueue[tuple[str, bytes, int] | None] = queue.SimpleQueue()
         self.rejects = Rejects(log)
@@ -63,9 +78,9 @@ class Recorder:
         self.result: dict[str, Any] | None = None
         self.result_event = threading.Event()
         self.result_hint = threading.Event()  # a result was published (not yet confirmed)
+        #: the last truth message only: the run's truth is the world's result's, or (the world
+        #: lost) read back from the recording (`recorded_truth`), so memory stays flat
         self.last_truth: dict[str, Any] | None = None
-        self.truth: dict[int, list[list[float]]] = {}
-        self.crb: dict[int, float] = {}
         self._sub: Any = None
         self._thread = threading.Thread(target=self._loop, name="recorder", daemon=True)
         #: events (faults the launcher executes) and hellos (join progress) are handed to
@@ -148,8 +163,6 @@ class Recorder:
                 log.warning("could not record a %s message: %s", m["type"], e)
             if m["type"] == "truth":
                 self.last_truth = m
-                self.truth[m["step"]] = m["pos"]
-                self.crb[m["step"]] = m["crb"]
             elif m["type"] == "result" and key == self.keys.result:
                 # a put can be forged: the result is taken from the world's queryable
                 # (fetch_result), which the world declares before it publishes
@@ -195,6 +208,25 @@ class Recorder:
                 break
             left = now
 
+    def recorded_truth(self, na: int) -> tuple[np.ndarray, np.ndarray, int]:
+        """The truth (T, na, 2), CRB (T,) and last step of the truth messages recorded so far,
+        read back from the recording's files (what a summary has when the world is lost)."""
+        from isapf.record_reader import _iter_all
+
+        self.writer.flush()
+        pos: dict[int, Any] = {}
+        crb: dict[int, float] = {}
+        for path in self.writer.paths:
+            for kind, _topic, m, _ns in _iter_all(path):
+                if kind != "message" or not isinstance(m, dict) or m.get("type") != "truth":
+                    continue
+                step = m.get("step")
+                if isinstance(step, int) and "pos" in m:
+                    pos[step], crb[step] = m["pos"], m.get("crb", np.nan)
+        steps = sorted(pos)
+        truth = np.array([pos[t] for t in steps], dtype=np.float64).reshape(-1, na, 2)
+        return truth, np.array([crb[t] for t in steps], dtype=np.float64), (steps or [0])[-1]
+
     def write_metrics(self, crb: np.ndarray, rmse: np.ndarray | None) -> None:
         """Record step t's CRB and RMSE at the log time of step t's truth message, so that
         metrics computed after the run line up with the mission on Foxglove's timeline."""
@@ -230,7 +262,16 @@ def finish_run(
 
     res = rec.result
     na = len(scen.agents)
-    if res is not None:
+    digest = None
+    if res is not None and res.get("truth") is None:
+        # a run too long for its result to carry the arrays (world.result.RESULT_AGENT_STEPS):
+        # the world's digest, and no Monte-Carlo RMSE (it would need every step's beacons)
+        truth, digest = None, str(res["truth_digest"])
+        crb = np.array(res["crb"], dtype=np.float64)
+        if rmse_samples > 0:
+            log.warning("a run of %s steps has no post-mission RMSE", res.get("steps"))
+        rmse = None
+    elif res is not None:
         truth = np.array(res["truth"], dtype=np.float64).reshape(-1, na, 2)
         crb = np.array(res["crb"], dtype=np.float64)
         bp = np.array(res["beacon_pos"], dtype=np.float64).reshape(-1, na, 2)
@@ -238,6 +279,8 @@ def finish_run(
         rmse = metrics.mission_rmse(
             scen, opts, seed, truth, bp, bv, samples=rmse_samples, progress=progress
         )
+        del bp, bv
+    if res is not None:
         rec.write_metrics(crb, rmse)
         nodes = list(res["nodes"])
         agents = res["agents"]
@@ -255,12 +298,10 @@ def finish_run(
         }
     else:
         # the world is gone: summarise what the recording saw, and say so
-        steps_seen = sorted(rec.truth)
-        truth = np.array([rec.truth[t] for t in steps_seen], dtype=np.float64).reshape(-1, na, 2)
-        crb = np.array([rec.crb[t] for t in steps_seen])
+        truth, crb, steps = rec.recorded_truth(na)
         rmse = None
         nodes, agents, faults, events, by_node = [], {}, [], {}, {}
-        steps, completed = (steps_seen[-1] if steps_seen else 0), False
+        completed = False
         more = {"aborted": "world lost; summary from the recording"}
     if extra_nodes:
         have = {(n["role"], n["id"]) for n in nodes}
@@ -278,6 +319,7 @@ def finish_run(
         wall_s=wall_s,
         agents=agents,
         truth=truth,
+        truth_digest=digest,
         crb=crb,
         rmse=rmse,
         nodes=nodes,

@@ -190,20 +190,26 @@ def acl_enabled(cfg: zenoh.Config) -> bool:
 
 
 def log_counts(log_path: str | Path) -> dict[str, int] | None:
-    """What the router counted (`COUNTED`), read off its log (None without a log): the last
-    totals line's counts, and the counted lines after it."""
-    counts = dict.fromkeys(COUNTED, 0)
-    try:
-        with open(log_path, errors="replace") as f:
-            for line in f:
-                if TOTALS in line:
-                    counts.update({k: int(n) for k, n in _TOTAL_RE.findall(line)})
-                elif "universal::rx" in line:
-                    counts["oversized"] += OVERSIZED in line
-                elif DENIED in line:
-                    counts["acl_denied"] += 1
-    except OSError:
+    """What the router counted (`COUNTED`), read off its log and the log's rotated files
+    (isapf.zsession.LOG_MAX_BYTES), oldest first: the last totals line's counts, and the
+    counted lines after it (None without a log)."""
+    p = Path(log_path)
+    if not p.exists():
         return None
+    counts = dict.fromkeys(COUNTED, 0)
+    for f in [*(p.with_name(f"{p.name}.{k}") for k in range(9, 0, -1)), p]:
+        try:
+            with open(f, errors="replace") as fh:
+                for line in fh:
+                    if TOTALS in line:
+                        counts.update({k: int(n) for k, n in _TOTAL_RE.findall(line)})
+                    elif "universal::rx" in line:
+                        counts["oversized"] += OVERSIZED in line
+                    elif DENIED in line:
+                        counts["acl_denied"] += 1
+        except OSError:
+            if f is p:
+                return None
     return counts
 
 

@@ -1,5 +1,6 @@
-"""The world's event log: every event counted, kept for the result and published, except
-while the router is away (then held and published once the observers are back)."""
+"""The world's event log: every event counted for the result and published, except while
+the router is away (then held and published once the observers are back). Events are not
+kept once published: a long run's missed ticks would grow the world without bound."""
 
 from __future__ import annotations
 
@@ -29,7 +30,6 @@ class EventLog:
         self._held = held  # the router is away: nobody would hear an event
         #: an event's token (isapf/tokens.py `StepTokens.event`): a replayed one is told
         self._sign = sign
-        self.events: list[dict[str, Any]] = []
         self.counts: Counter[str] = Counter()
         self._unsent: list[dict[str, Any]] = []  # events emitted while the router was away
         self._flush_at: float | None = None  # when to publish them (observers reconnected)
@@ -49,7 +49,6 @@ class EventLog:
         }
         if self._sign is not None:
             ev["tok"] = self._sign(ev)
-        self.events.append(ev)
         self.counts[kind] += 1
         level = 20 if kind not in WARN_KINDS else 30
         self.log.log(level, "event %s %s %s", kind, node, detail or "")

@@ -20,7 +20,7 @@ import zenoh
 
 from isapf.faults import FaultPlan
 from isapf.params import Options
-from isapf.protocol import BadMessage, decode, encode
+from isapf.protocol import MAX_STEP, BadMessage, decode, encode
 from isapf.scenario import Scenario
 from isapf.tokens import StepTokens
 from isapf.zsession import Inbox, NodeShell
@@ -72,6 +72,8 @@ class WorldNode(NodeShell):
         self.z_is = float(z_is)
         self.wopts = wopts
         self.max_steps = wopts.max_steps if wopts.max_steps is not None else scen.params.max_steps
+        if self.max_steps == 0:  # no step limit: until `isapf ctl stop` or Ctrl-C
+            self.max_steps = MAX_STEP
         self.faults = faults or FaultPlan.empty(scen)
         self.faults.seed = int(seed)
         self.faults.set_realtime(wopts.mode == "realtime")
@@ -403,7 +405,7 @@ class WorldNode(NodeShell):
             completed=completed,
             aborted=aborted,
             events=dict(self.events.counts),
-            faults=self.faults.applied(max(len(self.record.truth) - 1, 0)),
+            faults=self.faults.applied(max(self.record.n - 1, 0)),
             mode=self.wopts.mode,
             wall=time.monotonic() - (self.loop_t0 or self._t0),
             run_id=self.run_id,

@@ -139,13 +139,10 @@ class WorldSteps:
         if t % w.wopts.crb_every == 0:  # (else the last value holds: --crb-every)
             self.crb = float(brain.true_crb(w.wcfg, truth)[0])
         crb = self.crb
-        w.record.truth.append(truth[0].copy())
-        w.record.crb.append(crb)
+        w.record.add(truth[0], crb, self.beacons.agent_pos[0], self.beacons.agent_var[0])
         if self.pcrb_P is not None:
             self.pcrb_P, pcrb = brain.pcrb_update(w.wcfg, self.pcrb_P, truth)
             w.record.pcrb.append(float(pcrb[0]))
-        w.record.beacon_pos.append(self.beacons.agent_pos[0].copy())
-        w.record.beacon_var.append(self.beacons.agent_var[0].copy())
         self.truth_msg = encode(
             truth_message(t, list(w.agents), truth, crb, obs, w.run_id, w.tokens(t))
         )

@@ -33,17 +33,36 @@ def nodes(presence: Presence) -> list[dict[str, Any]]:
 
 def agent_outcomes(
     presence: Presence, record: Record, waypoints: dict[str, list[list[float]]]
-) -> tuple[np.ndarray, int, dict[str, dict[str, Any]]]:
-    """The truth (steps+1, Na, 2), the step count and each agent's outcome."""
-    truth = np.array(record.truth).reshape(-1, len(presence.agents), 2)
-    steps = max(len(record.truth) - 1, 0)
+) -> tuple[np.ndarray | None, str, int, dict[str, dict[str, Any]]]:
+    """The truth (steps+1, Na, 2) (None: a run past RESULT_AGENT_STEPS, streamed), its
+    digest, the step count and each agent's outcome."""
+    na = len(presence.agents)
+    steps = max(record.n - 1, 0)
+    long = record.streamed
+    truth: np.ndarray | None = None
+    if long is None:
+        truth = record.truth.array().reshape(-1, na, 2)
+        digest = truth_digest(truth)
+    else:
+        digest = long.digest()
     agents = {}
     for s in presence.agents.values():
         r = s.report or {}
-        tr = truth[:, s.index]
-        path = float(np.sqrt((np.diff(tr, axis=0) ** 2).sum(axis=-1)).sum()) if len(tr) else 0.0
+        if long is None:
+            assert truth is not None
+            tr = truth[:, s.index]
+            n = len(tr)
+            path = float(np.sqrt((np.diff(tr, axis=0) ** 2).sum(axis=-1)).sum()) if n else 0.0
+            end = tr[-1] if n else None
+        else:  # (the same sum in another order: blocks, then step by step)
+            path = float(long.path[s.index])
+            end = None if long.last is None else long.last[s.index]
         done = bool(r.get("done", False))
-        fe = float(np.sqrt(((np.array(r["est"]) - tr[-1]) ** 2).sum())) if r and len(tr) else None
+        fe = (
+            float(np.sqrt(((np.array(r["est"]) - end) ** 2).sum()))
+            if r and end is not None
+            else None
+        )
         agents[s.id] = {
             "completed": done,
             "steps": int(_done_step(r, record)) if done else steps,
@@ -53,7 +72,7 @@ def agent_outcomes(
             "reach_error": list(record.reach.get(s.id, [])),
             "filter_restarts": int((r.get("track") or {}).get("restarts", 0)),
         }
-    return truth, steps, agents
+    return truth, digest, steps, agents
 
 
 def note_reached(
@@ -75,7 +94,7 @@ def note_reached(
 def _done_step(report: dict[str, Any], record: Record) -> int:
     """The step at which an agent completed its mission (its mission duration)."""
     ds = int(report.get("done_step", -1))
-    return ds if ds >= 0 else len(record.truth) - 1
+    return ds if ds >= 0 else record.n - 1
 
 
 def build_result(
@@ -91,18 +110,19 @@ def build_result(
     wall: float,
     run_id: str,
 ) -> dict[str, Any]:
-    truth, steps, agents = agent_outcomes(presence, record, waypoints)
+    truth, digest, steps, agents = agent_outcomes(presence, record, waypoints)
     by_node = presence.malformed_by_node()
+    whole = truth is not None
     return {
         "steps": steps,
         "completed": bool(completed and not aborted),
         "aborted": aborted,
-        "truth": truth.tolist(),
-        "truth_digest": truth_digest(truth),
-        "crb": record.crb,
-        "pcrb": record.pcrb or None,
-        "beacon_pos": np.array(record.beacon_pos).tolist(),
-        "beacon_var": np.array(record.beacon_var).tolist(),
+        "truth": truth.tolist() if truth is not None else None,
+        "truth_digest": digest,
+        "crb": record.crb.tolist(),
+        "pcrb": record.pcrb.tolist() if len(record.pcrb) else None,
+        "beacon_pos": record.beacon_pos.tolist() if whole else None,
+        "beacon_var": record.beacon_var.tolist() if whole else None,
         "agents": agents,
         "nodes": nodes(presence),
         "events": events,
