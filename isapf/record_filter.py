@@ -32,6 +32,27 @@ EVENT_MEMORY = 4096
 
 #: message types on keys `agent/<id>/<type>` (the obs also on them: world -> agent)
 _AGENT_KEYS = ("obs", "report", "busy", "mission")
+#: how far back an anchor's beacon counter is remembered (beyond it, an old number is a copy)
+SEQ_WINDOW = 1024
+
+
+class _Seqs:
+    """The beacon counters an anchor's process has sent recently, in bounded memory: the
+    highest, and those within SEQ_WINDOW below it (a long run must not keep every one)."""
+
+    def __init__(self) -> None:
+        self.top = -1
+        self.recent: set[int] = set()
+
+    def take(self, seq: int) -> bool:
+        """Whether `seq` is new (and note it); a number seen, or older than the window, is not."""
+        if seq in self.recent or seq <= self.top - SEQ_WINDOW:
+            return False
+        self.recent.add(seq)
+        self.top = max(self.top, seq)
+        if len(self.recent) > 2 * SEQ_WINDOW:
+            self.recent = {x for x in self.recent if x > self.top - SEQ_WINDOW}
+        return True
 
 
 class RecordFilter:
@@ -56,7 +77,7 @@ class RecordFilter:
         self.tokens: StepTokens | None = None
         self._last: dict[str, int] = {}  # key -> last step recorded
         self._anchor_pos: dict[str, tuple[float, float]] = {}
-        self._anchor_seq: dict[str, set[int]] = {}
+        self._anchor_seq: dict[str, _Seqs] = {}
         self._hellos: dict[tuple[str, str], dict[int | None, tuple[Any, ...]]] = {}
         self._events: OrderedDict[tuple[Any, ...], None] = OrderedDict()
         self._result = False
@@ -207,12 +228,8 @@ class RecordFilter:
             first = self._anchor_pos.setdefault(aid, pos)
             if first != pos:
                 return "inconsistent_beacon"
-            seqs = self._anchor_seq.setdefault(aid, set())
-            if m["seq"] in seqs:
-                return "duplicate"
-            if len(seqs) < 1 << 20:
-                seqs.add(m["seq"])
-            return None
+            seqs = self._anchor_seq.setdefault(aid, _Seqs())
+            return "duplicate" if not seqs.take(m["seq"]) else None
         if t == "hello":
             incs = self._hellos.setdefault((m["role"], m["id"]), {})
             inc = m.get("incarnation")

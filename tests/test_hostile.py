@@ -886,7 +886,7 @@ def test_the_recorder_records_only_what_the_world_accepts(tmp_path: Path):
         }
     )
     w.events.emit("started", nodes=7)
-    ev = dict(w.events.events[-1])
+    ev = dict(w.events.last)
     event0 = encode(ev)
     hello = encode(_hello("agent", "agent1", 10, 1))
     beacon = encode({"type": "beacon", "id": "N1", "pos": [0.0, 0.0], "seq": 0})

@@ -31,6 +31,7 @@ class EventLog:
         #: an event's token (isapf/tokens.py `StepTokens.event`): a replayed one is told
         self._sign = sign
         self.counts: Counter[str] = Counter()
+        self.last: dict[str, Any] | None = None  # the last event emitted (one, not a history)
         self._unsent: list[dict[str, Any]] = []  # events emitted while the router was away
         self._flush_at: float | None = None  # when to publish them (observers reconnected)
 
@@ -50,6 +51,7 @@ class EventLog:
         if self._sign is not None:
             ev["tok"] = self._sign(ev)
         self.counts[kind] += 1
+        self.last = ev
         level = 20 if kind not in WARN_KINDS else 30
         self.log.log(level, "event %s %s %s", kind, node, detail or "")
         if self._held() or kind == "router_lost" or self._flush_at is not None:
