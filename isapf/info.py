@@ -31,23 +31,26 @@ def _pattern(topic: str, swarm: str | None) -> str:
 def recording_info(path: Path, swarm: str | None = None) -> dict[str, Any]:
     """Topics (exact and grouped), message counts, first/last log time and whether the file
     was closed, from one pass over the recording."""
-    from isapf.record_reader import _iter_all, find_mcap
+    from isapf.record_reader import _iter_all, find_mcaps
 
-    mcap = find_mcap(path)
+    parts = find_mcaps(path)  # a split recording (--split-every, --split-mb) is one run
+    mcap = parts[0]
     counts: Counter[str] = Counter()
     t0 = t1 = None
-    complete, bad, meta = False, 0, False
-    for kind, a, _b, c in _iter_all(mcap):
-        if kind == "message":
-            counts[a] += 1
-            t0 = c if t0 is None or c < t0 else t0
-            t1 = c if t1 is None or c > t1 else t1
-        elif kind == "footer":
-            complete = True
-        elif kind == "bad":
-            bad += 1
-        elif kind == "metadata":
-            meta = True
+    closed, bad, meta = 0, 0, False
+    for part in parts:
+        for kind, a, _b, c in _iter_all(part):
+            if kind == "message":
+                counts[a] += 1
+                t0 = c if t0 is None or c < t0 else t0
+                t1 = c if t1 is None or c > t1 else t1
+            elif kind == "footer":
+                closed += 1
+            elif kind == "bad":
+                bad += 1
+            elif kind == "metadata":
+                meta = True
+    complete = closed == len(parts)
     groups: Counter[str] = Counter()
     n_topics: Counter[str] = Counter()
     for t, n in counts.items():
@@ -56,7 +59,8 @@ def recording_info(path: Path, swarm: str | None = None) -> dict[str, Any]:
         n_topics[g] += 1
     return {
         "path": str(mcap),
-        "bytes": mcap.stat().st_size,
+        "files": [str(f) for f in parts],
+        "bytes": sum(f.stat().st_size for f in parts),
         "messages": sum(counts.values()),
         "topics": dict(sorted(counts.items())),
         "topic_groups": {g: {"topics": n_topics[g], "messages": groups[g]} for g in sorted(groups)},
@@ -191,7 +195,9 @@ def text(info: dict[str, Any]) -> str:
         rows.append(("events", ", ".join(f"{k} {v}" for k, v in ev.items()) or "none"))
     rec = info.get("recording")
     if rec and "error" not in rec:
-        rows.append(("recording", f"{rec['path']} ({rec['bytes'] / 1e6:.2f} MB)"))
+        files = rec.get("files") or [rec["path"]]
+        more = f", {len(files)} files read as one run" if len(files) > 1 else ""
+        rows.append(("recording", f"{rec['path']} ({rec['bytes'] / 1e6:.2f} MB{more})"))
         rows.append(
             ("duration", "-" if rec["duration_s"] is None else f"{rec['duration_s']:.3f} s")
         )

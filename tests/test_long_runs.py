@@ -101,6 +101,16 @@ def test_split_recording_is_complete_files_read_as_one_run(tmp_path: Path):
     assert proto == {t: n for t, n in b.counts.items() if t != record.SCENE_TOPIC}
     got = [(t, m) for t, m, _ in record.iter_messages(tmp_path / "split") if t != "scene"]
     assert got == [(t, m) for t, m, _ in record.iter_messages(tmp_path / "one") if t != "scene"]
+    # `isapf info` reads the set as one run: every file, every message, one duration
+    from isapf.info import recording_info
+
+    one, parts = recording_info(tmp_path / "one"), recording_info(tmp_path / "split")
+    assert [Path(f).name for f in parts["files"]] == names and parts["complete"]
+    assert parts["bytes"] == sum(p.stat().st_size for p in split.paths)
+    for key in ("start_ns", "end_ns", "duration_s"):
+        assert parts[key] == one[key], key
+    drop_scene = lambda c: {t: n for t, n in c.items() if t != record.SCENE_TOPIC}  # noqa: E731
+    assert drop_scene(parts["topics"]) == drop_scene(one["topics"])
 
 
 def test_split_recording_cut_short_reads_up_to_the_cut(tmp_path: Path):
