@@ -72,6 +72,7 @@ examples:
     "ctl": """\
 examples:
   isapf ctl status --run runs/demo                  # the run's endpoint and swarm
+  isapf ctl stop runs/demo                          # the same: the run directory
   isapf ctl pause --connect tcp/127.0.0.1:7447 --swarm demo
   isapf ctl waypoints --run runs/demo --agent agent1 10,10 20,5
   isapf ctl fault --run runs/demo kind=kill node=agent1""",

@@ -285,6 +285,12 @@ def cmd_ctl(args: argparse.Namespace) -> int:
     from isapf.runfind import apply_run
     from isapf.zsession import client_config, connect_session
 
+    if args.verb in ("status", "pause", "resume", "stop") and args.points:
+        # `isapf ctl stop RUNDIR`: the run directory as the verb's one argument (= --run)
+        if len(args.points) != 1 or getattr(args, "run_dir", None):
+            raise UsageError(f"{args.verb}: takes at most one argument, a run directory")
+        args.run_dir = args.points[0]
+        args.points = []
     apply_run(args)  # --run DIR: the run's endpoint and swarm
     options.resolve(args, "ctl")
     body: dict[str, Any] = {}
@@ -354,7 +360,8 @@ def ctl_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "points",
         nargs="*",
-        help="for waypoints: X,Y ...; for fault: KEY=VALUE ... (kind=..., node=...)",
+        help="for waypoints: X,Y ...; for fault: KEY=VALUE ... (kind=..., node=...); for "
+        "status, pause, resume, stop: optionally the run directory (as --run)",
     )
     p.add_argument("--agent", help="for waypoints: the agent id")
     p.add_argument(

@@ -232,7 +232,7 @@ def test_a_running_swarm_is_found_by_its_run_dir_and_by_ls(tmp_path: Path):
         assert ep["swarm"] in text and "2 agent, 5 anchor, 1 world" in text
         running = run_cli(["info", str(out)]).stdout
         assert "running (no summary yet)" in running and ep["swarm"] in running
-        assert run_cli(["ctl", "stop", "--run", str(out)]).returncode == 0
+        assert run_cli(["ctl", "stop", str(out)]).returncode == 0  # the directory, as --run
         assert proc.wait(timeout=60) == 0
     finally:
         if proc.poll() is None:
