@@ -114,7 +114,9 @@ class StreamedTruth:
         self.path = np.zeros(na)
         self.last: np.ndarray | None = None
         self.na = na
-        for block in spill.blocks():
+        # 1 MiB blocks: 16 MiB ones (and their temporaries) left the world ~26 MB larger for
+        # good at the switch, in a field-100 soak (glibc keeps the freed heap)
+        for block in spill.blocks(1 << 20):
             b = block.reshape(-1, na, 2)
             self.h.update(np.ascontiguousarray(b).tobytes())
             seq = b if self.last is None else np.concatenate([self.last[None], b])
