@@ -269,7 +269,7 @@ def test_a_long_runs_result_has_the_digest_and_outcomes_without_the_arrays(monke
     monkeypatch.setattr(state, "RESULT_AGENT_STEPS", 1000)
     monkeypatch.setattr(history, "BUFFER_BYTES", 512)  # rows reach the file before the bound
     real = history.Spill.blocks
-    monkeypatch.setattr(history.Spill, "blocks", lambda self: real(self, 4096))  # many blocks
+    monkeypatch.setattr(history.Spill, "blocks", lambda self, _max=0: real(self, 4096))  # many
     rec = recorded()
     assert rec.streamed is not None and rec.n == 3001 and rec.crb.tolist()[-1] == 300.0
     assert all(sp._f is None for sp in (rec.truth, rec.beacon_pos, rec.beacon_var))
