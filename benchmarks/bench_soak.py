@@ -243,7 +243,9 @@ def soak(
             "warmup_s": warmup,
             "returncode": proc.returncode,
             "steps": summary.get("steps"),
-            "missed_ticks": (summary.get("events") or {}).get("missed_step", 0),
+            "missed_ticks": (summary.get("events") or {}).get("missed_step", 0)
+            if summary
+            else None,
             "recording_files": [f.name for f in files],
             "recording_bytes": sum(f.stat().st_size for f in files),
             "argv": argv[2:],
